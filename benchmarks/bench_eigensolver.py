@@ -20,7 +20,7 @@ import nibabel as nib
 import numpy as np
 
 import hksmooth as hk
-from hksmooth.eigen import _factorize
+from hksmooth.solvers.factor import factorize as _factorize
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE.parent / "examples" / "data"

@@ -5,7 +5,7 @@ Prints one JSON object.  Everything runs in one process on the same data:
 * a 1 mm brain mask (nilearn's MNI152 brain mask when nilearn is installed,
   otherwise an ellipsoid of about 1.9 million voxels in a 197 x 233 x 189
   box), FWHM 6 mm (``sigma = 36 / (16 ln 2) mm^2``), float32 white noise;
-* ``hksmooth.exact.heat_apply`` (cold: the operator is built in the call)
+* ``hksmooth.solvers.exact.heat_apply`` (cold: the operator is built in the call)
   and ``ExactHeatSmoother.apply`` (warm), against
   ``scipy.ndimage.gaussian_filter`` on the float32 whole box with
   ``sigma_gauss = sqrt(2 sigma)`` (the flat-space heat kernel), and against
@@ -45,7 +45,7 @@ import scipy.sparse.linalg as spla
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import hksmooth  # noqa: E402
-from hksmooth.exact import ExactHeatSmoother, heat_apply  # noqa: E402
+from hksmooth.solvers.exact import ExactHeatSmoother, heat_apply  # noqa: E402
 
 TARGETS = {
     "cli_end_to_end_s": 3.0,

@@ -14,13 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
-from hksmooth.components import find_components
-from hksmooth.domain import Domain
+from hksmooth.analysis.components import find_components
+from hksmooth.domains import Domain
 from hksmooth.errors import DomainError, InputDataError
 from hksmooth.image import image_like
 from hksmooth.io import check_output_path, load_nifti, nifti_suffix, save_nifti
 
-from .main import EXIT_OK, UsageError, _positive_float, register_subcommand
+from .main import EXIT_OK, UsageError, positive_float, register_subcommand
 
 __all__ = ["build", "run"]
 
@@ -43,7 +43,7 @@ def build(p):
     p.add_argument("-o", "--output", help="write the labels (int32 NIfTI, 1..K inside, 0 outside)")
     p.add_argument(
         "--sigma",
-        type=_positive_float,
+        type=positive_float,
         help="bandwidth of the large-sigma smoothing (default: max(1e4, 27.6 / lambda_1))",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the random part of the generic signal (default 0)")

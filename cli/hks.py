@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 import hksmooth
-from hksmooth.eigen import compute_eigenbasis
+from hksmooth.solvers.eigen import compute_eigenbasis
 from hksmooth.errors import HKSmoothError
 from hksmooth.io import (
     VERTEX_OUTPUT_SUFFIXES,
@@ -23,17 +23,17 @@ from hksmooth.io import (
     load_surface,
     save_vertex_data,
 )
-from hksmooth.signature import default_times, hks, scaled_hks
+from hksmooth.analysis.signature import default_times, hks, scaled_hks
 
 from .main import (
     EXIT_OK,
     UsageError,
-    _positive_float,
-    _positive_int,
+    positive_float,
+    positive_int,
     add_basis_cache_arguments,
     register_subcommand,
 )
-from .surface import _check_output_kind, build_domain
+from .surface import check_output_kind, build_domain
 
 __all__ = ["build", "run"]
 
@@ -53,9 +53,9 @@ def build(p):
         required=True,
         help="output (" + ", ".join(VERTEX_OUTPUT_SUFFIXES) + "); one column per time",
     )
-    p.add_argument("--times", type=_positive_float, nargs="+", help="diffusion times (units^2); default log-spaced")
-    p.add_argument("--n-times", type=_positive_int, default=100, help="number of default times (default 100)")
-    p.add_argument("--n-eigs", type=_positive_int, default=200, help="eigenmodes (default 200, at most vertices - 3)")
+    p.add_argument("--times", type=positive_float, nargs="+", help="diffusion times (units^2); default log-spaced")
+    p.add_argument("--n-times", type=positive_int, default=100, help="number of default times (default 100)")
+    p.add_argument("--n-eigs", type=positive_int, default=200, help="eigenmodes (default 200, at most vertices - 3)")
     p.add_argument("--scaled", action="store_true", help="divide by the heat trace (scale-normalised HKS)")
     p.add_argument("--bc", choices=("neumann", "dirichlet"), default="neumann", help="boundary condition (default neumann)")
     p.add_argument("--laplacian", choices=("cotan", "robust"), default="cotan", help="operators (default cotan)")
@@ -71,7 +71,7 @@ def run(args) -> int:
     mesh_path = Path(args.mesh)
     v_all, f_all = load_surface(mesh_path)
     out = Path(args.output)
-    _check_output_kind(out, surface=False)
+    check_output_kind(out, surface=False)
     check_output_path(out, force=args.force, inputs=[mesh_path])
     if args.n_times < 2 and args.times is None:
         raise UsageError("hksmooth hks: --n-times must be at least 2")

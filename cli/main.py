@@ -23,7 +23,14 @@ import hksmooth
 from hksmooth.errors import HKSmoothError
 from hksmooth.io import check_output_path, load_nifti, nifti_suffix, save_nifti
 
-__all__ = ["main", "SUBCOMMANDS", "register_subcommand", "add_method_arguments", "add_basis_cache_arguments"]
+__all__ = [
+    "main",
+    "SUBCOMMANDS",
+    "register_subcommand",
+    "add_method_arguments",
+    "add_basis_cache_arguments",
+    "lumped_from_args",
+]
 
 #: name -> (build_parser(subparser), run(args) -> int)
 SUBCOMMANDS: dict = {}
@@ -48,7 +55,7 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: {message} (see {self.prog} --help)")
 
 
-def _positive_float(text: str) -> float:
+def positive_float(text: str) -> float:
     try:
         value = float(text)
     except ValueError:
@@ -58,7 +65,7 @@ def _positive_float(text: str) -> float:
     return value
 
 
-def _positive_int(text: str) -> int:
+def positive_int(text: str) -> int:
     try:
         value = int(text)
     except ValueError:
@@ -68,8 +75,8 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _tolerance(text: str) -> float:
-    value = _positive_float(text)
+def tolerance(text: str) -> float:
+    value = positive_float(text)
     if value >= 1:
         raise argparse.ArgumentTypeError(f"must lie in (0, 1), got {text}")
     return value
@@ -87,14 +94,26 @@ def add_method_arguments(p):
         f"or auto: spectral when Weyl's law needs at most {AUTO_MAX_MODES} modes, exact otherwise (default auto)",
     )
     p.add_argument(
-        "--n-eigs", type=_positive_int, help="eigenmodes of the spectral method (default: from sigma and --tol)"
+        "--n-eigs", type=positive_int, help="eigenmodes of the spectral method (default: from sigma and --tol)"
     )
     p.add_argument(
         "--tol",
-        type=_tolerance,
+        type=tolerance,
         default=1e-6,
         help="truncation weight exp(-sigma lambda_k) (spectral) or relative error bound (exact) (default 1e-6)",
     )
+    p.add_argument(
+        "--mass",
+        choices=("consistent", "lumped"),
+        help="mass matrix of every method (default: the domain's, consistent for meshes, the voxel "
+        "volume for voxel graphs, which have no other)",
+    )
+
+
+def lumped_from_args(args):
+    """``lumped=`` for the library from ``--mass`` (None: the domain's default)."""
+    mass = getattr(args, "mass", None)
+    return None if mass is None else mass == "lumped"
 
 
 def add_basis_cache_arguments(p, *, cache_dir: bool = True):
@@ -124,8 +143,8 @@ def _smooth_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("image", help="input NIfTI image (.nii or .nii.gz), 2D, 3D or 4D")
     bw = p.add_mutually_exclusive_group(required=True)
-    bw.add_argument("--sigma", type=_positive_float, help="bandwidth as diffusion time (units^2)")
-    bw.add_argument("--fwhm", type=_positive_float, help="bandwidth as full width at half maximum (units)")
+    bw.add_argument("--sigma", type=positive_float, help="bandwidth as diffusion time (units^2)")
+    bw.add_argument("--fwhm", type=positive_float, help="bandwidth as full width at half maximum (units)")
     p.add_argument("--mask", help="domain mask (0/1 NIfTI on the image grid); default: finite nonzero voxels")
     p.add_argument(
         "--mask-threshold",
@@ -152,7 +171,7 @@ def _smooth_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--edge-length",
-        type=_positive_float,
+        type=positive_float,
         help="target tet edge length in the image's units (--domain tet; default 1.5 voxel sizes)",
     )
     p.add_argument(
@@ -183,7 +202,7 @@ def _progress_only(record: logging.LogRecord) -> bool:
     return record.levelno >= logging.WARNING or bool(getattr(record, "progress", False))
 
 
-def _setup_logging(verbose: int, *, interactive: bool | None = None):
+def setup_logging(verbose: int, *, interactive: bool | None = None):
     """Library logs to stderr: everything with -v (-vv: debug); otherwise warnings,
     and on a terminal also the start of slow stages (eigen-solve, meshing) as progress."""
     logger = logging.getLogger("hksmooth")
@@ -260,6 +279,7 @@ def _run_smooth(args) -> int:
             tol=args.tol,
             connectivity=args.connectivity,
             method=args.method,
+            lumped=lumped_from_args(args),
             dtype=np.float32 if args.precision == "float32" else np.float64,
             progress=_progress_printer(args.verbose > 0 or sys.stderr.isatty()),
             **tet_options,
@@ -279,7 +299,8 @@ def _run_smooth(args) -> int:
             dom.points,
             dom.tets,
             point_data={name: vals[:, j] for j, name in enumerate(names)},
-            meta={"sigma": report.sigma, "bc": report.bc, "method": report.method, "source": str(image)},
+            meta={"sigma": report.sigma, "bc": report.bc, "method": report.method, "mass": report.mass,
+                  "source": str(image)},
             force=args.force,
         )
     try:
@@ -305,11 +326,9 @@ def _load_subcommands():
     import importlib
 
     for name in SUBCOMMAND_MODULES:
-        try:
-            importlib.import_module(f"hksmooth_cli.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"hksmooth_cli.{name}":
-                raise
+        # a subcommand that fails to import is a broken installation: an error,
+        # never a silently missing subcommand
+        importlib.import_module(f"hksmooth_cli.{name}")
 
 
 def main(argv=None) -> int:
@@ -318,7 +337,7 @@ def main(argv=None) -> int:
     _load_subcommands()
     verbose = sum(a.count("v") for a in argv if a.startswith("-") and not a.startswith("--") and set(a[1:]) == {"v"})
     verbose += argv.count("--verbose")
-    handler = _setup_logging(verbose)
+    handler = setup_logging(verbose)
     try:
         if argv and argv[0] in SUBCOMMANDS:
             build, run = SUBCOMMANDS[argv[0]]

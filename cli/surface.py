@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 import hksmooth
-from hksmooth.domain import Domain
+from hksmooth.domains import Domain
 from hksmooth.errors import HKSmoothError, InputDataError
 from hksmooth.image import resolve_sigma
 from hksmooth.io import (
@@ -29,14 +29,15 @@ from hksmooth.io import (
     save_surface,
     save_vertex_data,
 )
-from hksmooth.meshcheck import MeshWarning, repair_mesh
+from hksmooth.domains.meshcheck import MeshWarning, repair_mesh
 
 from .main import (
     EXIT_OK,
     UsageError,
-    _positive_float,
+    positive_float,
     add_basis_cache_arguments,
     add_method_arguments,
+    lumped_from_args,
     register_subcommand,
 )
 
@@ -65,8 +66,8 @@ def build(p):
         "with one column per signal, VTK point data), or 'coords' to smooth the vertex coordinates",
     )
     bw = p.add_mutually_exclusive_group(required=True)
-    bw.add_argument("--sigma", type=_positive_float, help="bandwidth as diffusion time (units^2)")
-    bw.add_argument("--fwhm", type=_positive_float, help="bandwidth as full width at half maximum (units)")
+    bw.add_argument("--sigma", type=positive_float, help="bandwidth as diffusion time (units^2)")
+    bw.add_argument("--fwhm", type=positive_float, help="bandwidth as full width at half maximum (units)")
     p.add_argument(
         "-o",
         "--output",
@@ -128,7 +129,7 @@ def default_output(source: Path, tag: str, *, surface: bool) -> Path:
     return source.with_name(f"{stem}_hksmooth-{tag}{low}")
 
 
-def _check_output_kind(out: Path, *, surface: bool):
+def check_output_kind(out: Path, *, surface: bool):
     low = out.name.lower()
     if surface:
         ok = _freesurfer_style(out) or any(low.endswith(s) for s in SURFACE_OUTPUT_SUFFIXES)
@@ -167,7 +168,8 @@ def build_domain(vertices, faces, path: Path, *, repair: bool, laplacian: str):
     return domain, fix
 
 
-def smooth_values(domain, values, sigma, *, method, bc, n_eigs=None, tol=1e-6, cache=False, cache_dir=None):
+def smooth_values(domain, values, sigma, *, method, bc, lumped=None, n_eigs=None, tol=1e-6, cache=False,
+                  cache_dir=None):
     """Smooth with the chosen method; returns ``(result, meta)`` (meta: method, n_eigs, error bound).
 
     The choice of method (``'auto'``) is the library's
@@ -176,10 +178,10 @@ def smooth_values(domain, values, sigma, *, method, bc, n_eigs=None, tol=1e-6, c
     from hksmooth.smoothing import heat_kernel_smooth
 
     result, info = heat_kernel_smooth(
-        values, domain, sigma, method=method, bc=bc, tol=tol, n_eigs=n_eigs, return_info=True,
+        values, domain, sigma, method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs, return_info=True,
         cache=cache, cache_dir=cache_dir,
     )
-    meta = {"method": info.method, "bc": info.bc, "error_bound": float(np.max(info.error_estimate))}
+    meta = {"method": info.method, "bc": info.bc, "mass": info.mass, "error_bound": float(np.max(info.error_estimate))}
     if info.method == "spectral":
         meta["n_eigs"] = info.n_eigs
     else:
@@ -212,7 +214,7 @@ def run(args) -> int:
         data, names = vd.values, vd.names
     source = mesh_path if coords else Path(args.data)
     out = Path(args.output) if args.output else default_output(source, tag, surface=coords)
-    _check_output_kind(out, surface=coords)
+    check_output_kind(out, surface=coords)
     check_output_path(out, force=args.force, inputs=inputs)
 
     domain, fix = build_domain(v_all, f_all, mesh_path, repair=args.repair, laplacian=args.laplacian)
@@ -224,7 +226,8 @@ def run(args) -> int:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # also logged, and shown once by the CLI handler
             result, meta = smooth_values(
-                domain, values, sigma, method=args.method, bc=args.bc, n_eigs=args.n_eigs, tol=args.tol,
+                domain, values, sigma, method=args.method, bc=args.bc, lumped=lumped_from_args(args),
+                n_eigs=args.n_eigs, tol=args.tol,
                 cache=args.cache_basis, cache_dir=args.cache_dir,
             )
     except (HKSmoothError, InputDataError) as exc:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hksmooth.domain import Domain
+from hksmooth.domains import Domain
 from hksmooth.errors import DomainError, InputDataError
 from hksmooth.image import image_like, resolve_sigma
 from hksmooth.io import (
@@ -34,15 +34,16 @@ from hksmooth.io import (
     save_nifti,
     save_vertex_data,
 )
-from hksmooth.stats import TAILS, two_sample_test
+from hksmooth.analysis.inference import TAILS, two_sample_test
 
 from .main import (
     EXIT_OK,
     UsageError,
-    _positive_float,
-    _positive_int,
-    _tolerance,
+    positive_float,
+    positive_int,
+    tolerance,
     add_method_arguments,
+    lumped_from_args,
     register_subcommand,
 )
 from .surface import build_domain, smooth_values
@@ -62,7 +63,7 @@ SURFACE_DEFAULT_SUFFIX = ".func.gii"
 
 
 def _alpha(text: str) -> float:
-    return _tolerance(text)
+    return tolerance(text)
 
 
 def build(p):
@@ -83,10 +84,10 @@ def build(p):
     dom.add_argument("--mask", help="domain mask (0/1 NIfTI on the subjects' grid); subjects are NIfTI images")
     dom.add_argument("--surface", metavar="MESH", help="triangle surface; subjects are per-vertex data files of it")
     bw = p.add_mutually_exclusive_group(required=True)
-    bw.add_argument("--sigma", type=_positive_float, help="bandwidth as diffusion time (units^2)")
-    bw.add_argument("--fwhm", type=_positive_float, help="bandwidth as full width at half maximum (units)")
+    bw.add_argument("--sigma", type=positive_float, help="bandwidth as diffusion time (units^2)")
+    bw.add_argument("--fwhm", type=positive_float, help="bandwidth as full width at half maximum (units)")
     p.add_argument("-o", "--output", required=True, metavar="OUT_PREFIX", help="prefix of the output maps")
-    p.add_argument("--n-perm", type=_positive_int, default=1000, help="random permutations (default 1000)")
+    p.add_argument("--n-perm", type=positive_int, default=1000, help="random permutations (default 1000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the permutations (default 0)")
     p.add_argument("--tail", choices=TAILS, default="two-sided", help="alternative hypothesis (default two-sided)")
     p.add_argument("--alpha", type=_alpha, default=0.05, help="level reported in the summary (default 0.05)")
@@ -275,7 +276,8 @@ def run(args) -> int:
     # ---- smooth every subject with one operator, test
     t0 = time.perf_counter()
     smoothed, info = smooth_values(
-        domain, values, sigma, method=args.method, bc=args.bc, n_eigs=args.n_eigs, tol=args.tol
+        domain, values, sigma, method=args.method, bc=args.bc, lumped=lumped_from_args(args),
+        n_eigs=args.n_eigs, tol=args.tol,
     )
     method = info["method"] + (f" ({info['n_eigs']} modes)" if "n_eigs" in info else "")
     log.info("smoothing (%s, error bound %.2e): %.2f s", method, info["error_bound"], time.perf_counter() - t0)

@@ -78,7 +78,7 @@ def simulate(out: Path, rng):
     domain = hksmooth.Domain.from_mask(mask, affine=affine())
     effect = np.sum((domain.points - EFFECT_CENTRE) ** 2, axis=1) <= EFFECT_RADIUS**2
     # subject variability: white noise smoothed at FWHM 6 mm, unit variance
-    from hksmooth.exact import heat_apply
+    from hksmooth.solvers.exact import heat_apply
 
     noise = rng.standard_normal((domain.n_points, 2 * N_PER_GROUP))
     fields, _ = heat_apply(domain, noise, hksmooth.fwhm_to_sigma(6.0))

@@ -74,7 +74,7 @@ def smooth_coordinates(vertices, faces, sigmas, tol=1e-8):
     sigma (Weyl's law); the exact method needs none and applies all four
     bandwidths in one recurrence.
     """
-    from hksmooth.exact import heat_apply
+    from hksmooth.solvers.exact import heat_apply
 
     dom = hksmooth.Domain.from_mesh(vertices, faces)
     t0 = time.perf_counter()

@@ -13,7 +13,7 @@ cross-checks the multiplicity of the zero eigenvalue, the constants of the
 large-sigma smoothing and ``scipy.ndimage.label``.
 
 Small sigmas are smoothed exactly (Chebyshev action of
-``exp(-sigma A^-1 C)``, :func:`hksmooth.exact.heat_apply`); sigma = 10^4 with
+``exp(-sigma A^-1 C)``, :func:`hksmooth.heat_kernel_smooth` with ``method='exact'``); sigma = 10^4 with
 the low Neumann modes (the other modes are damped by ``exp(-10^4 lambda_1)``,
 about ``1e-24`` here).
 
@@ -49,13 +49,8 @@ SIGMAS = (0.01, 0.1, 1.0, 1e4)
 
 
 def smooth_small_sigmas(domain, values, sigmas):
-    """Exact smoothing if :mod:`hksmooth.exact` is available, else a spectral basis."""
-    try:
-        from hksmooth.exact import heat_apply
-    except ImportError:  # pragma: no cover - exact.py ships with hksmooth
-        basis = hksmooth.compute_eigenbasis(domain, sigma=min(sigmas), tol=1e-6)
-        return hksmooth.heat_kernel_smooth(values, basis, list(sigmas)), "spectral"
-    result, info = heat_apply(domain, values, list(sigmas))
+    """Exact smoothing (Chebyshev, no eigenvectors) at the small bandwidths."""
+    result, info = hksmooth.heat_kernel_smooth(values, domain, list(sigmas), method="exact", return_info=True)
     return result, f"{info.method}, Chebyshev degree {info.degree}"
 
 
@@ -81,7 +76,7 @@ def main(argv=None) -> int:
 
     t0 = time.perf_counter()
     comps = hksmooth.find_components(domain, sigma=SIGMAS[-1])
-    basis = hksmooth.components.low_neumann_modes(domain, comps.n_components + 4)
+    basis = hksmooth.compute_eigenbasis(domain, comps.n_components + 4, low_modes=True)
     limit = hksmooth.heat_kernel_smooth(values, basis, SIGMAS[-1])
     t_large = time.perf_counter() - t0
 

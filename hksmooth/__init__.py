@@ -4,43 +4,29 @@ Conventions (see the README): stiffness ``C`` (PSD) and mass ``A`` (SPD),
 ``C psi = lambda A psi`` with ascending ``lambda >= 0`` and
 ``Psi.T A Psi = I``; inner products are mass-weighted; ``sigma`` is diffusion
 time in length^2 and ``FWHM = 4 sqrt(sigma ln 2)``.
+
+Layout (data flow): ``io`` (files) -> ``fem`` (discretisations) and
+``meshing`` (tet meshes of masks) -> ``domains`` (one class per kind of
+domain, owning its operators) -> ``solvers`` (eigenbases, Chebyshev action of
+the heat semigroup) -> ``smoothing`` / ``image`` -> ``analysis``.
 """
 
 import logging
 
 from ._version import __version__
-from .components import ComponentAnalysis, ComponentMismatchError, find_components, mask_components
-from .domain import Domain, Operators, VoxelGrid
-from .eigen import Eigenbasis, compute_eigenbasis, estimate_n_modes, weyl_count
-from .errors import (
-    ConvergenceError,
-    DomainError,
-    HKSmoothError,
-    InputDataError,
-    MemoryBudgetError,
-)
-from .heat import fwhm_to_sigma, heat_kernel, heat_kernel_diagonal, heat_trace, sigma_to_fwhm
-from .regression import DegreeSelection, RegressionFit, heat_kernel_regression, select_degree
-from .stats import (
-    Filtration,
+from .analysis.components import ComponentAnalysis, ComponentMismatchError, find_components, mask_components
+from .analysis.geodesic import HeatGeodesicSolver, geodesic_distance
+from .analysis.inference import (
     GLMContrast,
     PermutationResult,
-    Smoothness,
-    effective_smoothness,
     fdr_bh,
     glm_contrast,
     permutation_test,
-    smoothed_noise_variance,
     two_sample_t,
     two_sample_test,
-    variance_filtration,
-    variance_reduction_ratio,
 )
-from .image import smooth_image
-from .smoothing import heat_kernel_smooth
-from .geodesic import HeatGeodesicSolver, geodesic_distance
-from .meshcheck import MeshError, MeshReport, MeshWarning, check_mesh, orient_faces, repair_mesh
-from .signature import (
+from .analysis.regression import DegreeSelection, RegressionFit, heat_kernel_regression, select_degree
+from .analysis.signature import (
     bag_of_features,
     bof_vocabulary,
     classical_mds,
@@ -52,6 +38,27 @@ from .signature import (
     scaled_hks,
     si_hks_times,
 )
+from .analysis.variance import (
+    Filtration,
+    Smoothness,
+    effective_smoothness,
+    smoothed_noise_variance,
+    variance_filtration,
+    variance_reduction_ratio,
+)
+from .domains import Domain, GraphDomain, Operators, SurfaceDomain, TetDomain, VoxelDomain, VoxelGrid
+from .domains.meshcheck import MeshError, MeshReport, MeshWarning, check_mesh, orient_faces, repair_mesh
+from .errors import (
+    ConvergenceError,
+    DomainError,
+    HKSmoothError,
+    InputDataError,
+    MemoryBudgetError,
+)
+from .heat import fwhm_to_sigma, heat_kernel, heat_kernel_diagonal, heat_trace, sigma_to_fwhm
+from .image import smooth_image
+from .smoothing import heat_kernel_smooth
+from .solvers.eigen import Eigenbasis, compute_eigenbasis, estimate_n_modes, weyl_count
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
 
@@ -79,6 +86,10 @@ __all__ = [
     "ComponentAnalysis",
     "ComponentMismatchError",
     "Domain",
+    "VoxelDomain",
+    "SurfaceDomain",
+    "TetDomain",
+    "GraphDomain",
     "Operators",
     "VoxelGrid",
     "Eigenbasis",

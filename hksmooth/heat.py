@@ -15,6 +15,7 @@ import math
 import numpy as np
 
 from .errors import InputDataError
+from .validation import check_sigmas
 
 __all__ = [
     "fwhm_to_sigma",
@@ -22,33 +23,7 @@ __all__ = [
     "heat_kernel",
     "heat_kernel_diagonal",
     "heat_trace",
-    "check_sigmas",
 ]
-
-
-def check_sigmas(sigma, *, allow_zero: bool = False):
-    """Validate a scalar or 1-D sequence of bandwidths.
-
-    Returns
-    -------
-    sigmas : ndarray, shape (s,)
-    scalar : bool
-        Whether ``sigma`` was a scalar.
-    """
-    try:
-        arr = np.asarray(sigma, dtype=float)
-    except (TypeError, ValueError):
-        raise InputDataError(f"sigma must be a number or a sequence of numbers, got {sigma!r}") from None
-    scalar = arr.ndim == 0
-    arr = np.atleast_1d(arr)
-    if arr.ndim != 1 or arr.size == 0:
-        raise InputDataError(f"sigma must be a scalar or a non-empty 1-D sequence, got shape {arr.shape}")
-    bad = ~np.isfinite(arr) | (arr < 0 if allow_zero else arr <= 0)
-    if bad.any():
-        raise InputDataError(
-            f"sigma must be {'non-negative' if allow_zero else 'positive'} and finite, got {arr[bad][0]!r}"
-        )
-    return arr, scalar
 
 
 def fwhm_to_sigma(fwhm):

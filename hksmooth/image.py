@@ -9,11 +9,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._version import __version__
-from .domain import Domain, check_bc
-from .eigen import compute_eigenbasis
+from .domains import Domain
 from .errors import DomainError, InputDataError
-from .heat import check_sigmas, fwhm_to_sigma
-from .smoothing import choose_method, heat_kernel_smooth, spectral_truncation_error
+from .heat import fwhm_to_sigma
+from .smoothing import choose_method
+from .solvers.eigen import compute_eigenbasis
+from .solvers.exact import ExactHeatSmoother
+from .validation import check_bc, check_lumped, check_method, check_sigma, check_sigmas, check_tol
 
 __all__ = ["smooth_image", "resolve_sigma", "image_domain_mask", "image_like", "SmoothingReport"]
 
@@ -36,10 +38,16 @@ class SmoothingReport:
     degree: int | None = None
     domain: str = "voxel"
     n_points: int | None = None
+    lumped: bool = True
+
+    @property
+    def mass(self) -> str:
+        """``'lumped'`` or ``'consistent'``."""
+        return "lumped" if self.lumped else "consistent"
 
     def describe(self) -> str:
         """Short text for the NIfTI ``descrip`` field (at most 80 bytes)."""
-        text = f"hksmooth {__version__} sigma={self.sigma:.6g} bc={self.bc} method={self.method}"
+        text = f"hksmooth {__version__} sigma={self.sigma:.6g} bc={self.bc} method={self.method} mass={self.mass}"
         if self.domain != "voxel":
             text += f" domain={self.domain}"
         return text[:79]
@@ -54,10 +62,7 @@ def resolve_sigma(sigma=None, fwhm=None) -> float:
     if fwhm is not None:
         check_sigmas(fwhm)  # same validity rules
         return float(fwhm_to_sigma(float(fwhm)))
-    s, scalar = check_sigmas(sigma)
-    if not scalar:
-        raise InputDataError("smooth_image takes one sigma")
-    return float(s[0])
+    return check_sigma(sigma, what="smooth_image")
 
 
 def _spatial_view(data: np.ndarray):
@@ -114,7 +119,10 @@ def _mask_array(mask, spatial_shape, affine, threshold=None):
     if m.dtype.kind not in "biuf":
         raise InputDataError(f"mask must be boolean or 0/1 numbers, got dtype {m.dtype}")
     if threshold is not None:
-        t = float(threshold)
+        try:
+            t = float(threshold)
+        except (TypeError, ValueError):
+            raise InputDataError(f"mask threshold must be a finite number, got {threshold!r}") from None
         if not np.isfinite(t):
             raise InputDataError(f"mask threshold must be a finite number, got {threshold!r}")
         m = np.nan_to_num(m.astype(float), nan=-np.inf) > t
@@ -144,6 +152,7 @@ def smooth_image(
     connectivity: int = 6,
     memory_budget=None,
     method: str = "auto",
+    lumped=None,
     dtype=np.float64,
     domain: str = "voxel",
     edge_length=None,
@@ -183,7 +192,12 @@ def smooth_image(
         Spectral (eigenbasis, truncation weight ``tol``) or exact (Chebyshev
         action of ``expm(-sigma A^-1 C)``, error below ``tol``, no
         eigenvectors); ``'auto'`` picks spectral when few modes are needed
-        (:func:`hksmooth.smoothing.choose_method`).
+        (:func:`hksmooth.smoothing.choose_method`); both smooth the same
+        discrete heat equation.
+    lumped : bool or None
+        Mass: ``None`` the domain's default (the voxel volume on the
+        diagonal; the consistent P1 mass of a tet domain), ``True`` lumped,
+        ``False`` consistent (tet domains).  The same for every method.
     dtype : {numpy.float64, numpy.float32}
         Arithmetic of the exact method (float32 is faster; its rounding bound
         is part of the reported error estimate).
@@ -224,6 +238,11 @@ def smooth_image(
         raise InputDataError(f"img must be a nibabel NIfTI image, got {type(img).__name__}")
     sigma = resolve_sigma(sigma, fwhm)
     bc = check_bc(bc)
+    tol = check_tol(tol)
+    lumped = check_lumped(lumped)
+    check_method(method)
+    if method == "exact" and n_eigs is not None:
+        raise InputDataError("n_eigs applies to the spectral method only (the exact method uses no modes)")
     if domain not in ("voxel", "tet"):
         raise InputDataError(f"domain must be 'voxel' or 'tet', got {domain!r}")
     domain_kind = domain
@@ -257,46 +276,35 @@ def smooth_image(
     except DomainError as exc:
         raise InputDataError(str(exc)) from None
     timings["assembly"] = time.perf_counter() - t0
-    if domain_kind == "tet":
-        logger.info(
-            "tet domain from %s: %d vertices, %d tets in %d connected pieces",
-            source,
-            domain.n_points,
-            len(domain.tets),
-            domain.n_components,
-        )
-    else:
-        logger.info(
-            "domain from %s: %d voxels in %d connected pieces (connectivity %d)",
-            source,
-            domain.n_points,
-            domain.n_components,
-            domain.grid.connectivity,
-        )
+    bc = domain.effective_bc(bc)
+    lumped = domain.resolve_lumped(lumped)
+    logger.info(
+        "%s domain from %s: %d points, %d mask voxels in %d connected pieces",
+        domain.description, source, domain.n_points, int(m.sum()), domain.n_components,
+    )
     n_vol = data4.shape[-1]
     method, reason = choose_method(domain, sigma, tol=tol, n_eigs=n_eigs, method=method)
     logger.info("method %s (%s)", method, reason)
-    values = data4[m] if domain_kind == "voxel" else domain.from_volume(data4)  # (n, T)
-    vertex_values = None if domain_kind == "voxel" else np.empty(values.shape)
+    values = domain.from_volume(data4).reshape(domain.n_points, -1)  # (n_points, T)
+    point_values = np.empty(values.shape) if domain_kind == "tet" else None
     out = np.array(data4, dtype=np.float32)
     t0 = time.perf_counter()
     if method == "spectral":
         basis = compute_eigenbasis(
-            domain, n_eigs, bc=bc, sigma=sigma, tol=tol, memory_budget=memory_budget,
+            domain, n_eigs, bc=bc, lumped=lumped, sigma=sigma, tol=tol, memory_budget=memory_budget,
             cache=basis_cache, cache_dir=cache_dir,
         )
         timings["eigenbasis"] = time.perf_counter() - t0
-        n_eigs_used, degree, ran, bc_used = basis.n_eigs, None, "spectral", basis.bc
-        err = float(spectral_truncation_error(basis, sigma)[0])
+        n_eigs_used, degree, ran = basis.n_eigs, None, "spectral"
+        err = float(basis.truncation_error(sigma)[0])
+        sigmas = np.array([sigma])
 
         def smooth(block):
-            return heat_kernel_smooth(block.astype(np.float64), basis, sigma)
+            return basis.smooth(block.astype(np.float64), sigmas)[..., 0]
 
         chunk = max(1, min(n_vol, int(2**27 // max(1, domain.n_points))))
     else:
-        from .exact import ExactHeatSmoother
-
-        smoother = ExactHeatSmoother(domain, bc=bc, dtype=dtype)
+        smoother = ExactHeatSmoother(domain, bc=bc, lumped=lumped, dtype=dtype)
         infos = []
 
         def smooth(block):
@@ -308,11 +316,10 @@ def smooth_image(
     t0 = time.perf_counter()
     for start in range(0, n_vol, chunk):
         stop = min(n_vol, start + chunk)
-        if vertex_values is None:
-            out[m, start:stop] = smooth(values[:, start:stop])
-        else:  # tet vertices -> mask voxels (barycentric)
-            vertex_values[:, start:stop] = smooth(values[:, start:stop])
-            out[m, start:stop] = domain.transfer.scatter @ vertex_values[:, start:stop]
+        smoothed = smooth(values[:, start:stop])
+        if point_values is not None:
+            point_values[:, start:stop] = smoothed
+        out[m, start:stop] = domain.to_mask_values(smoothed)
         if progress is not None:
             progress(stop, n_vol)
     timings["smoothing"] = time.perf_counter() - t0
@@ -321,11 +328,10 @@ def smooth_image(
         degree = max(int(i.degree) for i in infos)
         n_eigs_used = infos[0].n_modes
         err = float(max(np.max(i.error_estimate) for i in infos))
-        bc_used = smoother.bc
         timings["assembly_exact"] = smoother.assembly_seconds
     report = SmoothingReport(
         sigma=sigma,
-        bc=bc_used,
+        bc=bc,
         method=ran,
         n_voxels=int(m.sum()),
         n_components=domain.n_components,
@@ -336,19 +342,21 @@ def smooth_image(
         timings=timings,
         domain=domain_kind,
         n_points=domain.n_points,
+        lumped=lumped,
     )
     logger.info(
-        "smoothed %d volume(s): method %s, %s, error <= %.2e; %s",
+        "smoothed %d volume(s): method %s, %s mass, %s, error <= %.2e; %s",
         n_vol,
         ran,
+        report.mass,
         f"{n_eigs_used} modes" if ran == "spectral" else f"Chebyshev degree {degree}",
         err,
         ", ".join(f"{k} {v:.3f} s" for k, v in timings.items()),
     )
     result = _output_image(img, out.reshape(data.shape), report)
     result.hksmooth_domain = domain
-    if vertex_values is not None:
-        result.hksmooth_vertex_values = vertex_values
+    if point_values is not None:
+        result.hksmooth_vertex_values = point_values
     return result
 
 

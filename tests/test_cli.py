@@ -363,10 +363,10 @@ def test_terminal_shows_progress_of_slow_stages_only(volume, tmp_path, capsys):
     """On a terminal without -v: the eigen-solve is announced, stage details are not."""
     import logging
 
-    from hksmooth_cli.main import _setup_logging
+    from hksmooth_cli.main import setup_logging
 
     path, _, _ = volume
-    handler = _setup_logging(0, interactive=True)
+    handler = setup_logging(0, interactive=True)
     try:
         hksmooth.smooth_image(nib.load(str(path)), sigma=1.0, method="spectral")
     finally:
@@ -374,7 +374,7 @@ def test_terminal_shows_progress_of_slow_stages_only(volume, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "computing" in err and "eigenpairs" in err
     assert "assembly" not in err and "factorised" not in err
-    handler = _setup_logging(0, interactive=False)
+    handler = setup_logging(0, interactive=False)
     try:
         hksmooth.smooth_image(nib.load(str(path)), sigma=1.0, method="spectral")
     finally:

@@ -10,7 +10,7 @@ import pytest
 from scipy import ndimage
 
 import hksmooth
-from hksmooth.stats import two_sample_t
+from hksmooth.analysis.inference import two_sample_t
 from clihelpers import list_files as _files
 from clihelpers import run_cli as _run
 

@@ -145,7 +145,7 @@ def test_existing_mesh_output_is_refused_before_any_work(volume, tmp_path, capsy
 
 
 def test_pytetwild_crash_writes_nothing(volume, tmp_path, capsys, monkeypatch, default_cache):
-    from hksmooth import tetra
+    from hksmooth.meshing import tetrahedralize as tetra
 
     # fTetWild aborting its (child) process, every time
     monkeypatch.setattr(tetra, "_worker_command", lambda d: [sys.executable, "-c", "import os; os.abort()"])
@@ -161,7 +161,7 @@ def test_pytetwild_crash_writes_nothing(volume, tmp_path, capsys, monkeypatch, d
 
 
 def test_pytetwild_error_writes_nothing(volume, tmp_path, capsys, monkeypatch, default_cache):
-    from hksmooth import tetra
+    from hksmooth.meshing import tetrahedralize as tetra
 
     # an exception inside the worker (here: pytetwild cannot be imported there)
     monkeypatch.setattr(

@@ -11,9 +11,9 @@ import pytest
 from scipy import ndimage
 
 import hksmooth
-from hksmooth import components as comp
+from hksmooth.analysis import components as comp
 from hksmooth import find_components, mask_components
-from hksmooth.components import ComponentMismatchError, canonical_labels
+from hksmooth.analysis.components import ComponentMismatchError, canonical_labels
 from hksmooth.errors import InputDataError
 
 DATA = Path(__file__).resolve().parents[1] / "examples" / "data"
@@ -83,7 +83,7 @@ def test_large_sigma_limit_is_the_piece_mean(vessels):
     """Theorem 4.3: K_sigma * f -> mean of f over each piece."""
     mask, affine = vessels
     d = hksmooth.Domain.from_mask(mask, affine=affine)
-    basis = comp.low_neumann_modes(d, 12)
+    basis = hksmooth.compute_eigenbasis(d, 12, low_modes=True)
     f = d.points[:, 0] + np.random.default_rng(0).standard_normal(d.n_points)
     smoothed = hksmooth.heat_kernel_smooth(f, basis, 1e4)
     labels = d.component_labels
@@ -129,7 +129,7 @@ def test_surface_and_graph_domains(icosphere):
 def test_disagreement_is_an_error(monkeypatch, vessels):
     mask, affine = vessels
     d = hksmooth.Domain.from_mask(mask, affine=affine)
-    real = comp.low_neumann_modes
+    real = comp.compute_eigenbasis
 
     def one_zero_mode_lost(domain, k, **kw):
         b = real(domain, k, **kw)
@@ -144,7 +144,7 @@ def test_disagreement_is_an_error(monkeypatch, vessels):
             domain=b.domain,
         )
 
-    monkeypatch.setattr(comp, "low_neumann_modes", one_zero_mode_lost)
+    monkeypatch.setattr(comp, "compute_eigenbasis", one_zero_mode_lost)
     with pytest.raises(ComponentMismatchError, match="zero eigenvalues 6.*scipy.ndimage.label 7"):
         find_components(d)
     monkeypatch.undo()

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import hksmooth as hk
-import hksmooth.eigen as eigen
+import hksmooth.solvers.eigen as eigen
 
 
 @pytest.fixture

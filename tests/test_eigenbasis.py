@@ -64,7 +64,7 @@ def domains(lshape_mask, icosphere, rectangle_mesh):
 
 def independent_residuals(domain, basis, lumped):
     """``||C psi - lambda A psi|| / (||C|| ||psi||)`` on the free rows, from the domain's operators."""
-    C, A, free, _ = domain.operators(basis.bc, lumped=lumped)
+    C, A, free, _, _ = domain.operators(basis.bc, lumped=lumped)
     Psi = basis.eigenfunctions
     R = (C @ Psi - (A @ Psi) * basis.eigenvalues)[free]
     scale = abs(C).sum(axis=0).max() + np.abs(basis.eigenvalues) * abs(A).sum(axis=0).max()
@@ -327,10 +327,16 @@ def test_non_positive_sigma_is_rejected(domains, sigma):
 def test_memory_budget(domains, monkeypatch):
     dom = domains["lshape"]
     n = dom.n_points
-    need = n * 10 * 8
-    with pytest.raises(MemoryBudgetError, match="memory budget"):
+    # the dense solver (this domain is small) allocates dense C, A and eigh's
+    # workspace besides the eigenfunctions: all of it counts
+    need = n * 10 * 8 + 3 * n * n * 8
+    with pytest.raises(MemoryBudgetError, match="dense C, A and workspace"):
         compute_eigenbasis(dom, 10, memory_budget=need - 1)
     assert compute_eigenbasis(dom, 10, memory_budget=need).n_eigs == 10
+    # the sparse solver holds the eigenfunctions only
+    with pytest.raises(MemoryBudgetError, match="memory budget"):
+        compute_eigenbasis(dom, 10, memory_budget=n * 10 * 8 - 1, dense=False)
+    assert compute_eigenbasis(dom, 10, memory_budget=n * 10 * 8, dense=False).n_eigs == 10
     with pytest.raises(MemoryBudgetError):
         compute_eigenbasis(dom, sigma=1e-3, memory_budget=50 * n * 8)
     monkeypatch.setenv("HKSMOOTH_MEMORY_BUDGET", "1K")

@@ -1,4 +1,4 @@
-"""Exact heat-kernel smoothing (Chebyshev, no eigenvectors): ``hksmooth.exact``.
+"""Exact heat-kernel smoothing (Chebyshev, no eigenvectors): ``hksmooth.solvers.exact``.
 
 References: ``scipy.sparse.linalg.expm_multiply`` of ``-sigma A^-1 C`` and the
 full-basis spectral smoothing ``Psi exp(-sigma Lambda) Psi.T A f`` (both with
@@ -17,15 +17,9 @@ from hypothesis import strategies as st
 
 from strategies import values_for, voxel_domains
 
-from hksmooth import Domain, InputDataError, compute_eigenbasis, heat_kernel_smooth
-from hksmooth.exact import (
-    MAX_DEGREE,
-    ExactHeatSmoother,
-    ExactInfo,
-    chebyshev_degree,
-    chebyshev_heat_coefficients,
-    heat_apply,
-)
+from hksmooth import Domain, InputDataError, SurfaceDomain, VoxelDomain, compute_eigenbasis, heat_kernel_smooth
+from hksmooth.solvers.chebyshev import MAX_DEGREE, chebyshev_degree, chebyshev_heat_coefficients
+from hksmooth.solvers.exact import ExactHeatSmoother, ExactInfo, heat_apply
 
 SETTINGS = settings(max_examples=40, deadline=None, derandomize=True)
 
@@ -50,9 +44,19 @@ def expm_reference(dom, f, sigma, bc):
     return out
 
 
-def full_basis(dom, bc):
-    n_free = len(dom.operators(bc, lumped=True).free)
-    return compute_eigenbasis(dom, n_free, bc=bc, lumped=True, dense=True)
+def full_basis(dom, bc, lumped=True):
+    n_free = len(dom.operators(bc, lumped=lumped).free)
+    return compute_eigenbasis(dom, n_free, bc=bc, lumped=lumped, dense=True)
+
+
+def a_norm(u, mass):
+    """``sqrt(u' A u)`` per column for a (sparse) mass matrix, scaled against underflow."""
+    u = np.asarray(u, dtype=float).reshape(mass.shape[0], -1)
+    scale = float(np.abs(u).max(initial=0.0))
+    if scale == 0.0:
+        return 0.0
+    v = u / scale
+    return scale * float(np.sqrt(np.sum(v * (mass @ v))))
 
 
 def blob_mask(shape, seed, fill=0.7):
@@ -103,7 +107,8 @@ def test_matches_expm_multiply_on_voxels(shape, connectivity, spacing, bc, opera
         if not (case == "icosphere" and bc == "dirichlet")
     ],
 )
-def test_matches_full_basis_spectral_smoothing(case, bc, lshape_mask, rectangle_mesh, icosphere):
+@pytest.mark.parametrize("lumped", [True, False])
+def test_matches_full_basis_spectral_smoothing(case, bc, lumped, lshape_mask, rectangle_mesh, icosphere):
     if case == "lshape-2d":
         dom = Domain.from_mask(lshape_mask(0.2), spacing=0.2)
     elif case == "blob-3d-26":
@@ -114,15 +119,15 @@ def test_matches_full_basis_spectral_smoothing(case, bc, lshape_mask, rectangle_
         dom = Domain.from_mesh(*icosphere(1.0, 2))
     rng = np.random.default_rng(4)
     f = rng.standard_normal(dom.n_points)
-    sigma = [0.01, 0.1] if dom.kind == "voxel" else [0.002, 0.02]
-    basis = full_basis(dom, bc)
+    sigma = [0.01, 0.1] if isinstance(dom, VoxelDomain) else [0.002, 0.02]
+    basis = full_basis(dom, bc, lumped)
     expected = heat_kernel_smooth(f, basis, sigma)
-    out, info = heat_apply(dom, f, sigma, bc=bc, tol=1e-12)
-    assert info.method == "exact"
+    out, info = heat_apply(dom, f, sigma, bc=bc, lumped=lumped, tol=1e-12)
+    assert info.method == "exact" and info.lumped == basis.lumped
     for i in range(len(sigma)):
-        rel = mass_norm(out[:, i] - expected[:, i], dom.point_masses) / mass_norm(f, dom.point_masses)
-        assert rel < 1e-10, (case, bc, sigma[i], rel)
-    if dom.kind == "surface" and bc == "dirichlet":
+        rel = a_norm(out[:, i] - expected[:, i], basis.mass) / a_norm(f, basis.mass)
+        assert rel < 1e-10, (case, bc, lumped, sigma[i], rel)
+    if isinstance(dom, SurfaceDomain) and bc == "dirichlet":
         assert np.all(out[dom.boundary] == 0.0)
 
 
@@ -206,7 +211,7 @@ def test_float32_is_within_its_stated_bound(operator, sigma):
 def test_float32_tol_below_rounding_floor_warns_and_reports_honestly(caplog):
     dom = Domain.from_mask(blob_mask((8, 8, 8), 9))
     f = np.random.default_rng(9).standard_normal(dom.n_points)
-    with caplog.at_level("WARNING", logger="hksmooth.exact"):
+    with caplog.at_level("WARNING", logger="hksmooth.solvers.chebyshev"):
         out, info = heat_apply(dom, f, 2.0, tol=1e-9, dtype=np.float32)
     assert "rounding" in caplog.text
     assert info.error_estimate[0] > 1e-9  # reported, not hidden
@@ -249,7 +254,8 @@ def test_multi_column_on_a_surface(rectangle_mesh, bc):
     dom = Domain.from_mesh(*rectangle_mesh(1.0, 1.5, 6, 8))
     F = np.random.default_rng(23).standard_normal((dom.n_points, 4))
     block, info = heat_apply(dom, F, [0.01, 0.05], bc=bc, tol=1e-12)
-    assert block.shape == (dom.n_points, 4, 2) and info.operator == "csr"
+    # a cotan surface smooths with its consistent mass by default (inner mass solves)
+    assert block.shape == (dom.n_points, 4, 2) and info.operator == "csr-consistent" and not info.lumped
     for j in range(4):
         col, _ = heat_apply(dom, F[:, j], [0.01, 0.05], bc=bc, tol=1e-12)
         np.testing.assert_allclose(block[:, j], col, rtol=0, atol=1e-12 * np.abs(F).max())
@@ -274,15 +280,15 @@ def test_input_is_never_modified(operator, dtype):
 @pytest.mark.parametrize("connectivity", [6, 26])
 @pytest.mark.parametrize("operator", ["stencil", "csr"])
 def test_batched_columns_equal_one_batch(monkeypatch, operator, connectivity):
-    import hksmooth.exact as exact
+    from hksmooth.solvers import chebyshev, operators
 
     dom = Domain.from_mask(blob_mask((9, 9, 9), 14), connectivity=connectivity)
     F = np.random.default_rng(15).standard_normal((dom.n_points, 5))
     # the multi-column stencil (broadcast over columns), all columns in one batch
-    monkeypatch.setattr(exact._VoxelStencilOperator, "max_batch_columns", 64)
+    monkeypatch.setattr(operators.VoxelStencilHeatOperator, "max_batch_columns", 64)
     one, _ = heat_apply(dom, F, [0.8, 2.0], tol=1e-11, operator=operator)
-    monkeypatch.setattr(exact, "_BATCH_SCALARS", 1)  # one column per batch
-    monkeypatch.setattr(exact, "_CHUNK_SCALARS", 64)  # many small chunks
+    monkeypatch.setattr(chebyshev, "_BATCH_SCALARS", 1)  # one column per batch
+    monkeypatch.setattr(operators, "_CHUNK_SCALARS", 64)  # many small chunks
     many, _ = heat_apply(dom, F, [0.8, 2.0], tol=1e-11, operator=operator)
     np.testing.assert_allclose(one, many, rtol=0, atol=1e-13 * np.abs(F).max())
 
@@ -316,12 +322,14 @@ def test_lambda_max_never_underestimates(bc, rectangle_mesh, obtuse_mesh):
     if bc == "neumann":  # every vertex of the strip is on its boundary
         domains.append(Domain.from_mesh(*obtuse_mesh))
     for dom in domains:
-        C, A = dom.operators(bc, lumped=True).reduced
-        true_max = la.eigh(C.toarray(), A.toarray(), eigvals_only=True).max()
-        for operator in (["stencil", "csr"] if dom.kind == "voxel" else ["csr"]):
-            lam = ExactHeatSmoother(dom, bc=bc, operator=operator).lambda_max
-            assert lam >= true_max * (1 - 1e-12)
-            assert lam <= 4.0 * true_max  # Gershgorin: a safe but useful bound
+        for lumped in (True, False):
+            C, A = dom.operators(bc, lumped=lumped).reduced
+            true_max = la.eigh(C.toarray(), A.toarray(), eigvals_only=True).max()
+            for operator in (["stencil", "csr"] if isinstance(dom, VoxelDomain) else ["csr"]):
+                lam = ExactHeatSmoother(dom, bc=bc, lumped=lumped, operator=operator).lambda_max
+                assert lam >= true_max * (1 - 1e-12)
+                # Gershgorin or the element bound (x (d + 2) for the consistent mass): safe but useful
+                assert lam <= 4.0 * true_max, (dom, lumped, lam, true_max)
 
 
 def test_info_fields():

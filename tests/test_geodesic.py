@@ -17,7 +17,7 @@ import scipy.sparse as sp
 
 from hksmooth import Domain, HeatGeodesicSolver, geodesic_distance
 from hksmooth.errors import DomainError, InputDataError
-from hksmooth.geodesic import mean_edge_length
+from hksmooth.analysis.geodesic import mean_edge_length
 
 
 def _great_circle(v, source, radius=1.0):

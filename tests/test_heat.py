@@ -162,7 +162,7 @@ def test_full_basis_kernel_is_the_matrix_exponential(bases, name):
     """``K_sigma A = expm(-sigma A^-1 C)`` on the free unknowns (independent of the eigen-solver)."""
     basis = bases[name]
     assert basis.complete
-    C, A, free, _ = basis.domain.operators(basis.bc, lumped="lumped" in name)
+    C, A, free, _, _ = basis.domain.operators(basis.bc, lumped="lumped" in name)
     Cf = C.toarray()[np.ix_(free, free)]
     Af = A.toarray()[np.ix_(free, free)]
     L = la.solve(Af, Cf)
@@ -172,10 +172,9 @@ def test_full_basis_kernel_is_the_matrix_exponential(bases, name):
         M = heat_kernel(basis, sigma)[np.ix_(free, free)] @ Af
         np.testing.assert_allclose(M, E, rtol=0, atol=1e-10)
         g = heat_kernel_smooth(f, basis, sigma)
-        # the initial value is the L2 (mass) projection of f onto the free unknowns:
-        # A_ff u0 = (A f)_f, which is f_f unless a consistent mass couples the boundary
-        u0 = la.solve(Af, (A @ f)[free])
-        np.testing.assert_allclose(g[free], E @ u0, rtol=0, atol=1e-10 * np.abs(f).max())
+        # the initial value is f at the free unknowns, as for the exact method
+        # (the boundary values do not enter through a consistent mass's coupling)
+        np.testing.assert_allclose(g[free], E @ f[free], rtol=0, atol=1e-10 * np.abs(f).max())
         assert np.all(g[np.setdiff1d(np.arange(basis.n_points), free)] == 0.0)
     # sigma = 0: the kernel is the inverse mass (the discrete delta)
     np.testing.assert_allclose(heat_kernel(basis, 0.0)[np.ix_(free, free)], la.inv(Af), rtol=1e-9, atol=1e-12)

@@ -206,7 +206,7 @@ def test_variance_bad_input(vbasis):
 
 
 def test_inverse_mass_diagonal_refuses_huge_consistent_mass(monkeypatch, sbasis):
-    from hksmooth import stats as st
+    from hksmooth.analysis import variance as st
 
     monkeypatch.setattr(st, "_MAX_INVERSE_DIAGONAL_POINTS", 10)
     with pytest.raises(MemoryBudgetError, match="lumped"):

@@ -18,7 +18,8 @@ import scipy.linalg as la
 from scipy.spatial import Delaunay
 
 import hksmooth as hk
-from hksmooth import tetmesh, tetra
+from hksmooth.fem import tetfem as tetmesh
+from hksmooth.meshing import tetrahedralize as tetra
 from hksmooth.errors import DomainError, InputDataError
 
 PI2 = math.pi**2
@@ -124,7 +125,7 @@ def test_orientation_and_validation():
     v2, t2 = tetmesh.validate_tets(v, flipped, orient=True)
     assert np.all(tetmesh.signed_volumes(v2, t2) > 0)
     dom = hk.Domain.from_tets(v, flipped)  # re-oriented on construction
-    assert dom.kind == "tet" and dom.dim == 3 and dom.measure == pytest.approx(1.0)
+    assert isinstance(dom, hk.TetDomain) and dom.dim == 3 and dom.measure == pytest.approx(1.0)
     assert np.all(tetmesh.signed_volumes(dom.points, dom.tets) > 0)
     flat = v.copy()
     flat[:, 2] = 0.0
@@ -191,7 +192,7 @@ def test_ball_pipeline_dirichlet_spectrum_and_volume_converge(balls):
     for R in BALL_RADII:
         dom, mask, _ = balls[R]
         q = dom.quality
-        assert dom.kind == "tet" and dom.dim == 3 and dom.n_components == 1
+        assert isinstance(dom, hk.TetDomain) and dom.dim == 3 and dom.n_components == 1
         assert np.all(tetmesh.signed_volumes(dom.points, dom.tets) > 0)
         assert q.min_volume > 0 and q.min_dihedral_deg > 1.0
         assert dom.measure == pytest.approx(q.volume)
@@ -324,17 +325,19 @@ def test_maximum_principle_holds_only_with_non_negative_weights_and_lumped_mass(
 
 
 def test_exact_and_spectral_agree_on_a_tet_domain(small_ball):
-    from hksmooth.exact import heat_apply
+    from hksmooth.solvers.exact import heat_apply
 
     dom = small_ball
     f = np.cos(3 * dom.points[:, 0]) + dom.points[:, 1] ** 2
     for bc in ("neumann", "dirichlet"):
-        basis = hk.compute_eigenbasis(dom, len(dom.operators(bc).free), bc=bc, lumped=True)
-        assert basis.complete
-        for sigma in (0.002, 0.05):
-            exact, info = heat_apply(dom, f, sigma, bc=bc, tol=1e-10)
-            spectral = hk.heat_kernel_smooth(f, basis, sigma)
-            assert np.allclose(exact, spectral, atol=1e-8 * np.abs(f).max()), (bc, sigma)
+        for lumped in (True, False):
+            basis = hk.compute_eigenbasis(dom, len(dom.operators(bc).free), bc=bc, lumped=lumped)
+            assert basis.complete and basis.lumped == lumped
+            for sigma in (0.002, 0.05):
+                exact, info = heat_apply(dom, f, sigma, bc=bc, lumped=lumped, tol=1e-10)
+                assert info.lumped == lumped
+                spectral = hk.heat_kernel_smooth(f, basis, sigma)
+                assert np.allclose(exact, spectral, atol=1e-8 * np.abs(f).max()), (bc, lumped, sigma)
 
 
 # --------------------------------------------------------------- transfer

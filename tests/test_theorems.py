@@ -294,7 +294,7 @@ def test_identity_as_sigma_goes_to_zero(data):
     basis = full_basis(dom, bc)
     scale = float(np.abs(f).max()) + 1e-300
     assert np.abs(heat_kernel_smooth(f, basis, 0.0) - f).max() <= ROUNDING * scale
-    C, A, _, _ = dom.operators(bc)
+    C, A, _, _, _ = dom.operators(bc)
     a = dom.point_masses
     Lf = (C @ f) / a  # A^-1 C f
     norm = lambda u: math.sqrt(a @ u**2)  # noqa: E731

@@ -21,7 +21,7 @@ import pytest
 import scipy.sparse as sp
 
 from hksmooth import Domain, DomainError, compute_eigenbasis
-from hksmooth.voxel import voxel_stencil
+from hksmooth.fem.stencil import voxel_stencil
 
 L_SHAPE_LAMBDA1 = 9.6397238440219  # first Dirichlet eigenvalue of the L-shape (Fox-Henrici-Moler)
 
@@ -152,7 +152,7 @@ def test_stencil_is_exact_on_quadratics(spacing, connectivity):
     ndim = len(spacing)
     shape = (7,) * ndim
     dom = Domain.from_mask(np.ones(shape, bool), spacing=spacing, connectivity=connectivity)
-    C, A, _, _ = dom.operators("neumann")
+    C, A, _, _, _ = dom.operators("neumann")
     off = (C - sp.diags(C.diagonal())).tocsr()
     assert off.nnz > 0 and off.max() <= 0.0
     assert dom.grid.connectivity == {4: 4, 8: 8, 6: 6, 18: 18, 26: 26}[connectivity]

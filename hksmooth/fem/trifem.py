@@ -12,12 +12,14 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import DomainError
+from ..errors import DomainError
 
 __all__ = [
     "validate_triangles",
     "degenerate_faces",
     "face_areas",
+    "cotangents",
+    "element_spectral_bound",
     "cotan_stiffness",
     "consistent_mass",
     "lumped_mass",
@@ -91,7 +93,7 @@ def face_areas(vertices, faces):
     return 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
 
 
-def _cotangents(vertices, faces):
+def cotangents(vertices, faces):
     """Cotangent of the angle at each corner, shape ``(m, 3)``."""
     cots = np.empty((len(faces), 3))
     for k in range(3):
@@ -103,10 +105,31 @@ def _cotangents(vertices, faces):
     return cots
 
 
+def element_spectral_bound(vertices, faces) -> float:
+    """``max_e lambda_max(C_e, D_e)``: a bound on the spectrum of ``D^-1 C`` (lumped mass ``D``).
+
+    With ``C = sum_e C_e`` and ``D = sum_e D_e`` (``D_e`` a third of the area
+    at each corner), ``x' C x <= max_e lambda_e x' D x`` for every ``x``: a
+    rigorous bound on the spectrum of the cotan pencil, also after Dirichlet
+    elimination, usually tighter than Gershgorin.  For a triangle with edge
+    weights ``w_k = cot(angle_k) / 2`` the nonzero eigenvalues of ``C_e``
+    solve ``l^2 - 2 s l + 3 p = 0`` with ``s = sum w``, ``p = sum w_i w_j``.
+    Returns ``inf`` when an angle or area is not finite and positive.
+    """
+    w = 0.5 * cotangents(vertices, faces)
+    areas = face_areas(vertices, faces)
+    if not (np.all(np.isfinite(w)) and np.all(areas > 0)):
+        return float("inf")
+    s = w.sum(axis=1)
+    p = w[:, 0] * w[:, 1] + w[:, 1] * w[:, 2] + w[:, 0] * w[:, 2]
+    lam_e = s + np.sqrt(np.maximum(s * s - 3.0 * p, 0.0))
+    return float(np.max(3.0 * lam_e / areas))
+
+
 def cotan_stiffness(vertices, faces):
     """Cotangent stiffness matrix, ``(n, n)`` CSR, symmetric PSD for Delaunay meshes."""
     n = len(vertices)
-    cots = _cotangents(vertices, faces)
+    cots = cotangents(vertices, faces)
     rows, cols, vals = [], [], []
     for k in range(3):
         i = faces[:, (k + 1) % 3]

@@ -29,20 +29,12 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .domain import Domain
-from .eigen import (
-    DENSE_MAX_POINTS,
-    Eigenbasis,
-    _check_memory,
-    _factorize,
-    _fix_signs,
-    _rayleigh_ritz,
-    _residuals,
-    compute_eigenbasis,
-    default_memory_budget,
-)
-from .errors import ConvergenceError, DomainError, HKSmoothError, InputDataError
-from .smoothing import heat_kernel_smooth
+from ..domains import Domain
+from ..domains.base import canonical_labels
+from ..errors import ConvergenceError, DomainError, HKSmoothError, InputDataError
+from ..solvers.eigen import ZERO_RTOL, compute_eigenbasis
+from ..solvers.exact import heat_apply
+from ..validation import check_sigma
 
 __all__ = [
     "ComponentAnalysis",
@@ -50,7 +42,7 @@ __all__ = [
     "find_components",
     "mask_components",
     "reference_labels",
-    "low_neumann_modes",
+    "canonical_labels",
     "DEFAULT_LARGE_SIGMA",
 ]
 
@@ -62,8 +54,6 @@ DEFAULT_LARGE_SIGMA = 1e4
 _TARGET_DECAY = 1e-12
 #: ``exp(-sigma lambda_1)`` above which a given sigma is refused
 _MAX_DECAY = 1e-8
-#: eigenvalues below ``ZERO_RTOL * scale`` are zero (``scale = mean C_ii / A_ii``)
-ZERO_RTOL = 1e-10
 #: eigenvalues above ``NONZERO_RTOL * scale`` are clearly not zero
 NONZERO_RTOL = 1e-8
 #: relative tolerance for grouping the smoothed constants
@@ -130,9 +120,9 @@ class ComponentAnalysis:
 
     def label_volume(self, *, background: int = 0) -> np.ndarray:
         """Image-grid labels ``1 .. n_components`` (``background`` outside), int32."""
-        if self.domain is None or self.domain.grid is None:
-            raise DomainError("label_volume needs a voxel domain")
-        return self.domain.to_volume((self.labels + 1).astype(np.int32), fill=np.int32(background)).astype(np.int32)
+        if self.domain is None:
+            raise DomainError("label_volume needs the domain the components were found on")
+        return self.domain.labels_to_volume(self.labels + 1, background=background)
 
     def summary(self) -> str:
         """Several lines of text describing the three counts."""
@@ -150,30 +140,13 @@ class ComponentAnalysis:
 
 
 # ---------------------------------------------------------------- helpers
-def canonical_labels(labels) -> np.ndarray:
-    """Relabel ``0 .. K-1`` in order of first occurrence."""
-    labels = np.asarray(labels)
-    _, first, inverse = np.unique(labels, return_index=True, return_inverse=True)
-    rank = np.empty(first.size, dtype=np.int64)
-    rank[np.argsort(first)] = np.arange(first.size)
-    return rank[inverse.ravel()]
-
-
-def _structure(ndim: int, connectivity: int):
-    from scipy import ndimage
-
-    rank = {4: 1, 6: 1, 8: 2, 18: 2, 26: 3}[connectivity]
-    if ndim == 2:
-        rank = min(rank, 2)
-    return ndimage.generate_binary_structure(ndim, rank)
-
-
 def reference_labels(domain: Domain):
     """Components by a graph search, independent of the operators.
 
-    Voxel domains: ``scipy.ndimage.label`` of the mask with the domain's
-    connectivity.  Surfaces: ``scipy.sparse.csgraph`` on the face edges.
-    Graphs: ``scipy.sparse.csgraph`` on the stiffness pattern.
+    The domain's own search (:attr:`hksmooth.Domain.component_labels`):
+    ``scipy.ndimage.label`` of the mask with the stencil's connectivity for a
+    voxel domain, ``scipy.sparse.csgraph`` on the mesh or graph edges
+    otherwise.
 
     Returns
     -------
@@ -181,103 +154,7 @@ def reference_labels(domain: Domain):
         Canonical labels (first-occurrence order).
     method : str
     """
-    from scipy.sparse.csgraph import connected_components
-
-    if domain.kind == "voxel":
-        from scipy import ndimage
-
-        grid = domain.grid
-        lab, _ = ndimage.label(grid.mask, structure=_structure(grid.mask.ndim, grid.connectivity))
-        return canonical_labels(lab[grid.mask]), "scipy.ndimage.label"
-    n = domain.n_points
-    if domain.kind == "surface":
-        f = domain.faces
-        rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
-        cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
-        adj = sp.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n)).tocsr()
-    else:
-        adj = domain.operators("neumann").stiffness
-    _, lab = connected_components(adj, directed=False)
-    return canonical_labels(lab), "scipy.sparse.csgraph"
-
-
-def _scale(C, A) -> float:
-    return float(np.mean(C.diagonal() / A.diagonal()))
-
-
-def low_neumann_modes(domain: Domain, n_eigs: int, *, memory_budget=None) -> Eigenbasis:
-    """The ``n_eigs`` lowest Neumann eigenpairs, tuned for the zero eigenvalue.
-
-    Small domains use dense ``eigh`` (via :func:`compute_eigenbasis`); larger
-    ones shift-invert Lanczos around ``-1e-6 * mean(C_ii / A_ii)``, much
-    closer to 0 than the general solver's shift, so that the zero cluster is
-    well separated from ``lambda_1`` in the inverted spectrum, followed by a
-    Rayleigh-Ritz step on the computed subspace.
-
-    Parameters
-    ----------
-    domain : Domain
-    n_eigs : int
-        Number of modes (``>= 1``).
-    memory_budget : int, optional
-        Bytes allowed for the eigenfunctions.
-
-    Returns
-    -------
-    Eigenbasis
-        Not cluster-extended; eigenvalues ascending.
-    """
-    n = domain.n_points
-    k = int(min(n_eigs, n))
-    budget = default_memory_budget() if memory_budget is None else int(memory_budget)
-    _check_memory(n, k, budget)
-    if n <= DENSE_MAX_POINTS or k >= n - 2:
-        return compute_eigenbasis(domain, k, bc="neumann", memory_budget=budget, dense=True)
-    ops = domain.operators("neumann")
-    C, A = ops.reduced
-    scale = _scale(C, A)
-    shift = 1e-6 * scale
-    t0 = time.perf_counter()
-    solve, backend = _factorize((C + shift * A).tocsr(), "auto")
-    t_fact = time.perf_counter() - t0
-    op = spla.LinearOperator((n, n), matvec=solve, matmat=solve, dtype=float)
-    v0 = np.random.default_rng(0).standard_normal(n)
-    t0 = time.perf_counter()
-    try:
-        lam, V = spla.eigsh(
-            C, k=k, M=A, sigma=-shift, which="LM", OPinv=op, v0=v0, tol=0, ncv=min(n - 1, max(2 * k + 1, k + 32))
-        )
-    except spla.ArpackNoConvergence as exc:  # pragma: no cover - rare
-        raise ConvergenceError(f"eigsh did not converge for the {k} lowest modes: {exc}") from exc
-    t_eig = time.perf_counter() - t0
-    lam, V = _rayleigh_ritz(C, A, V)
-    V = _fix_signs(V)
-    normC = float(abs(C).sum(axis=0).max())
-    normA = float(abs(A).sum(axis=0).max())
-    res = _residuals(C, A, lam, V, normC, normA)
-    logger.info(
-        "%d lowest Neumann modes of %d unknowns (%s; factorisation %.3f s, eigensolve %.3f s), "
-        "max residual %.2e",
-        k,
-        n,
-        backend,
-        t_fact,
-        t_eig,
-        float(res.max()),
-    )
-    lam = np.where(np.abs(lam) <= ZERO_RTOL * scale, 0.0, lam)
-    V.setflags(write=False)
-    lam.setflags(write=False)
-    return Eigenbasis(
-        eigenvalues=lam,
-        eigenfunctions=V,
-        mass=ops.mass,
-        bc="neumann",
-        residuals=res,
-        lumped=domain.kind in ("voxel", "graph"),
-        complete=k == n,
-        domain=domain,
-    )
+    return np.asarray(domain.component_labels), domain.component_method
 
 
 def _group_rows(values: np.ndarray, tol: float) -> np.ndarray:
@@ -318,14 +195,6 @@ def _generic_signal(domain: Domain, seed: int) -> np.ndarray:
     return np.column_stack(cols)
 
 
-def _exact_heat_apply():
-    try:
-        from .exact import heat_apply  # noqa: PLC0415
-    except ImportError:
-        return None
-    return heat_apply
-
-
 def _same_partition(a, b) -> bool:
     return a.shape == b.shape and bool(np.array_equal(canonical_labels(a), canonical_labels(b)))
 
@@ -352,8 +221,7 @@ def find_components(
         Seed of the random part of the generic signal.
     method : {'spectral', 'exact'}
         How the generic signal is smoothed: with the computed low modes, or
-        with :func:`hksmooth.exact.heat_apply` (no eigenvectors) when that
-        module is available.
+        with :func:`hksmooth.solvers.exact.heat_apply` (no eigenvectors).
     memory_budget : int, optional
         Bytes allowed for the eigenfunctions.
 
@@ -374,12 +242,7 @@ def find_components(
     if method not in ("spectral", "exact"):
         raise InputDataError(f"method must be 'spectral' or 'exact', got {method!r}")
     if sigma is not None:
-        try:
-            sigma = float(sigma)
-        except (TypeError, ValueError):
-            raise InputDataError(f"sigma must be a positive number, got {sigma!r}") from None
-        if not math.isfinite(sigma) or sigma <= 0:
-            raise InputDataError(f"sigma must be positive and finite, got {sigma!r}")
+        sigma = check_sigma(sigma, what="find_components")
     timings = {}
     n = domain.n_points
 
@@ -391,12 +254,11 @@ def find_components(
 
     # 1. multiplicity of the zero eigenvalue
     t0 = time.perf_counter()
-    C, A = domain.operators("neumann").reduced
-    scale = _scale(C, A)
+    scale = domain.stiffness_scale
     zero_tol, nonzero_tol = ZERO_RTOL * scale, NONZERO_RTOL * scale
     k = min(n, n_ref + 4)
     while True:
-        basis = low_neumann_modes(domain, k, memory_budget=memory_budget)
+        basis = compute_eigenbasis(domain, k, bc="neumann", low_modes=True, memory_budget=memory_budget)
         lam = basis.eigenvalues
         nonzero = np.flatnonzero(lam > zero_tol)
         if nonzero.size or k >= n:
@@ -430,14 +292,11 @@ def find_components(
         )
     signal = _generic_signal(domain, seed)
     used = "spectral"
-    heat_apply = _exact_heat_apply() if method == "exact" else None
-    if method == "exact" and heat_apply is None:
-        raise InputDataError("method='exact' needs hksmooth.exact, which is not available; use method='spectral'")
-    if heat_apply is not None:
+    if method == "exact":
         smoothed, _info = heat_apply(domain, signal, sig, bc="neumann")
         used = "exact"
     else:
-        smoothed = heat_kernel_smooth(signal, basis, sig)
+        smoothed = basis.smooth(signal, np.array([sig]))[..., 0]
     groups = _group_rows(smoothed, _GROUP_RTOL)
     n_groups = int(groups.max()) + 1
     timings["smoothing"] = time.perf_counter() - t0
@@ -469,11 +328,11 @@ def find_components(
                 f"the {n_zero} zero eigenfunctions are not constant on the {n_ref} pieces "
                 f"(relative deviation {err:.2e}); please report it"
             )
-    conn = domain.grid.connectivity if domain.grid is not None else None
+    conn = domain.connectivity
     logger.info(
         "%d components (%s): zero eigenvalues %d, large-sigma groups %d (sigma %.4g), %s %d; %s",
         n_ref,
-        f"connectivity {conn}" if conn else domain.kind,
+        f"connectivity {conn}" if conn else domain.description,
         n_zero,
         n_groups,
         sig,

@@ -71,7 +71,7 @@ def read_entry(path: Path, key: str, what: str = "cache"):
 
 def write_entry(path: Path, key: str, what: str = "cache", *, compress: bool = True, **arrays) -> bool:
     """Write a cache entry atomically; returns False (with a warning) on failure."""
-    from .io import atomic_write
+    from .files import atomic_write
 
     try:
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -1,35 +1,27 @@
-"""File input and output: the only module that touches files.
-
-Reading loads and decompresses everything up front, so a corrupt or
-truncated file is detected before anything is written.  Writing goes to a
-temporary file in the destination directory and is moved into place, so an
-interrupted run never leaves a half-written output, and an existing file is
-never replaced unless asked.
-"""
+"""Surfaces and per-vertex data files (GIfTI, FreeSurfer, MGH, VTK family, npy, csv)."""
 
 from __future__ import annotations
 
 import gzip
 import logging
-import os
-import tempfile
-import zlib
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
-from .errors import HKSmoothError
+from .nifti import verify_gzip
+from .files import (
+    InputFileError,
+    OutputFileError,
+    atomic_write,
+    check_output_path,
+    has_suffix,
+    meta_strings,
+    output_suffix,
+    refuse_existing,
+)
 
 __all__ = [
-    "InputFileError",
-    "OutputFileError",
-    "NIFTI_SUFFIXES",
-    "nifti_suffix",
-    "load_nifti",
-    "check_output_path",
-    "save_nifti",
-    "atomic_write",
     "VertexData",
     "load_surface",
     "load_vertex_data",
@@ -39,177 +31,9 @@ __all__ = [
     "VERTEX_DATA_SUFFIXES",
     "VERTEX_OUTPUT_SUFFIXES",
     "SURFACE_OUTPUT_SUFFIXES",
-    "TET_MESH_SUFFIXES",
-    "check_tet_mesh_path",
-    "save_tet_mesh",
 ]
 
 logger = logging.getLogger(__name__)
-
-NIFTI_SUFFIXES = (".nii.gz", ".nii")
-
-
-class InputFileError(HKSmoothError):
-    """An input file is missing, unreadable, corrupt or of the wrong kind."""
-
-
-class OutputFileError(HKSmoothError):
-    """An output file cannot be written where asked."""
-
-
-def nifti_suffix(path) -> str:
-    """``'.nii.gz'`` or ``'.nii'`` (case-insensitive), ``''`` otherwise."""
-    name = str(path).lower()
-    for suffix in NIFTI_SUFFIXES:
-        if name.endswith(suffix):
-            return suffix
-    return ""
-
-
-def _verify_gzip(p: Path, what: str):
-    """Decompress a gzip file to its end so that truncation and CRC errors surface now.
-
-    nibabel reads only the bytes the header asks for and never reaches the
-    gzip trailer, so a corrupt stream could otherwise go unnoticed.
-    """
-    with open(p, "rb") as fh:
-        if fh.read(2) != b"\x1f\x8b":
-            return
-    try:
-        with gzip.open(p, "rb") as fh:
-            while fh.read(1 << 24):
-                pass
-    except (OSError, EOFError, zlib.error) as exc:
-        raise InputFileError(
-            f"{what} {p}: corrupt or truncated gzip data ({exc}); re-export or re-download the file"
-        ) from None
-
-
-def load_nifti(path, *, what: str = "image"):
-    """Load a NIfTI-1/2 image and its data, fully decompressed.
-
-    Parameters
-    ----------
-    path : str or Path
-    what : str
-        Role of the file in messages (``'image'``, ``'mask'``).
-
-    Returns
-    -------
-    img : nibabel.Nifti1Image or nibabel.Nifti2Image
-    data : ndarray
-        The stored data array (``img.dataobj`` with scaling applied).
-
-    Raises
-    ------
-    InputFileError
-        Missing file, a directory, not NIfTI, corrupt or truncated data.
-    """
-    import nibabel as nib
-
-    p = Path(path)
-    if not p.exists():
-        raise InputFileError(f"{what} {p}: no such file; check the path")
-    if p.is_dir():
-        raise InputFileError(f"{what} {p}: is a directory, not a NIfTI file; give a .nii or .nii.gz file")
-    _verify_gzip(p, what)
-    try:
-        img = nib.load(str(p))
-    except nib.filebasedimages.ImageFileError as exc:
-        raise InputFileError(
-            f"{what} {p}: not a NIfTI image ({exc}); convert it to .nii or .nii.gz"
-        ) from None
-    except (OSError, EOFError, zlib.error, gzip.BadGzipFile, ValueError) as exc:
-        raise InputFileError(f"{what} {p}: cannot be read ({exc}); the file may be corrupt or truncated") from None
-    if not isinstance(img, (nib.Nifti1Image, nib.Nifti2Image)):
-        raise InputFileError(
-            f"{what} {p}: is a {type(img).__name__}, not a NIfTI image; convert it to .nii or .nii.gz"
-        )
-    try:
-        data = np.asanyarray(img.dataobj)
-    except (OSError, EOFError, zlib.error, gzip.BadGzipFile, ValueError) as exc:
-        raise InputFileError(
-            f"{what} {p}: the data cannot be read ({exc}); the file is corrupt or truncated"
-        ) from None
-    logger.info("read %s %s: shape %s, dtype %s", what, p, data.shape, data.dtype)
-    return img, data
-
-
-def check_output_path(path, *, force: bool = False, inputs=()) -> Path:
-    """Validate an output path before any work is done.
-
-    Refuses an output equal to one of ``inputs``, an existing file without
-    ``force``, a missing or non-directory parent, and a directory that cannot
-    be written (checked by creating and removing a temporary file).
-    """
-    out = Path(path)
-    for src in inputs:
-        src = Path(src)
-        same = out.resolve() == src.resolve()
-        if not same and out.exists() and src.exists():
-            same = os.path.samefile(out, src)
-        if same:
-            raise OutputFileError(f"output {out}: is the input file; choose another output name with -o")
-    if out.is_dir():
-        raise OutputFileError(f"output {out}: is a directory; give a file name")
-    if out.exists() and not force:
-        raise OutputFileError(f"output {out}: already exists; use --force to overwrite it or -o to choose another name")
-    parent = out.parent if str(out.parent) else Path(".")
-    if not parent.exists():
-        raise OutputFileError(f"output {out}: directory {parent} does not exist; create it first")
-    if not parent.is_dir():
-        raise OutputFileError(f"output {out}: {parent} is not a directory")
-    try:
-        fd, probe = tempfile.mkstemp(prefix=".hksmooth-probe-", dir=parent)
-    except OSError as exc:
-        raise OutputFileError(f"output {out}: directory {parent} is not writable ({exc.strerror}); choose another -o") from None
-    os.close(fd)
-    os.unlink(probe)
-    return out
-
-
-def atomic_write(path, write, *, suffix: str = "") -> Path:
-    """Call ``write(tmp_path)`` and move the temporary file onto ``path``.
-
-    The temporary file lives in the destination directory (so the final
-    rename is atomic) and is removed if ``write`` fails.
-    """
-    out = Path(path)
-    parent = out.parent if str(out.parent) else Path(".")
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=f".tmp{suffix}", dir=parent)
-    except OSError as exc:
-        raise OutputFileError(f"output {out}: cannot create a file in {parent} ({exc.strerror})") from None
-    os.close(fd)
-    try:
-        write(tmp)
-        # mkstemp creates the file owner-only (0600); give the output the
-        # permissions of an ordinary new file (0666 less the umask)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, out)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    logger.info("wrote %s", out)
-    return out
-
-
-def save_nifti(img, path, *, force: bool = False) -> Path:
-    """Write a nibabel image atomically (temporary file, then rename).
-
-    The compression follows the suffix of ``path`` (``.nii.gz`` or ``.nii``).
-    """
-    out = Path(path)
-    suffix = nifti_suffix(out)
-    if not suffix:
-        raise OutputFileError(f"output {out}: name must end in .nii or .nii.gz")
-    if out.exists() and not force:
-        raise OutputFileError(f"output {out}: already exists; use --force to overwrite it")
-    return atomic_write(out, lambda tmp: img.to_filename(tmp), suffix=suffix)
-
 
 # ======================================================================
 # Surfaces and per-vertex data
@@ -258,14 +82,6 @@ def _lower_name(path) -> str:
     return Path(path).name.lower()
 
 
-def _has_suffix(path, suffixes) -> str:
-    name = _lower_name(path)
-    for s in sorted(suffixes, key=len, reverse=True):
-        if name.endswith(s):
-            return s
-    return ""
-
-
 def _magic(p: Path) -> bytes:
     try:
         with open(p, "rb") as fh:
@@ -294,7 +110,7 @@ def _load_gifti(p: Path, what: str):
     import nibabel as nib
 
     if p.name.lower().endswith(".gz"):
-        _verify_gzip(p, what)
+        verify_gzip(p, what)
     try:
         img = nib.load(str(p))
     except Exception as exc:  # nibabel raises many kinds on bad XML
@@ -391,7 +207,7 @@ def load_surface(path):
     """
     p = Path(path)
     _check_input_file(p, "mesh")
-    suffix = _has_suffix(p, (".gii", ".gii.gz") + PYVISTA_SUFFIXES)
+    suffix = has_suffix(p, (".gii", ".gii.gz") + PYVISTA_SUFFIXES)
     if suffix in (".gii", ".gii.gz"):
         v, f = _surface_from_gifti(p)
     elif suffix:
@@ -461,7 +277,7 @@ def _data_from_text(p: Path):
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise InputFileError(f"data {p}: no values (the file is empty or only comments)")
-    suffix = _has_suffix(p, (".csv", ".tsv", ".txt"))
+    suffix = has_suffix(p, (".csv", ".tsv", ".txt"))
     delim = "," if suffix == ".csv" or (suffix == ".txt" and "," in lines[-1]) else ("\t" if suffix == ".tsv" else None)
 
     def split(line):
@@ -541,12 +357,12 @@ def load_vertex_data(path, *, n_vertices: int | None = None, mesh_name=None) -> 
 
     p = Path(path)
     _check_input_file(p, "data")
-    suffix = _has_suffix(p, VERTEX_DATA_SUFFIXES)
+    suffix = has_suffix(p, VERTEX_DATA_SUFFIXES)
     if suffix in (".gii", ".gii.gz"):
         a, names = _data_from_gifti(p)
     elif suffix in (".mgh", ".mgz"):
         if suffix == ".mgz":
-            _verify_gzip(p, "data")
+            verify_gzip(p, "data")
         try:
             raw = p.read_bytes()
             if raw[:2] == b"\x1f\x8b":
@@ -613,22 +429,6 @@ def load_vertex_data(path, *, n_vertices: int | None = None, mesh_name=None) -> 
         )
     logger.info("read data %s: %s", p, a.shape)
     return VertexData(a, tuple(str(n) for n in names))
-
-
-def _meta_strings(meta) -> dict:
-    return {str(k): (f"{v:.10g}" if isinstance(v, float) else str(v)) for k, v in (meta or {}).items()}
-
-
-def _output_suffix(path, allowed, what) -> str:
-    suffix = _has_suffix(path, allowed)
-    if not suffix:
-        raise OutputFileError(f"output {path}: cannot write {what} to this file type; use one of {', '.join(allowed)}")
-    return suffix
-
-
-def _refuse_existing(out: Path, force: bool):
-    if out.exists() and not force:
-        raise OutputFileError(f"output {out}: already exists; use --force to overwrite it")
 
 
 def _columns(values, names):
@@ -704,10 +504,10 @@ def save_vertex_data(
 
     out = Path(path)
     fs = _freesurfer_name(out)
-    suffix = "" if fs else _output_suffix(out, VERTEX_OUTPUT_SUFFIXES, "per-vertex data")
-    _refuse_existing(out, force)
+    suffix = "" if fs else output_suffix(out, VERTEX_OUTPUT_SUFFIXES, "per-vertex data")
+    refuse_existing(out, force)
     a, names = _columns(values, names)
-    meta = _meta_strings(meta)
+    meta = meta_strings(meta)
     if fs:
         if a.shape[1] != 1:
             raise OutputFileError(
@@ -769,7 +569,7 @@ SURFACE_OUTPUT_SUFFIXES = (".gii",) + PYVISTA_SUFFIXES
 
 def _freesurfer_name(path) -> bool:
     name = _lower_name(path)
-    return (name.startswith("lh.") or name.startswith("rh.")) and not _has_suffix(
+    return (name.startswith("lh.") or name.startswith("rh.")) and not has_suffix(
         path, SURFACE_OUTPUT_SUFFIXES + VERTEX_OUTPUT_SUFFIXES
     )
 
@@ -802,11 +602,11 @@ def save_surface(path, vertices, faces, *, meta=None, point_data=None, force: bo
 
     out = Path(path)
     fs = _freesurfer_name(out)
-    suffix = "" if fs else _output_suffix(out, SURFACE_OUTPUT_SUFFIXES, "a surface")
-    _refuse_existing(out, force)
+    suffix = "" if fs else output_suffix(out, SURFACE_OUTPUT_SUFFIXES, "a surface")
+    refuse_existing(out, force)
     v = np.asarray(vertices, dtype=float)
     f = np.asarray(faces, dtype=np.int64)
-    meta = _meta_strings(meta)
+    meta = meta_strings(meta)
     if fs:
         def write(tmp):
             nib.freesurfer.write_geometry(tmp, v, f.astype(np.int32), create_stamp="created by hksmooth")
@@ -833,59 +633,3 @@ def save_surface(path, vertices, faces, *, meta=None, point_data=None, force: bo
 
 
 #: suffixes of tetrahedral-mesh outputs (pyvista / VTK unstructured grids)
-TET_MESH_SUFFIXES = (".vtu", ".vtk")
-
-
-def check_tet_mesh_path(path, *, force: bool = False, inputs=()) -> Path:
-    """Validate a tet-mesh output path (suffix ``.vtu`` or ``.vtk``) before any work."""
-    out = Path(path)
-    _output_suffix(out, TET_MESH_SUFFIXES, "a tetrahedral mesh")
-    return check_output_path(out, force=force, inputs=inputs)
-
-
-def save_tet_mesh(path, vertices, tets, *, point_data=None, meta=None, force: bool = False) -> Path:
-    """Write a tetrahedral mesh as a VTK unstructured grid (``.vtu`` or legacy ``.vtk``).
-
-    Parameters
-    ----------
-    path : str or Path
-    vertices : ndarray, shape (n, 3)
-        Coordinates (length units).
-    tets : ndarray of int, shape (m, 4)
-    point_data : dict of str -> ndarray (n,) or (n, k), optional
-        Per-vertex arrays (stored as float32).
-    meta : dict, optional
-        Provenance (sigma, bc, method, ...), stored as field data.
-    force : bool
-        Overwrite an existing file.
-
-    Returns
-    -------
-    Path
-    """
-    import pyvista as pv
-
-    out = Path(path)
-    suffix = _output_suffix(out, TET_MESH_SUFFIXES, "a tetrahedral mesh")
-    _refuse_existing(out, force)
-    v = np.asarray(vertices, dtype=float)
-    t = np.asarray(tets, dtype=np.int64)
-    n = len(v)
-    arrays = {}
-    for name, arr in (point_data or {}).items():
-        a = np.asarray(arr, dtype=np.float32)
-        if a.shape[0] != n:
-            raise OutputFileError(f"point data {name!r} has {a.shape[0]} rows, the mesh has {n} vertices")
-        arrays[str(name)] = a
-    meta = _meta_strings(meta)
-
-    def write(tmp):
-        cells = np.column_stack([np.full(len(t), 4, dtype=np.int64), t]).ravel()
-        grid = pv.UnstructuredGrid(cells, np.full(len(t), pv.CellType.TETRA, dtype=np.uint8), v)
-        for name, a in arrays.items():
-            grid.point_data[name] = a
-        for k, val in meta.items():
-            grid.field_data[k] = [val]
-        grid.save(tmp, binary=True)
-
-    return atomic_write(out, write, suffix=suffix)

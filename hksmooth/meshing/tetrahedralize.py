@@ -1,4 +1,7 @@
-"""Tetrahedral domains from binary masks, and values between voxels and mesh.
+"""Tetrahedral meshes of binary masks: marching cubes, then pytetwild in a child process.
+
+Arrays in, arrays out: this module knows no Domain (the tet domain class
+builds on it).
 
 Pipeline (:func:`tetrahedralize_mask`):
 
@@ -25,7 +28,7 @@ Pipeline (:func:`tetrahedralize_mask`):
    negative signed volumes), unreferenced vertices are dropped, and the mesh
    is checked: no inverted or zero-volume tet, every piece keeps the volume
    of its surface (25%), at least one interior vertex.  The dihedral-angle
-   range is reported (:class:`~hksmooth.tetmesh.TetQuality`).
+   range is reported (:class:`~hksmooth.tetfem.TetQuality`).
 
 Meshing is the slow step, so meshes are cached on disk (:func:`resolve_cache_dir`),
 keyed by a SHA-256 hash of the mask, the affine and the meshing options.
@@ -33,16 +36,7 @@ pytetwild is not deterministic from run to run: two meshes of one mask differ
 in their vertex and tet counts, never in their invariants (volume, spectrum,
 orientation, quality).
 
-Transfer between the image grid and the mesh (:class:`TetTransfer`):
-
-* image to vertices: trilinear interpolation in physical space, restricted to
-  the mask's voxels (weights of corners outside the mask are dropped and the
-  rest renormalised, so values outside the mask -- zeros, NaN -- never leak
-  in; a vertex with no mask voxel among its 8 corners takes the nearest mask
-  voxel's value);
-* vertices to voxels: barycentric interpolation in the tet that contains the
-  voxel centre; mask voxels outside every tet take the value of the nearest
-  vertex.
+Transfer between the image grid and the mesh: :mod:`hksmooth.meshing.transfer`.
 """
 
 from __future__ import annotations
@@ -63,20 +57,19 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from . import tetmesh
-from .cache import CACHE_ENV, cache_path, content_key, read_entry, resolve_cache_dir, write_entry
-from .errors import DomainError, InputDataError
+from ..fem import tetfem
+from ..io.cache import CACHE_ENV, cache_path, content_key, read_entry, resolve_cache_dir, write_entry
+from ..errors import DomainError, InputDataError
 
 __all__ = [
     "MeshingOptions",
     "TetMesh",
-    "TetTransfer",
     "resolve_cache_dir",
-    "build_transfer",
+    "check_mask",
+    "check_affine",
     "meshing_options",
     "mask_surface",
     "tetrahedralize_mask",
-    "tet_domain_from_mask",
     "CACHE_ENV",
 ]
 
@@ -161,7 +154,7 @@ class TetMesh:
     tets: np.ndarray
     pieces: np.ndarray
     surface_volume: float
-    quality: tetmesh.TetQuality
+    quality: tetfem.TetQuality
     options: MeshingOptions
     from_cache: bool = False
     seconds: float = 0.0
@@ -218,7 +211,7 @@ def _cache_write(path: Path, key: str, mesh: "TetMesh"):
 
 
 # ------------------------------------------------------------------ inputs
-def _check_mask(mask) -> np.ndarray:
+def check_mask(mask) -> np.ndarray:
     m = np.asarray(mask)
     if m.dtype != bool:
         if not np.issubdtype(m.dtype, np.number) or m.dtype.kind == "c":
@@ -240,7 +233,7 @@ def _check_mask(mask) -> np.ndarray:
     return m
 
 
-def _check_affine(affine, spacing) -> np.ndarray:
+def check_affine(affine, spacing) -> np.ndarray:
     if affine is not None:
         A = np.asarray(affine, dtype=float)
         if A.shape != (4, 4) or not np.all(np.isfinite(A)):
@@ -422,7 +415,7 @@ def _run_in_process(jobs, options, num_threads):
 
 
 #: the isolated worker script (run by path, so the package is not imported)
-WORKER = Path(__file__).with_name("_tetwild_worker.py")
+WORKER = Path(__file__).with_name("worker.py")
 
 
 def _worker_command(jobdir) -> list:
@@ -572,8 +565,8 @@ def _mesh_pieces(m, A, options, num_threads, isolate=True, timeout=None):
         remap = np.full(len(V), -1, dtype=np.int64)
         remap[used] = np.arange(len(used))
         V, T = V[used], remap[T]
-        T = tetmesh.orient_tets(V, T)
-        mesh_vol = float(np.abs(tetmesh.signed_volumes(V, T)).sum())
+        T = tetfem.orient_tets(V, T)
+        mesh_vol = float(np.abs(tetfem.signed_volumes(V, T)).sum())
         if abs(mesh_vol - vol_k) > VOLUME_RTOL * vol_k:
             raise DomainError(
                 f"{job.what} is too thin to mesh: the tets hold volume {mesh_vol:.4g}, the surface "
@@ -589,10 +582,10 @@ def _mesh_pieces(m, A, options, num_threads, isolate=True, timeout=None):
 def _check_mesh(vertices, tets, pieces):
     """Quality checks of a merged, oriented mesh; returns its TetQuality."""
     try:
-        v, t = tetmesh.validate_tets(vertices, tets)
+        v, t = tetfem.validate_tets(vertices, tets)
     except DomainError as exc:
         raise DomainError(f"the tet mesh failed its quality check: {exc}") from None
-    boundary = tetmesh.boundary_vertices(len(v), t)
+    boundary = tetfem.boundary_vertices(len(v), t)
     if boundary.all():
         raise DomainError(
             "the mask is too thin to mesh at this edge length: every vertex of the tet mesh lies on "
@@ -608,7 +601,7 @@ def _check_mesh(vertices, tets, pieces):
             int(pieces.max()) + 1,
             int(thin[0]) + 1,
         )
-    return tetmesh.tet_quality(v, t)
+    return tetfem.tet_quality(v, t)
 
 
 def tetrahedralize_mask(
@@ -675,8 +668,8 @@ def tetrahedralize_mask(
         in that case.
     """
     t0 = time.perf_counter()
-    m = _check_mask(mask)
-    A = _check_affine(affine, spacing)
+    m = check_mask(mask)
+    A = check_affine(affine, spacing)
     opts = meshing_options(
         A,
         edge_length=edge_length,
@@ -719,253 +712,3 @@ def tetrahedralize_mask(
     if path is not None:
         _cache_write(path, key, mesh)
     return mesh
-
-
-# ---------------------------------------------------------------- transfer
-@dataclass(frozen=True, eq=False)
-class TetTransfer:
-    """Where a tet domain sits in its image grid, and the interpolation between them.
-
-    Attributes
-    ----------
-    mask : ndarray of bool, 3D
-        The mask the mesh was made from (read-only).
-    affine : ndarray (4, 4)
-        Voxel-to-world transform.
-    sample : scipy.sparse.csr_matrix, shape (n_vertices, n_mask_voxels)
-        Image values at the mask voxels (C order) to vertex values: trilinear
-        weights restricted to the mask, rows summing to 1.
-    scatter : scipy.sparse.csr_matrix, shape (n_mask_voxels, n_vertices)
-        Vertex values to mask voxels: barycentric weights in the containing
-        tet (nearest vertex outside every tet), rows summing to 1.
-    inside : ndarray of bool, shape (n_mask_voxels,)
-        Mask voxels whose centre lies in some tet.
-    """
-
-    mask: np.ndarray
-    affine: np.ndarray
-    sample: sp.csr_matrix
-    scatter: sp.csr_matrix
-    inside: np.ndarray
-
-    @property
-    def shape(self) -> tuple:
-        return self.mask.shape
-
-    @property
-    def spacing(self) -> tuple:
-        return tuple(float(s) for s in np.linalg.norm(self.affine[:3, :3], axis=0))
-
-    @property
-    def n_vertices(self) -> int:
-        return self.sample.shape[0]
-
-    def from_volume(self, volume) -> np.ndarray:
-        """Vertex values of an image.
-
-        Parameters
-        ----------
-        volume : array_like, shape ``mask.shape`` or ``mask.shape + (m,)``
-
-        Returns
-        -------
-        ndarray of float, shape (n_vertices,) or (n_vertices, m)
-        """
-        vol = np.asarray(volume)
-        if vol.shape[:3] != self.shape:
-            raise InputDataError(f"volume shape {vol.shape} does not match the domain grid {self.shape}")
-        inside = vol[self.mask]
-        if inside.dtype.kind not in "biuf":
-            raise InputDataError(f"volume must be numeric, got dtype {vol.dtype}")
-        flat = inside.reshape(len(inside), -1).astype(float)
-        out = self.sample @ flat
-        return out.reshape((self.n_vertices,) + vol.shape[3:])
-
-    def to_volume(self, values, *, fill=0.0) -> np.ndarray:
-        """Voxel values (barycentric in the containing tet) of vertex values.
-
-        Parameters
-        ----------
-        values : array_like, shape (n_vertices,) or (n_vertices, ...)
-        fill : scalar or ndarray of shape ``mask.shape + values.shape[1:]``
-            Values outside the mask.
-
-        Returns
-        -------
-        ndarray, shape ``mask.shape + values.shape[1:]``
-        """
-        values = np.asarray(values)
-        if values.shape[0] != self.n_vertices:
-            raise InputDataError(f"values have {values.shape[0]} rows, the domain has {self.n_vertices} points")
-        shape = self.shape + values.shape[1:]
-        dtype = np.result_type(values.dtype, np.asarray(fill).dtype, np.float64)
-        if np.ndim(fill) == 0:
-            out = np.full(shape, fill, dtype=dtype)
-        else:
-            out = np.array(fill, dtype=dtype, copy=True)
-            if out.shape != shape:
-                raise InputDataError(f"fill has shape {out.shape}, expected {shape}")
-        flat = values.reshape(len(values), -1).astype(float)
-        out[self.mask] = (self.scatter @ flat).reshape((-1,) + values.shape[1:])
-        return out
-
-
-def _voxel_coordinates(points, affine):
-    """World points to continuous voxel indices, ``(n, 3)``."""
-    Ainv = np.linalg.inv(affine)
-    return points @ Ainv[:3, :3].T + Ainv[:3, 3]
-
-
-def _trilinear_matrix(vertices, mask, affine):
-    """Sparse ``(n_vertices, n_mask)`` trilinear weights restricted to the mask."""
-    n_mask = int(mask.sum())
-    index = np.full(mask.shape, -1, dtype=np.int64)
-    index[mask] = np.arange(n_mask)
-    ijk = _voxel_coordinates(vertices, affine)
-    base = np.floor(ijk).astype(np.int64)
-    frac = ijk - base
-    shape = np.array(mask.shape)
-    rows, cols, vals = [], [], []
-    n = len(vertices)
-    for corner in np.ndindex(2, 2, 2):
-        c = base + np.array(corner)
-        w = np.prod(np.where(np.array(corner) == 1, frac, 1.0 - frac), axis=1)
-        ok = np.all((c >= 0) & (c < shape), axis=1)
-        col = np.full(n, -1, dtype=np.int64)
-        col[ok] = index[c[ok, 0], c[ok, 1], c[ok, 2]]
-        keep = (col >= 0) & (w > 0)
-        rows.append(np.flatnonzero(keep))
-        cols.append(col[keep])
-        vals.append(w[keep])
-    rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
-    total = np.bincount(rows, weights=vals, minlength=n)
-    orphan = total <= 1e-9
-    good = ~orphan[rows]
-    rows, cols, vals = rows[good], cols[good], vals[good] / total[rows[good]]
-    if orphan.any():
-        from scipy.spatial import cKDTree
-
-        centres = np.column_stack(np.nonzero(mask)).astype(float) @ affine[:3, :3].T + affine[:3, 3]
-        _, nearest = cKDTree(centres).query(vertices[orphan])
-        rows = np.concatenate([rows, np.flatnonzero(orphan)])
-        cols = np.concatenate([cols, nearest])
-        vals = np.concatenate([vals, np.ones(int(orphan.sum()))])
-        logger.debug("%d vertices have no mask voxel among their trilinear corners: nearest voxel used", int(orphan.sum()))
-    return sp.csr_matrix((vals, (rows, cols)), shape=(n, n_mask))
-
-
-def _barycentric_matrix(vertices, tets, mask, affine, *, chunk: int = 100_000):
-    """Sparse ``(n_mask, n_vertices)`` barycentric weights of mask voxel centres.
-
-    Returns the matrix and the ``inside`` flags of the mask voxels.
-    """
-    n_mask = int(mask.sum())
-    n = len(vertices)
-    index = np.full(mask.shape, -1, dtype=np.int64)
-    index[mask] = np.arange(n_mask)
-    shape = np.array(mask.shape)
-    ijk = _voxel_coordinates(vertices, affine)  # barycentric coordinates are affine-invariant
-    best_tet = np.full(n_mask, -1, dtype=np.int64)
-    best_lam = np.zeros((n_mask, 4))
-    best_min = np.full(n_mask, -np.inf)
-    tol = 1e-9
-    for start in range(0, len(tets), chunk):
-        T = tets[start : start + chunk]
-        X = ijk[T]  # (c, 4, 3)
-        lo = np.maximum(np.ceil(X.min(axis=1) - tol).astype(np.int64), 0)
-        hi = np.minimum(np.floor(X.max(axis=1) + tol).astype(np.int64), shape - 1)
-        ext = np.maximum(hi - lo + 1, 0)
-        count = ext.prod(axis=1)
-        if count.sum() == 0:
-            continue
-        tet_of = np.repeat(np.arange(len(T)), count)
-        # local index within each tet's box -> (di, dj, dk)
-        first = np.repeat(np.cumsum(count) - count, count)
-        local = np.arange(count.sum()) - first
-        e = ext[tet_of]
-        di = local // (e[:, 1] * e[:, 2])
-        dj = (local // e[:, 2]) % e[:, 1]
-        dk = local % e[:, 2]
-        p = lo[tet_of] + np.column_stack([di, dj, dk])
-        vox = index[p[:, 0], p[:, 1], p[:, 2]]
-        sel = vox >= 0
-        tet_of, p, vox = tet_of[sel], p[sel], vox[sel]
-        if len(vox) == 0:
-            continue
-        E = np.transpose(X[:, 1:] - X[:, :1], (0, 2, 1))  # (c, 3, 3) columns x_a - x_0
-        Einv = np.linalg.inv(E)
-        rel = p - X[tet_of, 0]
-        lam123 = np.einsum("nij,nj->ni", Einv[tet_of], rel)
-        lam = np.column_stack([1.0 - lam123.sum(axis=1), lam123])
-        mn = lam.min(axis=1)
-        ok = mn >= -tol
-        tet_of, vox, lam, mn = tet_of[ok], vox[ok], lam[ok], mn[ok]
-        # keep, per voxel, the tet in which it lies deepest
-        order = np.lexsort((-mn, vox))
-        vox, tet_of, lam, mn = vox[order], tet_of[order], lam[order], mn[order]
-        firsts = np.ones(len(vox), dtype=bool)
-        firsts[1:] = vox[1:] != vox[:-1]
-        vox, tet_of, lam, mn = vox[firsts], tet_of[firsts], lam[firsts], mn[firsts]
-        better = mn > best_min[vox]
-        vox, tet_of, lam, mn = vox[better], tet_of[better], lam[better], mn[better]
-        best_tet[vox] = tet_of + start
-        best_lam[vox] = np.clip(lam, 0.0, None)
-        best_min[vox] = mn
-    inside = best_tet >= 0
-    best_lam[inside] /= best_lam[inside].sum(axis=1, keepdims=True)
-    rows = np.repeat(np.flatnonzero(inside), 4)
-    cols = tets[best_tet[inside]].ravel()
-    vals = best_lam[inside].ravel()
-    if not inside.all():
-        from scipy.spatial import cKDTree
-
-        centres = np.column_stack(np.nonzero(mask))[~inside].astype(float) @ affine[:3, :3].T + affine[:3, 3]
-        _, nearest = cKDTree(vertices).query(centres)
-        rows = np.concatenate([rows, np.flatnonzero(~inside)])
-        cols = np.concatenate([cols, nearest])
-        vals = np.concatenate([vals, np.ones(int((~inside).sum()))])
-    M = sp.csr_matrix((vals, (rows, cols)), shape=(n_mask, n))
-    M.eliminate_zeros()
-    return M, inside
-
-
-def build_transfer(vertices, tets, mask, affine) -> TetTransfer:
-    """The :class:`TetTransfer` of a mesh and the mask it was made from."""
-    m = np.array(mask, dtype=bool, copy=True)
-    m.setflags(write=False)
-    A = np.array(affine, dtype=float, copy=True)
-    A.setflags(write=False)
-    sample = _trilinear_matrix(vertices, m, A)
-    scatter, inside = _barycentric_matrix(vertices, tets, m, A)
-    inside.setflags(write=False)
-    return TetTransfer(mask=m, affine=A, sample=sample, scatter=scatter, inside=inside)
-
-
-# ------------------------------------------------------------------ domain
-def tet_domain_from_mask(mask, *, affine=None, spacing=None, **options):
-    """Tetrahedral :class:`~hksmooth.Domain` of a binary mask (see :meth:`Domain.from_mask_tetra`).
-
-    ``options`` are those of :func:`tetrahedralize_mask` (``edge_length``,
-    ``envelope``, ``cache``, ...).
-    """
-    from .domain import Domain
-
-    t0 = time.perf_counter()
-    m = _check_mask(mask)
-    A = _check_affine(affine, spacing)
-    mesh = tetrahedralize_mask(m, affine=A, **options)
-    transfer = build_transfer(mesh.vertices, mesh.tets, m, A)
-    dom = Domain.from_tets(mesh.vertices, mesh.tets, transfer=transfer, quality=mesh.quality)
-    logger.info(
-        "tet domain: %d vertices (%d on the boundary), %d tets, %d pieces, volume %.6g; "
-        "%d of %d mask voxels inside a tet; %.2f s",
-        dom.n_points,
-        int(dom.boundary.sum()),
-        len(mesh.tets),
-        dom.n_components,
-        dom.measure,
-        int(transfer.inside.sum()),
-        transfer.inside.size,
-        time.perf_counter() - t0,
-    )
-    return dom

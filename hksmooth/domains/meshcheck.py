@@ -5,8 +5,8 @@ calls it).  A problem that makes the cotan operators meaningless is a
 :class:`MeshError` naming the count and the first offending index:
 
 * array shapes, integer indices in range, NaN / Inf coordinates, faces that
-  repeat a vertex or have zero area (via :func:`hksmooth.trimesh.validate_triangles`
-  and :func:`hksmooth.trimesh.degenerate_faces`),
+  repeat a vertex or have zero area (via :func:`hksmooth.fem.trifem.validate_triangles`
+  and :func:`hksmooth.fem.trifem.degenerate_faces`),
 * duplicate faces (the same three vertices twice, in any order),
 * non-manifold edges (shared by more than two faces),
 * non-manifold vertices (whose faces form more than one fan, a "bow tie"),
@@ -34,8 +34,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from . import trimesh
-from .errors import DomainError
+from ..fem import trifem
+from ..errors import DomainError
 
 __all__ = [
     "MeshError",
@@ -245,7 +245,7 @@ def orient_faces(vertices, faces):
     -------
     ndarray of int, shape (m, 3)
     """
-    v, f = trimesh.validate_triangles(vertices, faces, allow_degenerate=True)
+    v, f = trifem.validate_triangles(vertices, faces, allow_degenerate=True)
     start, _, edge_id, counts, _ = _edge_table(f, len(v))
     h1, h2 = _pairs(edge_id, counts)
     flip, _, _ = _face_orientation(len(f), h1, h2, start)
@@ -282,14 +282,14 @@ def check_mesh(vertices, faces, *, what: str = "mesh") -> MeshReport:
         first offending index and the fix.
     """
     try:
-        v, f = trimesh.validate_triangles(vertices, faces, allow_degenerate=True)
+        v, f = trifem.validate_triangles(vertices, faces, allow_degenerate=True)
     except MeshError:
         raise
     except DomainError as exc:
         raise MeshError(f"{what}: {exc}") from None
     n, m = len(v), len(f)
 
-    repeated, zero_area = trimesh.degenerate_faces(v, f)
+    repeated, zero_area = trifem.degenerate_faces(v, f)
     if repeated.any():
         raise MeshError(
             f"{what}: {int(repeated.sum())} faces repeat a vertex (first: face {int(np.flatnonzero(repeated)[0])}); "
@@ -429,11 +429,11 @@ def repair_mesh(vertices, faces, *, what: str = "mesh") -> MeshRepair:
         per-vertex data of the original mesh over).
     """
     try:
-        v, f = trimesh.validate_triangles(vertices, faces, allow_degenerate=True)
+        v, f = trifem.validate_triangles(vertices, faces, allow_degenerate=True)
     except DomainError as exc:
         raise MeshError(f"{what}: {exc}") from None
     n = len(v)
-    repeated, zero_area = trimesh.degenerate_faces(v, f)
+    repeated, zero_area = trifem.degenerate_faces(v, f)
     degenerate = repeated | zero_area
     keep = ~degenerate
     dup = np.zeros(len(f), dtype=bool)

@@ -28,11 +28,16 @@ import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .domain import Domain, check_bc
-from .errors import ConvergenceError, InputDataError, MemoryBudgetError
+from ..domains import Domain
+from ..errors import ConvergenceError, InputDataError, MemoryBudgetError
+from ..validation import check_bc, check_lumped, check_positive_int, check_sigma, check_sigmas, check_tol
+from .factor import factorize
 
 __all__ = [
     "Eigenbasis",
+    "cluster_end",
+    "ZERO_RTOL",
+    "RESIDUAL_TOL",
     "compute_eigenbasis",
     "estimate_n_modes",
     "weyl_count",
@@ -49,6 +54,11 @@ DENSE_MAX_POINTS = 1500
 DEFAULT_MEMORY_BUDGET = 4 * 1024**3
 #: relative gap below which neighbouring eigenvalues form one cluster
 CLUSTER_RTOL = 1e-8
+#: eigenvalues below ``ZERO_RTOL`` times the domain's stiffness scale
+#: (``mean C_ii / m_i``, independent of how many modes are kept) are zero
+ZERO_RTOL = 1e-10
+#: a pair whose backward error exceeds this is not an eigenpair (ConvergenceError)
+RESIDUAL_TOL = 1e-8
 
 
 def _parse_bytes(text: str) -> int:
@@ -127,9 +137,40 @@ class Eigenbasis:
         """Values ``Psi @ c`` from coefficients of shape (k,) or (k, m)."""
         return self.eigenfunctions @ np.asarray(coefficients, dtype=float)
 
+    def smooth(self, values, sigmas) -> np.ndarray:
+        """Spectral heat-kernel smoothing ``Psi exp(-sigma Lambda) Psi.T A f`` for several sigmas.
+
+        Parameters
+        ----------
+        values : ndarray, shape (n_points,) or (n_points, m)
+            Validated values (float64).
+        sigmas : ndarray, shape (s,)
+            Validated bandwidths (length^2, ``>= 0``).
+
+        Returns
+        -------
+        ndarray, shape (n_points, s) or (n_points, m, s)
+        """
+        coef = self.project(values)  # (k,) or (k, m)
+        weights = np.exp(-np.outer(self.eigenvalues, sigmas))  # (k, s); underflows to 0, never overflows
+        if coef.ndim == 1:
+            return self.eigenfunctions @ (coef[:, None] * weights)
+        return np.einsum("nk,kms->nms", self.eigenfunctions, coef[:, :, None] * weights[:, None, :], optimize=True)
+
+    def truncation_error(self, sigma) -> np.ndarray:
+        """Bound on the relative truncation error of :meth:`smooth`, ``exp(-sigma lambda_k)`` (0 if complete).
+
+        In the mass norm: ``||K f - K_k f||_A <= exp(-sigma lambda_k) ||f||_A``
+        when no eigenvalue below ``lambda_k`` is missing.
+        """
+        sigmas, _ = check_sigmas(sigma, allow_zero=True)
+        if self.complete:
+            return np.zeros_like(sigmas)
+        return np.exp(-sigmas * self.eigenvalues[-1])
+
     def truncate(self, n_eigs: int) -> "Eigenbasis":
         """The first ``n_eigs`` modes, extended to the end of a repeated-eigenvalue cluster."""
-        k = _cluster_end(self.eigenvalues, int(n_eigs))
+        k = cluster_end(self.eigenvalues, int(n_eigs))
         return Eigenbasis(
             eigenvalues=self.eigenvalues[:k],
             eigenfunctions=self.eigenfunctions[:, :k],
@@ -143,7 +184,7 @@ class Eigenbasis:
 
 
 # ---------------------------------------------------------------- helpers
-def _cluster_end(eigenvalues, k: int, rtol: float = CLUSTER_RTOL) -> int:
+def cluster_end(eigenvalues, k: int, rtol: float = CLUSTER_RTOL) -> int:
     """Smallest ``k' >= k`` that does not split a cluster of eigenvalues."""
     lam = np.asarray(eigenvalues)
     if k >= lam.size:
@@ -159,11 +200,16 @@ def weyl_count(measure: float, dim: int, eigenvalue: float) -> float:
 
     ``|Omega| lambda / (4 pi)`` in 2D, ``|Omega| lambda^(3/2) / (6 pi^2)`` in 3D.
     """
+    if dim not in (2, 3):
+        raise InputDataError(f"Weyl's law is implemented for dimension 2 and 3, not {dim}")
+    # in logarithms: a huge cut-off (tiny sigma) gives inf, never an OverflowError
+    if measure <= 0 or eigenvalue <= 0:
+        return 0.0
     if dim == 2:
-        return measure * eigenvalue / (4.0 * math.pi)
-    if dim == 3:
-        return measure * eigenvalue**1.5 / (6.0 * math.pi**2)
-    raise InputDataError(f"Weyl's law is implemented for dimension 2 and 3, not {dim}")
+        log_n = math.log(measure) + math.log(eigenvalue) - math.log(4.0 * math.pi)
+    else:
+        log_n = math.log(measure) + 1.5 * math.log(eigenvalue) - math.log(6.0 * math.pi**2)
+    return math.exp(log_n) if log_n < 700 else math.inf
 
 
 def estimate_n_modes(domain: Domain, sigma: float, tol: float = 1e-6) -> int:
@@ -173,69 +219,36 @@ def estimate_n_modes(domain: Domain, sigma: float, tol: float = 1e-6) -> int:
     connected component and a 20% margin, capped at the number of points.
     Graph domains (no dimension) return the number of points.
     """
-    sigma = _check_sigma(sigma)
-    if not (0 < tol < 1):
-        raise InputDataError(f"tol must lie in (0, 1), got {tol}")
+    sigma = check_sigma(sigma)
+    tol = check_tol(tol)
     if domain.dim is None:
         return domain.n_points
     cutoff = math.log(1.0 / tol) / sigma
     k = 1.2 * weyl_count(domain.measure, domain.dim, cutoff) + domain.n_components + 4
-    return int(min(domain.n_points, math.ceil(k)))
+    if not k < domain.n_points:
+        return domain.n_points
+    return int(math.ceil(k))
 
 
-def _check_sigma(sigma) -> float:
-    try:
-        s = float(sigma)
-    except (TypeError, ValueError):
-        raise InputDataError(f"sigma must be a positive number, got {sigma!r}") from None
-    if not np.isfinite(s) or s <= 0:
-        raise InputDataError(f"sigma must be a positive finite number, got {sigma!r}")
-    return s
+def memory_needed(n_points: int, k: int, *, dense_unknowns: int = 0) -> int:
+    """Bytes an eigen-solve allocates: the eigenfunctions, plus dense ``C``, ``A`` and
+    ``eigh``'s workspace (about three ``n x n`` arrays) for the dense solver."""
+    return int(n_points) * int(k) * 8 + 3 * int(dense_unknowns) ** 2 * 8
 
 
-def _check_memory(n_points: int, k: int, budget: int, *, sigma=None):
-    need = n_points * k * 8
+def check_memory(n_points: int, k: int, budget: int, *, sigma=None, dense_unknowns: int = 0):
+    """Refuse, before allocating, an eigen-solve that needs more than ``budget`` bytes."""
+    need = memory_needed(n_points, k, dense_unknowns=dense_unknowns)
     if need > budget:
         what = f"sigma = {sigma:g} needs about {k} modes" if sigma is not None else f"{k} modes"
+        dense = " with the dense solver (dense C, A and workspace included)" if dense_unknowns else ""
         raise MemoryBudgetError(
-            f"{what} on {n_points} points: the eigenfunctions would take "
+            f"{what} on {n_points} points{dense}: the eigen-solve would take "
             f"{need / 1024**3:.2f} GiB, above the memory budget of {budget / 1024**3:.2f} GiB. "
             "Use a larger sigma, fewer modes, a coarser mask, the exact method "
             "(method='exact'), or raise the budget (memory_budget=... or "
             "HKSMOOTH_MEMORY_BUDGET=8G)."
         )
-
-
-def _factorize(M: sp.csr_matrix, backend: str):
-    """Return ``solve(b)`` for the SPD matrix ``M`` and the backend used."""
-    if backend in ("auto", "cholespy"):
-        try:
-            import cholespy
-        except ImportError:
-            if backend == "cholespy":
-                raise ImportError("factorization='cholespy' needs the cholespy package: pip install cholespy") from None
-        else:
-            L = sp.tril(M, format="csr")
-            n = M.shape[0]
-            solver = cholespy.CholeskySolverD(
-                n,
-                L.indptr.astype(np.int32),
-                L.indices.astype(np.int32),
-                np.ascontiguousarray(L.data, dtype=np.float64),
-                cholespy.MatrixType.CSR,
-            )
-
-            def solve(b):
-                b = np.ascontiguousarray(b, dtype=np.float64)
-                x = np.empty_like(b)
-                solver.solve(b, x)
-                return x
-
-            return solve, "cholespy"
-    if backend not in ("auto", "superlu"):
-        raise InputDataError(f"factorization must be 'auto', 'cholespy' or 'superlu', got {backend!r}")
-    lu = spla.splu(M.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
-    return lu.solve, "superlu"
 
 
 def _rayleigh_ritz(C, A, V):
@@ -277,7 +290,7 @@ def _solve_sparse(C, A, k, *, shift, backend, timings):
     n = C.shape[0]
     t0 = time.perf_counter()
     M = (C + shift * A).tocsr()
-    solve, used = _factorize(M, backend)
+    solve, used = factorize(M, backend)
     timings["factorisation"] = time.perf_counter() - t0
     logger.info("factorised C + %.3g A (%d unknowns) with %s in %.3f s", shift, n, used, timings["factorisation"])
     op = spla.LinearOperator((n, n), matvec=solve, matmat=solve, dtype=float)
@@ -300,7 +313,7 @@ def compute_eigenbasis(
     n_eigs: int | None = None,
     *,
     bc: str = "neumann",
-    lumped: bool = False,
+    lumped=None,
     sigma: float | None = None,
     tol: float = 1e-6,
     memory_budget: int | None = None,
@@ -308,6 +321,7 @@ def compute_eigenbasis(
     dense: bool | None = None,
     cache: bool = False,
     cache_dir=None,
+    low_modes: bool = False,
 ) -> Eigenbasis:
     """Compute the first eigenpairs of ``C psi = lambda A psi`` on a domain.
 
@@ -320,35 +334,59 @@ def compute_eigenbasis(
         chosen so that ``exp(-sigma lambda_k) < tol`` (Weyl's law, confirmed
         from the computed eigenvalues).
     bc : {'neumann', 'dirichlet'}
-    lumped : bool
-        Use the lumped (diagonal) mass matrix.
+    lumped : bool or None
+        Mass: ``None`` the domain's default (consistent for meshes, the
+        diagonal for voxels and graphs), ``True`` lumped, ``False`` consistent.
     sigma : float, optional
         Bandwidth (diffusion time, length^2) for the automatic mode count.
     tol : float
         Truncation weight for the automatic mode count.
     memory_budget : int, optional
-        Bytes allowed for the eigenfunctions (default
-        :func:`default_memory_budget`).
+        Bytes allowed for the solve (default :func:`default_memory_budget`):
+        the eigenfunctions, and for the dense solver dense ``C``, ``A`` and
+        its workspace.
     factorization : {'auto', 'cholespy', 'superlu'}
         Sparse factorisation for shift-invert.
     dense : bool, optional
         Force (True) or forbid (False) the dense solver; default by size.
     cache : bool
         Read the basis from, and write it to, the on-disk cache
-        (``cache_dir`` or :func:`hksmooth.cache.resolve_cache_dir`, subfolder
-        ``eigen/``), keyed by a hash of the operators, the boundary condition
-        and the request (``n_eigs`` or ``sigma`` and ``tol``).  An entry takes
-        ``n_points * k * 8`` bytes.
+        (``cache_dir`` or :func:`hksmooth.io.cache.resolve_cache_dir`,
+        subfolder ``eigen/``), keyed by a hash of the operators, the boundary
+        condition and the request.  An entry read back is checked (shapes,
+        dtypes, finiteness, mass-orthonormality); a bad one is discarded with
+        a warning and recomputed.
     cache_dir : str or Path, optional
         Cache directory (implies nothing unless ``cache`` is true).
+    low_modes : bool
+        Tune the solver for the eigenvalues nearest 0 (connected-component
+        analysis): shift-invert about ``-1e-6`` times the stiffness scale, so
+        that the zero cluster is well separated from ``lambda_1``, and no
+        cluster extension (exactly ``n_eigs`` modes).
 
     Returns
     -------
     Eigenbasis
+
+    Raises
+    ------
+    ConvergenceError
+        A computed pair's backward error exceeds :data:`RESIDUAL_TOL`.
+    MemoryBudgetError
+        The solve would exceed the memory budget (checked before allocating).
     """
     if not isinstance(domain, Domain):
         raise InputDataError(f"domain must be a hksmooth.Domain, got {type(domain).__name__}")
     bc = check_bc(bc)
+    lumped = check_lumped(lumped)
+    tol = check_tol(tol)
+    auto = n_eigs is None
+    if auto:
+        if sigma is None:
+            raise InputDataError("give n_eigs, or sigma for an automatic mode count")
+        sigma = check_sigma(sigma)
+    else:
+        n_eigs = check_positive_int(n_eigs, "n_eigs")
     ops = domain.operators(bc, lumped=lumped)
     bc = ops.bc
     C, A = ops.reduced
@@ -356,45 +394,47 @@ def compute_eigenbasis(
     n = domain.n_points
     budget = default_memory_budget() if memory_budget is None else int(memory_budget)
 
-    auto = n_eigs is None
     if auto:
-        if sigma is None:
-            raise InputDataError("give n_eigs, or sigma for an automatic mode count")
-        sigma = _check_sigma(sigma)
         k = min(n_free, estimate_n_modes(domain, sigma, tol))
         cutoff = math.log(1.0 / tol) / sigma
         logger.info("sigma = %g, tol = %g: Weyl's law estimates %d modes (lambda* = %.4g)", sigma, tol, k, cutoff)
     else:
-        if isinstance(n_eigs, (bool, np.bool_)) or not isinstance(n_eigs, (int, np.integer)):
-            raise InputDataError(f"n_eigs must be a positive integer, got {n_eigs!r}")
-        k = int(n_eigs)
-        if k < 1:
-            raise InputDataError(f"n_eigs must be at least 1, got {k}")
+        k = n_eigs
         if k > n_free:
             raise InputDataError(
                 f"n_eigs = {k} exceeds the number of unknowns ({n_free}{' after Dirichlet elimination' if n_free < n else ''})"
             )
-    _check_memory(n, k, budget, sigma=sigma if auto else None)
+
+    def solve_size(k):
+        return k if low_modes else min(n_free, k + max(4, k // 10))
+
+    def dense_for(k):
+        if dense is not None:
+            return dense
+        return n_free <= DENSE_MAX_POINTS or solve_size(k) >= n_free - (2 if low_modes else 1)
+
+    check_memory(n, k, budget, sigma=sigma if auto else None, dense_unknowns=n_free if dense_for(k) else 0)
 
     entry = None
     if cache:
-        entry = _basis_cache_entry(ops, C, A, n_eigs, sigma, tol, lumped, cache_dir)
-        hit = _read_cached_basis(entry, ops, domain, lumped, n_free)
+        entry = _basis_cache_entry(ops, C, A, n_eigs, sigma, tol, cache_dir, low_modes)
+        hit = _read_cached_basis(entry, ops, domain, n_free)
         if hit is not None:
             return hit
 
     logger.info(
-        "computing %d eigenpairs of %d unknowns (bc=%s)...", k, n_free, bc, extra={"progress": True}
+        "computing %d eigenpairs of %d unknowns (bc=%s, %s mass)...", k, n_free, bc,
+        "lumped" if ops.lumped else "consistent", extra={"progress": True},
     )
     normC = float(abs(C).sum(axis=0).max())
     normA = float(abs(A).sum(axis=0).max())
-    diag_ratio = float(np.mean(C.diagonal() / A.diagonal()))
-    shift = max(1e-3 * diag_ratio, 1e-12)
+    scale = domain.stiffness_scale
+    shift = max((1e-6 if low_modes else 1e-3) * scale, 1e-300)
     timings = {}
     backend = "dense"
     while True:
-        k_solve = min(n_free, k + max(4, k // 10))
-        use_dense = dense if dense is not None else (n_free <= DENSE_MAX_POINTS or k_solve >= n_free - 1)
+        k_solve = solve_size(k)
+        use_dense = dense_for(k)
         if not use_dense and k_solve >= n_free - 1:
             # ARPACK finds at most n - 2 pairs, and one more than kept is needed
             # to see that a cluster is not cut: without this check the loop
@@ -413,43 +453,46 @@ def compute_eigenbasis(
         else:
             lam, V, backend = _solve_sparse(C, A, k_solve, shift=shift, backend=factorization, timings=timings)
         lam, V = _rayleigh_ritz(C, A, V)
-        k_keep = _cluster_end(lam, min(k, lam.size))
+        if low_modes:
+            k_keep = lam.size
+            break
+        k_keep = cluster_end(lam, min(k, lam.size))
         if auto and k_keep < n_free:
             above = np.flatnonzero(np.exp(-sigma * lam) < tol)
             if above.size:
-                k_keep = _cluster_end(lam, max(int(above[0]) + 1, domain.n_components))
+                k_keep = cluster_end(lam, max(int(above[0]) + 1, domain.n_components))
             else:
                 k_keep = lam.size  # cut-off not reached: need more modes
         if k_keep < lam.size or lam.size >= n_free:
             break
         # a cluster (or the cut-off) reaches the end of what was computed
         k = min(n_free, max(k_keep + 1, int(math.ceil(1.5 * k))))
-        _check_memory(n, k, budget, sigma=sigma if auto else None)
+        check_memory(n, k, budget, sigma=sigma if auto else None, dense_unknowns=n_free if dense_for(k) else 0)
         logger.info("extending the eigen-solve to %d modes...", k, extra={"progress": True})
 
     k_keep = min(k_keep, lam.size)
     lam = lam[:k_keep]
     V = V[:, :k_keep]
-    scale = max(float(np.abs(lam).max()), 1e-300)
-    lam = np.where(np.abs(lam) <= 1e-10 * scale, 0.0, lam)
+    # zero to rounding: relative to the domain's stiffness scale, never to the
+    # kept modes (with one mode kept that would compare lambda_0 with itself)
+    lam = np.where(np.abs(lam) <= ZERO_RTOL * scale, 0.0, lam)
     if lam.min() < 0:
         logger.warning("negative eigenvalue %.3g: the stiffness matrix is not positive semi-definite", lam.min())
     V = _fix_signs(V)
     res = _residuals(C, A, lam, V, normC, normA)
+    if res.size and float(res.max()) > RESIDUAL_TOL:
+        worst = int(np.argmax(res))
+        raise ConvergenceError(
+            f"eigenpair {worst} (lambda = {lam[worst]:.6g}) has backward error {res[worst]:.2e}, above "
+            f"{RESIDUAL_TOL:g}: the {backend} solver did not converge; try dense=True or another factorization"
+        )
     if n_free < n:
         full = np.zeros((n, V.shape[1]))
         full[ops.free] = V
         V = full
-    mass = ops.mass
     logger.info(
         "eigenbasis: %d modes (%s, %s, bc=%s), lambda in [%.4g, %.4g], max residual %.2e, %s",
-        k_keep,
-        backend,
-        "lumped" if lumped else "consistent",
-        bc,
-        lam[0],
-        lam[-1],
-        res.max(),
+        k_keep, backend, "lumped" if ops.lumped else "consistent", bc, lam[0], lam[-1], res.max(),
         ", ".join(f"{key} {val:.3f} s" for key, val in timings.items()),
     )
     V.setflags(write=False)
@@ -457,15 +500,15 @@ def compute_eigenbasis(
     basis = Eigenbasis(
         eigenvalues=lam,
         eigenfunctions=V,
-        mass=mass,
+        mass=ops.free_mass,
         bc=bc,
         residuals=res,
-        lumped=_is_lumped(domain, lumped),
+        lumped=ops.lumped,
         complete=k_keep == n_free,
         domain=domain,
     )
     if entry is not None:
-        from .cache import write_entry
+        from ..io.cache import write_entry
 
         path, key = entry
         if write_entry(path, key, "eigenbasis cache", compress=False, eigenvalues=lam, eigenfunctions=V,
@@ -474,18 +517,14 @@ def compute_eigenbasis(
     return basis
 
 
-def _is_lumped(domain, lumped) -> bool:
-    return bool(lumped) or domain.kind in ("voxel", "graph") or domain.laplacian == "robust"
-
-
 #: bump when the solver changes what a cached basis holds
-BASIS_CACHE_FORMAT = 1
+BASIS_CACHE_FORMAT = 2
 
 
-def _basis_cache_entry(ops, C, A, n_eigs, sigma, tol, lumped, cache_dir):
+def _basis_cache_entry(ops, C, A, n_eigs, sigma, tol, cache_dir, low_modes):
     """``(path, key)`` of the cache entry for these operators and this request."""
-    from ._version import __version__
-    from .cache import cache_path, content_key, resolve_cache_dir
+    from .._version import __version__
+    from ..io.cache import cache_path, content_key, resolve_cache_dir
 
     C = C.tocsr()
     A = A.tocsr()
@@ -493,7 +532,8 @@ def _basis_cache_entry(ops, C, A, n_eigs, sigma, tol, lumped, cache_dir):
         "format": BASIS_CACHE_FORMAT,
         "version": __version__,
         "bc": ops.bc,
-        "lumped": bool(lumped),
+        "lumped": bool(ops.lumped),
+        "low_modes": bool(low_modes),
         "request": {"n_eigs": int(n_eigs)} if n_eigs is not None else {"sigma": float(sigma), "tol": float(tol)},
         "cluster_rtol": CLUSTER_RTOL,
     }
@@ -501,27 +541,57 @@ def _basis_cache_entry(ops, C, A, n_eigs, sigma, tol, lumped, cache_dir):
     return cache_path(resolve_cache_dir(cache_dir), "eigen", key), key
 
 
-def _read_cached_basis(entry, ops, domain, lumped, n_free):
-    from .cache import read_entry
+#: a cached basis whose sampled columns are further than this from A-orthonormal is discarded
+CACHE_ORTHONORMALITY_TOL = 1e-8
+
+
+def _read_cached_basis(entry, ops, domain, n_free):
+    """The cached basis, validated; None (with a warning) if missing or bad."""
+    from ..io.cache import read_entry
 
     path, key = entry
     z = read_entry(path, key, "eigenbasis cache")
     if z is None:
         return None
-    lam, V, res = z["eigenvalues"], z["eigenfunctions"], z["residuals"]
-    if V.shape != (domain.n_points, lam.size) or res.shape != lam.shape:
-        logger.warning("ignoring eigenbasis cache file %s with wrong shapes; computing again", path)
+    problem = _cache_problem(z, domain.n_points, ops)
+    if problem:
+        logger.warning("ignoring eigenbasis cache file %s (%s); computing again", path, problem)
         return None
+    lam, V, res = z["eigenvalues"], z["eigenfunctions"], z["residuals"]
     lam.setflags(write=False)
     V.setflags(write=False)
     logger.info("eigenbasis read from the cache %s: %d modes", path, lam.size)
     return Eigenbasis(
         eigenvalues=lam,
         eigenfunctions=V,
-        mass=ops.mass,
+        mass=ops.free_mass,
         bc=ops.bc,
         residuals=res,
-        lumped=_is_lumped(domain, lumped),
+        lumped=ops.lumped,
         complete=bool(z["complete"]) and lam.size == n_free,
         domain=domain,
     )
+
+
+def _cache_problem(z, n_points, ops) -> str:
+    """What is wrong with a cache entry's arrays, or ``''``."""
+    for name in ("eigenvalues", "eigenfunctions", "residuals", "complete"):
+        if name not in z:
+            return f"no {name!r} array"
+    lam, V, res = z["eigenvalues"], z["eigenfunctions"], z["residuals"]
+    for name, a in (("eigenvalues", lam), ("eigenfunctions", V), ("residuals", res)):
+        if a.dtype != np.float64:
+            return f"{name} are {a.dtype}, not float64"
+    if lam.ndim != 1 or V.shape != (n_points, lam.size) or res.shape != lam.shape:
+        return "wrong shapes"
+    if not (np.all(np.isfinite(lam)) and np.all(np.isfinite(V)) and np.all(np.isfinite(res))):
+        return "non-finite values"
+    if lam.size and (np.any(np.diff(lam) < 0) or lam[0] < 0):
+        return "eigenvalues not ascending and non-negative"
+    if lam.size:
+        cols = np.unique(np.linspace(0, lam.size - 1, min(lam.size, 8)).astype(int))
+        W = V[:, cols]
+        G = W.T @ (ops.free_mass @ W)
+        if np.abs(G - np.eye(cols.size)).max() > CACHE_ORTHONORMALITY_TOL:
+            return "eigenfunctions are not mass-orthonormal"
+    return ""

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import DomainError
+from ..errors import DomainError
 
 __all__ = [
     "TetQuality",
@@ -177,7 +177,7 @@ def validate_tets(vertices, tets, *, orient: bool = False):
         neg = vol < 0
         raise DomainError(
             f"{int(neg.sum())} tets are inverted (negative volume; first: tet "
-            f"{int(np.flatnonzero(neg)[0])}); orient them (hksmooth.tetmesh.orient_tets)"
+            f"{int(np.flatnonzero(neg)[0])}); orient them (hksmooth.fem.tetfem.orient_tets)"
         )
     return v, t
 

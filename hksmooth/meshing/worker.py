@@ -1,10 +1,10 @@
 """Run pytetwild on a list of surfaces in a separate process.
 
-:mod:`hksmooth.tetra` starts this file as a script (not as a module of the
+:mod:`hksmooth.meshing.tetrahedralize` starts this file as a script (not as a module of the
 package, so that only numpy and pytetwild are imported) with a private job
 directory as its argument and as its working directory::
 
-    python _tetwild_worker.py JOBDIR
+    python worker.py JOBDIR
 
 ``JOBDIR/jobs.npz`` holds ``n`` and, for each job ``k``, the surface ``v{k}``
 ``(p, 3)`` float64 and ``f{k}`` ``(q, 3)`` int32, the absolute edge length

@@ -30,10 +30,10 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
-from . import trimesh
-from .domain import Domain
-from .eigen import _factorize
-from .errors import DomainError, InputDataError
+from ..domains import SurfaceDomain
+from ..errors import DomainError, InputDataError
+from ..fem import trifem
+from ..solvers.factor import factorize
 
 __all__ = ["HeatGeodesicSolver", "geodesic_distance", "mean_edge_length"]
 
@@ -82,8 +82,8 @@ class HeatGeodesicSolver:
     >>> near = solver.distance_to_set([0, 10, 20])   # (n,), distance to the nearest
     """
 
-    def __init__(self, domain: Domain, *, t: float | None = None, heat_operator: str = "auto"):
-        if not isinstance(domain, Domain) or domain.kind != "surface":
+    def __init__(self, domain: SurfaceDomain, *, t: float | None = None, heat_operator: str = "auto"):
+        if not isinstance(domain, SurfaceDomain):
             raise DomainError("geodesic distances need a triangle-surface domain (Domain.from_mesh)")
         t0 = time.perf_counter()
         v = np.asarray(domain.points, dtype=float)
@@ -103,8 +103,8 @@ class HeatGeodesicSolver:
         self.n_points = len(v)
         if heat_operator not in ("auto", "cotan", "robust"):
             raise InputDataError(f"heat_operator must be 'auto', 'cotan' or 'robust', got {heat_operator!r}")
-        C = domain.operators("neumann").stiffness if domain.laplacian in (None, "cotan") else trimesh.cotan_stiffness(v, f)
-        M = trimesh.lumped_mass(v, f)
+        C = domain.operators("neumann").stiffness if domain.laplacian in (None, "cotan") else trifem.cotan_stiffness(v, f)
+        M = trifem.lumped_mass(v, f)
         self._mass = M
         negative = int(((C - sp.diags(C.diagonal())) > 0).sum() // 2)
         if domain.laplacian == "robust":
@@ -115,7 +115,7 @@ class HeatGeodesicSolver:
             C_heat, M_heat = domain.operators("neumann").stiffness, np.asarray(domain.point_masses)
         elif use == "robust":
             try:
-                C_heat, M_heat = trimesh.intrinsic_delaunay_operators(v, f)
+                C_heat, M_heat = trifem.intrinsic_delaunay_operators(v, f)
             except ImportError:
                 if heat_operator == "robust":
                     raise
@@ -128,11 +128,11 @@ class HeatGeodesicSolver:
         else:
             C_heat, M_heat = C, M
         self.heat_operator = use
-        self._heat_solve, backend = _factorize((sp.diags(M_heat) + t * C_heat).tocsr(), "auto")
+        self._heat_solve, backend = factorize((sp.diags(M_heat) + t * C_heat).tocsr(), "auto")
         # C is singular (constants); a tiny mass shift makes it definite and
         # changes the compatible right-hand sides by a relative O(eps / lambda_1)
         eps = 1e-11 * float(np.mean(C.diagonal() / M))
-        self._poisson_solve, _ = _factorize((C + eps * sp.diags(M)).tocsr(), "auto")
+        self._poisson_solve, _ = factorize((C + eps * sp.diags(M)).tocsr(), "auto")
         self._labels = domain.component_labels
         self._n_comp = domain.n_components
         # per-face geometry for gradient and divergence
@@ -143,7 +143,7 @@ class HeatGeodesicSolver:
         self._dbl_area = dbl_area
         # edge opposite corner k, counter-clockwise: e_k = p_{k+2} - p_{k+1}
         self._opp = np.stack([p2 - p1, p0 - p2, p1 - p0], axis=1)  # (m, 3, 3)
-        self._cot = trimesh._cotangents(v, f)  # (m, 3), angle at corner k
+        self._cot = trifem.cotangents(v, f)  # (m, 3), angle at corner k
         logger.info(
             "heat-method geodesics: %d vertices, t = %.4g (mean edge %.4g), %s heat step, factorised with %s in %.3f s",
             len(v),
@@ -250,7 +250,7 @@ class HeatGeodesicSolver:
         return self._finish(phi, u, phi[src, 0].min())[:, 0]
 
 
-def geodesic_distance(domain: Domain, sources, *, t: float | None = None, heat_operator: str = "auto") -> np.ndarray:
+def geodesic_distance(domain: SurfaceDomain, sources, *, t: float | None = None, heat_operator: str = "auto") -> np.ndarray:
     """Heat-method geodesic distance on a triangle surface.
 
     Parameters

@@ -20,7 +20,16 @@ neighbours) so that ``A^-1 C`` approximates ``-Laplace`` in physical units
 
 Boundary conditions:
 
-* Neumann keeps only edges between two voxels of the mask (no flux).
+* Neumann: no flux through the outer faces of the mask's voxels.  Face edges
+  that leave the mask are dropped.  An edge or corner edge ``p -> p + o``
+  that leaves the mask is reflected back into it (the ghost value mirrors
+  the value across the wall): the components of ``o`` along every axis whose
+  face neighbour ``p + o_i e_i`` is outside are set to 0, and the edge joins
+  ``p`` to ``r = p + o'`` with half its weight (the energy
+  ``1/2 w (u_p - u_r)^2`` of the ghost edge, so the stiffness stays
+  symmetric).  Dropping those edges instead makes 8/18/26-connected Neumann
+  graphs first-order accurate; reflecting them restores second order (see
+  :func:`reflected_neumann_edges`).
 * Dirichlet puts the boundary on the outer faces of the mask's voxels: the
   ghost value across every exterior edge is the mirror ``-u``, so each
   exterior edge of weight ``w`` adds ``2 w`` to the diagonal.  This is
@@ -41,12 +50,13 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import DomainError
+from ..errors import DomainError
 
 __all__ = [
     "VoxelStencil",
     "voxel_stencil",
     "assemble_voxel_stiffness",
+    "reflected_neumann_edges",
     "stencil_structure",
     "VoxelBlockLayout",
     "voxel_block_layout",
@@ -258,6 +268,72 @@ def assemble_voxel_stiffness(mask: np.ndarray, stencil: VoxelStencil, *, cell_vo
     C.has_sorted_indices = True
     logger.debug("voxel stiffness assembled: %d voxels, %d nonzeros in %.3f s", n, C.nnz, time.perf_counter() - t0)
     return C, exterior
+
+
+def reflected_neumann_edges(mask: np.ndarray, stencil: VoxelStencil, *, cell_volume: float = 1.0):
+    """Neumann ghost edges of the off-axis stencil neighbours, reflected into the mask.
+
+    For every voxel ``p`` and off-axis offset ``o`` (edge or corner
+    neighbour) with ``p + o`` outside the mask, the components of ``o`` along
+    the axes whose face neighbour ``p + o_i e_i`` is outside are zeroed
+    (mirror across those walls).  If the reflected neighbour ``r = p + o'``
+    is a different voxel of the mask, the pair ``(p, r)`` gets weight
+    ``V w_o / 2``; otherwise (the mirror is ``p`` itself, or a re-entrant
+    corner leaves ``r`` outside) the edge carries no flux.
+
+    Parameters
+    ----------
+    mask : ndarray of bool, 2D or 3D
+    stencil : VoxelStencil
+    cell_volume : float
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix, shape (n, n)
+        Symmetric, zero row sums, non-positive off-diagonal: a graph
+        Laplacian to add to the Neumann stiffness.
+    """
+    mask = np.asarray(mask, dtype=bool)
+    n = int(np.count_nonzero(mask))
+    pad = np.pad(mask, 1)
+    index = np.full(pad.shape, -1, dtype=np.int64)
+    index[pad] = np.arange(n)
+    where = np.nonzero(pad)
+    coords = np.column_stack(where)
+    rows, cols, vals = [], [], []
+    for o, w in zip(stencil.offsets, stencil.weights):
+        if np.count_nonzero(o) < 2 or w == 0:
+            continue
+        for sign in (1, -1):
+            oo = sign * np.asarray(o)
+            q = coords + oo
+            out = ~pad[tuple(q.T)]
+            if not out.any():
+                continue
+            p = coords[out]
+            red = np.broadcast_to(oo, p.shape).copy()
+            for axis in np.flatnonzero(oo):
+                face = p.copy()
+                face[:, axis] += oo[axis]
+                wall = ~pad[tuple(face.T)]
+                red[wall, axis] = 0
+            r = p + red
+            target = index[tuple(r.T)]
+            ok = (target >= 0) & np.any(red != 0, axis=1)
+            src = index[tuple(p[ok].T)]
+            rows.append(src)
+            cols.append(target[ok])
+            vals.append(np.full(int(ok.sum()), 0.5 * cell_volume * float(w)))
+    if not rows:
+        return sp.csr_matrix((n, n))
+    r_, c_, v_ = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+    W = sp.coo_matrix((v_, (r_, c_)), shape=(n, n)).tocsr()
+    # a one-sided ghost edge adds 1/4 w (u_p - u_r)^2 to the energy 1/2 u'Cu, an
+    # undirected edge of weight w/2; where r reflects back to p as well, the two
+    # halves add up to the row-form weight w
+    W = (W + W.T).tocsr()
+    degree = np.asarray(W.sum(axis=1)).ravel()
+    return (sp.diags(degree) - W).tocsr()
 
 
 @dataclass(frozen=True, eq=False)

@@ -36,10 +36,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .eigen import Eigenbasis, _cluster_end
-from .errors import InputDataError
-from .heat import check_sigmas
-from .smoothing import check_values
+from ..solvers.eigen import Eigenbasis, cluster_end
+from ..errors import InputDataError
+from ..validation import check_sigma, check_values
 
 __all__ = [
     "RegressionFit",
@@ -92,13 +91,6 @@ def _check_basis(basis) -> Eigenbasis:
     return basis
 
 
-def _one_sigma(sigma) -> float:
-    s, scalar = check_sigmas(sigma, allow_zero=True)
-    if not scalar:
-        raise InputDataError("heat-kernel regression takes one sigma")
-    return float(s[0])
-
-
 def _check_n_eigs(n_eigs, basis) -> int:
     if n_eigs is None:
         return basis.n_eigs
@@ -135,9 +127,9 @@ def heat_kernel_regression(values, basis, sigma, *, n_eigs=None) -> RegressionFi
     RegressionFit
     """
     basis = _check_basis(basis)
-    s = _one_sigma(sigma)
+    s = check_sigma(sigma, allow_zero=True, what="heat-kernel regression")
     k = _check_n_eigs(n_eigs, basis)
-    k = _cluster_end(basis.eigenvalues, k)
+    k = cluster_end(basis.eigenvalues, k)
     if k < basis.n_eigs:
         basis = basis.truncate(k)
     Y = check_values(values, basis.n_points)
@@ -231,7 +223,7 @@ def select_degree(values, basis, *, sigma=0.0, criterion: str = "gcv", max_degre
     from scipy import stats
 
     basis = _check_basis(basis)
-    s = _one_sigma(sigma)
+    s = check_sigma(sigma, allow_zero=True, what="heat-kernel regression")
     if criterion not in CRITERIA:
         raise InputDataError(f"criterion must be one of {CRITERIA}, got {criterion!r}")
     if not 0 < float(alpha) < 1:
@@ -249,7 +241,7 @@ def select_degree(values, basis, *, sigma=0.0, criterion: str = "gcv", max_degre
     ends = []
     k = 1
     while k <= kmax:
-        k = _cluster_end(lam, k)
+        k = cluster_end(lam, k)
         if k > kmax:
             break
         ends.append(k)

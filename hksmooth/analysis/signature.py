@@ -36,9 +36,9 @@ import math
 
 import numpy as np
 
-from .eigen import Eigenbasis
-from .errors import InputDataError
-from .heat import heat_kernel_diagonal, heat_trace
+from ..solvers.eigen import Eigenbasis
+from ..errors import InputDataError
+from ..heat import heat_kernel_diagonal, heat_trace
 
 __all__ = [
     "hks",

@@ -1,0 +1,10 @@
+"""Analyses on an eigenbasis or a domain.
+
+* :mod:`~hksmooth.analysis.regression`: heat-kernel regression, degree selection;
+* :mod:`~hksmooth.analysis.variance`: variance of smoothed noise, effective
+  smoothness, variance filtrations;
+* :mod:`~hksmooth.analysis.inference`: group tests, permutation inference, FDR;
+* :mod:`~hksmooth.analysis.components`: connected pieces from the heat kernel;
+* :mod:`~hksmooth.analysis.signature`: heat kernel signatures, bags of features;
+* :mod:`~hksmooth.analysis.geodesic`: geodesic distance by the heat method.
+"""

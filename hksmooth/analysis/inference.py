@@ -1,0 +1,449 @@
+"""Group tests on subjects x points data, with permutation inference.
+
+The two-sample t-map (:func:`two_sample_t`), a general linear model contrast
+(:func:`glm_contrast`), family-wise error control by the permutation
+distribution of the maximum statistic (:func:`permutation_test`,
+:func:`two_sample_test`; Freedman-Lane permutation of the residuals of the
+nuisance model, seeded) and the Benjamini-Hochberg false discovery rate
+(:func:`fdr_bh`).  Data of a group test are ``(N, n)`` arrays, one row per
+subject.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputDataError
+
+__all__ = [
+    "TAILS",
+    "two_sample_t",
+    "glm_contrast",
+    "GLMContrast",
+    "permutation_test",
+    "two_sample_test",
+    "PermutationResult",
+    "fdr_bh",
+]
+
+logger = logging.getLogger(__name__)
+
+#: bytes of temporaries allowed per block of the permutations
+_BLOCK_BYTES = 32 * 1024**2
+
+
+# ------------------------------------------------------------ group tests
+def _check_group_data(data, name: str, *, min_rows: int = 1) -> np.ndarray:
+    Y = np.asarray(data)
+    if Y.dtype.kind not in "biuf":
+        raise InputDataError(f"{name} must be numeric, got dtype {Y.dtype}")
+    Y = Y.astype(float, copy=False)
+    if Y.ndim != 2:
+        raise InputDataError(f"{name} must have shape (subjects, points), got {Y.shape}")
+    if Y.shape[0] < min_rows:
+        raise InputDataError(f"{name} has {Y.shape[0]} subject(s); at least {min_rows} are needed")
+    if Y.shape[1] == 0:
+        raise InputDataError(f"{name} has no points")
+    bad = ~np.isfinite(Y)
+    if bad.any():
+        subj, point = np.argwhere(bad)[0]
+        raise InputDataError(
+            f"{name} contains NaN or Inf inside the domain (first: subject {int(subj)}, point {int(point)}); "
+            "fix the data or exclude those points from the mask"
+        )
+    return Y
+
+
+def two_sample_t(a, b):
+    """Pooled-variance two-sample t statistic at every point.
+
+    Parameters
+    ----------
+    a : array_like, shape (N_a, n)
+        Group A, one row per subject (``N_a >= 2``).
+    b : array_like, shape (N_b, n)
+        Group B (``N_b >= 2``), the same points.
+
+    Returns
+    -------
+    t : ndarray, shape (n,)
+        ``(mean_a - mean_b) / (s_p sqrt(1/N_a + 1/N_b))`` (positive where A is
+        larger); 0 where both groups are constant and equal.
+    df : int
+        ``N_a + N_b - 2``.
+    """
+    A = _check_group_data(a, "group A", min_rows=2)
+    B = _check_group_data(b, "group B", min_rows=2)
+    if A.shape[1] != B.shape[1]:
+        raise InputDataError(f"groups have different numbers of points: {A.shape[1]} and {B.shape[1]}")
+    na, nb = A.shape[0], B.shape[0]
+    df = na + nb - 2
+    diff = A.mean(axis=0) - B.mean(axis=0)
+    ss = ((A - A.mean(axis=0)) ** 2).sum(axis=0) + ((B - B.mean(axis=0)) ** 2).sum(axis=0)
+    se = np.sqrt(ss / df * (1.0 / na + 1.0 / nb))
+    t = np.divide(diff, se, out=np.zeros_like(diff), where=se > 0)
+    return t, df
+
+
+@dataclass(frozen=True)
+class GLMContrast:
+    """A general linear model fitted at every point, and one t contrast.
+
+    Attributes
+    ----------
+    t : ndarray, shape (n,)
+        ``c.T beta / se``; 0 where the residual variance is 0.
+    df : int
+        Residual degrees of freedom ``N - rank(X)``.
+    effect : ndarray, shape (n,)
+        ``c.T beta`` (data units).
+    se : ndarray, shape (n,)
+        Standard error of the effect.
+    beta : ndarray, shape (p, n)
+        Least-squares coefficients.
+    """
+
+    t: np.ndarray
+    df: int
+    effect: np.ndarray
+    se: np.ndarray
+    beta: np.ndarray
+
+
+def _check_design(design, contrast, n_subjects: int):
+    X = np.asarray(design, dtype=float)
+    if X.ndim == 1:
+        X = X[:, None]
+    if X.ndim != 2 or X.shape[0] != n_subjects:
+        raise InputDataError(f"design must have shape ({n_subjects}, p), one row per subject, got {np.shape(design)}")
+    if not np.all(np.isfinite(X)):
+        raise InputDataError("design contains NaN or Inf")
+    c = np.asarray(contrast, dtype=float).ravel()
+    if c.size != X.shape[1]:
+        raise InputDataError(f"contrast has {c.size} entries, the design has {X.shape[1]} columns")
+    if not np.all(np.isfinite(c)) or not np.any(c):
+        raise InputDataError("contrast must be finite and not all zero")
+    pinv = np.linalg.pinv(X)
+    rank = int(np.linalg.matrix_rank(X))
+    df = n_subjects - rank
+    if df < 1:
+        raise InputDataError(
+            f"the design has rank {rank} with {n_subjects} subjects: no residual degrees of freedom; "
+            "add subjects or remove regressors"
+        )
+    # the contrast must be estimable: c in the row space of X
+    if np.linalg.norm(c - (X.T @ (pinv.T @ c))) > 1e-8 * np.linalg.norm(c):
+        raise InputDataError("the contrast is not estimable with this design (it is not in the row space of X)")
+    return X, c, pinv, df
+
+
+def _t_from(effect, rss, df, q):
+    se = np.sqrt(np.maximum(rss, 0.0) / df * q)
+    t = np.divide(effect, se, out=np.zeros_like(effect), where=se > 0)
+    return t, se
+
+
+def glm_contrast(data, design, contrast) -> GLMContrast:
+    """Least-squares GLM ``Y = X beta + e`` at every point, t statistic of ``c.T beta``.
+
+    Parameters
+    ----------
+    data : array_like, shape (N, n)
+        One row per subject.
+    design : array_like, shape (N, p)
+        Design matrix ``X`` (include an intercept column if wanted).
+    contrast : array_like, shape (p,)
+        Estimable contrast ``c``.
+
+    Returns
+    -------
+    GLMContrast
+    """
+    Y = _check_group_data(data, "data", min_rows=2)
+    X, c, pinv, df = _check_design(design, contrast, Y.shape[0])
+    beta = pinv @ Y
+    resid = Y - X @ beta
+    rss = np.einsum("ij,ij->j", resid, resid)
+    u = c @ pinv
+    effect = u @ Y
+    t, se = _t_from(effect, rss, df, float(u @ u))
+    return GLMContrast(t=t, df=df, effect=effect, se=se, beta=beta)
+
+
+@dataclass(frozen=True)
+class PermutationResult:
+    """A t-map with uncorrected, FWER- and FDR-corrected p-values.
+
+    Attributes
+    ----------
+    t : ndarray, shape (n,)
+        Observed t statistic.
+    df : int
+        Residual degrees of freedom.
+    p_uncorrected : ndarray, shape (n,)
+        Parametric p-value of the t distribution with ``df`` degrees of freedom.
+    p_fwer : ndarray, shape (n,)
+        Family-wise error corrected p-value from the permutation distribution
+        of the maximum statistic: ``(1 + #{b : max_b >= stat(p)}) / (n_perm + 1)``.
+    p_fdr : ndarray, shape (n,)
+        Benjamini-Hochberg adjusted ``p_uncorrected``.
+    max_null : ndarray, shape (n_perm,)
+        Maximum statistic of each random permutation.
+    threshold : float
+        A point is significant at ``alpha`` FWER (``p_fwer <= alpha``) exactly
+        when its statistic (``|t|`` for two-sided) exceeds this value, a
+        ``1 - alpha`` quantile of ``max_null``; ``inf`` when ``n_perm`` is too
+        small for any point to reach ``alpha``.
+    alpha : float
+    n_perm : int
+        Random permutations (the observed labelling is counted in addition).
+    seed : int
+    tail : str
+        ``'two-sided'``, ``'greater'`` or ``'less'``.
+    """
+
+    t: np.ndarray
+    df: int
+    p_uncorrected: np.ndarray
+    p_fwer: np.ndarray
+    p_fdr: np.ndarray
+    max_null: np.ndarray
+    threshold: float
+    alpha: float
+    n_perm: int
+    seed: int
+    tail: str
+
+    @property
+    def significant(self) -> np.ndarray:
+        """Points with ``p_fwer <= alpha``, ``(n,)`` bool."""
+        return self.p_fwer <= self.alpha
+
+
+TAILS = ("two-sided", "greater", "less")
+
+
+def _stat(t, tail):
+    if tail == "two-sided":
+        return np.abs(t)
+    return t if tail == "greater" else -t
+
+
+def _check_perm_args(n_perm, seed, tail, alpha):
+    if isinstance(n_perm, (bool, np.bool_)) or not isinstance(n_perm, (int, np.integer)):
+        raise InputDataError(f"n_perm must be a positive integer, got {n_perm!r}")
+    if n_perm < 1:
+        raise InputDataError(f"n_perm must be at least 1, got {n_perm}")
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
+        raise InputDataError(f"seed must be an integer, got {seed!r}")
+    if tail not in TAILS:
+        raise InputDataError(f"tail must be one of {TAILS}, got {tail!r}")
+    try:
+        alpha = float(alpha)
+    except (TypeError, ValueError):
+        raise InputDataError(f"alpha must be a number in (0, 1), got {alpha!r}") from None
+    if not 0 < alpha < 1:
+        raise InputDataError(f"alpha must lie in (0, 1), got {alpha}")
+    return int(n_perm), int(seed), alpha
+
+
+def _t_pvalue(t, df, tail):
+    from scipy import stats
+
+    if tail == "two-sided":
+        return np.minimum(1.0, 2.0 * stats.t.sf(np.abs(t), df))
+    return stats.t.sf(t if tail == "greater" else -t, df)
+
+
+def permutation_test(
+    data,
+    design,
+    contrast,
+    *,
+    n_perm: int = 1000,
+    seed: int = 0,
+    tail: str = "two-sided",
+    alpha: float = 0.05,
+) -> PermutationResult:
+    """GLM contrast t-map with permutation max-statistic FWER and BH FDR.
+
+    Permutations follow Freedman and Lane: the data are split into the fit of
+    the nuisance model ``Z = X (I - c c^+)`` and its residuals; the residuals
+    are permuted across subjects, added back, and the full model is refitted.
+    Without nuisance regressors this is the permutation of the subjects; for a
+    two-group design it is the relabelling of the groups (an exact test).
+    The maximum over points of the statistic (``|t|`` for two-sided) of each
+    permutation gives the null distribution that controls the family-wise
+    error over the whole domain, whatever the spatial correlation.
+
+    Parameters
+    ----------
+    data : array_like, shape (N, n)
+        One row per subject (smoothed with one basis or operator).
+    design : array_like, shape (N, p)
+    contrast : array_like, shape (p,)
+    n_perm : int
+        Number of random permutations (``>= 1``); the observed labelling is
+        added, so p-values are multiples of ``1 / (n_perm + 1)``.
+    seed : int
+        Seed of ``numpy.random.default_rng`` for the permutations.
+    tail : {'two-sided', 'greater', 'less'}
+    alpha : float
+        Level for :attr:`PermutationResult.threshold` and ``significant``.
+
+    Returns
+    -------
+    PermutationResult
+    """
+    n_perm, seed, alpha = _check_perm_args(n_perm, seed, tail, alpha)
+    Y = _check_group_data(data, "data", min_rows=2)
+    N, n = Y.shape
+    X, c, pinv, df = _check_design(design, contrast, N)
+    t0 = time.perf_counter()
+    u = c @ pinv  # effect = u @ Y
+    q = float(u @ u)  # c.T (X.T X)^+ c
+    Ux, sx, _ = np.linalg.svd(X, full_matrices=False)
+    Q = Ux[:, : int(np.sum(sx > 1e-10 * max(1.0, float(sx.max()))))]  # orthonormal basis of col(X)
+    Z = X @ (np.eye(X.shape[1]) - np.outer(c, c) / float(c @ c))
+    Uz, sz, _ = np.linalg.svd(Z, full_matrices=False)
+    rank_z = int(np.sum(sz > 1e-10 * max(1.0, sz.max(initial=0.0))))
+    Uz = Uz[:, :rank_z]
+    Yz = Uz @ (Uz.T @ Y)  # nuisance fit
+    Rz = Y - Yz  # nuisance residuals (permuted)
+    base_effect = u @ Yz
+    total = np.einsum("ij,ij->j", Rz, Rz)
+
+    resid = Y - Q @ (Q.T @ Y)
+    t_obs, _ = _t_from(u @ Y, np.einsum("ij,ij->j", resid, resid), df, q)
+    stat_obs = _stat(t_obs, tail)
+
+    # For a permutation P the refitted data are Yz + P Rz.  Since Yz lies in
+    # col(X), the effect is u P Rz + u Yz and the residual sum of squares is
+    # ||(I - Q Q.T) P Rz||^2 = ||Rz||^2 - ||Q.T P Rz||^2: one product of the
+    # (r + 1) x N matrix [u; Q.T] P with Rz per permutation, O(r N n).
+    W = np.vstack([u[None, :], Q.T])  # (r + 1, N)
+    r1 = W.shape[0]
+    rng = np.random.default_rng(seed)
+    batch = int(max(1, min(n_perm, _BLOCK_BYTES // (8 * r1 * n))))
+    max_null = np.empty(n_perm)
+    done = 0
+    while done < n_perm:
+        b = min(batch, n_perm - done)
+        perms = rng.permuted(np.tile(np.arange(N), (b, 1)), axis=1)  # (b, N)
+        inv = np.argsort(perms, axis=1)
+        WP = W[:, inv].transpose(1, 0, 2).reshape(b * r1, N)  # rows of W P, permutation by permutation
+        prod = (WP @ Rz).reshape(b, r1, n)
+        eff = prod[:, 0] + base_effect  # (b, n)
+        fitted = prod[:, 1:]
+        rss = np.maximum(total - np.einsum("brj,brj->bj", fitted, fitted), 0.0)
+        t_b, _ = _t_from(eff, rss, df, q)
+        s_b = _stat(t_b, tail)
+        max_null[done : done + b] = s_b.max(axis=1)
+        done += b
+    # p_fwer(p) = (1 + #{b : max_b >= stat(p)}) / (n_perm + 1)
+    # ties (a relabelling equivalent to the observed one gives the same
+    # statistic up to rounding) count as exceedances
+    sorted_null = np.sort(max_null)
+    tie = 1e-10 * np.maximum(1.0, np.abs(stat_obs))
+    count = n_perm - np.searchsorted(sorted_null, stat_obs - tie, side="left")
+    p_fwer = (1.0 + count) / (n_perm + 1.0)
+    # p_fwer <= alpha  <=>  count <= K  <=>  stat > the (K+1)-th largest null maximum
+    K = int(math.floor(alpha * (n_perm + 1) + 1e-9)) - 1
+    threshold = float(sorted_null[n_perm - K - 1]) if K >= 0 else math.inf
+    p_unc = _t_pvalue(t_obs, df, tail)
+    p_fdr = fdr_bh(p_unc)
+    logger.info(
+        "permutation test: %d subjects, %d points, df %d, %d permutations (seed %d, %s): "
+        "max stat %.4g, FWER threshold %.4g at alpha %g, %d significant points, %.3f s",
+        N,
+        n,
+        df,
+        n_perm,
+        seed,
+        tail,
+        float(stat_obs.max()),
+        threshold,
+        alpha,
+        int(np.sum(p_fwer <= alpha)),
+        time.perf_counter() - t0,
+    )
+    return PermutationResult(
+        t=t_obs,
+        df=df,
+        p_uncorrected=p_unc,
+        p_fwer=p_fwer,
+        p_fdr=p_fdr,
+        max_null=max_null,
+        threshold=threshold,
+        alpha=alpha,
+        n_perm=n_perm,
+        seed=seed,
+        tail=tail,
+    )
+
+
+def two_sample_test(a, b, *, n_perm: int = 1000, seed: int = 0, tail: str = "two-sided", alpha: float = 0.05):
+    """Two-sample t-map (A minus B) with permutation FWER and BH FDR p-values.
+
+    The design is the two group indicators with contrast ``(1, -1)``; the t
+    statistic equals :func:`two_sample_t` and the permutations relabel the
+    subjects (see :func:`permutation_test`).
+
+    Parameters
+    ----------
+    a : array_like, shape (N_a, n), ``N_a >= 2``
+    b : array_like, shape (N_b, n), ``N_b >= 2``
+    n_perm, seed, tail, alpha
+        As in :func:`permutation_test`.
+
+    Returns
+    -------
+    PermutationResult
+    """
+    _check_perm_args(n_perm, seed, tail, alpha)
+    A = _check_group_data(a, "group A", min_rows=2)
+    B = _check_group_data(b, "group B", min_rows=2)
+    if A.shape[1] != B.shape[1]:
+        raise InputDataError(f"groups have different numbers of points: {A.shape[1]} and {B.shape[1]}")
+    na, nb = A.shape[0], B.shape[0]
+    X = np.zeros((na + nb, 2))
+    X[:na, 0] = 1.0
+    X[na:, 1] = 1.0
+    return permutation_test(np.vstack([A, B]), X, [1.0, -1.0], n_perm=n_perm, seed=seed, tail=tail, alpha=alpha)
+
+
+def fdr_bh(p_values) -> np.ndarray:
+    """Benjamini-Hochberg adjusted p-values (q-values of the step-up procedure).
+
+    ``q_(i) = min_{j >= i} min(1, m p_(j) / j)`` for the sorted p-values; a
+    point is an FDR discovery at level ``q`` when ``q_i <= q``.
+
+    Parameters
+    ----------
+    p_values : array_like, any shape
+        Values in ``[0, 1]`` (NaN is not allowed).
+
+    Returns
+    -------
+    ndarray, shape of ``p_values``
+    """
+    p = np.asarray(p_values, dtype=float)
+    flat = p.ravel()
+    if flat.size == 0:
+        return p.copy()
+    if not np.all(np.isfinite(flat)) or flat.min() < 0 or flat.max() > 1:
+        raise InputDataError("p-values must be finite and lie in [0, 1]")
+    m = flat.size
+    order = np.argsort(flat, kind="mergesort")
+    ranked = flat[order] * m / np.arange(1, m + 1)
+    adjusted = np.minimum.accumulate(ranked[::-1])[::-1]
+    out = np.empty(m)
+    out[order] = np.minimum(adjusted, 1.0)
+    return out.reshape(p.shape)
+
+

@@ -1,0 +1,319 @@
+"""Voxel-graph domains of binary masks (finite differences, mirror ghosts).
+
+See :mod:`hksmooth.fem.stencil` for the stencils (6/18/26, 2D 4/8), the
+mirror-ghost Dirichlet condition and the reflected Neumann ghost edges.
+The mass is the voxel volume on the diagonal (the only mass).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+import scipy.sparse as sp
+from scipy import ndimage
+
+from ..errors import DomainError, InputDataError
+from ..fem.stencil import assemble_voxel_stiffness, reflected_neumann_edges, stencil_structure, voxel_stencil
+from .base import Domain, Operators, canonical_labels, readonly
+
+__all__ = ["VoxelDomain", "VoxelGrid", "ORTHOGONALITY_TOL"]
+
+logger = logging.getLogger(__name__)
+
+#: largest |cos| between two axes of an affine accepted as orthogonal
+ORTHOGONALITY_TOL = 1e-6
+
+
+@dataclass(frozen=True, eq=False)
+class VoxelGrid:
+    """Where the unknowns of a voxel domain live in the image grid.
+
+    Attributes
+    ----------
+    mask : ndarray of bool, 2D or 3D
+        The domain's voxels.
+    spacing : tuple of float
+        Voxel size per axis (physical units).
+    affine : ndarray (4, 4) or None
+        Voxel-to-world transform, if known.
+    connectivity : int
+    """
+
+    mask: np.ndarray
+    spacing: tuple
+    affine: np.ndarray | None
+    connectivity: int
+
+    @property
+    def shape(self) -> tuple:
+        return self.mask.shape
+
+
+def _binary_mask(mask) -> np.ndarray:
+    m = np.asarray(mask)
+    if m.dtype != bool:
+        if not np.issubdtype(m.dtype, np.number) or np.iscomplexobj(m):
+            raise DomainError(f"mask must be boolean or 0/1 numbers, got dtype {m.dtype}")
+        values = np.unique(m)
+        if not np.all(np.isin(values, (0, 1))):
+            raise DomainError(
+                f"mask is not binary: it holds values other than 0 and 1 "
+                f"(e.g. {values[~np.isin(values, (0, 1))][:3].tolist()}); threshold it first"
+            )
+        m = m.astype(bool)
+    if m.ndim == 3 and m.shape[2] == 1:
+        m = m[:, :, 0]
+    if m.ndim not in (2, 3):
+        raise DomainError(f"mask must be 2D or 3D, got {m.ndim}D with shape {m.shape}")
+    if not m.any():
+        raise DomainError("the mask is empty: no voxel is inside the domain")
+    return m
+
+
+def _grid_spacing(affine, spacing, ndim):
+    """Voxel sizes per axis; a non-orthogonal (sheared) affine is refused."""
+    if affine is not None:
+        affine = np.asarray(affine, dtype=float)
+        if affine.shape != (4, 4) or not np.all(np.isfinite(affine)):
+            raise DomainError(f"affine must be a finite 4x4 matrix, got shape {affine.shape}")
+        cols = affine[:3, :ndim]
+        norms = np.linalg.norm(cols, axis=0)
+        if np.all(norms > 0):
+            cos = (cols.T @ cols) / np.outer(norms, norms)
+            off = np.abs(cos - np.eye(ndim)).max()
+            if off > ORTHOGONALITY_TOL:
+                raise DomainError(
+                    f"the affine's voxel axes are not orthogonal (sheared: largest |cos| between axes {off:.3g}); "
+                    "a voxel graph needs orthogonal axes. Resample the image onto an orthogonal grid, or use "
+                    "a tetrahedral domain (--domain tet / Domain.from_mask_tetra), which handles shear"
+                )
+    if spacing is None:
+        spacing = np.linalg.norm(affine[:3, :ndim], axis=0) if affine is not None else np.ones(ndim)
+    spacing = np.asarray(spacing, dtype=float).ravel()
+    if spacing.size == 1:
+        spacing = np.repeat(spacing, ndim)
+    if spacing.size != ndim or not np.all(np.isfinite(spacing)) or np.any(spacing <= 0):
+        raise DomainError(f"spacing must be {ndim} positive numbers, got {spacing.tolist()}")
+    return affine, spacing
+
+
+class VoxelDomain(Domain):
+    """The voxel graph of a 2D or 3D binary mask.
+
+    Build it with :meth:`Domain.from_mask`.  The unknowns are the mask's
+    voxels in C order; the mass is the voxel volume (diagonal, the only
+    mass); the stiffness is the finite-difference Laplacian of
+    :mod:`hksmooth.fem.stencil` times the voxel volume.  Dirichlet uses
+    mirror ghosts on the outer faces of the mask's voxels.
+    """
+
+    provides = ("from_mask",)
+    description = "voxel"
+    default_lumped = True
+    heat_operator_kinds = ("stencil", "csr")
+
+    def __init__(self, grid: VoxelGrid, stencil, boundary):
+        volume = float(np.prod(grid.spacing))
+        super().__init__(boundary=boundary, point_masses=np.full(int(boundary.size), volume), dim=grid.mask.ndim)
+        self.grid = grid
+        self.stencil = stencil
+        self.voxel_volume = volume
+
+    @classmethod
+    def from_mask(cls, mask, *, spacing=None, affine=None, connectivity=6) -> "VoxelDomain":
+        """Voxel-graph domain of a 2D or 3D binary mask.
+
+        Parameters
+        ----------
+        mask : array_like of bool, 2D or 3D
+            Domain voxels.  An ``(X, Y, 1)`` mask is treated as 2D.  Only 0/1
+            or boolean values are accepted.
+        spacing : sequence of float, optional
+            Voxel size per axis in physical units.  Default: the column norms
+            of ``affine`` if given, else 1.
+        affine : ndarray (4, 4), optional
+            Voxel-to-world transform; ``points`` are world coordinates.  Its
+            voxel axes must be orthogonal (rotations and flips are fine; a
+            sheared affine is refused, since the stencil assumes orthogonal
+            axes).
+        connectivity : int
+            3D: 6, 18 or 26; 2D: 4 or 8 (6 means 4).
+
+        Returns
+        -------
+        VoxelDomain
+        """
+        t0 = time.perf_counter()
+        m = _binary_mask(mask)
+        ndim = m.ndim
+        affine, spacing = _grid_spacing(affine, spacing, ndim)
+        stencil = voxel_stencil(spacing, connectivity)
+        structure = stencil_structure(stencil)
+        # the boundary comes from an erosion with the stencil's structure (every
+        # stencil weight is positive, so this is the graph's neighbourhood)
+        boundary = (m & ~ndimage.binary_erosion(m, structure=structure, border_value=0))[m]
+        grid = VoxelGrid(
+            mask=readonly(m.copy()),
+            spacing=tuple(float(s) for s in spacing),
+            affine=None if affine is None else readonly(affine.copy()),
+            connectivity=2 * len(stencil.offsets),
+        )
+        dom = cls(grid, stencil, boundary)
+        logger.info(
+            "voxel domain: %d voxels, spacing %s, connectivity %d, built in %.3f s",
+            dom.n_points, tuple(round(float(s), 6) for s in spacing), grid.connectivity, time.perf_counter() - t0,
+        )
+        return dom
+
+    # ------------------------------------------------------------ geometry
+    @cached_property
+    def points(self) -> np.ndarray:
+        """World coordinates of the voxel centres, ``(n, d)`` (computed on first use)."""
+        idx = np.nonzero(self.grid.mask)
+        affine = self.grid.affine
+        if affine is not None:
+            ijk = np.zeros((self.n_points, 3))
+            for axis in range(self.dim):
+                ijk[:, axis] = idx[axis]
+            return readonly(ijk @ affine[:3, :3].T + affine[:3, 3])
+        return readonly(np.column_stack(idx) * np.asarray(self.grid.spacing))
+
+    # ------------------------------------------------------------ operators
+    @cached_property
+    def _reflected(self) -> sp.csr_matrix:
+        """The reflected Neumann ghost edges (a graph Laplacian, ``V w`` units)."""
+        return reflected_neumann_edges(self.grid.mask, self.stencil, cell_volume=self.voxel_volume)
+
+    @cached_property
+    def _assembled(self):
+        """Neumann (reflected ghost edges) and mirror-ghost Dirichlet CSR stiffness, built once."""
+        t0 = time.perf_counter()
+        C_in, exterior = assemble_voxel_stiffness(self.grid.mask, self.stencil, cell_volume=self.voxel_volume)
+        reflected = self._reflected
+        C_neu = (C_in + reflected).tocsr() if reflected.nnz else C_in
+        C_neu.sort_indices()
+        # mirror ghost -u across every exterior edge: + 2 w on the diagonal
+        C_dir = C_in.copy()
+        C_dir.setdiag(C_in.diagonal() + 2.0 * exterior)
+        logger.info("voxel stiffness assembled: %d nonzeros in %.3f s", C_neu.nnz, time.perf_counter() - t0)
+        return C_neu, C_dir
+
+    def stiffness(self) -> sp.csr_matrix:
+        return self._assembled[0]
+
+    def _dirichlet_operators(self, mass, lumped) -> Operators:
+        return Operators(self._assembled[1], mass, np.arange(self.n_points), "dirichlet", True)
+
+    @cached_property
+    def stiffness_scale(self) -> float:
+        return float(self.stencil.total_weight)
+
+    @property
+    def _reflects(self) -> bool:
+        """Whether the Neumann stiffness has reflected ghost edges (off-axis stencils)."""
+        return bool(np.any(np.count_nonzero(self.stencil.offsets, axis=1) > 1))
+
+    def spectral_upper_bound(self, bc: str = "neumann", *, lumped=None) -> float:
+        """Gershgorin bound on the spectrum of ``A^-1 C``: twice the largest row's weight.
+
+        ``2 w_total`` (the full stencil's weight) without assembling anything,
+        except for Neumann with reflected ghost edges, where the assembled
+        diagonal is used.
+        """
+        if self.effective_bc(bc) == "neumann" and self._reflects:
+            in_mask = 2.0 * self.stencil.total_weight
+            bound = in_mask + 2.0 * float(self._reflected.diagonal().max(initial=0.0)) / self.voxel_volume
+        else:
+            bound = 2.0 * self.stencil.total_weight
+        return bound * (1.0 + 1e-9)
+
+    def heat_operator(self, bc: str, *, lumped=None, dtype=np.float64, n_columns: int = 1, prefer: str = "auto"):
+        """The matrix-free stencil for few signals, CSR for many (or when asked).
+
+        The stencil implements the in-mask edges and the mirror ghosts; the
+        reflected Neumann ghost edges of off-axis stencils (boundary voxels
+        only) are added to it as a small sparse correction.
+        """
+        from ..solvers.operators import STENCIL_MAX_COLUMNS, CsrHeatOperator, VoxelStencilHeatOperator
+
+        bc = self.effective_bc(bc)
+        use_stencil = prefer == "stencil" or (prefer == "auto" and n_columns < STENCIL_MAX_COLUMNS)
+        if use_stencil:
+            extra = None
+            if bc == "neumann" and self._reflects:
+                extra = self._reflected / self.voxel_volume
+            return VoxelStencilHeatOperator(self.grid.mask, self.stencil, bc, dtype, extra=extra)
+        return CsrHeatOperator(self.operators(bc), self.spectral_upper_bound(bc), dtype)
+
+    # ------------------------------------------------------------ pieces
+    component_method = "scipy.ndimage.label"
+
+    @cached_property
+    def component_labels(self) -> np.ndarray:
+        labels, _ = ndimage.label(self.grid.mask, structure=stencil_structure(self.stencil))
+        return readonly(canonical_labels(labels[self.grid.mask]))
+
+    def neighbour_pairs(self):
+        """Face neighbours per axis (per-axis smoothness on the grid)."""
+        mask = self.grid.mask
+        index = np.full(mask.shape, -1, dtype=np.int64)
+        index[mask] = np.arange(self.n_points)
+        ps, qs, axes = [], [], []
+        for axis in range(mask.ndim):
+            lo = [slice(None)] * mask.ndim
+            hi = [slice(None)] * mask.ndim
+            lo[axis] = slice(0, -1)
+            hi[axis] = slice(1, None)
+            a = index[tuple(lo)]
+            b = index[tuple(hi)]
+            ok = (a >= 0) & (b >= 0)
+            ps.append(a[ok])
+            qs.append(b[ok])
+            axes.append(np.full(int(ok.sum()), axis))
+        return np.concatenate(ps), np.concatenate(qs), np.concatenate(axes), mask.ndim
+
+    # ------------------------------------------------------------ images
+    @property
+    def grid_shape(self):
+        return self.grid.shape
+
+    @property
+    def grid_mask(self) -> np.ndarray:
+        return self.grid.mask
+
+    def from_volume(self, volume) -> np.ndarray:
+        """Values of an image at the domain's voxels.
+
+        Parameters
+        ----------
+        volume : array_like, shape ``grid.shape`` or ``grid.shape + (m,)``
+            ``(X, Y, 1)`` images of a 2D domain are accepted.
+
+        Returns
+        -------
+        ndarray, shape (n,) or (n, m)
+        """
+        vol = np.asarray(volume)
+        shape = self.grid.shape
+        if len(shape) == 2 and vol.ndim >= 3 and vol.shape[:3] == shape + (1,):
+            vol = vol.reshape(shape + vol.shape[3:])
+        if vol.shape[: len(shape)] != shape:
+            raise InputDataError(f"volume shape {vol.shape} does not match the domain grid {shape}")
+        return vol[self.grid.mask]
+
+    @property
+    def connectivity(self) -> int:
+        return self.grid.connectivity
+
+    def _nearest_point_of_mask_voxels(self) -> np.ndarray:
+        return np.arange(self.n_points)
+
+    def to_mask_values(self, values) -> np.ndarray:
+        values = np.asarray(values)
+        if values.shape[0] != self.n_points:
+            raise InputDataError(f"values have {values.shape[0]} rows, the domain has {self.n_points} points")
+        return values

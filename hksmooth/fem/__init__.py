@@ -1,0 +1,10 @@
+"""Discretisations: arrays in, sparse matrices out (no Domain here).
+
+* :mod:`~hksmooth.fem.stencil`: finite-difference stencils of voxel graphs
+  (6/18/26, mirror ghosts), their CSR assembly and the block layout of the
+  matrix-free stencil;
+* :mod:`~hksmooth.fem.trifem`: P1 (cotan) stiffness and masses of triangle meshes,
+  intrinsic-Delaunay operators;
+* :mod:`~hksmooth.fem.tetfem`: P1 stiffness and masses of tetrahedral meshes,
+  orientation and quality.
+"""

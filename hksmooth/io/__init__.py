@@ -1,0 +1,47 @@
+"""File input and output: the only package that touches files.
+
+* :mod:`~hksmooth.io.files`: output checks before any work, atomic writes,
+  the file errors;
+* :mod:`~hksmooth.io.nifti`: NIfTI images;
+* :mod:`~hksmooth.io.surfaces`: surfaces and per-vertex data;
+* :mod:`~hksmooth.io.tetmesh`: tetrahedral meshes;
+* :mod:`~hksmooth.io.cache`: the on-disk cache of meshes and eigenbases.
+"""
+
+from .files import InputFileError, OutputFileError, atomic_write, check_output_path
+from .nifti import NIFTI_SUFFIXES, load_nifti, nifti_suffix, save_nifti
+from .surfaces import (
+    PYVISTA_SUFFIXES,
+    SURFACE_OUTPUT_SUFFIXES,
+    VERTEX_DATA_SUFFIXES,
+    VERTEX_OUTPUT_SUFFIXES,
+    VertexData,
+    load_surface,
+    load_vertex_data,
+    save_surface,
+    save_vertex_data,
+)
+from .tetmesh import TET_MESH_SUFFIXES, check_tet_mesh_path, save_tet_mesh
+
+__all__ = [
+    "InputFileError",
+    "OutputFileError",
+    "NIFTI_SUFFIXES",
+    "nifti_suffix",
+    "load_nifti",
+    "check_output_path",
+    "save_nifti",
+    "atomic_write",
+    "VertexData",
+    "load_surface",
+    "load_vertex_data",
+    "save_vertex_data",
+    "save_surface",
+    "PYVISTA_SUFFIXES",
+    "VERTEX_DATA_SUFFIXES",
+    "VERTEX_OUTPUT_SUFFIXES",
+    "SURFACE_OUTPUT_SUFFIXES",
+    "TET_MESH_SUFFIXES",
+    "check_tet_mesh_path",
+    "save_tet_mesh",
+]

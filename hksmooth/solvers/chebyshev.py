@@ -1,0 +1,209 @@
+"""Chebyshev expansion of the heat semigroup ``exp(-sigma x)`` on ``[0, lambda_max]``.
+
+``K_sigma * f = expm(-sigma A^-1 C) f``.  ``A^-1 C`` is self-adjoint in the
+``A`` inner product with spectrum in ``[0, lambda_max]`` (for a lumped mass
+``M`` it is similar to the symmetric ``S = M^-1/2 C M^-1/2``), so
+
+    K_sigma * f  ~  p_d(A^-1 C) f,
+
+where ``p_d`` is the degree-``d`` Chebyshev truncation of ``exp(-sigma x)``.
+With ``x = lambda_max (1 + t) / 2`` and ``a = sigma lambda_max / 2``,
+
+    exp(-a (1 + t)) = sum_k c_k T_k(t),  c_0 = e^-a I_0(a),
+    c_k = 2 (-1)^k e^-a I_k(a)  (k >= 1),
+
+with ``I_k`` the modified Bessel functions (``scipy.special.ive`` computes
+``e^-a I_k(a)`` without overflow).  Since ``|T_k| <= 1`` on the spectrum, the
+relative error in the mass norm is at most the coefficient tail
+``sum_{k > d} |c_k|``; the degree is the smallest for which that tail plus a
+bound on the rounding error of the three-term recurrence (in the working
+precision; it dominates in float32) and on the error of any inner solve is
+below ``tol``.  ``lambda_max`` is an upper bound, never below the true
+largest eigenvalue.  Several bandwidths share one recurrence (only the
+coefficients differ) and many signals are processed as one block.
+
+The operators that apply one step of the recurrence are in
+:mod:`hksmooth.solvers.operators`.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from scipy.special import ive
+
+__all__ = [
+    "chebyshev_heat_coefficients",
+    "coefficient_tails",
+    "rounding_bounds",
+    "chebyshev_degree",
+    "chebyshev_apply",
+    "MAX_DEGREE",
+]
+
+logger = logging.getLogger(__name__)
+
+#: above this Chebyshev degree the low-mode (spectral) path is used instead
+MAX_DEGREE = 2000
+#: at most this many scalars per state vector; more columns are done in batches
+_BATCH_SCALARS = 1 << 25
+
+
+def chebyshev_heat_coefficients(sigma, lambda_max: float, n_terms: int) -> np.ndarray:
+    """Chebyshev coefficients of ``exp(-sigma x)`` on ``[0, lambda_max]``.
+
+    Parameters
+    ----------
+    sigma : float or array_like, shape (s,)
+        Diffusion times (length^2).
+    lambda_max : float
+        Right end of the interval (1 / length^2).
+    n_terms : int
+        Number of coefficients ``c_0 .. c_{n_terms-1}``.
+
+    Returns
+    -------
+    ndarray, shape (n_terms, s)
+        ``exp(-sigma x) = sum_k c_k T_k(2 x / lambda_max - 1)``.
+    """
+    a = 0.5 * np.atleast_1d(np.asarray(sigma, dtype=float)) * float(lambda_max)
+    k = np.arange(n_terms)[:, None]
+    c = 2.0 * ive(k, a[None, :])
+    c[1::2] *= -1.0
+    c[0] *= 0.5
+    return c
+
+
+def coefficient_tails(sigmas, lambda_max, n_terms):
+    """Coefficients (n_terms, s) and tails ``tail[d] = sum_{k > d} |c_k|`` (n_terms, s)."""
+    c = chebyshev_heat_coefficients(sigmas, lambda_max, n_terms + 1)
+    absc = np.abs(c)
+    # sum over k > n_terms: the ratio |c_{k+1} / c_k| = I_{k+1}(a) / I_k(a) is
+    # decreasing in k and below 1 there, so a geometric series bounds the rest
+    last = absc[-1]
+    ratio = np.divide(absc[-1], absc[-2], out=np.zeros_like(last), where=absc[-2] > 0)
+    rest = np.where(ratio < 1.0, last / np.maximum(1.0 - ratio, 1e-300), np.inf)
+    rest = np.where(last == 0.0, 0.0, rest)
+    tails = np.cumsum(absc[::-1], axis=0)[::-1]  # tails[j] = sum_{k >= j} (up to n_terms)
+    tails = tails[1:] + (rest - last)[None, :]  # tails[d] = sum_{k > d}
+    return c[:n_terms], np.maximum(tails, 0.0)
+
+
+def rounding_bounds(c, unit, terms_per_row, rho, local_error=0.0):
+    """Bound on the rounding error of the recurrence, relative, per degree.
+
+    The computed ``T_{k+1} = 2 S~ T_k - T_{k-1}`` carries a local error
+    ``||delta_k|| <= gamma_q (2 rho + 1) ||g||`` (``q`` the terms summed per row,
+    ``rho = || |S~| ||`` the row-sum norm of the absolute scaled operator); it
+    propagates through ``U_{j-k-1}(S~)`` whose norm is at most ``j - k``, so
+    ``||e_j|| <= j (j + 1) / 2 ||delta||``.  Add the error of the accumulation
+    of ``sum c_j T_j`` and of scaling the data.  ``local_error`` is a further
+    relative error per step (an inner solve's), propagated the same way.
+
+    Returns
+    -------
+    ndarray, shape (n_terms, s): the bound for degree ``d`` in row ``d``.
+    """
+    j = np.arange(c.shape[0], dtype=float)[:, None]
+    q = terms_per_row + 3
+    gamma = q * unit / (1.0 - q * unit)
+    absc = np.abs(c)
+    prop = np.cumsum(absc * j * (j + 1) / 2.0, axis=0)
+    acc = np.cumsum(absc, axis=0) * (j + 2.0) * unit
+    return (gamma * (2.0 * rho + 1.0) + local_error) * prop + acc + 4.0 * unit
+
+
+def chebyshev_degree(sigma, lambda_max, tol=1e-8, *, dtype=np.float64, terms_per_row=7, rho=1.0,
+                     max_degree=MAX_DEGREE, local_error=0.0):
+    """Smallest Chebyshev degree whose error bound is below ``tol``.
+
+    Parameters
+    ----------
+    sigma : float or array_like, shape (s,)
+        Diffusion times (length^2).
+    lambda_max : float
+        Upper bound on the spectrum (1 / length^2).
+    tol : float
+        Bound on the relative error in the mass norm.
+    dtype : {float64, float32}
+        Arithmetic of the recurrence (sets the rounding term).
+    terms_per_row : int
+        Nonzeros per row of the operator (rounding term).
+    rho : float
+        Row-sum norm of ``|S~|`` (1 for voxel graphs).
+    max_degree : int
+        Largest degree considered.
+
+    Returns
+    -------
+    degrees : ndarray of int, shape (s,)
+        Per sigma; ``-1`` where even ``max_degree`` does not reach ``tol``
+        because of the coefficient tail (the caller switches to low modes).
+    bounds : ndarray, shape (s,)
+        Error bound at that degree (at ``max_degree`` where the degree is -1).
+    """
+    sigmas = np.atleast_1d(np.asarray(sigma, dtype=float))
+    n_terms = max_degree + 1
+    c, tails = coefficient_tails(sigmas, lambda_max, n_terms)
+    unit = float(np.finfo(np.dtype(dtype)).eps) / 2.0
+    rnd = rounding_bounds(c, unit, terms_per_row, rho, local_error)
+    total = tails + rnd
+    degrees = np.empty(sigmas.size, dtype=int)
+    bounds = np.empty(sigmas.size)
+    for i in range(sigmas.size):
+        ok = np.flatnonzero(total[:, i] <= tol)
+        if ok.size:
+            degrees[i] = ok[0]
+            bounds[i] = total[ok[0], i]
+            continue
+        ok = np.flatnonzero(tails[:, i] <= tol)
+        if ok.size:  # the rounding floor is above tol: say so, keep the tail at tol
+            d = int(ok[0])
+            degrees[i] = d
+            bounds[i] = total[d, i]
+            logger.warning(
+                "tol = %.3g is below the %s rounding bound (%.3g) for sigma = %g; "
+                "reporting the larger bound (use dtype=float64 for tighter results)",
+                tol, np.dtype(dtype).name, bounds[i], sigmas[i],
+            )
+        else:
+            degrees[i] = -1
+            bounds[i] = total[-1, i]
+    return degrees, bounds
+
+
+
+def chebyshev_apply(op, F, coefs, out, idx):
+    """``out[:, :, idx[i]] = sum_k coefs[k, i] T_k(S~) F``, in column batches."""
+    n, m = F.shape
+    per_col = op.new_state(1).size
+    batch = max(1, min(m, op.max_batch_columns, _BATCH_SCALARS // max(per_col, 1)))
+    d = coefs.shape[0] - 1
+    dt = op.dtype
+    # accumulate straight into the result when its layout is the state's
+    direct = op.can_alias_output() and batch == m and len(idx) == 1 and out.shape[2] == 1
+    for j0 in range(0, m, batch):
+        j1 = min(m, j0 + batch)
+        mb = j1 - j0
+        X, owned = op.initial_state(F[:, j0:j1])
+        if direct:
+            accs = [out.reshape(-1)]
+            np.multiply(X, dt.type(coefs[0, 0]), out=accs[0])
+        else:
+            accs = [X * dt.type(c) for c in coefs[0]]
+        if d >= 1:
+            chunks = op.make_chunks(mb)
+            bufs = op.make_buffers(mb)
+            T = op.new_state(mb)
+            op.step(X, None, mb, accs, coefs[1], k=1, out=T, bufs=bufs, chunks=chunks)
+            prev, cur = X, T
+            for k in range(2, d + 1):
+                dst = prev if (owned or k > 2) else op.new_state(mb)  # never write the input
+                op.step(cur, prev, mb, accs, coefs[k], k=k, out=dst, bufs=bufs, chunks=chunks)
+                prev, cur = cur, dst
+        if not direct:
+            for i, acc in zip(idx, accs):
+                op.gather(acc, mb, out[:, j0:j1, i])
+
+
