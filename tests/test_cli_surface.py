@@ -50,14 +50,19 @@ def test_methods_agree_and_auto_picks_exact_for_small_sigma(surface, tmp_path, c
     results = {}
     for method in ("spectral", "exact", "auto"):
         out = tmp_path / f"{method}.npy"
-        # sigma = 2 needs all 642 modes (> 500): auto runs the exact method
-        code, _, err = _run(["surface", mesh, "--data", data, "--sigma", "2", "--method", method, "-o", out, "-v"], capsys)
+        # sigma = 2 needs all 642 modes (> AUTO_MAX_MODES): auto runs the exact method
+        code, _, err = _run(["surface", mesh, "--data", data, "--sigma", "2", "--method", method, "-o", out,
+                             "--tol", "1e-8", "-v"], capsys)
         assert code == 0, err
         results[method] = np.load(out)
         if method == "auto":
             assert "exact smoothing (Weyl's law estimates" in err
-    spread = np.abs(results["spectral"] - results["exact"]).max() / np.abs(results["spectral"]).max()
-    assert spread < 2e-2  # consistent (spectral) vs lumped (exact) mass: O(h^2) on a smooth signal
+        assert "consistent mass" in err  # the same mass for every method
+    # one heat equation: the two methods agree to their tolerances (mass norm), no O(h^2) gap
+    M = hksmooth.Domain.from_mesh(v, f).mass()
+    diff = results["spectral"] - results["exact"]
+    ref = results["spectral"]
+    assert np.sqrt(diff @ (M @ diff)) <= 1e-6 * np.sqrt(ref @ (M @ ref))
     np.testing.assert_array_equal(results["auto"], results["exact"])
 
 
