@@ -67,7 +67,8 @@ def chebyshev_heat_coefficients(sigma, lambda_max: float, n_terms: int) -> np.nd
     ndarray, shape (n_terms, s)
         ``exp(-sigma x) = sum_k c_k T_k(2 x / lambda_max - 1)``.
     """
-    a = 0.5 * np.atleast_1d(np.asarray(sigma, dtype=float)) * float(lambda_max)
+    with np.errstate(over="ignore"):  # sigma lambda_max beyond the float range: capped (no term is kept)
+        a = np.minimum(0.5 * np.atleast_1d(np.asarray(sigma, dtype=float)) * float(lambda_max), 1e300)
     k = np.arange(n_terms)[:, None]
     c = 2.0 * ive(k, a[None, :])
     c[1::2] *= -1.0

@@ -458,7 +458,8 @@ def compute_eigenbasis(
             break
         k_keep = cluster_end(lam, min(k, lam.size))
         if auto and k_keep < n_free:
-            above = np.flatnonzero(np.exp(-sigma * lam) < tol)
+            with np.errstate(over="ignore"):  # sigma lambda may overflow to inf: far above the cut-off
+                above = np.flatnonzero(sigma * np.maximum(lam, 0.0) > math.log(1.0 / tol))
             if above.size:
                 k_keep = cluster_end(lam, max(int(above[0]) + 1, domain.n_components))
             else:
