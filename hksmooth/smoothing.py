@@ -78,6 +78,11 @@ class SmoothingInfo:
         Seconds, including any eigen-solve or operator assembly.
     reason : str
         Why this method ran (for ``method='auto'``).
+    inertia : int or None
+        Spectral: the number of eigenvalues below the basis's cut-off counted
+        by an inertia, independently of the eigen-solver (equal to
+        ``n_eigs``: none was missed); None when not counted (dense or
+        complete basis, exact method).
     """
 
     method: str
@@ -89,6 +94,7 @@ class SmoothingInfo:
     degree: int | None = None
     elapsed: float = 0.0
     reason: str = ""
+    inertia: int | None = None
 
     @property
     def mass(self) -> str:
@@ -240,6 +246,7 @@ def heat_kernel_smooth(
             n_eigs=basis.n_eigs,
             elapsed=time.perf_counter() - t0,
             reason=reason,
+            inertia=basis.inertia,
         )
         if basis.eigenvalues.size and not basis.complete and np.any(err > 1e-2):
             logger.warning(

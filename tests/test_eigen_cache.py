@@ -120,3 +120,38 @@ def test_volume_cli_reuses_the_cached_basis(tmp_path, capsys, monkeypatch):
     # --cache-dir alone (no tet domain, no --cache-basis) is still refused
     assert main([str(img), "--sigma", "1", "--cache-dir", str(cache), "-o", str(tmp_path / "c.nii.gz")]) == 2
     assert "--cache-dir needs --domain tet or --cache-basis" in capsys.readouterr().err
+
+
+def _craft(path, **changes):
+    """Rewrite a cache entry with some arrays changed (None removes one), keeping its key."""
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {name: np.array(z[name]) for name in z.files}
+    for name, value in changes.items():
+        if value is None:
+            arrays.pop(name)
+        else:
+            arrays[name] = value
+    np.savez(path, **arrays)
+
+
+@pytest.mark.parametrize("change, why", [
+    (lambda z: {"residuals": None}, "no 'residuals' array"),
+    (lambda z: {"eigenfunctions": np.full_like(z["eigenfunctions"], np.nan)}, "non-finite values"),
+    (lambda z: {"eigenfunctions": z["eigenfunctions"].astype(np.float16)}, "float16"),
+    (lambda z: {"eigenfunctions": 1.01 * z["eigenfunctions"]}, "not mass-orthonormal"),
+    (lambda z: {"eigenvalues": z["eigenvalues"][::-1].copy()}, "not ascending"),
+    (lambda z: {"eigenfunctions": z["eigenfunctions"][:-1]}, "wrong shapes"),
+])
+def test_a_crafted_entry_with_the_right_key_is_discarded_and_recomputed(domain, tmp_path, caplog, change, why):
+    """A matching key is not trust: shapes, dtypes, finiteness and orthonormality are checked on read."""
+    ref = hk.compute_eigenbasis(domain, 8, cache=True, cache_dir=tmp_path)
+    (path,) = _entries(tmp_path)
+    with np.load(path) as z:
+        _craft(path, **change(z))
+    with caplog.at_level(logging.WARNING, logger="hksmooth"):
+        again = hk.compute_eigenbasis(domain, 8, cache=True, cache_dir=tmp_path)
+    assert "ignoring eigenbasis cache file" in caplog.text and why in caplog.text
+    np.testing.assert_allclose(again.eigenvalues, ref.eigenvalues, rtol=1e-12)
+    assert np.all(np.isfinite(again.eigenfunctions)) and again.eigenfunctions.dtype == np.float64
+    smoothed = hk.heat_kernel_smooth(np.ones(domain.n_points), again, 0.1)
+    np.testing.assert_allclose(smoothed, 1.0, rtol=1e-10)

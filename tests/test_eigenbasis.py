@@ -10,7 +10,12 @@ import math
 
 import numpy as np
 import pytest
+import scipy.linalg as la
 import scipy.sparse as sp
+
+import hksmooth as hk
+import hksmooth.solvers.eigen as eigen
+from hksmooth.errors import ConvergenceError
 
 from hksmooth import (
     Domain,
@@ -452,3 +457,51 @@ def test_eigenbasis_projection_roundtrip(domains):
     assert isinstance(basis, Eigenbasis)
     c = np.random.default_rng(1).standard_normal(basis.n_eigs)
     np.testing.assert_allclose(basis.project(basis.expand(c)), c, atol=1e-10)
+
+
+# ------------------------------------------------------------ solver guards
+def test_a_pair_with_a_large_residual_is_refused(domains, monkeypatch):
+    """A basis whose backward errors exceed RESIDUAL_TOL is never used."""
+    dom = domains["lshape"]
+    real = eigen._rayleigh_ritz
+
+    def perturbed(C, A, V):
+        lam, W = real(C, A, V)
+        W = W.copy()
+        W[:, 3] += 1e-3 * np.random.default_rng(0).standard_normal(W.shape[0])
+        return lam, W
+
+    monkeypatch.setattr(eigen, "_rayleigh_ritz", perturbed)
+    with pytest.raises(ConvergenceError, match="backward error"):
+        compute_eigenbasis(dom, 10)
+
+
+def test_the_inertia_count_catches_a_missed_eigenvalue(domains, monkeypatch):
+    """The truncation bound assumes no eigenvalue below the cut-off is missing: an inertia checks it."""
+    dom = domains["lshape"]
+    basis = compute_eigenbasis(dom, 10, dense=False)
+    assert basis.inertia == basis.n_eigs  # verified: none was missed
+    real = eigen._solve_sparse
+
+    def one_lost(C, A, k, **kw):
+        lam, V, used = real(C, A, k, **kw)
+        return np.delete(lam, 4), np.delete(V, 4, axis=1), used
+
+    monkeypatch.setattr(eigen, "_solve_sparse", one_lost)
+    with pytest.raises(ConvergenceError, match="eigenvalues were missed"):
+        compute_eigenbasis(dom, 10, dense=False)
+    info = hk.heat_kernel_smooth(np.ones(dom.n_points), dom, 0.5, method="spectral", return_info=True)[1]
+    assert info.inertia is None or info.inertia == info.n_eigs
+
+
+def test_inertia_count_matches_a_dense_spectrum(domains):
+    from hksmooth.solvers.factor import inertia_count
+
+    for name in ("lshape", "sphere", "rectangle"):
+        dom = domains[name]
+        C, A = dom.operators("neumann").reduced
+        lam = la.eigh(C.toarray(), A.toarray(), eigvals_only=True)
+        for j in (3, 17, 40):
+            mu = 0.5 * (lam[j] + lam[j + 1])
+            if lam[j + 1] - lam[j] > 1e-6 * lam[j + 1]:
+                assert inertia_count(C, A, mu) == j + 1

@@ -218,6 +218,45 @@ def test_dirichlet_box_converges_at_second_order(lengths, connectivity, resoluti
     assert errors[-1] < finest_error
 
 
+def continuous_neumann_box(lengths, k: int) -> np.ndarray:
+    values = sorted(
+        np.pi**2 * sum((m / L) ** 2 for m, L in zip(ms, lengths))
+        for ms in itertools.product(range(0, 8), repeat=len(lengths))
+    )
+    return np.array(values[:k])
+
+
+# Off-axis stencils (8, 18, 26) under Neumann conditions: diagonal ghost edges
+# that leave the mask are reflected back into it.  Dropping them instead gave
+# a slope of 1.0 (unit square, connectivity 8: errors 1.5e-2 .. 1.8e-3 for
+# n = 24 .. 192); reflected, every case measures 2.00.  Dirichlet measures
+# 1.89-2.00.  Square, cube and an anisotropic box, both bcs.
+SLOPE_CASES = [
+    ((1.0, 1.0), conn, (12, 24, 48)) for conn in (4, 8)
+] + [
+    ((1.0, 1.0, 1.0), conn, (8, 12, 16)) for conn in (6, 18, 26)
+] + [
+    ((1.0, 1.5, 0.75), conn, (8, 12, 16)) for conn in (18, 26)
+]
+
+
+@pytest.mark.parametrize("bc", ["neumann", "dirichlet"])
+@pytest.mark.parametrize("lengths, connectivity, resolutions", SLOPE_CASES)
+def test_every_stencil_converges_at_second_order(lengths, connectivity, resolutions, bc):
+    hs, errors = [], []
+    for n in resolutions:
+        shape = tuple(int(round(L * n)) for L in lengths)
+        h = tuple(L / s for L, s in zip(lengths, shape))
+        dom = Domain.from_mask(np.ones(shape, bool), spacing=h, connectivity=connectivity)
+        basis = compute_eigenbasis(dom, 5, bc=bc)
+        exact = (continuous_neumann_box if bc == "neumann" else continuous_dirichlet_box)(lengths, basis.n_eigs)
+        j = 1 if bc == "neumann" else 0  # the first nonzero eigenvalue
+        errors.append(relative_error(basis.eigenvalues[j], exact[j]))
+        hs.append(max(h))
+    slope = fitted_slope(hs, errors)
+    assert slope >= 1.8, (lengths, connectivity, bc, errors, slope)
+
+
 def test_lshape_first_dirichlet_eigenvalue_converges(lshape_mask):
     # measured relative errors: 7.8e-3 (h=1/16), 2.8e-3 (1/32), 1.0e-3 (1/64);
     # the re-entrant corner limits the rate to about h^(4/3) (measured slope 1.46)
@@ -232,3 +271,34 @@ def test_lshape_first_dirichlet_eigenvalue_converges(lshape_mask):
     assert errors[0] > errors[1] > errors[2]
     assert errors[2] < 3e-3
     assert 1.2 < fitted_slope([1 / 16, 1 / 32, 1 / 64], errors) < 1.8
+
+
+def test_a_sheared_affine_is_refused_not_silently_ignored():
+    """The stencil assumes orthogonal axes: a 60-degree shear would give the unsheared spectrum
+    and a measure of 8000 instead of 6928; refuse it and name the alternatives."""
+    from hksmooth.errors import DomainError
+
+    mask = np.ones((20, 20, 20), bool)
+    shear = np.eye(4)
+    shear[0, 1] = np.cos(np.radians(60.0))
+    shear[1, 1] = np.sin(np.radians(60.0))
+    with pytest.raises(DomainError, match=r"not orthogonal.*--domain tet"):
+        Domain.from_mask(mask, affine=shear)
+    # rotations and flips are orthogonal: accepted, with the volume of the voxels
+    c, s = np.cos(0.3), np.sin(0.3)
+    rot = np.array([[c, -s, 0, 5.0], [s, c, 0, 0], [0, 0, -2.0, 1.0], [0, 0, 0, 1]])
+    dom = Domain.from_mask(mask, affine=rot)
+    assert dom.measure == pytest.approx(8000 * 2.0)
+    np.testing.assert_allclose(dom.points[1] - dom.points[0], [0.0, 0.0, -2.0], atol=1e-12)
+
+
+def test_smooth_image_refuses_a_sheared_affine():
+    import nibabel as nib
+
+    from hksmooth import InputDataError, smooth_image
+
+    shear = np.eye(4)
+    shear[0, 1] = 0.5
+    img = nib.Nifti1Image(np.ones((6, 6, 6), np.float32), shear)
+    with pytest.raises(InputDataError, match="sheared"):
+        smooth_image(img, sigma=1.0)

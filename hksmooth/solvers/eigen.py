@@ -31,7 +31,7 @@ import scipy.sparse.linalg as spla
 from ..domains import Domain
 from ..errors import ConvergenceError, InputDataError, MemoryBudgetError
 from ..validation import check_bc, check_lumped, check_positive_int, check_sigma, check_sigmas, check_tol
-from .factor import factorize
+from .factor import factorize, inertia_count
 
 __all__ = [
     "Eigenbasis",
@@ -98,6 +98,14 @@ class Eigenbasis:
         True when the basis spans the whole discrete space (``k`` equals the
         number of unknowns): smoothing with it is then exact.
     domain : Domain or None
+    inertia : int or None
+        The number of eigenvalues of the pencil below the basis's cut-off
+        (between the last kept and the first omitted computed eigenvalue),
+        counted independently of the eigen-solver by an ``L D L^T`` inertia
+        (:func:`hksmooth.solvers.factor.inertia_count`); it equals ``n_eigs``
+        when no eigenvalue was missed, which the truncation bound
+        ``exp(-sigma lambda_k)`` assumes.  ``None`` when not needed (dense
+        solver, complete basis) or not computable.
     """
 
     eigenvalues: np.ndarray
@@ -108,6 +116,7 @@ class Eigenbasis:
     lumped: bool = False
     complete: bool = False
     domain: Domain | None = field(default=None, repr=False)
+    inertia: int | None = None
 
     @property
     def n_eigs(self) -> int:
@@ -322,6 +331,7 @@ def compute_eigenbasis(
     cache: bool = False,
     cache_dir=None,
     low_modes: bool = False,
+    verify: bool = True,
 ) -> Eigenbasis:
     """Compute the first eigenpairs of ``C psi = lambda A psi`` on a domain.
 
@@ -363,6 +373,11 @@ def compute_eigenbasis(
         analysis): shift-invert about ``-1e-6`` times the stiffness scale, so
         that the zero cluster is well separated from ``lambda_1``, and no
         cluster extension (exactly ``n_eigs`` modes).
+    verify : bool
+        After a sparse (Lanczos) solve, count the eigenvalues below the
+        cut-off by an inertia (one more sparse factorisation) and raise
+        :class:`ConvergenceError` if the solver missed any
+        (:attr:`Eigenbasis.inertia`).
 
     Returns
     -------
@@ -371,7 +386,8 @@ def compute_eigenbasis(
     Raises
     ------
     ConvergenceError
-        A computed pair's backward error exceeds :data:`RESIDUAL_TOL`.
+        A computed pair's backward error exceeds :data:`RESIDUAL_TOL`, or the
+        inertia count finds an eigenvalue the solver missed.
     MemoryBudgetError
         The solve would exceed the memory budget (checked before allocating).
     """
@@ -472,6 +488,7 @@ def compute_eigenbasis(
         logger.info("extending the eigen-solve to %d modes...", k, extra={"progress": True})
 
     k_keep = min(k_keep, lam.size)
+    lam_next = float(lam[k_keep]) if k_keep < lam.size else None
     lam = lam[:k_keep]
     V = V[:, :k_keep]
     # zero to rounding: relative to the domain's stiffness scale, never to the
@@ -487,6 +504,9 @@ def compute_eigenbasis(
             f"eigenpair {worst} (lambda = {lam[worst]:.6g}) has backward error {res[worst]:.2e}, above "
             f"{RESIDUAL_TOL:g}: the {backend} solver did not converge; try dense=True or another factorization"
         )
+    inertia = None
+    if backend != "dense" and verify and not low_modes and lam_next is not None:
+        inertia = _check_inertia(C, A, lam, lam_next, k_keep, timings)
     if n_free < n:
         full = np.zeros((n, V.shape[1]))
         full[ops.free] = V
@@ -507,6 +527,7 @@ def compute_eigenbasis(
         lumped=ops.lumped,
         complete=k_keep == n_free,
         domain=domain,
+        inertia=inertia,
     )
     if entry is not None:
         from ..io.cache import write_entry
@@ -516,6 +537,25 @@ def compute_eigenbasis(
                        residuals=res, complete=np.array(basis.complete)):
             logger.info("eigenbasis written to the cache %s", path)
     return basis
+
+
+def _check_inertia(C, A, lam, lam_next, k_keep, timings):
+    """Count the eigenvalues below the cut-off; raise if the solver missed one."""
+    top = float(lam[-1])
+    mu = 0.5 * (top + lam_next) if lam_next is not None else top + max(1e-6 * abs(top), 1e-12)
+    t0 = time.perf_counter()
+    try:
+        count = inertia_count(C, A, mu)
+    except (RuntimeError, MemoryError) as exc:  # mu numerically an eigenvalue, or no memory: say so
+        logger.warning("could not count the eigenvalues below %.6g (%s); the basis is not verified", mu, exc)
+        return None
+    timings["inertia"] = time.perf_counter() - t0
+    if count != k_keep:
+        raise ConvergenceError(
+            f"the eigen-solver found {k_keep} eigenvalues below {mu:.6g}, but the inertia of C - mu A counts "
+            f"{count}: eigenvalues were missed; try dense=True or another factorization"
+        )
+    return count
 
 
 #: bump when the solver changes what a cached basis holds

@@ -12,7 +12,7 @@ import scipy.sparse.linalg as spla
 
 from ..errors import InputDataError
 
-__all__ = ["factorize", "FACTORIZATIONS"]
+__all__ = ["factorize", "inertia_count", "FACTORIZATIONS"]
 
 FACTORIZATIONS = ("auto", "cholespy", "superlu")
 
@@ -47,3 +47,23 @@ def factorize(M: sp.csr_matrix, backend: str):
         raise InputDataError(f"factorization must be 'auto', 'cholespy' or 'superlu', got {backend!r}")
     lu = spla.splu(M.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
     return lu.solve, "superlu"
+
+
+def inertia_count(C, A, mu: float) -> int:
+    """The number of eigenvalues of the pencil ``(C, A)`` below ``mu`` (Sylvester's law of inertia).
+
+    ``C - mu A = L D L^T`` by SuperLU in symmetric mode with diagonal pivots
+    only, so ``U = D L^T`` and the count is the number of negative entries of
+    ``diag(U)``.  An independent check that an iterative eigen-solver missed
+    no eigenvalue below ``mu``.
+
+    Raises
+    ------
+    RuntimeError
+        ``mu`` is (numerically) an eigenvalue, so ``C - mu A`` is singular.
+    """
+    M = (sp.csr_matrix(C) - float(mu) * sp.csr_matrix(A)).tocsc()
+    lu = spla.splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    if not np.array_equal(lu.perm_r, lu.perm_c):  # pragma: no cover - an off-diagonal pivot was taken
+        raise RuntimeError("the factorisation pivoted off the diagonal; the inertia is unknown")
+    return int(np.count_nonzero(lu.U.diagonal() < 0))
