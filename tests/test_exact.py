@@ -342,7 +342,9 @@ def test_info_fields():
     assert info.error_estimate.shape == (1,) and info.error_estimate[0] <= 1e-8
     assert info.bc == "neumann" and info.n_modes is None
     np.testing.assert_allclose(out, 1.0, rtol=0, atol=1e-8)  # constants are stationary
-    with pytest.raises(Exception):
+    import dataclasses
+
+    with pytest.raises(dataclasses.FrozenInstanceError):
         info.degree = 3  # frozen
 
 
@@ -359,7 +361,8 @@ def test_huge_sigma_switches_to_low_modes():
     for i, s in enumerate(sigmas):
         ref = expm_reference(dom, f, s, "neumann")
         err = mass_norm(out[:, i] - ref, dom.point_masses) / mass_norm(f, dom.point_masses)
-        assert err <= max(info.error_estimate[i], 1e-12) * 10
+        # within the reported bound (plus the eigenvectors' rounding for the low-mode path)
+        assert err <= info.error_estimate[i] + 1e-12
     assert MAX_DEGREE >= 1000
 
 
@@ -423,3 +426,37 @@ def test_dirichlet_on_closed_surface_is_neumann(icosphere):
         out, info = heat_apply(dom, f, 0.02, bc="dirichlet", tol=1e-12)
     assert info.bc == "neumann"
     np.testing.assert_allclose(out, neumann, rtol=0, atol=1e-13 * np.abs(f).max())
+
+
+@pytest.mark.parametrize("lumped", [True, False])
+def test_the_reported_bound_never_exceeds_tol(icosphere, lumped):
+    """The degree is chosen by the bound it reports (a tail recomputed from fewer terms is
+    looser and gave 1.04e-6 at tol 1e-6 on fsaverage5 at sigma 400)."""
+    dom = Domain.from_mesh(*icosphere(1.0, 3))
+    f = np.random.default_rng(30).standard_normal(dom.n_points)
+    smoother = ExactHeatSmoother(dom, lumped=lumped)
+    for tol in (1e-4, 1e-6, 1e-8):
+        for sigma in np.geomspace(1e-3, 3.0, 9):
+            _, info = smoother.apply(f, sigma, tol=tol)
+            assert info.method == "exact" and info.error_estimate[0] <= tol, (tol, sigma, info.error_estimate)
+
+
+def test_consistent_mass_solves_by_cholesky_and_by_cg_agree(rectangle_mesh, monkeypatch):
+    """The Cholesky path (with refinement) and the CG fallback meet the same rigorous test."""
+    from hksmooth.solvers import operators
+
+    dom = Domain.from_mesh(*rectangle_mesh(1.0, 1.5, 9, 11))
+    f = np.random.default_rng(31).standard_normal(dom.n_points)
+    fast, info = heat_apply(dom, f, [0.01, 0.1], lumped=False, tol=1e-10)
+    real_init = operators.ConsistentMassHeatOperator.__init__
+
+    def without_cholesky(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        self._factor = None
+
+    monkeypatch.setattr(operators.ConsistentMassHeatOperator, "__init__", without_cholesky)
+    slow, info2 = heat_apply(dom, f, [0.01, 0.1], lumped=False, tol=1e-10)
+    M = dom.mass(False)
+    for i in range(2):
+        d = fast[:, i] - slow[:, i]
+        assert np.sqrt(d @ (M @ d)) <= 2e-10 * np.sqrt(f @ (M @ f))

@@ -38,6 +38,7 @@ __all__ = [
     "coefficient_tails",
     "rounding_bounds",
     "chebyshev_degree",
+    "chebyshev_plan",
     "chebyshev_apply",
     "MAX_DEGREE",
 ]
@@ -148,6 +149,27 @@ def chebyshev_degree(sigma, lambda_max, tol=1e-8, *, dtype=np.float64, terms_per
     n_terms = max_degree + 1
     c, tails = coefficient_tails(sigmas, lambda_max, n_terms)
     unit = float(np.finfo(np.dtype(dtype)).eps) / 2.0
+    degrees, bounds, _, _ = _plan(sigmas, c, tails, unit, tol, dtype, terms_per_row, rho, local_error)
+    return degrees, bounds
+
+
+def chebyshev_plan(sigmas, lambda_max, tol, *, dtype=np.float64, terms_per_row=7, rho=1.0,
+                   max_degree=MAX_DEGREE):
+    """Degrees, bounds, coefficients and tails of one computation, from the same arrays.
+
+    What :func:`chebyshev_degree` chooses, together with the coefficients
+    ``(max_degree + 1, s)`` and coefficient tails it chose them from, so that
+    the error a caller reports is the bound the degree was chosen by (a tail
+    recomputed from fewer terms is a looser bound and can exceed ``tol``).
+    """
+    sigmas = np.atleast_1d(np.asarray(sigmas, dtype=float))
+    c, tails = coefficient_tails(sigmas, lambda_max, max_degree + 1)
+    unit = float(np.finfo(np.dtype(dtype)).eps) / 2.0
+    degrees, bounds, _, _ = _plan(sigmas, c, tails, unit, tol, dtype, terms_per_row, rho, 0.0)
+    return degrees, bounds, c, tails
+
+
+def _plan(sigmas, c, tails, unit, tol, dtype, terms_per_row, rho, local_error):
     rnd = rounding_bounds(c, unit, terms_per_row, rho, local_error)
     total = tails + rnd
     degrees = np.empty(sigmas.size, dtype=int)
@@ -171,7 +193,7 @@ def chebyshev_degree(sigma, lambda_max, tol=1e-8, *, dtype=np.float64, terms_per
         else:
             degrees[i] = -1
             bounds[i] = total[-1, i]
-    return degrees, bounds
+    return degrees, bounds, c, tails
 
 
 

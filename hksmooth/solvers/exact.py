@@ -25,7 +25,7 @@ import numpy as np
 from ..domains import Domain
 from ..errors import InputDataError
 from ..validation import check_bc, check_dtype, check_lumped, check_positive_int, check_sigmas, check_tol, check_values
-from .chebyshev import MAX_DEGREE, chebyshev_apply, chebyshev_degree, coefficient_tails, rounding_bounds
+from .chebyshev import MAX_DEGREE, chebyshev_apply, chebyshev_degree, chebyshev_plan, rounding_bounds
 from .operators import STENCIL_MAX_COLUMNS
 
 __all__ = ["ExactInfo", "ExactHeatSmoother", "heat_apply", "MAX_DEGREE"]
@@ -221,7 +221,7 @@ class ExactHeatSmoother:
         out = np.empty((n, m, s), dtype=self.dtype)
         inner = hasattr(op, "set_inner_tolerance")
         cheb_tol = tol * (1.0 - INNER_SHARE) if inner else tol
-        degrees, bounds = chebyshev_degree(
+        degrees, bounds, c_all, tails_all = chebyshev_plan(
             sigmas, op.lambda_max, cheb_tol, dtype=self.dtype, terms_per_row=op.terms, rho=op.rho,
             max_degree=max_degree,
         )
@@ -231,8 +231,9 @@ class ExactHeatSmoother:
         degree = int(degrees[cheb].max()) if cheb.any() else 0
         if cheb.any():
             idx = np.flatnonzero(cheb)
-            # one shared degree: the bound of the other sigmas only gets smaller
-            coefs, tails = coefficient_tails(sigmas[idx], op.lambda_max, degree + 1)
+            # one shared degree (the bound of the other sigmas only gets smaller); the
+            # reported bound is the one the degree was chosen by (same coefficients, same tail)
+            coefs = c_all[: degree + 1, idx]
             unit = float(np.finfo(self.dtype).eps) / 2.0
             if inner:
                 # the inner solves get INNER_SHARE of tol: local error 4 eps per step,
@@ -241,7 +242,7 @@ class ExactHeatSmoother:
                 prop = float(np.max(np.sum(np.abs(coefs) * j * (j + 1) / 2.0, axis=0)))
                 op.set_inner_tolerance(INNER_SHARE * tol / (4.0 * max(prop, 1.0)))
             rnd = rounding_bounds(coefs, unit, op.terms, op.rho, op.local_error)
-            errors[idx] = tails[degree] + rnd[degree]
+            errors[idx] = tails_all[degree, idx] + rnd[degree]
             chebyshev_apply(op, F, coefs, out, idx)
         n_modes = None
         if not cheb.all():

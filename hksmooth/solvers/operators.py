@@ -426,7 +426,10 @@ class ConsistentMassHeatOperator:
     Every step needs ``A^-1 (C x)``: Jacobi-preconditioned conjugate
     gradients in float64, per column, stopped when the true residual ``r``
     satisfies ``sqrt(r' D^-1 r / c0) <= eps sqrt(b' D^-1 b / c1)`` (``D`` the
-    lumped mass, ``c0 D <= A <= c1 D``).  That guarantees
+    lumped mass, ``c0 D <= A <= c1 D``).  A sparse Cholesky factor of ``A``
+    (cholespy) is tried first, refined against the same residual test (one
+    or two solves per step instead of about 20-25 CG iterations); CG is the
+    fallback.  That guarantees
     ``||x - A^-1 b||_A <= eps ||A^-1 b||_A``, so a step's local error is at
     most ``4 eps ||x_k||_A`` (:attr:`local_error`), which the error bound of
     the recurrence propagates like rounding.  For P1 masses
@@ -475,6 +478,14 @@ class ConsistentMassHeatOperator:
         self.local_error = 4.0 * self.eps
         self.cg_iterations = 0
         self.solves = 0
+        self.refinements = 0
+        self._factor = None
+        try:
+            from .factor import factorize
+
+            self._factor, _ = factorize(self.A, "cholespy")
+        except (ImportError, RuntimeError, MemoryError, ValueError) as exc:  # pragma: no cover - no cholespy
+            logger.info("no sparse Cholesky of the mass (%s): conjugate gradients for the mass solves", exc)
 
     def set_inner_tolerance(self, eps: float):
         """Relative ``A``-norm accuracy of every mass solve (the local error is ``4 eps``)."""
@@ -485,9 +496,20 @@ class ConsistentMassHeatOperator:
         """``A^-1 B`` for ``B`` of shape (n_free, m), to relative A-norm accuracy :attr:`eps`."""
         B = np.asarray(B, dtype=np.float64)
         dinv = self.d_inv[:, None]
-        X = B * dinv
-        R = B - self.A @ X
         target = (self.eps**2) * (self.c0 / self.c1) * np.einsum("ij,ij->j", B * dinv, B)
+        if self._factor is not None:
+            X = self._factor(B)
+            for _ in range(3):  # iterative refinement, checked by the rigorous residual test
+                R = B - self.A @ X
+                if np.all(np.einsum("ij,ij->j", R, R * dinv) <= target):
+                    self.solves += 1
+                    return X
+                X += self._factor(R)
+                self.refinements += 1
+            logger.debug("Cholesky refinement of the mass solve stalled; finishing with conjugate gradients")
+        else:
+            X = B * dinv
+        R = B - self.A @ X
         Z = R * dinv
         rz = np.einsum("ij,ij->j", R, Z)
         P = Z.copy()
