@@ -17,6 +17,7 @@ import numpy as np
 import hksmooth
 from hksmooth.solvers.eigen import compute_eigenbasis
 from hksmooth.errors import HKSmoothError
+from hksmooth.io.surfaces import check_output_columns
 from hksmooth.io import (
     VERTEX_OUTPUT_SUFFIXES,
     check_output_path,
@@ -75,6 +76,8 @@ def run(args) -> int:
     check_output_path(out, force=args.force, inputs=[mesh_path])
     if args.n_times < 2 and args.times is None:
         raise UsageError("hksmooth hks: --n-times must be at least 2")
+    # one column per time: refused now if the output holds fewer, not after the eigen-solve
+    check_output_columns(out, len(args.times) if args.times else args.n_times)
     domain, fix = build_domain(v_all, f_all, mesh_path, repair=args.repair, laplacian=args.laplacian)
     n_free = int(len(domain.operators(args.bc).free))
     k = min(args.n_eigs, max(1, n_free - 3))

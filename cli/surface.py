@@ -19,6 +19,7 @@ import hksmooth
 from hksmooth.domains import Domain
 from hksmooth.errors import HKSmoothError, InputDataError
 from hksmooth.image import resolve_sigma
+from hksmooth.io.surfaces import check_output_columns
 from hksmooth.io import (
     PYVISTA_SUFFIXES,
     SURFACE_OUTPUT_SUFFIXES,
@@ -216,6 +217,8 @@ def run(args) -> int:
     out = Path(args.output) if args.output else default_output(source, tag, surface=coords)
     check_output_kind(out, surface=coords)
     check_output_path(out, force=args.force, inputs=inputs)
+    if not coords:
+        check_output_columns(out, 1 if data.ndim == 1 else data.shape[1])
 
     domain, fix = build_domain(v_all, f_all, mesh_path, repair=args.repair, laplacian=args.laplacian)
     if coords:

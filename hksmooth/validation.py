@@ -27,7 +27,13 @@ __all__ = [
     "check_values",
     "check_positive_int",
     "check_lumped",
+    "check_coordinate_range",
+    "COORDINATE_LIMIT",
 ]
+
+#: coordinates of a mesh must lie within this magnitude, and its extent above its
+#: inverse: cotangents, areas and volumes multiply up to four coordinates
+COORDINATE_LIMIT = 1e75
 
 BOUNDARY_CONDITIONS = ("neumann", "dirichlet")
 #: smoothing methods (``'auto'`` picks one of the other two)
@@ -139,7 +145,9 @@ def check_values(values, n_points: int, dtype=np.float64, *, min_columns: int = 
         raise InputDataError("values have no columns")
     # a finite sum means no NaN or Inf (they propagate) and no overflow; cheaper
     # than isfinite.  Only a non-finite sum triggers the full check
-    if f.dtype.kind == "f" and f.size and not math.isfinite(float(f.sum(dtype=np.float64))):
+    with np.errstate(over="ignore"):  # an overflowing sum of finite values only triggers the full check
+        total = float(f.sum(dtype=np.float64)) if f.dtype.kind == "f" and f.size else 0.0
+    if not math.isfinite(total):
         finite = np.isfinite(f)
         if not finite.all():
             bad = int(np.flatnonzero(~finite.reshape(len(f), -1).all(axis=1))[0])
@@ -155,3 +163,26 @@ def check_values(values, n_points: int, dtype=np.float64, *, min_columns: int = 
     if dtype == np.float32 and f.dtype.kind == "f" and not np.all(np.isfinite(f)):
         raise InputDataError("values overflow float32; use dtype=float64")
     return f
+
+
+def check_coordinate_range(points, what: str = "mesh"):
+    """Refuse coordinates whose products would overflow or underflow float64.
+
+    Areas, cotangents and volumes multiply up to four coordinates; beyond
+    :data:`COORDINATE_LIMIT` (or an extent below its inverse) they overflow or
+    vanish, which used to surface as "zero area" or a NaN error.  Rescale the
+    mesh (for example to mm); remember that sigma scales with length^2.
+    """
+    from .errors import DomainError
+
+    v = np.asarray(points, dtype=float)
+    if v.size == 0:
+        return
+    big = float(np.abs(v).max())
+    extent = float((v.max(axis=0) - v.min(axis=0)).max())
+    if big > COORDINATE_LIMIT or (extent > 0 and extent < 1.0 / COORDINATE_LIMIT):
+        raise DomainError(
+            f"{what} coordinates reach {big:.3g} with an extent of {extent:.3g}: outside the range hksmooth "
+            f"computes in without overflow ([{1 / COORDINATE_LIMIT:g}, {COORDINATE_LIMIT:g}]); rescale the "
+            "mesh (for example to mm; sigma scales with length^2)"
+        )

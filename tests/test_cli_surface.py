@@ -266,3 +266,23 @@ def test_fsaverage5_thickness_is_smoothed(tmp_path, capsys):
     assert smoothed @ (C @ smoothed) < 0.5 * (raw @ (C @ raw))  # roughness (Dirichlet energy): 0.24 measured
     assert np.std(smoothed) < np.std(raw)
     assert nib.load(str(out)).meta["method"].startswith("exact")
+
+
+def test_one_signal_formats_are_checked_before_the_eigen_solve(surface, tmp_path, capsys, monkeypatch):
+    """``hks -o lh.*`` with several times (and several data columns to lh.*) is refused before any solve."""
+    import hksmooth.solvers.eigen as eigen
+
+    mesh, _, v, f, _ = surface
+
+    def no_solve(*a, **k):
+        raise AssertionError("the eigen-solver ran before the output was checked")
+
+    monkeypatch.setattr(eigen, "_solve_dense", no_solve)
+    monkeypatch.setattr(eigen, "_solve_sparse", no_solve)
+    code, _, err = _run(["hks", mesh, "--n-times", "8", "-o", tmp_path / "lh.hks"], capsys)
+    assert code == 2 and "holds one signal, got 8" in err and len(err.strip().splitlines()) == 1
+    two = save_vertex_data(tmp_path / "two.npy", np.column_stack([v[:, 0], v[:, 1]]))
+    code, _, err = _run(["surface", mesh, "--data", two, "--sigma", "1", "--method", "spectral",
+                         "-o", tmp_path / "lh.out"], capsys)
+    assert code == 2 and "holds one signal, got 2" in err
+    assert not (tmp_path / "lh.hks").exists() and not (tmp_path / "lh.out").exists()

@@ -31,6 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import DomainError
+from ..validation import check_coordinate_range
 
 __all__ = [
     "TetQuality",
@@ -148,6 +149,7 @@ def validate_tets(vertices, tets, *, orient: bool = False):
     if not np.all(np.isfinite(v)):
         bad = int(np.flatnonzero(~np.isfinite(v).all(axis=1))[0])
         raise DomainError(f"vertex coordinates contain NaN or Inf (first at vertex {bad})")
+    check_coordinate_range(v, "tet mesh")
     if t.min() < 0 or t.max() >= len(v):
         raise DomainError(f"tet indices must lie in [0, {len(v) - 1}], got [{t.min()}, {t.max()}]")
     s = np.sort(t, axis=1)

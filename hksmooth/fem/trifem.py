@@ -13,6 +13,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import DomainError
+from ..validation import check_coordinate_range
 
 __all__ = [
     "validate_triangles",
@@ -52,6 +53,7 @@ def validate_triangles(vertices, faces, *, allow_degenerate=False):
     if not np.all(np.isfinite(v)):
         bad = int(np.flatnonzero(~np.isfinite(v).all(axis=1))[0])
         raise DomainError(f"vertex coordinates contain NaN or Inf (first at vertex {bad})")
+    check_coordinate_range(v)
     if f.min() < 0 or f.max() >= len(v):
         raise DomainError(f"face indices must lie in [0, {len(v) - 1}], got [{f.min()}, {f.max()}]")
     if allow_degenerate:

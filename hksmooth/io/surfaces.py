@@ -31,6 +31,7 @@ __all__ = [
     "VERTEX_DATA_SUFFIXES",
     "VERTEX_OUTPUT_SUFFIXES",
     "SURFACE_OUTPUT_SUFFIXES",
+    "check_output_columns",
 ]
 
 logger = logging.getLogger(__name__)
@@ -509,11 +510,7 @@ def save_vertex_data(
     a, names = _columns(values, names)
     meta = meta_strings(meta)
     if fs:
-        if a.shape[1] != 1:
-            raise OutputFileError(
-                f"output {out}: a FreeSurfer morphometry file holds one signal, got {a.shape[1]}; "
-                "write .func.gii, .npy or .csv instead"
-            )
+        check_output_columns(out, a.shape[1])
 
         def write(tmp):
             nib.freesurfer.write_morph_data(tmp, a[:, 0].astype(np.float32))
@@ -565,6 +562,20 @@ def save_vertex_data(
 
 #: suffixes to which a surface can be written (FreeSurfer geometry: lh.* / rh.* names)
 SURFACE_OUTPUT_SUFFIXES = (".gii",) + PYVISTA_SUFFIXES
+
+
+def check_output_columns(path, n_columns: int):
+    """Refuse, before any work, more signals than the output format holds.
+
+    A FreeSurfer morphometry file (``lh.*`` / ``rh.*``) holds one signal;
+    the other per-vertex formats hold any number.
+    """
+    out = Path(path)
+    if _freesurfer_name(out) and int(n_columns) != 1:
+        raise OutputFileError(
+            f"output {out}: a FreeSurfer morphometry file holds one signal, got {int(n_columns)}; "
+            "write .func.gii, .npy or .csv instead"
+        )
 
 
 def _freesurfer_name(path) -> bool:

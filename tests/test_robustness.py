@@ -1,0 +1,81 @@
+"""Extreme and bad inputs through the Python API: hksmooth errors, never raw exceptions or non-finite output.
+
+Issue 12, items 11 and 12: coordinates near 1e90 were reported as "zero
+area", near 1e160 they overflowed, near 1e200 gave "cannot convert float
+NaN"; finite values of 1e307 came back non-finite; a non-numeric
+``mask_threshold`` raised a raw ValueError; a wrong number of values was
+noticed only after an 18 s eigen-solve.
+"""
+
+import numpy as np
+import pytest
+
+import hksmooth as hk
+import hksmooth.solvers.eigen as eigen
+from hksmooth.errors import DomainError, HKSmoothError, InputDataError
+from hksmooth.fem.tetfem import box_tets
+
+
+@pytest.mark.parametrize("scale", [1e90, 1e160, 1e200, 1e-80])
+def test_meshes_at_extreme_scales_are_refused_clearly(icosphere, scale):
+    v, f = icosphere(1.0, 1)
+    with pytest.raises(DomainError, match="rescale the mesh"):
+        hk.Domain.from_mesh(v * scale, f)
+    bv, bt = box_tets((2, 2, 2))
+    with pytest.raises(DomainError, match="rescale the mesh"):
+        hk.Domain.from_tets(bv * scale, bt)
+
+
+@pytest.mark.parametrize("scale", [1e-30, 1e30])
+def test_meshes_at_large_but_safe_scales_still_work(icosphere, scale):
+    """Within the range the operators are exact up to scaling: eigenvalues scale like length^-2."""
+    v, f = icosphere(1.0, 2)
+    ref = hk.compute_eigenbasis(hk.Domain.from_mesh(v, f), 5).eigenvalues
+    lam = hk.compute_eigenbasis(hk.Domain.from_mesh(v * scale, f), 5).eigenvalues
+    np.testing.assert_allclose(lam * scale**2, ref, rtol=1e-8, atol=1e-12 * ref.max())
+
+
+def test_values_near_the_float_limit_are_refused():
+    dom = hk.Domain.from_mask(np.ones((6, 6), bool))
+    f = np.full(dom.n_points, 1e307)
+    for method in ("spectral", "exact"):
+        with pytest.raises(InputDataError, match="rescale them"):
+            hk.heat_kernel_smooth(f, dom, 0.5, method=method)
+    # large but safe values are smoothed (linearity): the result scales
+    g = np.random.default_rng(0).standard_normal(dom.n_points)
+    out = hk.heat_kernel_smooth(g * 1e290, dom, 0.5, method="exact", tol=1e-10)
+    np.testing.assert_allclose(out / 1e290, hk.heat_kernel_smooth(g, dom, 0.5, method="exact", tol=1e-10),
+                               rtol=1e-9, atol=1e-12)
+
+
+def test_a_non_numeric_mask_threshold_is_an_hksmooth_error():
+    import nibabel as nib
+
+    img = nib.Nifti1Image(np.ones((4, 4, 4), np.float32), np.eye(4))
+    with pytest.raises(InputDataError, match="mask threshold"):
+        hk.smooth_image(img, sigma=1.0, mask=np.ones((4, 4, 4)), mask_threshold="abc")
+
+
+def test_values_are_checked_before_the_eigen_solve(monkeypatch):
+    dom = hk.Domain.from_mask(np.ones((8, 8), bool))
+
+    def no_solve(*a, **k):
+        raise AssertionError("the eigen-solver ran before the values were checked")
+
+    monkeypatch.setattr(eigen, "_solve_dense", no_solve)
+    monkeypatch.setattr(eigen, "_solve_sparse", no_solve)
+    for bad in (np.ones(dom.n_points - 1), np.full(dom.n_points, np.nan), np.ones((dom.n_points, 0))):
+        with pytest.raises(InputDataError):
+            hk.heat_kernel_smooth(bad, dom, 0.5, method="spectral")
+
+
+@pytest.mark.parametrize("sigma", [1e-300, 5e-324])
+def test_a_vanishing_sigma_is_not_an_overflow(sigma):
+    """Weyl's law at sigma 1e-300 overflowed (OverflowError); now the estimate is all the points."""
+    dom = hk.Domain.from_mask(np.ones((10, 10), bool))
+    assert hk.estimate_n_modes(dom, sigma) == dom.n_points
+    f = np.random.default_rng(1).standard_normal(dom.n_points)
+    out = hk.heat_kernel_smooth(f, dom, sigma)  # auto: the exact method, a degree-0 polynomial
+    np.testing.assert_allclose(out, f, rtol=1e-12)
+    with pytest.raises(HKSmoothError):  # all modes do not fit a tiny budget: a clear refusal
+        hk.compute_eigenbasis(dom, None, sigma=sigma, memory_budget=1000)
