@@ -7,6 +7,9 @@ import sys
 import nibabel as nib
 import numpy as np
 import pytest
+import scipy.linalg as la
+
+import hksmooth
 
 from clihelpers import default_affine as _affine
 from clihelpers import list_files as _files
@@ -77,7 +80,25 @@ def test_tet_domain_writes_nifti_and_mesh(volume, tmp_path, capsys, default_cach
     smoothed = np.asarray(mesh.point_data["smoothed"])
     assert smoothed.shape == (mesh.n_points,) and np.all(np.isfinite(smoothed))
     assert str(mesh.field_data["sigma"][0]) == "2"
-    assert 4.0 < smoothed.mean() < 9.0
+    assert str(mesh.field_data["mass"][0]) == "consistent"
+    # the smoothed vertex values are expm(-sigma A^-1 C) of the interpolated data on this
+    # very mesh (dense reference, consistent mass): a wrong sigma (x 1.25) or no smoothing fails
+    dom = hksmooth.Domain.from_tets(np.asarray(mesh.points), np.asarray(mesh.cells_dict[pv.CellType.TETRA]))
+    affine = nib.load(str(path)).affine
+    cached = hksmooth.Domain.from_mask_tetra(m, affine=affine, cache_dir=cache)
+    np.testing.assert_allclose(cached.points, dom.points)
+    f = cached.from_volume(np.where(m, data, 0.0).astype(float))
+    C, A = dom.operators(lumped=False).reduced
+    L = la.solve(A.toarray(), C.toarray())
+    M = A.toarray()
+
+    def rel(u, ref):
+        d = u - ref
+        return np.sqrt(d @ M @ d) / np.sqrt(f @ M @ f)
+
+    assert rel(smoothed, la.expm(-2.0 * L) @ f) < 1e-6  # float32 output of a 1e-6 method
+    assert rel(smoothed, la.expm(-2.5 * L) @ f) > 1e-3
+    assert rel(smoothed, f) > 1e-2
     # the mesh went to the explicit cache directory, not the default one
     assert len(list((cache / "tetra").glob("*.npz"))) == 1
     assert not any(default_cache.iterdir())

@@ -532,6 +532,20 @@ def test_smooth_image_with_a_tet_domain(tmp_path, balls):
     assert report.domain == "tet" and report.n_voxels == int(mask.sum())
     assert report.n_points == out.hksmooth_domain.n_points
     assert out.hksmooth_vertex_values.shape == (report.n_points, 1)
+    # the vertex values are the dense heat kernel of this mesh (consistent mass, the default)
+    # applied to the interpolated data: a sigma off by 25% or no smoothing fails
+    dom = out.hksmooth_domain
+    g = dom.from_volume(np.nan_to_num(data).astype(float))
+    M = dom.mass(False).toarray()
+    u = out.hksmooth_vertex_values[:, 0]
+
+    def rel(ref):
+        d = u - ref
+        return np.sqrt(d @ M @ d) / np.sqrt(g @ M @ g)
+
+    assert report.lumped is False
+    assert rel(dense_kernel(dom, 0.01, lumped=False) @ g) < 1e-6
+    assert rel(dense_kernel(dom, 0.0125, lumped=False) @ g) > 1e-4 and rel(g) > 1e-3
     assert "domain=tet" in out.header["descrip"].tobytes().decode()
     with pytest.raises(InputDataError, match="3D"):
         hk.smooth_image(nib.Nifti1Image(np.ones((6, 6), np.float32), np.eye(4)), sigma=1.0, domain="tet")
