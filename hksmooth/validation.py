@@ -48,8 +48,11 @@ def check_bc(bc) -> str:
     return bc.lower()
 
 
-def check_sigmas(sigma, *, allow_zero: bool = False):
+def check_sigmas(sigma, *, allow_zero: bool = False, name: str = "sigma"):
     """A scalar or 1-D sequence of bandwidths (diffusion times, length^2).
+
+    ``name`` is the argument's name in messages (``'times'`` for heat kernel
+    signatures, which are diffusion times too).
 
     Returns
     -------
@@ -60,15 +63,15 @@ def check_sigmas(sigma, *, allow_zero: bool = False):
     try:
         arr = np.asarray(sigma, dtype=float)
     except (TypeError, ValueError):
-        raise InputDataError(f"sigma must be a number or a sequence of numbers, got {sigma!r}") from None
+        raise InputDataError(f"{name} must be a number or a sequence of numbers, got {sigma!r}") from None
     scalar = arr.ndim == 0
     arr = np.atleast_1d(arr)
     if arr.ndim != 1 or arr.size == 0:
-        raise InputDataError(f"sigma must be a scalar or a non-empty 1-D sequence, got shape {arr.shape}")
+        raise InputDataError(f"{name} must be a scalar or a non-empty 1-D sequence, got shape {arr.shape}")
     bad = ~np.isfinite(arr) | (arr < 0 if allow_zero else arr <= 0)
     if bad.any():
         raise InputDataError(
-            f"sigma must be {'non-negative' if allow_zero else 'positive'} and finite, got {arr[bad][0]!r}"
+            f"{name} must be {'non-negative' if allow_zero else 'positive'} and finite, got {arr[bad][0]!r}"
         )
     return arr, scalar
 

@@ -26,8 +26,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from ..domains import Domain
 from ..domains.base import canonical_labels

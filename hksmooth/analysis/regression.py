@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..solvers.eigen import Eigenbasis, cluster_end
+from ..solvers.eigen import check_basis, cluster_end
 from ..errors import InputDataError
 from ..validation import check_sigma, check_values
 
@@ -85,12 +85,6 @@ class RegressionFit:
     eigenvalues: np.ndarray
 
 
-def _check_basis(basis) -> Eigenbasis:
-    if not isinstance(basis, Eigenbasis):
-        raise InputDataError(f"basis must be an Eigenbasis, got {type(basis).__name__}")
-    return basis
-
-
 def _check_n_eigs(n_eigs, basis) -> int:
     if n_eigs is None:
         return basis.n_eigs
@@ -126,7 +120,7 @@ def heat_kernel_regression(values, basis, sigma, *, n_eigs=None) -> RegressionFi
     -------
     RegressionFit
     """
-    basis = _check_basis(basis)
+    basis = check_basis(basis)
     s = check_sigma(sigma, allow_zero=True, what="heat-kernel regression")
     k = _check_n_eigs(n_eigs, basis)
     k = cluster_end(basis.eigenvalues, k)
@@ -222,7 +216,7 @@ def select_degree(values, basis, *, sigma=0.0, criterion: str = "gcv", max_degre
     """
     from scipy import stats
 
-    basis = _check_basis(basis)
+    basis = check_basis(basis)
     s = check_sigma(sigma, allow_zero=True, what="heat-kernel regression")
     if criterion not in CRITERIA:
         raise InputDataError(f"criterion must be one of {CRITERIA}, got {criterion!r}")

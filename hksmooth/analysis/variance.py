@@ -37,7 +37,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import InputDataError, MemoryBudgetError
-from ..solvers.eigen import Eigenbasis
+from ..solvers.eigen import Eigenbasis, check_basis
 from ..validation import check_sigmas
 
 __all__ = [
@@ -60,12 +60,6 @@ _BLOCK_BYTES = 32 * 1024**2
 _MAX_INVERSE_DIAGONAL_POINTS = 20000
 
 # ---------------------------------------------------------------- helpers
-def _check_basis(basis) -> Eigenbasis:
-    if not isinstance(basis, Eigenbasis):
-        raise InputDataError(f"basis must be an Eigenbasis, got {type(basis).__name__}")
-    return basis
-
-
 def _check_noise(noise: str) -> str:
     if not isinstance(noise, str) or noise.lower() not in NOISE_MODELS:
         raise InputDataError(f"noise must be 'iid' or 'white', got {noise!r}")
@@ -192,7 +186,7 @@ def smoothed_noise_variance(basis, sigma, *, noise: str = "iid", noise_variance:
     and ``G = Psi.T A^2 Psi`` (iid) or ``I`` (white); the diagonal is
     accumulated in row blocks, ``O(n k^2)`` time and ``O(n k)`` memory.
     """
-    basis = _check_basis(basis)
+    basis = check_basis(basis)
     noise = _check_noise(noise)
     s2 = _check_noise_variance(noise_variance)
     sigmas, scalar = check_sigmas(sigma, allow_zero=True)
@@ -305,7 +299,7 @@ def effective_smoothness(basis, sigma, *, noise: str = "white", where=None) -> S
     -------
     Smoothness
     """
-    basis = _check_basis(basis)
+    basis = check_basis(basis)
     noise = _check_noise(noise)
     sigmas, scalar = check_sigmas(sigma)
     if not scalar:

@@ -14,7 +14,6 @@ from .files import (
     InputFileError,
     OutputFileError,
     atomic_write,
-    check_output_path,
     has_suffix,
     meta_strings,
     output_suffix,

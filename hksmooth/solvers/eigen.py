@@ -35,6 +35,7 @@ from .factor import factorize, inertia_count
 
 __all__ = [
     "Eigenbasis",
+    "check_basis",
     "cluster_end",
     "ZERO_RTOL",
     "RESIDUAL_TOL",
@@ -190,6 +191,16 @@ class Eigenbasis:
             complete=self.complete and k == self.n_eigs,
             domain=self.domain,
         )
+
+
+def check_basis(basis, *, min_modes: int = 0) -> Eigenbasis:
+    """``basis`` if it is an :class:`Eigenbasis` with at least ``min_modes`` modes."""
+    if not isinstance(basis, Eigenbasis):
+        raise InputDataError(f"basis must be an Eigenbasis, got {type(basis).__name__}")
+    if basis.n_eigs < min_modes:
+        raise InputDataError("the eigenbasis has no modes" if min_modes == 1 else
+                             f"the eigenbasis has {basis.n_eigs} modes, at least {min_modes} are needed")
+    return basis
 
 
 # ---------------------------------------------------------------- helpers
