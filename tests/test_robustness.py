@@ -79,3 +79,34 @@ def test_a_vanishing_sigma_is_not_an_overflow(sigma):
     np.testing.assert_allclose(out, f, rtol=1e-12)
     with pytest.raises(HKSmoothError):  # all modes do not fit a tiny budget: a clear refusal
         hk.compute_eigenbasis(dom, None, sigma=sigma, memory_budget=1000)
+
+
+def test_a_spectral_request_for_most_of_the_spectrum_is_refused_before_solving(icosphere, monkeypatch):
+    """Issue 15: sigma 4 mm^2 on a cortex asked for more modes than vertices and ran for 15 minutes
+    at 4 GB with no word.  Now: refused at once, naming the exact method."""
+    dom = hk.Domain.from_mesh(*icosphere(1.0, 4))  # 2562 vertices, above the dense size
+
+    def no_solve(*a, **k):
+        raise AssertionError("the eigen-solver ran")
+
+    monkeypatch.setattr(eigen, "_solve_dense", no_solve)
+    monkeypatch.setattr(eigen, "_solve_sparse", no_solve)
+    f = np.ones(dom.n_points)
+    with pytest.raises(InputDataError, match=r"modes .*method='exact'"):
+        hk.heat_kernel_smooth(f, dom, 1e-4, method="spectral")
+    monkeypatch.undo()
+    out, info = hk.heat_kernel_smooth(f, dom, 1e-4, tol=1e-10, return_info=True)  # auto: exact
+    assert info.method == "exact"
+    np.testing.assert_allclose(out, 1.0, rtol=1e-9)
+
+
+def test_the_cost_estimate_is_said_before_the_solve(icosphere, caplog):
+    import logging
+
+    dom = hk.Domain.from_mesh(*icosphere(1.0, 4))
+    with caplog.at_level(logging.INFO, logger="hksmooth"):
+        hk.compute_eigenbasis(dom, 20, dense=False)
+    first = next(r for r in caplog.records if "computing 20 eigenpairs" in r.getMessage())
+    assert " s and " in first.getMessage() and "GB" in first.getMessage()
+    seconds, nbytes = eigen.estimate_eigen_cost(163842, 200, dense=False, dim=2)
+    assert 30 < seconds < 600 and nbytes == 163842 * 200 * 8  # the measured 158 s is in range

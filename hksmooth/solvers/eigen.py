@@ -41,6 +41,7 @@ __all__ = [
     "RESIDUAL_TOL",
     "compute_eigenbasis",
     "estimate_n_modes",
+    "estimate_eigen_cost",
     "weyl_count",
     "default_memory_budget",
     "DENSE_MAX_POINTS",
@@ -50,6 +51,15 @@ logger = logging.getLogger(__name__)
 
 #: problems with at most this many unknowns are solved with dense ``eigh``
 DENSE_MAX_POINTS = 1500
+#: an automatic mode count above this fraction of the unknowns (on a domain too
+#: large for the dense solver) is refused: it is a full eigen-decomposition in
+#: disguise, while the exact method gives the same smoothing in seconds
+SPECTRAL_MAX_FRACTION = 0.5
+#: seconds per unit of the cost model of :func:`estimate_eigen_cost`, measured on
+#: this project's 2-core machines (OPENBLAS_NUM_THREADS=1): Lanczos ``n k^2``
+#: (fsaverage5, 200 modes: 6.9 s), dense ``eigh`` ``n^3``, a 3D sparse Cholesky
+#: ``n^2`` (52,608 voxels: 3.5 s), a surface's ``n log2 n``
+_COST_LANCZOS, _COST_DENSE, _COST_FACTOR_3D, _COST_FACTOR_2D = 1.7e-8, 2e-9, 1.3e-9, 5e-7
 #: default budget for the eigenfunction array, bytes (override with
 #: the environment variable ``HKSMOOTH_MEMORY_BUDGET``, e.g. ``8G``)
 DEFAULT_MEMORY_BUDGET = 4 * 1024**3
@@ -250,6 +260,31 @@ def estimate_n_modes(domain: Domain, sigma: float, tol: float = 1e-6) -> int:
     return int(math.ceil(k))
 
 
+def estimate_eigen_cost(n_unknowns: int, k: int, *, dense: bool, dim=None):
+    """Rough ``(seconds, bytes)`` of an eigen-solve, said before it starts.
+
+    Dense: ``n^3`` (``eigh``); sparse: one Cholesky (``n^2`` for a 3D
+    volume, ``n log n`` otherwise) plus Lanczos ``n k^2``.  An order of
+    magnitude, calibrated on this project's machines; bytes as
+    :func:`memory_needed`.
+    """
+    n, k = float(n_unknowns), float(k)
+    if dense:
+        seconds = _COST_DENSE * n**3
+    else:
+        factor = _COST_FACTOR_3D * n * n if dim == 3 else _COST_FACTOR_2D * n * math.log2(max(n, 2.0))
+        seconds = factor + _COST_LANCZOS * n * k * k
+    return seconds, memory_needed(int(n), int(k), dense_unknowns=int(n) if dense else 0)
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 90:
+        return f"{max(seconds, 0.1):.2g} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
 def memory_needed(n_points: int, k: int, *, dense_unknowns: int = 0) -> int:
     """Bytes an eigen-solve allocates: the eigenfunctions, plus dense ``C``, ``A`` and
     ``eigh``'s workspace (about three ``n x n`` arrays) for the dense solver."""
@@ -440,6 +475,13 @@ def compute_eigenbasis(
             return dense
         return n_free <= DENSE_MAX_POINTS or solve_size(k) >= n_free - (2 if low_modes else 1)
 
+    if auto and n_free > DENSE_MAX_POINTS and k > SPECTRAL_MAX_FRACTION * n_free:
+        seconds, _ = estimate_eigen_cost(n_free, k, dense=dense_for(k), dim=domain.dim)
+        raise InputDataError(
+            f"sigma = {sigma:g} needs about {k} of {n_free} modes (Weyl's law, tol {tol:g}): the spectral "
+            f"method would compute nearly the whole spectrum (roughly {_duration(seconds)}); use the exact "
+            "method (method='exact', --method exact: the same smoothing without eigenvectors) or a larger sigma"
+        )
     check_memory(n, k, budget, sigma=sigma if auto else None, dense_unknowns=n_free if dense_for(k) else 0)
 
     entry = None
@@ -449,9 +491,10 @@ def compute_eigenbasis(
         if hit is not None:
             return hit
 
+    seconds, nbytes = estimate_eigen_cost(n_free, k, dense=dense_for(k), dim=domain.dim)
     logger.info(
-        "computing %d eigenpairs of %d unknowns (bc=%s, %s mass)...", k, n_free, bc,
-        "lumped" if ops.lumped else "consistent", extra={"progress": True},
+        "computing %d eigenpairs of %d unknowns (bc=%s, %s mass): about %s and %.2g GB...", k, n_free, bc,
+        "lumped" if ops.lumped else "consistent", _duration(seconds), nbytes / 1e9, extra={"progress": True},
     )
     normC = float(abs(C).sum(axis=0).max())
     normA = float(abs(A).sum(axis=0).max())
