@@ -8,7 +8,14 @@
 * :mod:`~hksmooth.io.cache`: the on-disk cache of meshes and eigenbases.
 """
 
-from .files import InputFileError, OutputFileError, atomic_write, check_output_path
+from .files import (
+    InputFileError,
+    OutputFileError,
+    atomic_write,
+    check_output_path,
+    record_outputs,
+    write_all_or_none,
+)
 from .nifti import NIFTI_SUFFIXES, load_nifti, nifti_suffix, save_nifti
 from .surfaces import (
     PYVISTA_SUFFIXES,
@@ -32,6 +39,8 @@ __all__ = [
     "check_output_path",
     "save_nifti",
     "atomic_write",
+    "write_all_or_none",
+    "record_outputs",
     "VertexData",
     "load_surface",
     "load_vertex_data",

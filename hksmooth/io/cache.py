@@ -81,7 +81,7 @@ def write_entry(path: Path, key: str, what: str = "cache", *, compress: bool = T
             with open(tmp, "wb") as fh:
                 save(fh, key=np.array(key), **arrays)
 
-        atomic_write(path, write, suffix=".npz")
+        atomic_write(path, write, suffix=".npz", force=True)  # an entry for the same key is the same data
         return True
     except Exception as exc:  # the cache is an optimisation only
         logger.warning("could not write the %s %s (%s)", what, path, exc)

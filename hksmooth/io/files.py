@@ -7,9 +7,13 @@ existing file is never replaced unless asked.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import errno
 import logging
 import os
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import HKSmoothError
@@ -19,6 +23,8 @@ __all__ = [
     "OutputFileError",
     "check_output_path",
     "atomic_write",
+    "write_all_or_none",
+    "record_outputs",
     "has_suffix",
     "meta_strings",
     "output_suffix",
@@ -39,26 +45,34 @@ def check_output_path(path, *, force: bool = False, inputs=()) -> Path:
     """Validate an output path before any work is done.
 
     Refuses an output equal to one of ``inputs``, an existing file without
-    ``force``, a missing or non-directory parent, and a directory that cannot
-    be written (checked by creating and removing a temporary file).
+    ``force``, a missing or non-directory parent, a name the file system
+    cannot hold, and a directory that cannot be written (checked by creating
+    and removing a temporary file).  This is an early check only: the final
+    move into place (:func:`atomic_write`) refuses an existing file again,
+    atomically, so that of two runs racing for one name exactly one wins.
     """
     out = Path(path)
-    for src in inputs:
-        src = Path(src)
-        same = out.resolve() == src.resolve()
-        if not same and out.exists() and src.exists():
-            same = os.path.samefile(out, src)
-        if same:
-            raise OutputFileError(f"output {out}: is the input file; choose another output name with -o")
-    if out.is_dir():
-        raise OutputFileError(f"output {out}: is a directory; give a file name")
-    if out.exists() and not force:
-        raise OutputFileError(f"output {out}: already exists; use --force to overwrite it or -o to choose another name")
-    parent = out.parent if str(out.parent) else Path(".")
-    if not parent.exists():
-        raise OutputFileError(f"output {out}: directory {parent} does not exist; create it first")
-    if not parent.is_dir():
-        raise OutputFileError(f"output {out}: {parent} is not a directory")
+    try:
+        for src in inputs:
+            src = Path(src)
+            same = out.resolve() == src.resolve()
+            if not same and out.exists() and src.exists():
+                same = os.path.samefile(out, src)
+            if same:
+                raise OutputFileError(f"output {out}: is the input file; choose another output name with -o")
+        if out.is_dir():
+            raise OutputFileError(f"output {out}: is a directory; give a file name")
+        if out.exists() and not force:
+            raise OutputFileError(
+                f"output {out}: already exists; use --force to overwrite it or -o to choose another name"
+            )
+        parent = out.parent if str(out.parent) else Path(".")
+        if not parent.exists():
+            raise OutputFileError(f"output {out}: directory {parent} does not exist; create it first")
+        if not parent.is_dir():
+            raise OutputFileError(f"output {out}: {parent} is not a directory")
+    except OSError as exc:  # e.g. ENAMETOOLONG, EACCES on a parent directory
+        raise OutputFileError(f"output {out}: {_os_problem(exc)}") from None
     try:
         fd, probe = tempfile.mkstemp(prefix=".hksmooth-probe-", dir=parent)
     except OSError as exc:
@@ -68,16 +82,52 @@ def check_output_path(path, *, force: bool = False, inputs=()) -> Path:
     return out
 
 
-def atomic_write(path, write, *, suffix: str = "") -> Path:
-    """Call ``write(tmp_path)`` and move the temporary file onto ``path``.
+def _os_problem(exc: OSError) -> str:
+    """A short description of a file-system error, with the usual remedy."""
+    if exc.errno == errno.ENAMETOOLONG:
+        return "the name is too long for the file system; choose a shorter name"
+    if exc.errno in (errno.EACCES, errno.EPERM):
+        return f"permission denied ({exc.strerror}); check the permissions of the file and its directories"
+    return f"{exc.strerror or exc}"
 
-    The temporary file lives in the destination directory (so the final
-    rename is atomic) and is removed if ``write`` fails.
-    """
-    out = Path(path)
-    parent = out.parent if str(out.parent) else Path(".")
+
+#: errors of ``os.link`` on file systems without hard links
+_NO_HARD_LINKS = frozenset(
+    code for code in (getattr(errno, name, None) for name in ("EPERM", "EOPNOTSUPP", "ENOTSUP", "EXDEV", "EMLINK", "ENOSYS"))
+    if code is not None
+)
+
+#: outputs moved into place inside :func:`write_all_or_none` wait here
+_PENDING: contextvars.ContextVar = contextvars.ContextVar("hksmooth_pending_outputs", default=None)
+#: lists that record the outputs moved into place (:func:`record_outputs`)
+_RECORDERS: contextvars.ContextVar = contextvars.ContextVar("hksmooth_output_recorders", default=())
+
+
+@dataclass(frozen=True)
+class _Pending:
+    tmp: str
+    out: Path
+    force: bool
+
+
+def _remove(path) -> None:
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=f".tmp{suffix}", dir=parent)
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
+def _already_exists(out: Path) -> OutputFileError:
+    return OutputFileError(f"output {out}: already exists; use --force to overwrite it or -o to choose another name")
+
+
+def _write_temporary(out: Path, write, suffix: str) -> str:
+    """``write(tmp)`` into a new hidden file beside ``out``; the file is removed if ``write`` fails."""
+    parent = out.parent if str(out.parent) else Path(".")
+    # the temporary name must fit the file system's limit whenever the output name does
+    prefix = f".{out.name[:64]}."
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=f".tmp{suffix}", dir=parent)
     except OSError as exc:
         raise OutputFileError(f"output {out}: cannot create a file in {parent} ({exc.strerror})") from None
     os.close(fd)
@@ -88,13 +138,171 @@ def atomic_write(path, write, *, suffix: str = "") -> Path:
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, out)
     except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        _remove(tmp)
         raise
+    return tmp
+
+
+def _move_into_place(tmp: str, out: Path, force: bool) -> None:
+    """Rename ``tmp`` to ``out``; without ``force`` atomically refuse an existing ``out``.
+
+    The exists-check and the rename are one step: a hard link fails if the
+    name exists (``EEXIST``), whoever created it and whenever.  On file
+    systems without hard links the name is claimed with ``O_CREAT | O_EXCL``
+    and then replaced.  ``tmp`` is gone afterwards, whatever happens.
+    """
+    try:
+        if force:
+            os.replace(tmp, out)
+            return
+        try:
+            os.link(tmp, out)
+        except FileExistsError:
+            raise _already_exists(out) from None
+        except OSError as exc:
+            if exc.errno not in _NO_HARD_LINKS:
+                raise
+            try:
+                fd = os.open(out, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600)
+            except FileExistsError:
+                raise _already_exists(out) from None
+            os.close(fd)
+            try:
+                os.replace(tmp, out)
+            except BaseException:
+                _remove(out)
+                raise
+    finally:
+        _remove(tmp)
+
+
+def _committed(out: Path) -> None:
+    for written in _RECORDERS.get():
+        written.append(out)
     logger.info("wrote %s", out)
+
+
+def atomic_write(path, write, *, suffix: str = "", force: bool = False) -> Path:
+    """Call ``write(tmp_path)`` and move the temporary file onto ``path``.
+
+    Parameters
+    ----------
+    path : str or Path
+        The output file.
+    write : callable
+        ``write(tmp_path)`` writes the whole file to ``tmp_path`` (a new
+        hidden file in the destination directory, so that the final rename is
+        atomic).  If it fails, the temporary file is removed.
+    suffix : str
+        Ending of the temporary name (for writers that choose the format by
+        the suffix, e.g. ``'.nii.gz'``).
+    force : bool
+        Replace an existing ``path``.  Without it an existing file is never
+        replaced: the check and the move are one atomic step, so when two
+        processes write the same new name, one succeeds and the other raises
+        :class:`OutputFileError`.
+
+    Returns
+    -------
+    Path
+
+    Notes
+    -----
+    Inside :func:`write_all_or_none` the temporary file is kept and moved into
+    place together with the other outputs of the block.
+    """
+    out = Path(path)
+    tmp = _write_temporary(out, write, suffix)
+    pending = _PENDING.get()
+    if pending is not None:
+        pending.append(_Pending(tmp, out, bool(force)))
+        return out
+    _move_into_place(tmp, out, bool(force))
+    _committed(out)
     return out
+
+
+@contextlib.contextmanager
+def write_all_or_none():
+    """Write several outputs so that either all of them appear or none.
+
+    Every :func:`atomic_write` (and so every ``save_*`` function of
+    :mod:`hksmooth.io`) inside the block writes its temporary file only; when
+    the block ends normally, all files are moved into place.  If the block
+    raises (or is interrupted), or one of the moves fails (an output created
+    meanwhile by another process), the temporary files are removed and the
+    outputs already moved are taken back: new ones deleted, replaced ones
+    (``force``) restored.
+
+    Examples
+    --------
+    >>> with write_all_or_none():                      # doctest: +SKIP
+    ...     save_nifti(t_map, "group_t.nii.gz")
+    ...     save_nifti(p_map, "group_p.nii.gz")
+    """
+    if _PENDING.get() is not None:  # nested: the outer block decides
+        yield
+        return
+    pending: list = []
+    token = _PENDING.set(pending)
+    try:
+        yield
+    except BaseException:
+        for item in pending:
+            _remove(item.tmp)
+        raise
+    finally:
+        _PENDING.reset(token)
+    _commit_all(pending)
+
+
+def _commit_all(pending) -> None:
+    placed = []  # (out, backup of the file it replaced, or None)
+    try:
+        for k, item in enumerate(pending):
+            backup = None
+            if item.force and os.path.lexists(item.out):
+                backup = f"{item.tmp}.previous"
+                try:
+                    os.link(item.out, backup)
+                except OSError:
+                    backup = None  # no hard links here: a replaced file cannot be restored
+            try:
+                _move_into_place(item.tmp, item.out, item.force)
+            except BaseException:
+                if backup is not None:
+                    _remove(backup)
+                raise
+            placed.append((item.out, backup))
+    except BaseException:
+        for out, backup in reversed(placed):
+            if backup is not None:
+                os.replace(backup, out)
+            else:
+                _remove(out)
+        for item in pending:
+            _remove(item.tmp)
+        raise
+    for out, backup in placed:
+        if backup is not None:
+            _remove(backup)
+        _committed(out)
+
+
+@contextlib.contextmanager
+def record_outputs():
+    """Collect the paths that :func:`atomic_write` moves into place inside the block.
+
+    Yields a list that grows as outputs appear (a command line uses it to say
+    truthfully what an interrupted run left behind).
+    """
+    written: list = []
+    token = _RECORDERS.set(_RECORDERS.get() + (written,))
+    try:
+        yield written
+    finally:
+        _RECORDERS.reset(token)
 
 
 def has_suffix(path, suffixes) -> str:
@@ -118,5 +326,6 @@ def output_suffix(path, allowed, what) -> str:
 
 
 def refuse_existing(out: Path, force: bool):
+    """Early check (before the work of writing): ``out`` exists and ``force`` is not given."""
     if out.exists() and not force:
         raise OutputFileError(f"output {out}: already exists; use --force to overwrite it")

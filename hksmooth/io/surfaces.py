@@ -91,10 +91,13 @@ def _magic(p: Path) -> bytes:
 
 
 def _check_input_file(p: Path, what: str):
-    if not p.exists():
-        raise InputFileError(f"{what} {p}: no such file; check the path")
-    if p.is_dir():
-        raise InputFileError(f"{what} {p}: is a directory; give a file")
+    try:
+        if not p.exists():
+            raise InputFileError(f"{what} {p}: no such file; check the path")
+        if p.is_dir():
+            raise InputFileError(f"{what} {p}: is a directory; give a file")
+    except OSError as exc:  # a name too long, a directory on the way that cannot be searched
+        raise InputFileError(f"{what} {p}: cannot be opened ({exc.strerror or exc}); check the path") from None
 
 
 def _intent_name(code: int) -> str:
@@ -145,20 +148,61 @@ def _surface_from_gifti(p: Path):
     return v, f
 
 
+def _vtk_messages(catcher) -> str:
+    """The first line of each message VTK reported while reading (errors first), joined."""
+    lines = []
+    for event in list(catcher.error_events) + list(catcher.warning_events):
+        text = str(getattr(event, "alert", event)).strip().splitlines()
+        if text and text[0] not in lines:
+            lines.append(text[0])
+    # "Algorithm vtkXReader (0x...) returned failure for request ..." only says that a reader failed
+    specific = [line for line in lines if not line.startswith("Algorithm ")]
+    return "; ".join((specific or lines)[:2])
+
+
+def _read_with_pyvista(p: Path):
+    """``pyvista`` reader of ``p`` with VTK's own output silenced.
+
+    VTK prints its errors and warnings to the terminal (its output window
+    and its logger: a dozen lines for one bad file) and pyvista adds a
+    warning; here they are caught, and returned as one line for the error
+    message.  Returns ``(mesh or None, vtk_messages, exception or None)``.
+    """
+    import contextlib
+    import warnings
+
+    import pyvista as pv
+
+    verbosity = getattr(pv, "vtk_verbosity", None)  # pyvista >= 0.45
+    quiet = verbosity("off") if verbosity is not None else contextlib.nullcontext()
+    mesh, error = None, None
+    with quiet, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pv.VtkErrorCatcher(send_to_logging=False) as catcher:
+            try:
+                mesh = pv.get_reader(str(p)).read()
+            except Exception as exc:
+                error = exc
+    return mesh, _vtk_messages(catcher), error
+
+
 def _surface_from_pyvista(p: Path):
     import pyvista as pv
 
-    try:
-        mesh = pv.read(str(p))
-    except Exception as exc:
-        raise InputFileError(f"mesh {p}: cannot be read ({type(exc).__name__}: {exc})") from None
+    mesh, vtk_says, error = _read_with_pyvista(p)
+    detail = f" (VTK: {vtk_says})" if vtk_says else ""
+    if error is not None:
+        message = " ".join(f"{type(error).__name__}: {error}".split())
+        raise InputFileError(f"mesh {p}: cannot be read ({message}){detail}") from None
+    if mesh is None:
+        raise InputFileError(f"mesh {p}: cannot be read{detail}")
     if not isinstance(mesh, pv.PolyData):
         if hasattr(mesh, "extract_surface"):
             mesh = mesh.extract_surface()
         else:
             raise InputFileError(f"mesh {p}: holds a {type(mesh).__name__}, not a surface")
     if mesh.n_points == 0 or mesh.n_cells == 0:
-        raise InputFileError(f"mesh {p}: no points or cells (empty, corrupt or not a mesh)")
+        raise InputFileError(f"mesh {p}: no points or cells (empty, corrupt or not a mesh){detail}")
     if np.asarray(mesh.faces).size == 0:
         raise InputFileError(f"mesh {p}: has no polygons (only points or lines)")
     if not mesh.is_all_triangles:
@@ -560,7 +604,7 @@ def save_vertex_data(
             shape = (len(a), 1, 1) + ((a.shape[1],) if a.shape[1] > 1 else ())
             img = nib.MGHImage(a.astype(np.float32).reshape(shape), np.eye(4))
             nib.save(img, tmp)
-    return atomic_write(out, write, suffix=suffix or ".fs")
+    return atomic_write(out, write, suffix=suffix or ".fs", force=force)
 
 
 #: suffixes to which a surface can be written (FreeSurfer geometry: lh.* / rh.* names)
@@ -629,7 +673,7 @@ def save_surface(path, vertices, faces, *, meta=None, point_data=None, force: bo
                 for k, val in meta.items():
                     mesh.field_data[k] = [val]
             mesh.save(tmp)
-    return atomic_write(out, write, suffix=suffix or ".fs")
+    return atomic_write(out, write, suffix=suffix or ".fs", force=force)
 
 
 #: suffixes of tetrahedral-mesh outputs (pyvista / VTK unstructured grids)

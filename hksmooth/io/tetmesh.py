@@ -65,4 +65,4 @@ def save_tet_mesh(path, vertices, tets, *, point_data=None, meta=None, force: bo
             grid.field_data[k] = [val]
         grid.save(tmp, binary=True)
 
-    return atomic_write(out, write, suffix=suffix)
+    return atomic_write(out, write, suffix=suffix, force=force)
