@@ -11,6 +11,7 @@ __all__ = [
     "HKSmoothError",
     "DomainError",
     "InputDataError",
+    "MaskError",
     "MemoryBudgetError",
     "ConvergenceError",
 ]
@@ -26,6 +27,37 @@ class DomainError(HKSmoothError):
 
 class InputDataError(HKSmoothError):
     """Values, images or parameters are invalid for the requested operation."""
+
+
+class MaskError(InputDataError):
+    """The mask given for an image cannot be its domain (not binary, empty, another grid).
+
+    ``str(error)`` is the library's message.  Its parts are kept so that a
+    command line can name the mask file and its own option instead of the
+    keyword argument:
+
+    Attributes
+    ----------
+    problem : str
+        What is wrong, e.g. ``'is empty: no voxel is inside the domain'``.
+    remedy : str
+        How to fix it, in words.
+    parameter : str or None
+        The keyword argument the remedy refers to (``'mask_threshold'``), or
+        None.
+    """
+
+    def __init__(self, problem: str, remedy: str = "", *, parameter: str | None = None):
+        self.problem = problem
+        self.remedy = remedy
+        self.parameter = parameter
+        text = f"mask {problem}"
+        if remedy:
+            text += f"; {remedy}" + (f" ({parameter}=...)" if parameter else "")
+        super().__init__(text)
+
+    def __reduce__(self):  # keep the parts when pickled (e.g. sent back by a worker process)
+        return (type(self), (self.problem, self.remedy), {"parameter": self.parameter})
 
 
 class MemoryBudgetError(HKSmoothError):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass
 
@@ -10,7 +11,7 @@ import numpy as np
 
 from ._version import __version__
 from .domains import Domain
-from .errors import DomainError, InputDataError
+from .errors import DomainError, InputDataError, MaskError
 from .heat import fwhm_to_sigma
 from .smoothing import choose_method
 from .solvers.eigen import compute_eigenbasis
@@ -95,47 +96,70 @@ def image_domain_mask(data4: np.ndarray) -> np.ndarray:
     return finite & nonzero
 
 
+def _shape_text(shape) -> str:
+    return "x".join(str(int(n)) for n in shape)
+
+
 def _mask_array(mask, spatial_shape, affine, threshold=None):
     """Mask from an array or a nibabel image, checked against the image grid.
 
     Only 0/1 or boolean values are accepted, unless ``threshold`` is given:
     then the mask is ``values > threshold`` (a probabilistic or label map).
+    Problems raise :class:`~hksmooth.errors.MaskError`.
     """
     import nibabel as nib
 
+    spatial_shape = tuple(int(n) for n in spatial_shape)
+    regrid = "resample the mask onto the image grid"
     if isinstance(mask, nib.spatialimages.SpatialImage):
-        if not np.allclose(mask.affine, affine, atol=1e-4, rtol=1e-6):
-            raise InputDataError(
-                "mask and image have different affines (voxel-to-world transforms); "
-                "resample the mask onto the image grid"
-            )
         m = np.asanyarray(mask.dataobj)
+        same_affine = np.allclose(mask.affine, affine, atol=1e-4, rtol=1e-6)
     else:
         m = np.asarray(mask)
+        same_affine = True
     if m.ndim == 3 and m.shape[2] == 1 and len(spatial_shape) == 2:
         m = m[:, :, 0]
-    if m.shape != tuple(spatial_shape):
-        raise InputDataError(f"mask shape {m.shape} does not match the image's spatial shape {tuple(spatial_shape)}")
+    if m.shape != spatial_shape:
+        also = "" if same_affine else " and a different affine (voxel-to-world transform)"
+        raise MaskError(
+            f"is on another grid: shape {_shape_text(m.shape)}{also}, the image's spatial shape is "
+            f"{_shape_text(spatial_shape)}",
+            regrid,
+        )
+    if not same_affine:
+        raise MaskError(
+            f"has the image's shape {_shape_text(m.shape)} but a different affine (voxel-to-world transform)",
+            regrid,
+        )
     if m.dtype.kind not in "biuf":
-        raise InputDataError(f"mask must be boolean or 0/1 numbers, got dtype {m.dtype}")
+        raise MaskError(f"holds {m.dtype} values", "give a boolean or 0/1 mask")
     if threshold is not None:
         try:
             t = float(threshold)
         except (TypeError, ValueError):
-            raise InputDataError(f"mask threshold must be a finite number, got {threshold!r}") from None
+            t = math.nan
         if not np.isfinite(t):
-            raise InputDataError(f"mask threshold must be a finite number, got {threshold!r}")
+            raise MaskError(f"threshold {threshold!r} is not a finite number", "give a finite threshold",
+                            parameter="mask_threshold")
         m = np.nan_to_num(m.astype(float), nan=-np.inf) > t
+        if not m.any():
+            raise MaskError(f"is empty: no voxel is above the threshold {t:g}", "give a lower threshold",
+                            parameter="mask_threshold")
     elif m.dtype != bool:
-        values = np.unique(m[np.isfinite(m)]) if m.dtype.kind == "f" else np.unique(m)
-        if (m.dtype.kind == "f" and not np.all(np.isfinite(m))) or not np.all(np.isin(values, (0, 1))):
-            raise InputDataError(
-                "mask is not binary (values other than 0 and 1); give a threshold "
-                "(mask_threshold=..., --mask-threshold) or binarise it first"
+        finite = np.isfinite(m) if m.dtype.kind == "f" else np.ones(m.shape, bool)
+        values = np.unique(m[finite])
+        others = values[~np.isin(values, (0, 1))]
+        if not finite.all() or others.size:
+            found = ", ".join(f"{v:g}" for v in others[:3]) + (", ..." if others.size > 3 else "")
+            what = f"values other than 0 and 1 (e.g. {found})" if others.size else "NaN or Inf values"
+            raise MaskError(
+                f"is not binary: {what}",
+                "give a threshold to use the voxels above it, or binarise the mask first",
+                parameter="mask_threshold",
             )
         m = m.astype(bool)
     if not m.any():
-        raise InputDataError("mask is empty: no voxel is inside the domain")
+        raise MaskError("is empty: no voxel is inside the domain", "give a mask with at least one voxel set")
     return m
 
 

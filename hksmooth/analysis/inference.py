@@ -11,6 +11,7 @@ subject.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import time
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InputDataError
+from ..errors import InputDataError, MemoryBudgetError
 
 __all__ = [
     "TAILS",
@@ -28,6 +29,8 @@ __all__ = [
     "permutation_test",
     "two_sample_test",
     "PermutationResult",
+    "PermutationPlan",
+    "plan_permutations",
     "fdr_bh",
 ]
 
@@ -201,10 +204,28 @@ class PermutationResult:
         small for any point to reach ``alpha``.
     alpha : float
     n_perm : int
-        Random permutations (the observed labelling is counted in addition).
+        Relabellings in the null distribution, the observed one not counted
+        (it is added in the p-values): the random permutations drawn, or with
+        ``exact`` all other labellings (``n_labellings - 1``).
     seed : int
+        Seed of the random permutations (unused when ``exact``).
     tail : str
         ``'two-sided'``, ``'greater'`` or ``'less'``.
+    exact : bool
+        True when every distinct labelling was enumerated (there were at most
+        ``n_perm + 1`` of them): the p-values are those of the exact
+        permutation test, with no Monte Carlo error.
+    n_labellings : int or float
+        Distinct labellings of the design, the observed one included: the
+        number of ways to split the subjects into the two groups for
+        :func:`two_sample_test` (``C(N_a + N_b, N_a)``), ``N!`` orderings
+        for :func:`permutation_test`; ``math.inf`` beyond ``2**63``.
+    p_min : float
+        Smallest FWER p-value the test can give, whatever the data: with
+        ``exact``, the fraction of labellings that give the observed
+        statistic for every data set (the observed labelling, and for a
+        two-sided test of equal groups its swap: ``2 / C(2 N_a, N_a)``);
+        otherwise ``1 / (n_perm + 1)``.
     """
 
     t: np.ndarray
@@ -218,6 +239,9 @@ class PermutationResult:
     n_perm: int
     seed: int
     tail: str
+    exact: bool = False
+    n_labellings: int | float = 0
+    p_min: float = math.nan
 
     @property
     def significant(self) -> np.ndarray:
@@ -250,6 +274,127 @@ def _check_perm_args(n_perm, seed, tail, alpha):
     if not 0 < alpha < 1:
         raise InputDataError(f"alpha must lie in (0, 1), got {alpha}")
     return int(n_perm), int(seed), alpha
+
+
+@dataclass(frozen=True)
+class PermutationPlan:
+    """How a permutation test samples the labellings of its design.
+
+    Attributes
+    ----------
+    exact : bool
+        All distinct labellings are enumerated (there are at most
+        ``n_perm + 1``).
+    n_labellings : int or float
+        Distinct labellings, the observed one included (``math.inf`` when
+        there are more than ``2**63``).
+    n_null : int
+        Labellings in the null distribution besides the observed one:
+        ``n_labellings - 1`` when ``exact``, else ``n_perm`` random ones.
+    """
+
+    exact: bool
+    n_labellings: int | float
+    n_null: int
+
+    @property
+    def null_bytes(self) -> int:
+        """Memory of the null distribution of the maximum statistic (8 bytes a labelling)."""
+        return 8 * self.n_null
+
+
+def plan_permutations(n_perm: int, *, n_subjects: int, group_sizes=None, memory_budget=None) -> PermutationPlan:
+    """Decide between the exact and the Monte Carlo permutation test, and check the memory.
+
+    Parameters
+    ----------
+    n_perm : int
+        Random permutations asked for (``>= 1``).
+    n_subjects : int
+        Subjects ``N`` (rows of the data).
+    group_sizes : (int, int), optional
+        ``(N_a, N_b)`` of a two-group design, whose distinct labellings are
+        the ``C(N, N_a)`` splits into the groups; without it the labellings
+        are the ``N!`` orderings of the subjects.
+    memory_budget : int, optional
+        Bytes allowed for the null distribution (default
+        :func:`hksmooth.solvers.eigen.default_memory_budget`:
+        ``HKSMOOTH_MEMORY_BUDGET`` or 4 GiB).
+
+    Returns
+    -------
+    PermutationPlan
+        Exact when the labellings number at most ``n_perm + 1`` (the observed
+        one and ``n_perm`` others): enumerating them costs no more than
+        drawing ``n_perm`` at random, and gives exact p-values.
+
+    Raises
+    ------
+    MemoryBudgetError
+        The null distribution would not fit in the budget (checked before
+        anything is allocated).
+    """
+    from ..solvers.eigen import default_memory_budget
+
+    n_perm = int(n_perm)
+    N = int(n_subjects)
+    if group_sizes is None:
+        log_count = math.lgamma(N + 1)
+        count = (lambda: math.factorial(N))
+    else:
+        na, nb = (int(k) for k in group_sizes)
+        if na < 0 or nb < 0 or na + nb != N:
+            raise InputDataError(f"group sizes {na} + {nb} do not add up to {N} subjects")
+        log_count = math.lgamma(N + 1) - math.lgamma(na + 1) - math.lgamma(nb + 1)
+        count = (lambda: math.comb(N, na))
+    # the count itself only when it is not astronomical (N! of 1000 subjects has 2568 digits)
+    n_labellings = count() if log_count < 63 * math.log(2) else math.inf
+    exact = n_labellings <= n_perm + 1
+    plan = PermutationPlan(
+        exact=exact,
+        n_labellings=n_labellings,
+        n_null=int(n_labellings) - 1 if exact else n_perm,
+    )
+    budget = default_memory_budget() if memory_budget is None else int(memory_budget)
+    if plan.null_bytes > budget:
+        raise MemoryBudgetError(
+            f"{plan.n_null} permutations need {_gib(plan.null_bytes)} for the null distribution of the maximum "
+            f"statistic (8 bytes each), more than the memory budget of {_gib(budget)}; use at most "
+            f"{budget // 8} permutations (HKSMOOTH_MEMORY_BUDGET raises the budget)"
+        )
+    return plan
+
+
+def _gib(n_bytes: int) -> str:
+    return f"{n_bytes / 1024**3:.3g} GiB" if n_bytes >= 1024**3 else f"{n_bytes / 1024**2:.3g} MiB"
+
+
+def _labellings(plan: PermutationPlan, N: int, group_sizes, rng, batch: int):
+    """Batches ``(b, N)`` of permutations: row ``k`` holds the subject placed at position ``k``.
+
+    Exact: every distinct labelling but the observed (identity) one, in a
+    fixed order; for two groups one representative per split (the subjects
+    of group A first).  Otherwise ``plan.n_null`` random permutations.
+    """
+    if not plan.exact:
+        done = 0
+        while done < plan.n_null:
+            b = min(batch, plan.n_null - done)
+            yield rng.permuted(np.tile(np.arange(N), (b, 1)), axis=1)
+            done += b
+        return
+    if group_sizes is None:
+        source = itertools.permutations(range(N))
+    else:
+        na = int(group_sizes[0])
+        everyone = set(range(N))
+        source = (tuple(a) + tuple(sorted(everyone.difference(a))) for a in itertools.combinations(range(N), na))
+    next(source)  # the identity comes first: the observed labelling
+    while True:
+        rows = list(itertools.islice(source, batch))
+        if not rows:
+            return
+        yield np.asarray(rows, dtype=np.intp)
 
 
 def _t_pvalue(t, df, tail):
@@ -289,7 +434,10 @@ def permutation_test(
     contrast : array_like, shape (p,)
     n_perm : int
         Number of random permutations (``>= 1``); the observed labelling is
-        added, so p-values are multiples of ``1 / (n_perm + 1)``.
+        added, so p-values are multiples of ``1 / (n_perm + 1)``.  When the
+        design has at most ``n_perm + 1`` distinct labellings (``N!``
+        orderings here; see :func:`plan_permutations`), all of them are
+        enumerated instead: the exact permutation test.
     seed : int
         Seed of ``numpy.random.default_rng`` for the permutations.
     tail : {'two-sided', 'greater', 'less'}
@@ -299,12 +447,35 @@ def permutation_test(
     Returns
     -------
     PermutationResult
+        With ``exact``, ``n_labellings`` and ``p_min``, the smallest FWER
+        p-value this design can give.
+
+    Raises
+    ------
+    MemoryBudgetError
+        The null distribution (8 bytes a permutation) would exceed the memory
+        budget; checked before anything is allocated.
     """
     n_perm, seed, alpha = _check_perm_args(n_perm, seed, tail, alpha)
     Y = _check_group_data(data, "data", min_rows=2)
+    X, c, pinv, df = _check_design(design, contrast, Y.shape[0])
+    plan = plan_permutations(n_perm, n_subjects=Y.shape[0])
+    return _run_permutations(Y, X, c, pinv, df, plan, seed=seed, tail=tail, alpha=alpha)
+
+
+#: seed of the generic probe data that find the labellings equivalent to the observed one
+_PROBE_SEED = 20240917
+
+
+def _run_permutations(Y, X, c, pinv, df, plan, *, seed, tail, alpha, group_sizes=None) -> PermutationResult:
     N, n = Y.shape
-    X, c, pinv, df = _check_design(design, contrast, N)
     t0 = time.perf_counter()
+    if plan.exact:
+        # Two columns of generic (random) data ride along: a labelling whose
+        # statistics equal the observed ones on them gives the observed
+        # statistic for every data set (the functions differ elsewhere on a
+        # set of measure zero), which bounds the smallest attainable p.
+        Y = np.hstack([Y, np.random.default_rng(_PROBE_SEED).standard_normal((N, 2))])
     u = c @ pinv  # effect = u @ Y
     q = float(u @ u)  # c.T (X.T X)^+ c
     Ux, sx, _ = np.linalg.svd(X, full_matrices=False)
@@ -319,8 +490,9 @@ def permutation_test(
     total = np.einsum("ij,ij->j", Rz, Rz)
 
     resid = Y - Q @ (Q.T @ Y)
-    t_obs, _ = _t_from(u @ Y, np.einsum("ij,ij->j", resid, resid), df, q)
-    stat_obs = _stat(t_obs, tail)
+    t_all, _ = _t_from(u @ Y, np.einsum("ij,ij->j", resid, resid), df, q)
+    stat_all = _stat(t_all, tail)
+    t_obs, stat_obs, stat_probe = t_all[:n], stat_all[:n], stat_all[n:]
 
     # For a permutation P the refitted data are Yz + P Rz.  Since Yz lies in
     # col(X), the effect is u P Rz + u Yz and the residual sum of squares is
@@ -328,48 +500,54 @@ def permutation_test(
     # (r + 1) x N matrix [u; Q.T] P with Rz per permutation, O(r N n).
     W = np.vstack([u[None, :], Q.T])  # (r + 1, N)
     r1 = W.shape[0]
+    n_cols = Y.shape[1]
+    n_null = plan.n_null
     rng = np.random.default_rng(seed)
-    batch = int(max(1, min(n_perm, _BLOCK_BYTES // (8 * r1 * n))))
-    max_null = np.empty(n_perm)
+    batch = int(max(1, min(max(n_null, 1), _BLOCK_BYTES // (8 * r1 * n_cols))))
+    max_null = np.empty(n_null)
+    n_equivalent = 1  # the observed labelling
     done = 0
-    while done < n_perm:
-        b = min(batch, n_perm - done)
-        perms = rng.permuted(np.tile(np.arange(N), (b, 1)), axis=1)  # (b, N)
+    for perms in _labellings(plan, N, group_sizes, rng, batch):
+        b = perms.shape[0]
         inv = np.argsort(perms, axis=1)
         WP = W[:, inv].transpose(1, 0, 2).reshape(b * r1, N)  # rows of W P, permutation by permutation
-        prod = (WP @ Rz).reshape(b, r1, n)
-        eff = prod[:, 0] + base_effect  # (b, n)
+        prod = (WP @ Rz).reshape(b, r1, n_cols)
+        eff = prod[:, 0] + base_effect  # (b, n_cols)
         fitted = prod[:, 1:]
         rss = np.maximum(total - np.einsum("brj,brj->bj", fitted, fitted), 0.0)
         t_b, _ = _t_from(eff, rss, df, q)
         s_b = _stat(t_b, tail)
-        max_null[done : done + b] = s_b.max(axis=1)
+        max_null[done : done + b] = s_b[:, :n].max(axis=1)
+        if plan.exact:
+            same = np.abs(s_b[:, n:] - stat_probe) <= 1e-9 * np.maximum(1.0, np.abs(stat_probe))
+            n_equivalent += int(np.sum(same.all(axis=1)))
         done += b
     # p_fwer(p) = (1 + #{b : max_b >= stat(p)}) / (n_perm + 1)
     # ties (a relabelling equivalent to the observed one gives the same
     # statistic up to rounding) count as exceedances
     sorted_null = np.sort(max_null)
     tie = 1e-10 * np.maximum(1.0, np.abs(stat_obs))
-    count = n_perm - np.searchsorted(sorted_null, stat_obs - tie, side="left")
-    p_fwer = (1.0 + count) / (n_perm + 1.0)
+    count = n_null - np.searchsorted(sorted_null, stat_obs - tie, side="left")
+    p_fwer = (1.0 + count) / (n_null + 1.0)
     # p_fwer <= alpha  <=>  count <= K  <=>  stat > the (K+1)-th largest null maximum
-    K = int(math.floor(alpha * (n_perm + 1) + 1e-9)) - 1
-    threshold = float(sorted_null[n_perm - K - 1]) if K >= 0 else math.inf
+    K = int(math.floor(alpha * (n_null + 1) + 1e-9)) - 1
+    threshold = float(sorted_null[n_null - K - 1]) if K >= 0 else math.inf
     p_unc = _t_pvalue(t_obs, df, tail)
     p_fdr = fdr_bh(p_unc)
+    p_min = n_equivalent / (n_null + 1.0)
     logger.info(
-        "permutation test: %d subjects, %d points, df %d, %d permutations (seed %d, %s): "
-        "max stat %.4g, FWER threshold %.4g at alpha %g, %d significant points, %.3f s",
+        "permutation test: %d subjects, %d points, df %d, %s (%s): "
+        "max stat %.4g, FWER threshold %.4g at alpha %g, %d significant points, smallest attainable p %.4g, %.3f s",
         N,
         n,
         df,
-        n_perm,
-        seed,
+        f"exact, all {plan.n_labellings} labellings" if plan.exact else f"{n_null} random permutations (seed {seed})",
         tail,
         float(stat_obs.max()),
         threshold,
         alpha,
         int(np.sum(p_fwer <= alpha)),
+        p_min,
         time.perf_counter() - t0,
     )
     return PermutationResult(
@@ -381,9 +559,12 @@ def permutation_test(
         max_null=max_null,
         threshold=threshold,
         alpha=alpha,
-        n_perm=n_perm,
+        n_perm=n_null,
         seed=seed,
         tail=tail,
+        exact=plan.exact,
+        n_labellings=plan.n_labellings,
+        p_min=p_min,
     )
 
 
@@ -392,7 +573,11 @@ def two_sample_test(a, b, *, n_perm: int = 1000, seed: int = 0, tail: str = "two
 
     The design is the two group indicators with contrast ``(1, -1)``; the t
     statistic equals :func:`two_sample_t` and the permutations relabel the
-    subjects (see :func:`permutation_test`).
+    subjects (see :func:`permutation_test`).  When there are at most
+    ``n_perm + 1`` ways to split the subjects into groups of ``N_a`` and
+    ``N_b`` (``C(N_a + N_b, N_a)``: 70 for 4 and 4 subjects), every split is
+    enumerated once: the exact test, whose FWER p-values are multiples of
+    ``1 / C(N_a + N_b, N_a)`` and at least ``p_min`` of the result.
 
     Parameters
     ----------
@@ -405,7 +590,7 @@ def two_sample_test(a, b, *, n_perm: int = 1000, seed: int = 0, tail: str = "two
     -------
     PermutationResult
     """
-    _check_perm_args(n_perm, seed, tail, alpha)
+    n_perm, seed, alpha = _check_perm_args(n_perm, seed, tail, alpha)
     A = _check_group_data(a, "group A", min_rows=2)
     B = _check_group_data(b, "group B", min_rows=2)
     if A.shape[1] != B.shape[1]:
@@ -414,7 +599,10 @@ def two_sample_test(a, b, *, n_perm: int = 1000, seed: int = 0, tail: str = "two
     X = np.zeros((na + nb, 2))
     X[:na, 0] = 1.0
     X[na:, 1] = 1.0
-    return permutation_test(np.vstack([A, B]), X, [1.0, -1.0], n_perm=n_perm, seed=seed, tail=tail, alpha=alpha)
+    Y = np.vstack([A, B])
+    X, c, pinv, df = _check_design(X, [1.0, -1.0], na + nb)
+    plan = plan_permutations(n_perm, n_subjects=na + nb, group_sizes=(na, nb))
+    return _run_permutations(Y, X, c, pinv, df, plan, seed=seed, tail=tail, alpha=alpha, group_sizes=(na, nb))
 
 
 def fdr_bh(p_values) -> np.ndarray:
