@@ -4,27 +4,37 @@
 A first argument naming a registered subcommand (see ``SUBCOMMANDS``) runs
 that subcommand instead; anything else is taken as the image path.
 
-Exit codes: 0 success, 2 bad usage or bad input (one line on stderr naming the
-file, the problem and the fix), 1 internal failure.
+Exit codes: 0 success, 2 bad usage or bad input (one line on stderr,
+``hksmooth: error: ...``, naming the file, the problem and the fix), 1 internal
+failure, 130 interrupted (SIGINT), 143 terminated (SIGTERM); an interrupted or
+terminated run removes its temporary files and leaves each command's outputs
+complete or absent.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
 import math
+import re
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
 import hksmooth
-from hksmooth.errors import HKSmoothError
-from hksmooth.io import check_output_path, load_nifti, nifti_suffix, save_nifti
+from hksmooth.errors import HKSmoothError, MaskError
+from hksmooth.io import check_output_path, load_nifti, nifti_suffix, record_outputs, save_nifti, write_all_or_none
 
 __all__ = [
     "main",
+    "error_line",
+    "mask_message",
+    "Terminated",
     "SUBCOMMANDS",
     "register_subcommand",
     "add_method_arguments",
@@ -52,7 +62,37 @@ def register_subcommand(name, build, run):
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # raise instead of exiting, so main() returns a code
-        raise UsageError(f"{self.prog}: {message} (see {self.prog} --help)")
+        raise UsageError(f"{message} (see {self.prog} --help)")
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread like SIGINT's KeyboardInterrupt so that cleanup runs."""
+
+
+#: the one form of every error line
+ERROR_PREFIX = "hksmooth: error: "
+
+# "hksmooth: ", "hksmooth ttest: ", "hksmooth: error: " at the start of a message
+_PREFIX = re.compile(r"^hksmooth(?: [a-z][\w-]*)?:\s*(?:error:\s*)?")
+
+
+def error_line(message) -> str:
+    """``message`` as the one stderr line of a failed command: ``hksmooth: error: ...``.
+
+    Whitespace (newlines of third-party messages included) is collapsed and a
+    prefix the message already has (``hksmooth ttest: ...``) is replaced, so
+    every command reports errors in the same form.
+    """
+    text = " ".join(str(message).split())
+    return ERROR_PREFIX + _PREFIX.sub("", text, count=1)
+
+
+#: file-system errors that are the user's to fix (exit 2, not an internal error)
+_USER_OS_ERRORS = frozenset(
+    getattr(errno, name) for name in
+    ("EACCES", "EPERM", "ENOENT", "ENOTDIR", "EISDIR", "ENAMETOOLONG", "EROFS", "ENOSPC", "EDQUOT", "ELOOP", "EEXIST")
+    if hasattr(errno, name)
+)
 
 
 def positive_float(text: str) -> float:
@@ -128,9 +168,18 @@ def add_basis_cache_arguments(p, *, cache_dir: bool = True):
         p.add_argument("--cache-dir", help="cache directory (default $HKSMOOTH_CACHE_DIR, else ~/.cache/hksmooth)")
 
 
+def _usage() -> str:
+    subcommands = ",".join(sorted(SUBCOMMANDS))
+    return (
+        "%(prog)s [-h] [--version] IMAGE (--sigma S | --fwhm F) [options]\n"
+        f"       %(prog)s {{{subcommands}}} ...   (%(prog)s SUBCOMMAND --help: its options)"
+    )
+
+
 def _smooth_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="hksmooth",
+        usage=_usage(),
         description=(
             "Heat-kernel smoothing of a NIfTI image inside a domain (a mask, or the finite "
             "nonzero voxels). sigma is diffusion time in the image's units squared (mm^2); "
@@ -151,7 +200,12 @@ def _smooth_parser() -> argparse.ArgumentParser:
         type=float,
         help="use MASK > T as the domain (for a probability or label map; without it the mask must be 0/1)",
     )
-    p.add_argument("-o", "--output", help="output file (default: IMAGE_hksmooth-sigma<S>.nii[.gz] beside the input)")
+    p.add_argument(
+        "-o",
+        "--output",
+        help="output file (default: IMAGE_hksmooth-sigma<S>.nii[.gz] in the current directory, named after the "
+        "input file; the path written is printed)",
+    )
     p.add_argument("--bc", choices=("neumann", "dirichlet"), default="neumann", help="boundary condition (default neumann)")
     add_method_arguments(p)
     p.add_argument(
@@ -192,9 +246,10 @@ def _smooth_parser() -> argparse.ArgumentParser:
 
 
 def _default_output(image: Path, tag: str) -> Path:
+    """``STEM_hksmooth-TAG.nii[.gz]`` in the current directory (never beside an input that may be read-only)."""
     suffix = nifti_suffix(image) or ".nii.gz"
     stem = image.name[: len(image.name) - len(suffix)] if nifti_suffix(image) else image.stem
-    return image.with_name(f"{stem}_hksmooth-{tag}{suffix}")
+    return Path(f"{stem}_hksmooth-{tag}{suffix}")
 
 
 def _progress_only(record: logging.LogRecord) -> bool:
@@ -284,31 +339,28 @@ def _run_smooth(args) -> int:
             progress=_progress_printer(args.verbose > 0 or sys.stderr.isatty()),
             **tet_options,
         )
+    except MaskError as exc:
+        raise HKSmoothError(mask_message(args.mask, exc, {"mask_threshold": "--mask-threshold T"})) from None
     except HKSmoothError as exc:
         raise HKSmoothError(f"image {image}: {exc}") from None
     report = result.hksmooth_report
-    if mesh_out is not None:
-        from hksmooth.io import save_tet_mesh
+    with write_all_or_none():  # the NIfTI and the mesh: both or neither
+        if mesh_out is not None:
+            from hksmooth.io import save_tet_mesh
 
-        mesh_existed = mesh_out.exists()
-        dom = result.hksmooth_domain
-        vals = result.hksmooth_vertex_values
-        names = ["smoothed"] if vals.shape[1] == 1 else [f"smoothed_{j:04d}" for j in range(vals.shape[1])]
-        save_tet_mesh(
-            mesh_out,
-            dom.points,
-            dom.tets,
-            point_data={name: vals[:, j] for j, name in enumerate(names)},
-            meta={"sigma": report.sigma, "bc": report.bc, "method": report.method, "mass": report.mass,
-                  "source": str(image)},
-            force=args.force,
-        )
-    try:
+            dom = result.hksmooth_domain
+            vals = result.hksmooth_vertex_values
+            names = ["smoothed"] if vals.shape[1] == 1 else [f"smoothed_{j:04d}" for j in range(vals.shape[1])]
+            save_tet_mesh(
+                mesh_out,
+                dom.points,
+                dom.tets,
+                point_data={name: vals[:, j] for j, name in enumerate(names)},
+                meta={"sigma": report.sigma, "bc": report.bc, "method": report.method, "mass": report.mass,
+                      "source": str(image)},
+                force=args.force,
+            )
         save_nifti(result, out, force=args.force)
-    except BaseException:
-        if mesh_out is not None and not mesh_existed and mesh_out.exists():
-            mesh_out.unlink()  # nothing half-written: both outputs or neither
-        raise
     logging.getLogger("hksmooth").info(
         "done in %.2f s: %s (method %s, sigma %g, bc %s)",
         time.perf_counter() - t_start,
@@ -321,6 +373,20 @@ def _run_smooth(args) -> int:
     return EXIT_OK
 
 
+def mask_message(mask_path, exc: MaskError, flags: dict) -> str:
+    """The CLI's words for a library :class:`~hksmooth.errors.MaskError`: the mask file, and flags, not keywords.
+
+    ``flags`` maps the library's keyword arguments to this command's options
+    (``{"mask_threshold": "--mask-threshold T"}``).
+    """
+    text = f"mask {mask_path}: {exc.problem}"
+    if exc.remedy:
+        text += f"; {exc.remedy}"
+        if exc.parameter in flags:
+            text += f" ({flags[exc.parameter]})"
+    return text
+
+
 def _load_subcommands():
     """Import the subcommand modules that exist (each calls :func:`register_subcommand`)."""
     import importlib
@@ -331,43 +397,75 @@ def _load_subcommands():
         importlib.import_module(f"hksmooth_cli.{name}")
 
 
+def _raise_terminated(signum, frame):
+    raise Terminated()
+
+
+def _interrupted(exc: KeyboardInterrupt, written) -> int:
+    what = "terminated" if isinstance(exc, Terminated) else "interrupted"
+    if written:
+        left = f"{len(written)} complete output(s) were written before: {', '.join(str(p) for p in written)}"
+    else:
+        left = "no output written"
+    print(error_line(f"{what}; {left}"), file=sys.stderr)
+    return 143 if isinstance(exc, Terminated) else 130
+
+
 def main(argv=None) -> int:
-    """Run the command line; returns the exit code (also used by the console script)."""
+    """Run the command line; returns the exit code (also used by the console script).
+
+    SIGTERM is handled like SIGINT while it runs (in the main thread): the
+    temporary files of unfinished outputs are removed before it returns.
+    """
     argv = list(sys.argv[1:] if argv is None else argv)
     _load_subcommands()
     verbose = sum(a.count("v") for a in argv if a.startswith("-") and not a.startswith("--") and set(a[1:]) == {"v"})
     verbose += argv.count("--verbose")
     handler = setup_logging(verbose)
+    previous_sigterm = None
+    if threading.current_thread() is threading.main_thread():
+        previous_sigterm = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
-        if argv and argv[0] in SUBCOMMANDS:
-            build, run = SUBCOMMANDS[argv[0]]
-            parser = _Parser(prog=f"hksmooth {argv[0]}")
-            build(parser)
-            args = parser.parse_args(argv[1:])
-            return int(run(args))
-        parser = _smooth_parser()
-        args = parser.parse_args(argv)
-        return _run_smooth(args)
+        with record_outputs() as written:
+            try:
+                if argv and argv[0] in SUBCOMMANDS:
+                    build, run = SUBCOMMANDS[argv[0]]
+                    parser = _Parser(prog=f"hksmooth {argv[0]}")
+                    build(parser)
+                    args = parser.parse_args(argv[1:])
+                    return int(run(args))
+                parser = _smooth_parser()
+                args = parser.parse_args(argv)
+                return _run_smooth(args)
+            except KeyboardInterrupt as exc:
+                return _interrupted(exc, written)
     except SystemExit as exc:  # --help / --version
         return int(exc.code or 0) if isinstance(exc.code, int) or exc.code is None else EXIT_USAGE
-    except UsageError as exc:
-        print(str(exc), file=sys.stderr)
+    except (UsageError, HKSmoothError) as exc:
+        print(error_line(exc), file=sys.stderr)
         return EXIT_USAGE
-    except HKSmoothError as exc:
-        print(f"hksmooth: error: {exc}", file=sys.stderr)
+    except OSError as exc:
+        if exc.errno not in _USER_OS_ERRORS:
+            return _internal_error(exc)
+        # a file the user named cannot be read or written: their problem to fix, one line
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(error_line(f"{where}{exc.strerror or exc}; check the path and its permissions"), file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("hksmooth: interrupted; no output written", file=sys.stderr)
-        return 130
     except Exception as exc:  # internal failure
-        logging.getLogger("hksmooth").debug("internal error", exc_info=True)
-        print(
-            f"hksmooth: internal error: {type(exc).__name__}: {exc} (run with -vv for a traceback; please report it)",
-            file=sys.stderr,
-        )
-        return EXIT_INTERNAL
+        return _internal_error(exc)
     finally:
+        if previous_sigterm is not None:
+            signal.signal(signal.SIGTERM, previous_sigterm)
         logging.getLogger("hksmooth").removeHandler(handler)
+
+
+def _internal_error(exc: Exception) -> int:
+    logging.getLogger("hksmooth").debug("internal error", exc_info=True)
+    print(
+        error_line(f"internal error: {type(exc).__name__}: {exc} (run with -vv for a traceback; please report it)"),
+        file=sys.stderr,
+    )
+    return EXIT_INTERNAL
 
 
 if __name__ == "__main__":  # pragma: no cover

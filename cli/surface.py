@@ -73,7 +73,8 @@ def build(p):
         "--output",
         help="output file; the format follows the suffix: .func.gii/.shape.gii, .vtk/.vtp, .npy, .csv/.tsv/.txt, "
         ".mgh/.mgz, lh.* (FreeSurfer); with --data coords a surface (.surf.gii, .vtk, .ply, ..., lh.*). "
-        "Default: beside the data, DATA_hksmooth-sigma<S>",
+        "Default: DATA_hksmooth-sigma<S> (MESH_hksmooth-sigma<S> with --data coords) in the current directory, "
+        "named after the input file; the path written is printed",
     )
     p.add_argument("--bc", choices=("neumann", "dirichlet"), default="neumann", help="boundary condition on open surfaces (default neumann)")
     add_method_arguments(p)
@@ -111,11 +112,15 @@ def _freesurfer_style(path: Path) -> bool:
 
 
 def default_output(source: Path, tag: str, *, surface: bool) -> Path:
-    """Output name beside ``source``: ``STEM_hksmooth-TAG`` plus a writable suffix."""
+    """Output name in the current directory: ``STEM_hksmooth-TAG`` plus a writable suffix.
+
+    Never beside ``source``, which may lie in a read-only or installed
+    package's data folder (nilearn's fsaverage, a shared study directory).
+    """
     stem, suffix = _split_name(source)
     low = suffix.lower()
     if _freesurfer_style(source):
-        return source.with_name(f"{source.name}_hksmooth-{tag}")
+        return Path(f"{source.name}_hksmooth-{tag}")
     if surface:
         if low == ".gii.gz" or low.endswith(".gii"):
             low = ".surf.gii"
@@ -126,7 +131,7 @@ def default_output(source: Path, tag: str, *, surface: bool) -> Path:
             low = ".func.gii"
         elif not low or not any(low.endswith(s) for s in VERTEX_OUTPUT_SUFFIXES):
             low = ".func.gii"
-    return source.with_name(f"{stem}_hksmooth-{tag}{low}")
+    return Path(f"{stem}_hksmooth-{tag}{low}")
 
 
 def check_output_kind(out: Path, *, surface: bool):

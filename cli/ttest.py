@@ -33,8 +33,9 @@ from hksmooth.io import (
     nifti_suffix,
     save_nifti,
     save_vertex_data,
+    write_all_or_none,
 )
-from hksmooth.analysis.inference import TAILS, two_sample_test
+from hksmooth.analysis.inference import TAILS, plan_permutations, two_sample_test
 
 from .main import (
     EXIT_OK,
@@ -70,7 +71,8 @@ def build(p):
     p.description = (
         "Two-sample t-test of heat-kernel smoothed images inside a mask, with family-wise error "
         "correction by the permutation distribution of the maximum statistic and Benjamini-Hochberg "
-        "FDR. Writes OUT_PREFIX_t, _p (uncorrected), _pfwer and _pfdr maps (NaN outside the mask)."
+        "FDR. Writes OUT_PREFIX_t, _p (uncorrected), _pfwer and _pfdr maps (NaN outside the mask): all four or, "
+        "if the run fails or is interrupted, none."
     )
     p.epilog = (
         "Examples: hksmooth ttest --a a1.nii.gz a2.nii.gz a3.nii.gz --b b1.nii.gz b2.nii.gz b3.nii.gz "
@@ -87,7 +89,13 @@ def build(p):
     bw.add_argument("--sigma", type=positive_float, help="bandwidth as diffusion time (units^2)")
     bw.add_argument("--fwhm", type=positive_float, help="bandwidth as full width at half maximum (units)")
     p.add_argument("-o", "--output", required=True, metavar="OUT_PREFIX", help="prefix of the output maps")
-    p.add_argument("--n-perm", type=positive_int, default=1000, help="random permutations (default 1000)")
+    p.add_argument(
+        "--n-perm",
+        type=positive_int,
+        default=1000,
+        help="random permutations (default 1000); when the subjects can be split into the two groups in at most "
+        "N_PERM + 1 ways (70 for 4 + 4 subjects), all splits are enumerated instead: an exact test",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the permutations (default 0)")
     p.add_argument("--tail", choices=TAILS, default="two-sided", help="alternative hypothesis (default two-sided)")
     p.add_argument("--alpha", type=_alpha, default=0.05, help="level reported in the summary (default 0.05)")
@@ -216,7 +224,8 @@ def _load_volumes(args, groups, outputs):
 
     def write(key, path, map_values, meta):
         vol = domain.to_volume(map_values, fill=np.nan).reshape(mask_data.shape)
-        descrip = f"hksmooth ttest {key}: sigma={meta['sigma']:.6g} nperm={meta['n_perm']} seed={meta['seed']}"
+        sampled = f"exact={meta['n_labellings']}" if meta["exact"] else f"nperm={meta['n_perm']} seed={meta['seed']}"
+        descrip = f"hksmooth ttest {key}: sigma={meta['sigma']:.6g} {sampled}"
         save_nifti(_map_image(template, vol, descrip), path, force=args.force)
 
     return domain, values, where, write, "voxels"
@@ -264,13 +273,15 @@ def run(args) -> int:
     t_start = time.perf_counter()
     log = logging.getLogger("hksmooth")
     groups = _check_groups(args)
+    na, nb = len(groups["A"]), len(groups["B"])
+    # the size of the permutation test (and its memory) is known before anything is read
+    plan = plan_permutations(args.n_perm, n_subjects=na + nb, group_sizes=(na, nb))
     sigma = resolve_sigma(args.sigma, args.fwhm)
     outputs = _output_paths(args.output, args.suffix, Path(args.mask) if args.mask else None)
 
     # ---- read and check everything before writing anything
     loader = _load_volumes if args.mask else _load_vertex_data
     domain, values, where, write, unit = loader(args, groups, outputs)
-    na, nb = len(groups["A"]), len(groups["B"])
     log.info("%d + %d subjects, %d %s (%d pieces), sigma %g", na, nb, domain.n_points, unit, domain.n_components, sigma)
 
     # ---- smooth every subject with one operator, test
@@ -294,12 +305,15 @@ def run(args) -> int:
         "n_a": na,
         "n_b": nb,
         "df": result.df,
-        "n_perm": args.n_perm,
+        "n_perm": result.n_perm,
+        "exact": result.exact,
+        "n_labellings": result.n_labellings,
         "seed": args.seed,
         "smoothing": method,
     }
-    for key, path in outputs.items():
-        write(key, path, getattr(result, MAP_NAMES[key][0]), meta)
+    with write_all_or_none():  # four complete maps, or none
+        for key, path in outputs.items():
+            write(key, path, getattr(result, MAP_NAMES[key][0]), meta)
 
     stat = np.abs(result.t) if args.tail == "two-sided" else (result.t if args.tail == "greater" else -result.t)
     peak = int(np.argmax(stat))
@@ -313,8 +327,21 @@ def run(args) -> int:
         f"peak t {result.t[peak]:.4f} at {where(peak)}, p uncorrected {result.p_uncorrected[peak]:.3g}, "
         f"p FWER {result.p_fwer[peak]:.4g}"
     )
+    if result.exact:
+        print(
+            f"exact permutation test: all {result.n_labellings} ways to split {na} + {nb} subjects into the groups "
+            f"(at most --n-perm {args.n_perm} + 1); smallest attainable p FWER {result.p_min:.4g}"
+        )
+        sampled = f"exact, {result.n_labellings} labellings"
+    else:
+        sampled = f"{result.n_perm} permutations, seed {args.seed}"
+    if result.p_min > args.alpha:
+        log.warning(
+            "no %s can be significant at FWER %g: the smallest attainable p is %.4g (%s); "
+            "more subjects are needed", unit, args.alpha, result.p_min, sampled,
+        )
     print(
-        f"FWER {args.alpha:g} ({args.n_perm} permutations, seed {args.seed}): threshold {result.threshold:.4f}, "
+        f"FWER {args.alpha:g} ({sampled}): threshold {result.threshold:.4f}, "
         f"{n_fwer} significant {unit}; FDR {args.alpha:g}: {n_fdr} {unit}"
     )
     for key, path in outputs.items():

@@ -29,11 +29,13 @@ reproduces byte-identical files.
 
 Usage::
 
-    python examples/make_sample_data.py                 # writes examples/data/
+    python examples/make_sample_data.py                 # regenerates examples/data/
     python examples/make_sample_data.py --out /tmp/d    # another directory
-    python examples/make_sample_data.py --force         # overwrite existing files
+    python examples/make_sample_data.py --force         # replace files that differ
 
-Existing files are never overwritten without ``--force``.
+Files identical to the generated samples (header, affine and data) are left
+as they are, so the plain call succeeds on the shipped samples; a file that
+differs is refused (exit 2) unless ``--force`` is given.
 """
 
 from __future__ import annotations
@@ -243,28 +245,46 @@ def build_samples():
     }
 
 
+def same_image(path: Path, img: nib.Nifti1Image) -> bool:
+    """True when ``path`` holds exactly ``img``: header, affine, dtype and data."""
+    try:
+        old = nib.load(str(path))
+        return (
+            old.header.binaryblock == img.header.binaryblock
+            and np.array_equal(old.affine, img.affine)
+            and np.asanyarray(old.dataobj).dtype == np.asanyarray(img.dataobj).dtype
+            and np.array_equal(np.asanyarray(old.dataobj), np.asanyarray(img.dataobj))
+        )
+    except Exception:  # unreadable, truncated, not NIfTI: not the same
+        return False
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output directory (default {DEFAULT_OUT})")
-    parser.add_argument("--force", action="store_true", help="overwrite existing files")
+    parser.add_argument("--force", action="store_true", help="replace existing files that differ from the samples")
     args = parser.parse_args(argv)
 
     out = args.out
-    targets = [out / name for name in FILENAMES]
-    existing = [p for p in targets if p.exists()]
-    if existing and not args.force:
+    images = build_samples()  # compute everything before writing anything
+    # regenerating the shipped samples is checking them: identical files stay as they are
+    unchanged = [name for name in FILENAMES if (out / name).exists() and same_image(out / name, images[name])]
+    differ = [out / name for name in FILENAMES if (out / name).exists() and name not in unchanged]
+    if differ and not args.force:
         print(
-            f"make_sample_data: refusing to overwrite {', '.join(str(p) for p in existing)}; "
-            "use --force to replace them or --out DIR to write elsewhere",
+            f"make_sample_data: error: {', '.join(str(p) for p in differ)} differ from the samples this script "
+            "makes; use --force to replace them, or --out DIR to write elsewhere",
             file=sys.stderr,
         )
-        return 1
+        return 2
     out.mkdir(parents=True, exist_ok=True)
 
-    images = build_samples()  # compute everything before writing anything
     for name in FILENAMES:
         path = out / name
         img = images[name]
+        if name in unchanged:
+            print(f"unchanged {path}  (identical to the generated sample)")
+            continue
         write_atomic(img, path)
         data = np.asanyarray(img.dataobj)
         digest = hashlib.sha256(path.read_bytes()).hexdigest()[:12]

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import nibabel as nib
 import numpy as np
+import pytest
 
 from hksmooth_cli.main import main
 
@@ -37,3 +38,11 @@ def run_cli(argv, capsys):
     code = main([str(a) for a in argv])
     captured = capsys.readouterr()
     return code, captured.out, captured.err
+
+
+@pytest.fixture(autouse=True)
+def in_tmp_cwd(tmp_path, monkeypatch):
+    """Run every command-line test in its own temporary directory: outputs named
+    by default land in the current directory, never in the source tree."""
+    monkeypatch.chdir(tmp_path)
+    return tmp_path

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import hksmooth
+from clihelpers import in_tmp_cwd  # noqa: F401 (autouse: outputs stay in tmp_path)
 from clihelpers import default_affine as _affine
 from clihelpers import list_files as _files
 from clihelpers import run_cli as _run
@@ -39,8 +40,8 @@ def test_smooth_3d_keeps_header_affine_and_outside(volume, tmp_path, capsys):
     path, data, m = volume
     code, out, err = _run([path, "--sigma", "0.5"], capsys)
     assert code == 0, err
-    result = tmp_path / "vol_hksmooth-sigma0.5.nii.gz"
-    assert out.strip() == str(result)
+    result = tmp_path / "vol_hksmooth-sigma0.5.nii.gz"  # the current directory (in_tmp_cwd)
+    assert out.strip() == result.name
     img = nib.load(str(result))
     assert img.get_data_dtype() == np.float32
     np.testing.assert_allclose(img.affine, _affine())

@@ -11,6 +11,7 @@ from scipy import ndimage
 
 import hksmooth
 from hksmooth.analysis.inference import two_sample_t
+from clihelpers import in_tmp_cwd  # noqa: F401 (autouse: outputs stay in tmp_path)
 from clihelpers import list_files as _files
 from clihelpers import run_cli as _run
 

@@ -8,6 +8,7 @@ import pytest
 
 import hksmooth
 from hksmooth.io import load_surface, load_vertex_data, save_surface, save_vertex_data
+from clihelpers import in_tmp_cwd  # noqa: F401 (autouse: outputs stay in tmp_path)
 from clihelpers import list_files as _files
 from clihelpers import run_cli as _run
 
@@ -66,12 +67,22 @@ def test_methods_agree_and_auto_picks_exact_for_small_sigma(surface, tmp_path, c
     np.testing.assert_array_equal(results["auto"], results["exact"])
 
 
-def test_default_output_name_and_fwhm(surface, tmp_path, capsys):
-    mesh, data, *_ = surface
+def test_default_output_name_and_fwhm(surface, tmp_path, capsys, monkeypatch):
+    """Issue 12 item 16: without -o the output goes to the current directory, not beside the data
+    (which may be an installed package's data folder)."""
+    mesh, data, v, _, signal = surface
+    package_data = tmp_path / "site-packages" / "somepkg" / "data"
+    package_data.mkdir(parents=True)
+    data = save_vertex_data(package_data / "lh.signal.func.gii", signal, names=["signal"])
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
     code, stdout, err = _run(["surface", mesh, "--data", data, "--fwhm", "6"], capsys)
     assert code == 0, err
-    expected = tmp_path / "lh.signal_hksmooth-fwhm6.func.gii"
-    assert stdout.strip() == str(expected) and expected.exists()
+    expected = work / "lh.signal_hksmooth-fwhm6.func.gii"
+    assert stdout.strip() == expected.name and expected.exists()
+    assert _files(package_data) == ["lh.signal.func.gii"]  # nothing written beside the data
+    assert "current directory" in _run(["surface", "--help"], capsys)[1]
     sigma = nib.load(str(expected)).meta["sigma"]
     assert float(sigma) == pytest.approx(hksmooth.fwhm_to_sigma(6.0), rel=1e-9)
 
@@ -83,8 +94,8 @@ def test_coordinate_smoothing_writes_a_smoothed_mesh(tmp_path, icosphere, capsys
     mesh = save_surface(tmp_path / "noisy.vtk", noisy, f)
     code, stdout, err = _run(["surface", mesh, "--data", "coords", "--sigma", "1", "--method", "spectral"], capsys)
     assert code == 0, err
-    out = tmp_path / "noisy_hksmooth-sigma1.vtk"
-    assert stdout.strip() == str(out)
+    out = tmp_path / "noisy_hksmooth-sigma1.vtk"  # the current directory (in_tmp_cwd)
+    assert stdout.strip() == out.name
     smooth, f2 = load_surface(out)
     np.testing.assert_array_equal(f2, f)
 

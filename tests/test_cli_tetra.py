@@ -8,6 +8,7 @@ import nibabel as nib
 import numpy as np
 import pytest
 
+from clihelpers import in_tmp_cwd  # noqa: F401 (autouse: outputs stay in tmp_path)
 from clihelpers import default_affine as _affine
 from clihelpers import list_files as _files
 from clihelpers import run_cli as _run

@@ -39,10 +39,32 @@ def test_shipped_samples_are_reproduced_by_the_generator(tmp_path):
         np.testing.assert_array_equal(np.asanyarray(fresh.dataobj), np.asanyarray(shipped.dataobj))
         np.testing.assert_array_equal(fresh.affine, shipped.affine)
         assert (EXAMPLES / "data" / name).stat().st_size < 1024**2
-    # refuses to overwrite without --force
+    # a second run finds identical files and leaves them alone; a file that
+    # differs is refused (exit 2, naming --force) and kept, --force replaces it
+    before = {name: (tmp_path / name).read_bytes() for name in names}
+    assert "unchanged" in _run("make_sample_data.py", "--out", tmp_path)
+    assert {name: (tmp_path / name).read_bytes() for name in names} == before
+    (tmp_path / "lshape.nii.gz").write_bytes(b"stale")
     proc = subprocess.run([sys.executable, str(EXAMPLES / "make_sample_data.py"), "--out", str(tmp_path)],
-                          capture_output=True, text=True)
-    assert proc.returncode != 0
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2 and "--force" in proc.stderr and "lshape.nii.gz" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert (tmp_path / "lshape.nii.gz").read_bytes() == b"stale"
+    _run("make_sample_data.py", "--out", tmp_path, "--force")
+    assert (tmp_path / "lshape.nii.gz").read_bytes() == before["lshape.nii.gz"]
+
+
+def test_documented_regeneration_call_succeeds_and_keeps_the_samples(tmp_path):
+    """Issue 12 item 16: ``python examples/make_sample_data.py``, as the README documents it,
+    exits 0 on the shipped samples (it used to exit 1, "refusing to overwrite") and changes nothing."""
+    names = ["lshape.nii.gz", "lshape_mask.nii.gz", "vessels.nii.gz", "vessels_mask.nii.gz"]
+    before = {name: ((EXAMPLES / "data" / name).read_bytes(), (EXAMPLES / "data" / name).stat().st_mtime_ns)
+              for name in names}
+    stdout = _run("make_sample_data.py", cwd=tmp_path)
+    assert stdout.count("unchanged") == len(names)
+    after = {name: ((EXAMPLES / "data" / name).read_bytes(), (EXAMPLES / "data" / name).stat().st_mtime_ns)
+             for name in names}
+    assert after == before
 
 
 @pytest.mark.parametrize(
