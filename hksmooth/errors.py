@@ -57,7 +57,11 @@ class MaskError(InputDataError):
         super().__init__(text)
 
     def __reduce__(self):  # keep the parts when pickled (e.g. sent back by a worker process)
-        return (type(self), (self.problem, self.remedy), {"parameter": self.parameter})
+        return (_rebuild_mask_error, (type(self), self.problem, self.remedy, self.parameter))
+
+
+def _rebuild_mask_error(cls, problem, remedy, parameter):
+    return cls(problem, remedy, parameter=parameter)
 
 
 class MemoryBudgetError(HKSmoothError):

@@ -46,3 +46,20 @@ def in_tmp_cwd(tmp_path, monkeypatch):
     by default land in the current directory, never in the source tree."""
     monkeypatch.chdir(tmp_path)
     return tmp_path
+
+
+def two_blocks(shape=(12, 10, 6)):
+    """A 3D mask of two disjoint boxes."""
+    m = np.zeros(shape, bool)
+    m[1:6, 1:8, 1:5] = True
+    m[8:11, 2:9, 1:5] = True
+    return m
+
+
+@pytest.fixture
+def volume(tmp_path):
+    """``(path, data, mask)``: noise around 5 inside :func:`two_blocks`, 0 outside, as ``vol.nii.gz``."""
+    rng = np.random.default_rng(20261212)
+    m = two_blocks()
+    data = np.where(m, 5.0 + rng.standard_normal(m.shape), 0.0).astype(np.float32)
+    return write_nifti(tmp_path / "vol.nii.gz", data), data, m

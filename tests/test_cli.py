@@ -15,24 +15,11 @@ from clihelpers import in_tmp_cwd  # noqa: F401 (autouse: outputs stay in tmp_pa
 from clihelpers import default_affine as _affine
 from clihelpers import list_files as _files
 from clihelpers import run_cli as _run
+from clihelpers import two_blocks as _two_blocks
+from clihelpers import volume  # noqa: F401 (fixture)
 from clihelpers import write_nifti as _write
 
 RNG_SEED = 20261212
-
-
-def _two_blocks(shape=(12, 10, 6)):
-    m = np.zeros(shape, bool)
-    m[1:6, 1:8, 1:5] = True
-    m[8:11, 2:9, 1:5] = True
-    return m
-
-
-@pytest.fixture
-def volume(tmp_path):
-    rng = np.random.default_rng(RNG_SEED)
-    m = _two_blocks()
-    data = np.where(m, 5.0 + rng.standard_normal(m.shape), 0.0).astype(np.float32)
-    return _write(tmp_path / "vol.nii.gz", data), data, m
 
 
 # ------------------------------------------------------------------ success

@@ -22,6 +22,7 @@ __all__ = [
     "InputFileError",
     "OutputFileError",
     "check_output_path",
+    "check_input_path",
     "atomic_write",
     "write_all_or_none",
     "record_outputs",
@@ -39,6 +40,34 @@ class InputFileError(HKSmoothError):
 
 class OutputFileError(HKSmoothError):
     """An output file cannot be written where asked."""
+
+
+def check_input_path(path, what: str, *, expected: str = "a file") -> Path:
+    """An input file that exists and is not a directory; one-line errors that name it.
+
+    Parameters
+    ----------
+    path : str or Path
+    what : str
+        Role of the file in messages (``'image'``, ``'mesh'``, ``'data'``).
+    expected : str
+        What to give instead of a directory, e.g. ``'a .nii or .nii.gz file'``.
+
+    Raises
+    ------
+    InputFileError
+        Missing, a directory, or a path the file system refuses (a name too
+        long, a directory on the way that cannot be searched).
+    """
+    p = Path(path)
+    try:
+        if not p.exists():
+            raise InputFileError(f"{what} {p}: no such file; check the path")
+        if p.is_dir():
+            raise InputFileError(f"{what} {p}: is a directory; give {expected}")
+    except OSError as exc:
+        raise InputFileError(f"{what} {p}: cannot be opened ({exc.strerror or exc}); check the path") from None
+    return p
 
 
 def check_output_path(path, *, force: bool = False, inputs=()) -> Path:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .files import InputFileError, OutputFileError, atomic_write
+from .files import InputFileError, OutputFileError, atomic_write, check_input_path
 
 __all__ = ["NIFTI_SUFFIXES", "nifti_suffix", "load_nifti", "save_nifti", "verify_gzip"]
 
@@ -136,14 +136,7 @@ def load_nifti(path, *, what: str = "image"):
     """
     import nibabel as nib
 
-    p = Path(path)
-    try:
-        if not p.exists():
-            raise InputFileError(f"{what} {p}: no such file; check the path")
-        if p.is_dir():
-            raise InputFileError(f"{what} {p}: is a directory, not a NIfTI file; give a .nii or .nii.gz file")
-    except OSError as exc:  # a name too long, a directory on the way that cannot be searched
-        raise InputFileError(f"{what} {p}: cannot be opened ({exc.strerror or exc}); check the path") from None
+    p = check_input_path(path, what, expected="a .nii or .nii.gz file")
     verify_gzip(p, what)
     try:
         with _quiet_nibabel():

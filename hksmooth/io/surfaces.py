@@ -14,6 +14,7 @@ from .files import (
     InputFileError,
     OutputFileError,
     atomic_write,
+    check_input_path,
     check_output_path,
     has_suffix,
     meta_strings,
@@ -88,16 +89,6 @@ def _magic(p: Path) -> bytes:
             return fh.read(3)
     except OSError as exc:
         raise InputFileError(f"{p}: cannot be opened ({exc.strerror})") from None
-
-
-def _check_input_file(p: Path, what: str):
-    try:
-        if not p.exists():
-            raise InputFileError(f"{what} {p}: no such file; check the path")
-        if p.is_dir():
-            raise InputFileError(f"{what} {p}: is a directory; give a file")
-    except OSError as exc:  # a name too long, a directory on the way that cannot be searched
-        raise InputFileError(f"{what} {p}: cannot be opened ({exc.strerror or exc}); check the path") from None
 
 
 def _intent_name(code: int) -> str:
@@ -250,7 +241,7 @@ def load_surface(path):
         :func:`hksmooth.check_mesh`).
     """
     p = Path(path)
-    _check_input_file(p, "mesh")
+    check_input_path(p, "mesh")
     suffix = has_suffix(p, (".gii", ".gii.gz") + PYVISTA_SUFFIXES)
     if suffix in (".gii", ".gii.gz"):
         v, f = _surface_from_gifti(p)
@@ -400,7 +391,7 @@ def load_vertex_data(path, *, n_vertices: int | None = None, mesh_name=None) -> 
     import nibabel as nib
 
     p = Path(path)
-    _check_input_file(p, "data")
+    check_input_path(p, "data")
     suffix = has_suffix(p, VERTEX_DATA_SUFFIXES)
     if suffix in (".gii", ".gii.gz"):
         a, names = _data_from_gifti(p)
