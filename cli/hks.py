@@ -79,7 +79,7 @@ def run(args) -> int:
     n_free = int(len(domain.operators(args.bc).free))
     k = min(args.n_eigs, max(1, n_free - 3))
     if k < args.n_eigs:
-        logger.warning("hksmooth hks: %d modes requested, the mesh allows %d", args.n_eigs, k)
+        logger.warning("%d modes requested, the mesh allows %d", args.n_eigs, k)
     try:
         basis = compute_eigenbasis(
             domain, k, bc=args.bc, lumped=args.lumped, cache=args.cache_basis, cache_dir=args.cache_dir

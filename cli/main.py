@@ -403,10 +403,8 @@ def _raise_terminated(signum, frame):
 
 def _interrupted(exc: KeyboardInterrupt, written) -> int:
     what = "terminated" if isinstance(exc, Terminated) else "interrupted"
-    if written:
-        left = f"{len(written)} complete output(s) were written before: {', '.join(str(p) for p in written)}"
-    else:
-        left = "no output written"
+    # outputs appear whole or not at all: what was moved into place is complete, nothing else is left
+    left = f"already written: {', '.join(str(p) for p in written)}" if written else "no output written"
     print(error_line(f"{what}; {left}"), file=sys.stderr)
     return 143 if isinstance(exc, Terminated) else 130
 

@@ -208,3 +208,26 @@ def test_bad_domains_for_tets(tmp_path, capsys):
     code, _, err = _run([flat, "--sigma", "1", "--domain", "tet"], capsys)
     assert code == 2 and "3D" in err
     assert _files(tmp_path) == ["empty.nii.gz", "flat.nii.gz", "img.nii.gz", "thin.nii.gz"]
+
+
+def test_interrupted_forced_rerun_keeps_the_previous_image_and_mesh(volume, tmp_path, capsys, monkeypatch):
+    """Issue 12 item 7: --save-mesh writes two outputs, both or neither.  A forced rerun
+    interrupted while writing the NIfTI must leave the previous pair as it was (it used to
+    leave the new mesh beside the old image)."""
+    import hksmooth_cli.main as cli_main
+
+    path, mask, _, _ = volume
+    out, mesh = tmp_path / "smooth.nii.gz", tmp_path / "mesh.vtu"
+    argv = [path, "--mask", mask, "--domain", "tet", "--save-mesh", mesh, "-o", out]
+    code, _, err = _run(argv + ["--sigma", "2"], capsys)
+    assert code == 0, err
+    before = {p.name: p.read_bytes() for p in (out, mesh)}
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli_main, "save_nifti", interrupted)
+    code, _, err = _run(argv + ["--sigma", "4", "--force"], capsys)
+    assert code == 130 and "no output written" in err
+    assert {p.name: p.read_bytes() for p in (out, mesh)} == before
+    assert not [name for name in _files(tmp_path) if name.startswith(".")]
