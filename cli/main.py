@@ -420,9 +420,8 @@ def main(argv=None) -> int:
     verbose = sum(a.count("v") for a in argv if a.startswith("-") and not a.startswith("--") and set(a[1:]) == {"v"})
     verbose += argv.count("--verbose")
     handler = setup_logging(verbose)
-    previous_sigterm = None
-    if threading.current_thread() is threading.main_thread():
-        previous_sigterm = signal.signal(signal.SIGTERM, _raise_terminated)
+    in_main_thread = threading.current_thread() is threading.main_thread()  # signals can be handled there only
+    previous_sigterm = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
     try:
         with record_outputs() as written:
             try:
@@ -452,8 +451,8 @@ def main(argv=None) -> int:
     except Exception as exc:  # internal failure
         return _internal_error(exc)
     finally:
-        if previous_sigterm is not None:
-            signal.signal(signal.SIGTERM, previous_sigterm)
+        if in_main_thread:  # None: a handler installed outside Python, which cannot be put back; use the default
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous_sigterm is None else previous_sigterm)
         logging.getLogger("hksmooth").removeHandler(handler)
 
 

@@ -489,3 +489,10 @@ def test_ttest_warns_when_no_point_can_be_significant(small_study, capsys):
     assert code == 0, err
     assert "all 20 ways" in out and "smallest attainable p FWER 0.1" in out
     assert "no voxels can be significant at FWER 0.05" in err
+
+
+def test_main_puts_the_previous_sigterm_handler_back(capsys):
+    """main() installs its SIGTERM handler only while it runs (scripts and tests call it in-process)."""
+    before = signal.getsignal(signal.SIGTERM)
+    code, _, _ = _run(["--version"], capsys)
+    assert code == 0 and signal.getsignal(signal.SIGTERM) is before
