@@ -33,18 +33,12 @@ import scipy.sparse as sp
 from ..domains import SurfaceDomain
 from ..errors import DomainError, InputDataError
 from ..fem import trifem
+from ..fem.trifem import mean_edge_length
 from ..solvers.factor import factorize
 
 __all__ = ["HeatGeodesicSolver", "geodesic_distance", "mean_edge_length"]
 
 logger = logging.getLogger(__name__)
-
-
-def mean_edge_length(vertices, faces) -> float:
-    """Mean length of the (undirected) edges of a triangle mesh (length units)."""
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    e = np.unique(np.sort(e, axis=1), axis=0)
-    return float(np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1).mean())
 
 
 class HeatGeodesicSolver:

@@ -1,4 +1,4 @@
-"""Triangle-surface domains: P1 (cotan) stiffness, consistent and lumped mass."""
+"""Triangle-surface domains: P1 (cotan), intrinsic-Delaunay or Belkin stiffness, consistent and lumped mass."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
-from ..errors import DomainError
-from ..fem import trifem
+from ..errors import DomainError, InputDataError
+from ..fem import belkin, trifem
 from .base import Domain, readonly
 from .meshcheck import check_mesh
 
@@ -18,7 +18,7 @@ __all__ = ["SurfaceDomain", "LAPLACIANS"]
 logger = logging.getLogger(__name__)
 
 #: stiffness constructions of a surface
-LAPLACIANS = ("cotan", "robust")
+LAPLACIANS = ("cotan", "robust", "belkin")
 
 
 class SurfaceDomain(Domain):
@@ -27,8 +27,19 @@ class SurfaceDomain(Domain):
     Build it with :meth:`Domain.from_mesh`.  ``laplacian='cotan'`` has the
     consistent P1 mass (the default of every method, as in the papers' FEM,
     LaPy and Chung's MATLAB code) and its lumped diagonal;
-    ``laplacian='robust'`` has the intrinsic-Delaunay stiffness with its
-    lumped mass as the only mass.  Dirichlet eliminates the boundary vertices.
+    ``laplacian='robust'`` has the intrinsic-Delaunay stiffness and
+    ``laplacian='belkin'`` the Belkin-Sun-Wang mesh Laplace operator, each
+    with its lumped mass as the only mass.  Dirichlet eliminates the boundary
+    vertices.
+
+    Attributes
+    ----------
+    faces : ndarray of int, shape (m, 3)
+    laplacian : str
+        ``'cotan'``, ``'robust'`` or ``'belkin'``.
+    h : float or None
+        Diffusion time of the Belkin operator's Gaussian (length^2); None
+        for the other operators.
     """
 
     provides = ("from_mesh",)
@@ -36,7 +47,7 @@ class SurfaceDomain(Domain):
     default_lumped = False
     simplex_dim = 2
 
-    def __init__(self, vertices, faces, stiffness, point_masses, consistent_mass, laplacian):
+    def __init__(self, vertices, faces, stiffness, point_masses, consistent_mass, laplacian, h=None):
         super().__init__(
             boundary=trifem.boundary_vertices(len(vertices), faces),
             point_masses=point_masses,
@@ -47,9 +58,10 @@ class SurfaceDomain(Domain):
         self.faces = readonly(faces)
         self._stiffness = stiffness
         self.laplacian = laplacian
+        self.h = h
 
     @classmethod
-    def from_mesh(cls, vertices, faces, *, laplacian: str = "cotan") -> "SurfaceDomain":
+    def from_mesh(cls, vertices, faces, *, laplacian: str = "cotan", h: float | None = None) -> "SurfaceDomain":
         """Triangle-surface domain with P1 stiffness and mass.
 
         The mesh is validated first (:func:`hksmooth.check_mesh`):
@@ -61,7 +73,7 @@ class SurfaceDomain(Domain):
         vertices : array_like, shape (n, 3) (or (n, 2) for a planar mesh)
             Coordinates (length units).
         faces : array_like of int, shape (m, 3)
-        laplacian : {'cotan', 'robust'}
+        laplacian : {'cotan', 'robust', 'belkin'}
             ``'cotan'``: cotangent stiffness on the given triangles with the
             consistent P1 mass (lumped on request).  ``'robust'``: the
             cotangent stiffness of the intrinsic Delaunay triangulation of the
@@ -70,6 +82,18 @@ class SurfaceDomain(Domain):
             (diagonal) mass as the only mass: together they restore the
             maximum principle and positivity of heat flow on meshes with
             obtuse triangles, where plain cotan weights can be negative.
+            ``'belkin'``: the mesh Laplace operator of Belkin, Sun and Wang
+            (2008), Gaussian weights ``exp(-|p - w|^2 / (4 h))`` between all
+            vertices of a piece within the cut-off radius
+            (:mod:`hksmooth.fem.belkin`), with the lumped area as the only
+            mass; its weights are non-negative, it uses the triangles only for
+            the vertex areas, and it converges pointwise on meshes where cotan
+            does not.  Its ``O(h)`` smoothing bias makes it less accurate than
+            cotan on well-shaped meshes.
+        h : float, optional
+            Diffusion time of the Belkin Gaussian (length^2); default the
+            squared mean edge length (:func:`hksmooth.fem.belkin.default_h`).
+            Only for ``laplacian='belkin'``.
 
         Returns
         -------
@@ -77,17 +101,23 @@ class SurfaceDomain(Domain):
         """
         t0 = time.perf_counter()
         if laplacian not in LAPLACIANS:
-            raise DomainError(f"laplacian must be 'cotan' or 'robust', got {laplacian!r}")
+            raise DomainError(f"laplacian must be one of {', '.join(map(repr, LAPLACIANS))}, got {laplacian!r}")
+        if h is not None and laplacian != "belkin":
+            raise DomainError(f"h is the diffusion time of laplacian='belkin'; it does not apply to {laplacian!r}")
         v, f = trifem.validate_triangles(vertices, faces, allow_degenerate=True)
         check_mesh(v, f)
+        consistent = None
         if laplacian == "cotan":
             C = trifem.cotan_stiffness(v, f)
             lumped = trifem.lumped_mass(v, f)
             consistent = trifem.consistent_mass(v, f)
-        else:
+        elif laplacian == "robust":
             C, lumped = trifem.intrinsic_delaunay_operators(v, f)
-            consistent = None
-        dom = cls(v, f, C, lumped, consistent, laplacian)
+        else:
+            h = belkin.default_h(v, f) if h is None else h
+            C, lumped = belkin.belkin_operators(v, f, h)
+            h = float(h)
+        dom = cls(v, f, C, lumped, consistent, laplacian, h)
         logger.info(
             "surface domain: %d vertices, %d faces, %d boundary vertices, %s operators, assembled in %.3f s",
             len(v), len(f), int(dom.boundary.sum()), laplacian, time.perf_counter() - t0,
@@ -111,8 +141,57 @@ class SurfaceDomain(Domain):
     component_method = "scipy.sparse.csgraph"
 
     def _adjacency(self):
-        f = self.faces
+        return trifem.edge_adjacency(self.n_points, self.faces)
+
+    def submesh(self, vertex_mask):
+        """The surface on a subset of the vertices, with the same operator kind.
+
+        The sub-mesh keeps the faces whose three vertices are all in the mask;
+        a face that straddles the mask (one or two vertices outside) is
+        dropped, so the edges it shared with kept faces become boundary edges
+        of the sub-mesh.  Mask vertices left without a face are dropped too
+        (``index`` says which vertices remain).  Dirichlet conditions on
+        the sub-domain then hold on the cut, Neumann conditions leave it
+        insulated.  The operators are rebuilt on the sub-mesh: ``'cotan'``
+        and ``'robust'`` from its triangles, ``'belkin'`` with the same ``h``
+        as this domain and weights only between the kept vertices.
+
+        Parameters
+        ----------
+        vertex_mask : array_like of bool, shape (n,), or of int
+            The vertices to keep (a boolean mask, or vertex indices).
+
+        Returns
+        -------
+        domain : SurfaceDomain
+            The sub-surface.  It is validated like any mesh: a mask whose
+            faces meet only at a vertex (a non-manifold "bow tie") is refused.
+        index : ndarray of int, shape (n_sub,)
+            Vertex ``k`` of the sub-domain is vertex ``index[k]`` of this
+            domain (ascending), so ``values[index]`` restricts per-vertex
+            values and ``full[index] = sub_values`` extends them back.
+        """
         n = self.n_points
-        rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
-        cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
-        return sp.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n)).tocsr()
+        mask = np.asarray(vertex_mask)
+        if mask.dtype != bool:
+            if mask.size and not np.issubdtype(mask.dtype, np.integer):
+                raise InputDataError("vertex_mask must be a boolean mask or integer vertex indices")
+            idx = mask.astype(np.int64).ravel()
+            if idx.size and (idx.min() < 0 or idx.max() >= n):
+                raise InputDataError(f"vertex indices must lie in [0, {n - 1}]")
+            mask = np.zeros(n, dtype=bool)
+            mask[idx] = True
+        elif mask.shape != (n,):
+            raise InputDataError(f"vertex_mask has shape {mask.shape}, the surface has {n} vertices")
+        kept = mask[self.faces].all(axis=1)
+        if not kept.any():
+            raise DomainError("no face has all three vertices in the mask: the sub-mesh would be empty")
+        faces = self.faces[kept]
+        index = np.unique(faces)
+        renumber = np.full(n, -1, dtype=np.int64)
+        renumber[index] = np.arange(index.size)
+        dropped = int(mask.sum()) - index.size
+        if dropped:
+            logger.info("submesh: %d mask vertices lie on no face inside the mask and are dropped", dropped)
+        sub = type(self).from_mesh(self._points[index], renumber[faces], laplacian=self.laplacian, h=self.h)
+        return sub, index

@@ -18,12 +18,14 @@ __all__ = [
     "validate_triangles",
     "degenerate_faces",
     "face_areas",
+    "mean_edge_length",
     "cotangents",
     "element_spectral_bound",
     "cotan_stiffness",
     "consistent_mass",
     "lumped_mass",
     "boundary_vertices",
+    "edge_adjacency",
     "intrinsic_delaunay_operators",
 ]
 
@@ -91,6 +93,13 @@ def face_areas(vertices, faces):
     e1 = vertices[faces[:, 1]] - vertices[faces[:, 0]]
     e2 = vertices[faces[:, 2]] - vertices[faces[:, 0]]
     return 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
+
+
+def mean_edge_length(vertices, faces) -> float:
+    """Mean length of the (undirected) edges of a triangle mesh (length units)."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.unique(np.sort(e, axis=1), axis=0)
+    return float(np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1).mean())
 
 
 def cotangents(vertices, faces):
@@ -175,6 +184,14 @@ def boundary_vertices(n_vertices, faces):
     on_boundary = np.zeros(n_vertices, dtype=bool)
     on_boundary[uniq[counts == 1].ravel()] = True
     return on_boundary
+
+
+def edge_adjacency(n_vertices, faces):
+    """Sparse pattern of the mesh edges, ``(n, n)`` CSR (nonzero where two vertices share an edge)."""
+    f = faces
+    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
+    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+    return sp.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(n_vertices, n_vertices)).tocsr()
 
 
 def intrinsic_delaunay_operators(vertices, faces, *, mollify_factor=1e-5):
