@@ -14,7 +14,9 @@ the heat semigroup) -> ``smoothing`` / ``image`` -> ``analysis``.
 import logging
 
 from ._version import __version__
+from . import datasets
 from .analysis.components import ComponentAnalysis, ComponentMismatchError, find_components, mask_components
+from .analysis.embedding import heat_kernel_clusters, heat_kernel_distance, heat_kernel_embedding, varadhan_distance
 from .analysis.geodesic import HeatGeodesicSolver, geodesic_distance
 from .analysis.inference import (
     GLMContrast,
@@ -24,6 +26,15 @@ from .analysis.inference import (
     permutation_test,
     two_sample_t,
     two_sample_test,
+)
+from .analysis.retrieval import (
+    RetrievalCurves,
+    adjusted_rand_index,
+    bag_distances,
+    knn_classify,
+    retrieval_precision_recall,
+    shape_bags,
+    shape_google_times,
 )
 from .analysis.regression import DegreeSelection, RegressionFit, heat_kernel_regression, select_degree
 from .analysis.signature import (
@@ -126,4 +137,15 @@ __all__ = [
     "classical_mds",
     "geodesic_distance",
     "HeatGeodesicSolver",
+    "heat_kernel_embedding",
+    "heat_kernel_clusters",
+    "heat_kernel_distance",
+    "varadhan_distance",
+    "shape_google_times",
+    "shape_bags",
+    "bag_distances",
+    "knn_classify",
+    "retrieval_precision_recall",
+    "RetrievalCurves",
+    "adjusted_rand_index",
 ]

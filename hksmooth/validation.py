@@ -21,6 +21,7 @@ __all__ = [
     "check_bc",
     "check_sigmas",
     "check_sigma",
+    "check_times",
     "check_tol",
     "check_dtype",
     "check_method",
@@ -73,6 +74,29 @@ def check_sigma(sigma, *, allow_zero: bool = False, what: str = "this function")
     if not scalar:
         raise InputDataError(f"{what} takes one sigma, got {s.size}")
     return float(s[0])
+
+
+def check_times(times, *, name: str = "times"):
+    """A scalar or 1-D sequence of positive diffusion times (length^2), as for the HKS.
+
+    Returns
+    -------
+    times : ndarray, shape (T,)
+    scalar : bool
+        Whether ``times`` was a scalar.
+    """
+    try:
+        t = np.asarray(times, dtype=float)
+    except (TypeError, ValueError):
+        raise InputDataError(f"{name} must be positive numbers, got {times!r}") from None
+    scalar = t.ndim == 0
+    t = np.atleast_1d(t)
+    if t.ndim != 1 or t.size == 0:
+        raise InputDataError(f"{name} must be a scalar or a non-empty 1-D sequence, got shape {t.shape}")
+    bad = ~np.isfinite(t) | (t <= 0)
+    if bad.any():
+        raise InputDataError(f"{name} must be positive and finite, got {t[bad][0]!r}")
+    return t, scalar
 
 
 def check_tol(tol) -> float:

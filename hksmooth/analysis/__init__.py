@@ -6,5 +6,9 @@
 * :mod:`~hksmooth.analysis.inference`: group tests, permutation inference, FDR;
 * :mod:`~hksmooth.analysis.components`: connected pieces from the heat kernel;
 * :mod:`~hksmooth.analysis.signature`: heat kernel signatures, bags of features;
-* :mod:`~hksmooth.analysis.geodesic`: geodesic distance by the heat method.
+* :mod:`~hksmooth.analysis.geodesic`: geodesic distance by the heat method;
+* :mod:`~hksmooth.analysis.embedding`: heat-kernel embedding, clusters and
+  distance, Varadhan's distance;
+* :mod:`~hksmooth.analysis.retrieval`: bags of features of shape collections,
+  k-nearest-neighbour classification, precision-recall curves, adjusted Rand index.
 """

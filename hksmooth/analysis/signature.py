@@ -36,9 +36,10 @@ import math
 
 import numpy as np
 
-from ..solvers.eigen import Eigenbasis
 from ..errors import InputDataError
 from ..heat import heat_kernel_diagonal, heat_trace
+from ..solvers.eigen import check_basis
+from ..validation import check_times
 
 __all__ = [
     "hks",
@@ -54,29 +55,6 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
-
-
-def _check_basis(basis):
-    if not isinstance(basis, Eigenbasis):
-        raise InputDataError(f"basis must be an Eigenbasis, got {type(basis).__name__}")
-    if basis.n_eigs == 0:
-        raise InputDataError("the eigenbasis has no modes")
-    return basis
-
-
-def _check_times(times, *, name="times"):
-    try:
-        t = np.asarray(times, dtype=float)
-    except (TypeError, ValueError):
-        raise InputDataError(f"{name} must be positive numbers, got {times!r}") from None
-    scalar = t.ndim == 0
-    t = np.atleast_1d(t)
-    if t.ndim != 1 or t.size == 0:
-        raise InputDataError(f"{name} must be a scalar or a non-empty 1-D sequence, got shape {t.shape}")
-    bad = ~np.isfinite(t) | (t <= 0)
-    if bad.any():
-        raise InputDataError(f"{name} must be positive and finite, got {t[bad][0]!r}")
-    return t, scalar
 
 
 def _first_nonzero_eigenvalue(basis):
@@ -104,8 +82,8 @@ def hks(basis, times) -> np.ndarray:
     ndarray, shape (n_points, T) (or (n_points,) for a scalar time)
         In 1 / length^2.
     """
-    _check_basis(basis)
-    t, scalar = _check_times(times)
+    check_basis(basis)
+    t, scalar = check_times(times)
     out = heat_kernel_diagonal(basis, t)
     return out[:, 0] if scalar else out
 
@@ -123,8 +101,8 @@ def scaled_hks(basis, times) -> np.ndarray:
     ndarray, shape (n_points, T) (or (n_points,) for a scalar time)
         In 1 / length^2; integrates to 1 over the surface (lumped mass).
     """
-    _check_basis(basis)
-    t, scalar = _check_times(times)
+    check_basis(basis)
+    t, scalar = check_times(times)
     out = heat_kernel_diagonal(basis, t) / heat_trace(basis, t)
     return out[:, 0] if scalar else out
 
@@ -146,7 +124,7 @@ def default_times(basis, n_times: int = 100) -> np.ndarray:
     ndarray, shape (n_times,)
         Ascending times (length^2).
     """
-    _check_basis(basis)
+    check_basis(basis)
     if int(n_times) != n_times or n_times < 2:
         raise InputDataError(f"n_times must be an integer >= 2, got {n_times!r}")
     lam1, lam_max = _first_nonzero_eigenvalue(basis)
@@ -178,8 +156,8 @@ def hks_distance(basis, source, *, times=None) -> np.ndarray:
     ndarray, shape (n_points,) (or (s, n_points) for several sources)
         Distances, in 1 / length^2.
     """
-    _check_basis(basis)
-    t = default_times(basis) if times is None else _check_times(times)[0]
+    check_basis(basis)
+    t = default_times(basis) if times is None else check_times(times)[0]
     if t.size < 2 or np.any(np.diff(t) <= 0):
         raise InputDataError("times for hks_distance must be at least two ascending values")
     src = np.asarray(source)
@@ -244,7 +222,7 @@ def scale_invariant_hks(basis, times=None, *, n_frequencies: int | None = None) 
         Dimensionless.  Points where the HKS vanishes (eliminated Dirichlet
         boundary vertices) are NaN.
     """
-    _check_basis(basis)
+    check_basis(basis)
     if times is None:
         lam1, lam_max = _first_nonzero_eigenvalue(basis)
         t = si_hks_times(1e-3 / lam_max)
@@ -256,7 +234,7 @@ def scale_invariant_hks(basis, times=None, *, n_frequencies: int | None = None) 
                 10.0 / lam1,
             )
     else:
-        t, _ = _check_times(times)
+        t, _ = check_times(times)
     if t.size < 4:
         raise InputDataError("scale_invariant_hks needs at least 4 times")
     ratios = t[1:] / t[:-1]
@@ -305,7 +283,7 @@ def hks_descriptors(basis, times) -> np.ndarray:
     ndarray, shape (n_points, T)
         Dimensionless; rows of a zero HKS (eliminated boundary) are zero.
     """
-    t, _ = _check_times(times)
+    t, _ = check_times(times)
     h = hks(basis, t)
     norm = np.linalg.norm(h, axis=1, keepdims=True)
     return np.divide(h, norm, out=np.zeros_like(h), where=norm > 0)

@@ -35,6 +35,7 @@ from .factor import factorize
 
 __all__ = [
     "Eigenbasis",
+    "check_basis",
     "cluster_end",
     "ZERO_RTOL",
     "RESIDUAL_TOL",
@@ -181,6 +182,15 @@ class Eigenbasis:
             complete=self.complete and k == self.n_eigs,
             domain=self.domain,
         )
+
+
+def check_basis(basis) -> Eigenbasis:
+    """``basis`` if it is an :class:`Eigenbasis` with at least one mode, else :class:`InputDataError`."""
+    if not isinstance(basis, Eigenbasis):
+        raise InputDataError(f"basis must be an Eigenbasis, got {type(basis).__name__}")
+    if basis.n_eigs == 0:
+        raise InputDataError("the eigenbasis has no modes")
+    return basis
 
 
 # ---------------------------------------------------------------- helpers
