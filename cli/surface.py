@@ -17,6 +17,7 @@ import numpy as np
 
 import hksmooth
 from hksmooth.domains import Domain
+from hksmooth.domains.surface import LAPLACIANS
 from hksmooth.errors import HKSmoothError, InputDataError
 from hksmooth.image import resolve_sigma
 from hksmooth.io import (
@@ -79,10 +80,11 @@ def build(p):
     add_method_arguments(p)
     p.add_argument(
         "--laplacian",
-        choices=("cotan", "robust"),
+        choices=LAPLACIANS,
         default="cotan",
-        help="cotan weights on the given triangles, or robust: intrinsic Delaunay (non-negative weights, "
-        "maximum principle on obtuse meshes; lumped mass) (default cotan)",
+        help="cotan weights on the given triangles; robust: intrinsic Delaunay (non-negative weights, "
+        "maximum principle on obtuse meshes; lumped mass); belkin: the Belkin-Sun-Wang mesh Laplace "
+        "operator (Gaussian weights, h = mean edge length squared; lumped mass) (default cotan)",
     )
     p.add_argument(
         "--repair",

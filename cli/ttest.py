@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from hksmooth.domains import Domain
+from hksmooth.domains.surface import LAPLACIANS
 from hksmooth.errors import DomainError, InputDataError
 from hksmooth.image import image_like, resolve_sigma
 from hksmooth.io import (
@@ -95,7 +96,7 @@ def build(p):
     add_method_arguments(p)
     p.add_argument("--connectivity", type=int, choices=(4, 6, 8, 18, 26), default=6, help="voxel neighbours (--mask)")
     p.add_argument(
-        "--laplacian", choices=("cotan", "robust"), default="cotan", help="surface operators (--surface; default cotan)"
+        "--laplacian", choices=LAPLACIANS, default="cotan", help="surface operators (--surface; default cotan)"
     )
     p.add_argument(
         "--suffix",

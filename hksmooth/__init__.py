@@ -32,6 +32,7 @@ from .analysis.retrieval import (
     adjusted_rand_index,
     bag_distances,
     knn_classify,
+    plot_precision_recall,
     retrieval_precision_recall,
     shape_bags,
     shape_google_times,
@@ -146,6 +147,7 @@ __all__ = [
     "bag_distances",
     "knn_classify",
     "retrieval_precision_recall",
+    "plot_precision_recall",
     "RetrievalCurves",
     "adjusted_rand_index",
 ]

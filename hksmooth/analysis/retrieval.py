@@ -16,7 +16,8 @@ Sun, Ovsjanikov and Guibas 2009 for the HKS):
   (``k = 11``, L1 distance by default), or leave-one-out on the training set;
 * :func:`retrieval_precision_recall`: leave-one-out ranking of all other
   shapes by distance, precision and recall at every top-K, per class and
-  overall, and the mean average precision (:class:`RetrievalCurves`);
+  overall, and the mean average precision (:class:`RetrievalCurves`),
+  drawn by :func:`plot_precision_recall`;
 * :func:`adjusted_rand_index`: agreement of two partitions (Hubert and
   Arabie 1985), for clusters against planted labels.
 
@@ -47,6 +48,7 @@ __all__ = [
     "knn_classify",
     "RetrievalCurves",
     "retrieval_precision_recall",
+    "plot_precision_recall",
     "adjusted_rand_index",
 ]
 
@@ -314,6 +316,46 @@ def retrieval_precision_recall(bags, labels, *, metric: str = "l1", distances=No
         query_precision=precision,
         query_recall=np.where(has[:, None], recall, np.nan),
     )
+
+
+def plot_precision_recall(curves: RetrievalCurves, ax=None, *, class_names=None, title=None):
+    """Draw the precision-recall curves of every class and the overall one (matplotlib).
+
+    Parameters
+    ----------
+    curves : RetrievalCurves
+    ax : matplotlib Axes, optional
+        Default: a new figure.
+    class_names : sequence of str, optional
+        Names for ``curves.classes`` (default the labels themselves).
+    title : str, optional
+
+    Returns
+    -------
+    matplotlib Axes
+    """
+    if ax is None:
+        try:
+            import matplotlib.pyplot as plt
+        except ImportError:
+            raise ImportError("plotting needs matplotlib: pip install matplotlib") from None
+        _, ax = plt.subplots(figsize=(5.5, 4.5))
+    names = [str(c) for c in curves.classes] if class_names is None else [str(c) for c in class_names]
+    for c, name in enumerate(names):
+        if np.all(np.isnan(curves.class_recall[c])):
+            continue
+        ax.plot(curves.class_recall[c], curves.class_precision[c], lw=1.2,
+                label=f"{name} (AP {curves.class_average_precision[c]:.2f})")
+    ax.plot(curves.recall, curves.precision, "k", lw=2.5, label=f"all (mAP {curves.mean_average_precision:.3f})")
+    ax.set_xlabel("recall")
+    ax.set_ylabel("precision")
+    ax.set_xlim(0, 1.02)
+    ax.set_ylim(0, 1.05)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower left")
+    if title:
+        ax.set_title(title)
+    return ax
 
 
 def adjusted_rand_index(labels_true, labels_pred) -> float:

@@ -5,6 +5,7 @@
 * :mod:`~hksmooth.io.nifti`: NIfTI images;
 * :mod:`~hksmooth.io.surfaces`: surfaces and per-vertex data;
 * :mod:`~hksmooth.io.tetmesh`: tetrahedral meshes;
+* :mod:`~hksmooth.io.tables`: labels files and CSV tables;
 * :mod:`~hksmooth.io.cache`: the on-disk cache of meshes and eigenbases.
 """
 
@@ -21,6 +22,7 @@ from .surfaces import (
     save_surface,
     save_vertex_data,
 )
+from .tables import load_labels, save_table
 from .tetmesh import TET_MESH_SUFFIXES, check_tet_mesh_path, save_tet_mesh
 
 __all__ = [
@@ -44,4 +46,6 @@ __all__ = [
     "TET_MESH_SUFFIXES",
     "check_tet_mesh_path",
     "save_tet_mesh",
+    "load_labels",
+    "save_table",
 ]
