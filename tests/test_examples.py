@@ -60,3 +60,54 @@ def test_quick_examples_write_their_figures(script, png, tmp_path):
         lines = {line.split(":")[0].strip(): line for line in stdout.splitlines() if "lost from the mask" in line}
         assert "0.00%" in lines["heat kernel"].split("lost from the mask")[1].split(",")[0]
         assert "0.00%" not in lines["gaussian_filter"].split("lost from the mask")[1].split(",")[0]
+
+
+def _number_after(stdout, prefix):
+    """The first number after ``prefix`` on the first line that contains it."""
+    line = next(line for line in stdout.splitlines() if prefix in line)
+    return float(line.split(prefix, 1)[1].split()[0].rstrip(";,:()"))
+
+
+@pytest.mark.parametrize(
+    "script, png, args",
+    [
+        ("plot_graph_embedding.py", "graph_embedding.png", ()),
+        ("plot_varadhan.py", "varadhan.png", ("--nsub", "3", "--n-eigs", "225")),
+        ("plot_local_heat_kernel.py", "local_heat_kernel.png", ("--nsub", "4")),
+        ("plot_shape_retrieval.py", "shape_retrieval.png", ("--n-per-class", "4", "--n-eigs", "60", "--k", "3")),
+    ],
+)
+def test_heat_kernel_method_examples_write_their_figures(script, png, args, tmp_path):
+    out = tmp_path / png
+    stdout = _run(script, "--out", out, *args)
+    assert out.exists() and out.stat().st_size > 20_000
+    if script == "plot_graph_embedding.py":
+        assert _number_after(stdout, "adjusted Rand index") >= 0.9              # SNR 10.1
+    elif script == "plot_varadhan.py":
+        assert _number_after(stdout, "best t = ") > 0 and "truncation sets in" in stdout
+        best = float(stdout.split("best t = ")[1].split("(")[1].split(")")[0])
+        assert best < 0.03                                                       # rms relative error
+    elif script == "plot_local_heat_kernel.py":
+        lines = [line for line in stdout.splitlines() if line.startswith("t = ")]
+        small = float(lines[0].split("on the patch")[1].split()[0])
+        large = float(lines[-1].split("on the patch")[1].split()[0])
+        assert small < 1e-8 and large > 0.5                                      # equal, then apart
+    else:
+        assert _number_after(stdout, "accuracy (L1):") >= 0.9                   # chance 1/9
+        assert _number_after(stdout, "mean average precision:") >= 0.9
+
+
+def test_shape_dataset_writer_feeds_the_retrieval_command(tmp_path):
+    folder = tmp_path / "shapes"
+    _run("make_shape_dataset.py", "--out", folder, "--n-per-class", "3", "--subdivisions", "2",
+         "--classes", "club", "torus", "jack")
+    names = sorted(p.name for p in folder.iterdir())
+    assert names == sorted([f"{c}_{i:02d}.ply" for c in ("club", "torus", "jack") for i in (1, 2, 3)] + ["labels.csv"])
+    proc = subprocess.run([sys.executable, str(EXAMPLES / "make_shape_dataset.py"), "--out", str(folder)],
+                          capture_output=True, text=True)
+    assert proc.returncode != 0 and "--force" in proc.stderr               # refuses to overwrite
+    from hksmooth_cli.main import main
+
+    code = main(["retrieval", str(folder), "--labels", str(folder / "labels.csv"), "-o", str(tmp_path / "pr.csv"),
+                 "--k", "3", "--n-eigs", "30", "--no-png"])
+    assert code == 0 and (tmp_path / "pr.csv").exists()
