@@ -166,9 +166,11 @@ def test_knn_matches_scikit_learn(metric, sk_metric):
 def test_knn_breaks_vote_ties_by_distance_and_labels_of_any_kind():
     X = np.array([[0.0], [1.0], [1.2], [3.0]])
     y = np.array(["a", "b", "b", "a"])
-    # k = 2 at x = 0.4: one 'a' (0.4 away) and one 'b' (0.6 away): 'a' is closer
+    # k = 2 at x = 0.4: one 'a' (0.4 away) and one 'b' (0.6 away): 'a' is closer; at x = 0.6 'b' is
+    # (the smaller label loses the tie there)
     assert hk.knn_classify(X, y, [[0.4]], k=2).tolist() == ["a"]
-    assert hk.knn_classify(X, y, [[0.8]], k=2).tolist() == ["b"]
+    assert hk.knn_classify(X, y, [[0.6]], k=2).tolist() == ["b"]
+    assert hk.knn_classify(X, y, [[1.1]], k=3).tolist() == ["b"]
     with pytest.raises(InputDataError, match="exceeds"):
         hk.knn_classify(X, y, k=4)
     with pytest.raises(InputDataError, match="metric"):
