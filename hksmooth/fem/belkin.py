@@ -52,8 +52,10 @@ vertex fall inside ``R`` at the default.
 
 Only pairs of vertices on the same connected piece of the mesh are coupled.
 Parts of one piece that are closer than ``R`` in space but far apart along
-the surface (two fingers, the two sides of a thin sheet) are coupled by the
-Euclidean kernel: keep ``h`` small against such gaps.
+the surface (two fingers, the two sides of a thin sheet, the banks of a
+sulcus) are coupled by the Euclidean kernel: keep ``h`` small against such
+gaps.  On the fsaverage5 pial surface at the default ``h`` (``R = 21 mm``)
+the first non-zero eigenvalue is 2.45 times the cotan one for that reason.
 """
 
 from __future__ import annotations
