@@ -26,23 +26,8 @@ import tracemalloc
 import numpy as np
 
 import hksmooth as hk
+from bench_surface import surface_10k  # the same surface as the cotan benchmark (run from benchmarks/ or as a script)
 from hksmooth.fem.belkin import cutoff_radius
-
-
-def _surface():
-    try:
-        from nilearn import datasets
-
-        from hksmooth.io import load_surface
-
-        fs = datasets.fetch_surf_fsaverage("fsaverage5")  # bundled with nilearn: no download
-        v, f = load_surface(fs["pial_left"])
-        return "fsaverage5_pial_left", v, f
-    except ImportError:
-        import pyvista as pv
-
-        s = pv.Icosphere(radius=100.0, nsub=5)
-        return "icosphere_nsub5_r100", np.asarray(s.points, float), np.asarray(s.regular_faces)
 
 
 def _measure(fn):
@@ -59,7 +44,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--k", type=int, default=100, help="eigenmodes (default 100)")
     args = ap.parse_args()
-    name, v, f = _surface()
+    name, v, f = surface_10k()
     out = {
         "surface": name,
         "n_vertices": int(len(v)),

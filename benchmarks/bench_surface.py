@@ -32,7 +32,7 @@ import numpy as np
 import hksmooth as hk
 
 
-def _surface_10k():
+def surface_10k():
     try:
         from nilearn import datasets
 
@@ -106,7 +106,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--skip-large", action="store_true", help="only the 10k surface")
     args = ap.parse_args()
-    name, v, f = _surface_10k()
+    name, v, f = surface_10k()
     results = {
         "cpu_count": os.cpu_count(),
         "blas_threads": _blas_threads(),

@@ -43,8 +43,8 @@ def check_bc(bc) -> str:
     return bc.lower()
 
 
-def check_sigmas(sigma, *, allow_zero: bool = False):
-    """A scalar or 1-D sequence of bandwidths (diffusion times, length^2).
+def check_sigmas(sigma, *, allow_zero: bool = False, name: str = "sigma"):
+    """A scalar or 1-D sequence of bandwidths (diffusion times, length^2); ``name`` is used in messages.
 
     Returns
     -------
@@ -55,15 +55,15 @@ def check_sigmas(sigma, *, allow_zero: bool = False):
     try:
         arr = np.asarray(sigma, dtype=float)
     except (TypeError, ValueError):
-        raise InputDataError(f"sigma must be a number or a sequence of numbers, got {sigma!r}") from None
+        raise InputDataError(f"{name} must be a number or a sequence of numbers, got {sigma!r}") from None
     scalar = arr.ndim == 0
     arr = np.atleast_1d(arr)
     if arr.ndim != 1 or arr.size == 0:
-        raise InputDataError(f"sigma must be a scalar or a non-empty 1-D sequence, got shape {arr.shape}")
+        raise InputDataError(f"{name} must be a scalar or a non-empty 1-D sequence, got shape {arr.shape}")
     bad = ~np.isfinite(arr) | (arr < 0 if allow_zero else arr <= 0)
     if bad.any():
         raise InputDataError(
-            f"sigma must be {'non-negative' if allow_zero else 'positive'} and finite, got {arr[bad][0]!r}"
+            f"{name} must be {'non-negative' if allow_zero else 'positive'} and finite, got {arr[bad][0]!r}"
         )
     return arr, scalar
 
@@ -79,24 +79,15 @@ def check_sigma(sigma, *, allow_zero: bool = False, what: str = "this function")
 def check_times(times, *, name: str = "times"):
     """A scalar or 1-D sequence of positive diffusion times (length^2), as for the HKS.
 
+    The same check as :func:`check_sigmas` (zero refused), under another name.
+
     Returns
     -------
     times : ndarray, shape (T,)
     scalar : bool
         Whether ``times`` was a scalar.
     """
-    try:
-        t = np.asarray(times, dtype=float)
-    except (TypeError, ValueError):
-        raise InputDataError(f"{name} must be positive numbers, got {times!r}") from None
-    scalar = t.ndim == 0
-    t = np.atleast_1d(t)
-    if t.ndim != 1 or t.size == 0:
-        raise InputDataError(f"{name} must be a scalar or a non-empty 1-D sequence, got shape {t.shape}")
-    bad = ~np.isfinite(t) | (t <= 0)
-    if bad.any():
-        raise InputDataError(f"{name} must be positive and finite, got {t[bad][0]!r}")
-    return t, scalar
+    return check_sigmas(times, name=name)
 
 
 def check_tol(tol) -> float:
