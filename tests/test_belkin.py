@@ -261,3 +261,21 @@ def test_spectral_exact_hks_and_geodesics_work_on_it(icosphere):
     d = hk.geodesic_distance(dom, pole)
     great = np.arccos(np.clip(v @ v[pole], -1, 1))
     assert np.abs(d - great).max() < 0.05 * math.pi
+
+
+def test_command_line_offers_belkin(icosphere, tmp_path, capsys):
+    from clihelpers import run_cli
+
+    from hksmooth.io import save_surface
+
+    v, f = icosphere(1.0, 2)
+    mesh = save_surface(tmp_path / "sphere.vtk", v, f)
+    out = tmp_path / "hks.npy"
+    code, _, err = run_cli(["hks", mesh, "--laplacian", "belkin", "--times", "0.1", "1", "--n-eigs", "30", "-o", out],
+                           capsys)
+    assert code == 0, err
+    basis = compute_eigenbasis(Domain.from_mesh(v, f, laplacian="belkin"), 30)
+    np.testing.assert_allclose(np.load(out), hk.hks(basis, [0.1, 1.0]), rtol=1e-8)
+    code, _, err = run_cli(["surface", mesh, "--data", "coords", "--sigma", "0.1", "--laplacian", "belkin",
+                            "-o", tmp_path / "smooth.vtk"], capsys)
+    assert code == 0, err
