@@ -22,8 +22,8 @@ References and tolerances
   (l = 1, 2, 3; the continuum values are 1.0e-4, 7.4e-5, 4.7e-5): the test
   allows up to 1.1 ``rtol``.
 * Sliver-heavy remesh of the sphere (a Schwarz-lantern triangulation: 60
-  offset rings of 24 vertices, 77% of the faces obtuse, a quarter of the
-  edges with negative cotan weights): max relative error of the l <= 3
+  offset rings of 24 vertices, 75% of the faces obtuse, up to 137 degrees,
+  a quarter of the edges with negative cotan weights): max relative error of the l <= 3
   eigenvalues measured 0.077 (Belkin), 0.20 (cotan, consistent mass), 0.11
   (cotan, lumped mass), 0.014 (intrinsic Delaunay).  On the icosphere
   (well-shaped) cotan is the more accurate, 0.005 against 0.032 (nsub 4):
