@@ -127,19 +127,24 @@ def deformed_shapes(n_per_class: int = 10, *, classes=None, subdivisions: int = 
     with a seeded generator:
 
     * articulation: every arm direction turned by a random angle of standard
-      deviation 12 degrees (the arm moves over the sphere, keeping its shape);
-    * bending: the x axis bent into a circle of curvature ``U(-0.1, 0.1)``
-      (relative length changes up to about 10% at the extremities);
+      deviation 15 degrees (the arm moves over the sphere, keeping its shape),
+      and its length changed by up to 10%;
+    * bending: the x axis bent into a circle of curvature ``U(-0.15, 0.15)``
+      (at curvature 0.15 edge lengths change by about 2% in the median and
+      by 9-11% at the 95th percentile, up to 24% at the tips of the jack);
     * a small stretch: independent axis scalings in ``[0.95, 1.05]``;
-    * noise: Gaussian displacement along the normals, 1% of the mean edge length;
+    * noise: Gaussian displacement along the normals, 3% of the mean edge length;
     * a uniformly random rotation and a translation (HKS ignores both).
+
+    The magnitudes are the module constants ``ARTICULATION``, ``ARM_STRETCH``,
+    ``BEND``, ``STRETCH`` and ``NOISE``.
 
     Parameters
     ----------
     n_per_class : int
         Shapes per class.
     classes : sequence of str, optional
-        Names from :data:`SHAPE_CLASSES` (default all seven).
+        Names from :data:`SHAPE_CLASSES` (default all nine).
     subdivisions : int
         Icosphere subdivisions of the base sphere (3: 642 vertices; the torus
         gets a grid of about as many).
@@ -210,7 +215,7 @@ def planted_partition(sizes, p_in: float, p_out: float, *, seed: int = 0):
     ratio ``(a - b)^2 / (a + (k - 1) b)`` must exceed 1 for any method to
     find the blocks (the Kesten-Stigum threshold).
     """
-    sizes = [check_positive_int(int(s) if isinstance(s, (int, np.integer)) else s, "block size") for s in sizes]
+    sizes = [check_positive_int(s, "block size") for s in sizes]
     for name, p in (("p_in", p_in), ("p_out", p_out)):
         if not (0.0 <= float(p) <= 1.0):
             raise InputDataError(f"{name} must lie in [0, 1], got {p!r}")
