@@ -24,7 +24,12 @@ logger = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class SmoothingReport:
-    """What :func:`smooth_image` did (attached to the output as ``img.hksmooth_report``)."""
+    """What :func:`smooth_image` did (attached to the output as ``img.hksmooth_report``).
+
+    ``reason`` says why the method ran (``method='auto'``'s choice), ``tol``
+    is the tolerance it was asked for (truncation weight or error bound) and
+    ``error_estimate`` the bound it reached; ``timings`` are seconds per stage.
+    """
 
     sigma: float
     bc: str
@@ -39,6 +44,8 @@ class SmoothingReport:
     domain: str = "voxel"
     n_points: int | None = None
     lumped: bool = True
+    reason: str = ""
+    tol: float | None = None
 
     @property
     def mass(self) -> str:
@@ -343,6 +350,8 @@ def smooth_image(
         domain=domain_kind,
         n_points=domain.n_points,
         lumped=lumped,
+        reason=reason,
+        tol=tol,
     )
     logger.info(
         "smoothed %d volume(s): method %s, %s mass, %s, error <= %.2e; %s",

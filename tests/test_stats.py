@@ -185,6 +185,41 @@ def test_effective_fwhm_on_a_large_grid():
     assert effective_smoothness(basis, 4.0).resels < effective_smoothness(basis, 2.0).resels
 
 
+def test_effective_fwhm_from_residuals_matches_the_lattice_kernel():
+    """Smoothness estimated from smoothed white-noise fields, without an eigenbasis.
+
+    32 fields on the 64 x 64 interior of a 96 x 96 grid (about 200 resels
+    each): the pooled estimate has a sampling error near 1 % (measured over
+    seeds), so 5 % separates it from a bandwidth off by 25 % (FWHM off by 12 %)
+    and from no smoothing at all.
+    """
+    n = 96
+    m = np.ones((n, n), bool)
+    d = hksmooth.Domain.from_mask(m)
+    ij = np.argwhere(m)
+    interior = np.all((ij >= 16) & (ij < n - 16), axis=1)
+    sigma = 2.0
+    rho = special.ive(1, 4 * sigma) / special.ive(0, 4 * sigma)
+    lattice = math.sqrt(4 * math.log(2) / (-2 * math.log(rho)))
+    noise = np.random.default_rng(SEED).standard_normal((d.n_points, 32))
+    fields = hksmooth.heat_kernel_smooth(noise, d, [sigma, 1.25 * sigma], method="exact")
+    sm = effective_smoothness(d, sigma, residuals=fields[:, :, 0], where=interior)
+    np.testing.assert_allclose(sm.fwhm, lattice, rtol=0.05)
+    assert sm.nominal_fwhm == pytest.approx(hksmooth.sigma_to_fwhm(sigma))
+    assert sm.resels == pytest.approx(d.measure / np.prod(sm.fwhm))
+    wider = effective_smoothness(d, None, residuals=fields[:, :, 1], where=interior)
+    assert np.all(wider.fwhm > 1.06 * lattice) and math.isnan(wider.nominal_fwhm)
+    raw = effective_smoothness(d, sigma, residuals=noise, where=interior)
+    assert np.all(raw.fwhm < 0.5 * lattice)  # white noise: neighbours uncorrelated
+    # the scale of the residuals does not matter; a basis gives its domain
+    scaled = effective_smoothness(d, sigma, residuals=1e3 * fields[:, :, 0], where=interior)
+    np.testing.assert_allclose(scaled.fwhm, sm.fwhm, rtol=1e-12)
+    with pytest.raises(InputDataError, match="m >= 2"):
+        effective_smoothness(d, sigma, residuals=fields[:, 0, 0])
+    with pytest.raises(InputDataError, match="Eigenbasis"):
+        effective_smoothness(d, sigma)
+
+
 def test_effective_fwhm_anisotropic_and_surface(vbasis, sbasis):
     sm = effective_smoothness(vbasis, 0.5)
     assert sm.fwhm.shape == (2,) and np.all(np.isfinite(sm.fwhm)) and sm.resels > 0

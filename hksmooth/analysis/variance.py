@@ -36,9 +36,10 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from ..domains import Domain
 from ..errors import InputDataError, MemoryBudgetError
 from ..solvers.eigen import Eigenbasis
-from ..validation import check_sigmas
+from ..validation import check_sigma, check_sigmas, check_values
 
 __all__ = [
     "NOISE_MODELS",
@@ -280,68 +281,89 @@ def _domain_edges(domain, where):
     return p, q, ax, n_axes
 
 
-def effective_smoothness(basis, sigma, *, noise: str = "white", where=None) -> Smoothness:
-    """Effective FWHM and resel count of smoothed noise (exact covariance).
+def effective_smoothness(basis, sigma, *, noise: str = "white", where=None, residuals=None) -> Smoothness:
+    """Effective FWHM and resel count of smoothed noise: exact, or estimated from residuals.
 
     For each pair of neighbouring points ``p, q`` at distance ``d`` the
-    correlation ``rho_pq`` of the smoothed noise is computed exactly from the
-    basis, and the roughness ``lambda = -2 ln(rho) / d^2`` (exact for a
-    Gaussian autocorrelation, where ``rho = exp(-lambda d^2 / 2)``) is averaged
-    over the pairs; ``FWHM = sqrt(4 ln 2 / lambda)`` (Worsley's definition).
-    For the flat-space heat kernel this equals ``4 sqrt(sigma ln 2)``.
+    correlation ``rho`` of the smoothed noise gives the roughness
+    ``lambda = -2 ln(rho) / d^2`` (exact for a Gaussian autocorrelation, where
+    ``rho = exp(-lambda d^2 / 2)``), and ``FWHM = sqrt(4 ln 2 / lambda)`` per
+    axis (Worsley's definition).  For the flat-space heat kernel this equals
+    ``4 sqrt(sigma ln 2)``.
+
+    * Without ``residuals`` the correlation of every pair is computed exactly
+      from the basis (the covariance of smoothed ``noise``) and ``lambda`` is
+      averaged over the pairs of each axis.
+    * With ``residuals`` (fields that are noise only: the residuals of a fit,
+      or smoothed simulated noise) it is estimated from them, pooled over the
+      pairs of each axis and the fields, ``rho = sum r_p r_q /
+      sqrt(sum r_p^2 sum r_q^2)``, with ``d^2`` the mean squared pair
+      distance (the estimator of Forman et al. and Kiebel et al.; AFNI's
+      ``3dFWHMx`` classic formula ``rho = 1 - Var(r_p - r_q) / (2 Var r)``
+      for stationary fields).  No eigenbasis is needed: ``basis`` may be the
+      :class:`~hksmooth.Domain`.  Its sampling error falls like one over the
+      square root of the number of resels times fields.
 
     Parameters
     ----------
-    basis : Eigenbasis
-        Its ``domain`` must be set (voxel domain, surface, or graph with points).
-    sigma : float
-        Bandwidth (length^2), ``> 0``.
+    basis : Eigenbasis or Domain
+        The basis that smooths (its ``domain`` must be set: voxel domain,
+        surface, or graph with points); with ``residuals``, a Domain will do.
+    sigma : float or None
+        Bandwidth (length^2), ``> 0``: the smoothing whose noise is measured
+        (exact) or the nominal bandwidth to compare with (``residuals``;
+        ``None`` leaves ``nominal_fwhm`` NaN).
     noise : {'white', 'iid'}
+        Noise model of the exact computation (ignored with ``residuals``).
     where : array_like of bool, shape (n_points,), optional
         Use only pairs of points that are both in ``where`` (for example the
         interior, away from boundary effects).
+    residuals : array_like, shape (n_points, m), optional
+        ``m >= 2`` noise fields at the domain's points (data units; their
+        scale does not matter), mean zero at every point by assumption.
 
     Returns
     -------
     Smoothness
     """
-    basis = _check_basis(basis)
-    noise = _check_noise(noise)
-    sigmas, scalar = check_sigmas(sigma)
-    if not scalar:
-        raise InputDataError("effective_smoothness takes one sigma")
-    domain = basis.domain
-    if domain is None:
-        raise InputDataError("the basis has no domain; compute it with compute_eigenbasis(domain, ...)")
+    if residuals is not None:
+        domain = basis if isinstance(basis, Domain) else _check_basis(basis).domain
+        if domain is None:
+            raise InputDataError("the basis has no domain; pass the Domain the residuals live on")
+        nominal_sigma = None if sigma is None else check_sigma(sigma, what="effective_smoothness")
+    else:
+        basis = _check_basis(basis)
+        noise = _check_noise(noise)
+        nominal_sigma = check_sigma(sigma, what="effective_smoothness")
+        domain = basis.domain
+        if domain is None:
+            raise InputDataError("the basis has no domain; compute it with compute_eigenbasis(domain, ...)")
     if where is not None:
         where = np.asarray(where, dtype=bool)
-        if where.shape != (basis.n_points,):
-            raise InputDataError(f"where must have shape ({basis.n_points},), got {where.shape}")
+        if where.shape != (domain.n_points,):
+            raise InputDataError(f"where must have shape ({domain.n_points},), got {where.shape}")
     p, q, ax, n_axes = _domain_edges(domain, where)
     if p.size == 0:
         raise InputDataError("no pair of neighbouring points to estimate the smoothness from")
-    w = np.exp(-sigmas[0] * basis.eigenvalues)
-    G, scale = _noise_gram(basis, noise)
-    B = basis.eigenfunctions * w
-    BG = B * scale if G is None else B @ G
-    var = np.einsum("ij,ij->i", BG, B)
-    rho = np.empty(p.size)
-    for rows in _row_blocks(p.size, 2 * basis.n_eigs):
-        rho[rows] = np.einsum("ij,ij->i", BG[p[rows]], B[q[rows]])
-    rho /= np.sqrt(var[p] * var[q])
-    rho = np.clip(rho, 1e-300, 1.0)
     dist2 = np.sum((domain.points[p] - domain.points[q]) ** 2, axis=1)
-    lam_edge = -2.0 * np.log(rho) / dist2
-    roughness = np.array([lam_edge[ax == a].mean() if np.any(ax == a) else np.nan for a in range(n_axes)])
+    if residuals is not None:
+        R = check_values(residuals, domain.n_points)
+        if R.ndim != 2 or R.shape[1] < 2:
+            raise InputDataError(f"residuals must have shape ({domain.n_points}, m) with m >= 2 fields, got {R.shape}")
+        roughness = _pooled_roughness(R, p, q, ax, n_axes, dist2)
+        source = f"{R.shape[1]} residual fields"
+    else:
+        roughness = _exact_roughness(basis, nominal_sigma, noise, p, q, ax, n_axes, dist2)
+        source = "the exact covariance"
     with np.errstate(divide="ignore"):
         fwhm = np.sqrt(4.0 * math.log(2.0) / roughness)
     fwhm_mean = float(np.exp(np.mean(np.log(fwhm))))
     dim = domain.dim if domain.dim is not None else 1
     resels = float(domain.measure / (np.prod(fwhm) if n_axes > 1 else fwhm_mean**dim))
-    nominal = 4.0 * math.sqrt(sigmas[0] * math.log(2.0))
+    nominal = math.nan if nominal_sigma is None else 4.0 * math.sqrt(nominal_sigma * math.log(2.0))
     logger.info(
-        "effective smoothness at sigma %g: FWHM %s (nominal %.4g), %.4g resels from %d pairs",
-        sigmas[0],
+        "effective smoothness from %s: FWHM %s (nominal %.4g), %.4g resels from %d pairs",
+        source,
         np.array2string(fwhm, precision=4),
         nominal,
         resels,
@@ -355,6 +377,45 @@ def effective_smoothness(basis, sigma, *, noise: str = "white", where=None) -> S
         nominal_fwhm=nominal,
         n_edges=int(p.size),
     )
+
+
+def _exact_roughness(basis, sigma, noise, p, q, ax, n_axes, dist2):
+    """Per-axis mean of ``-2 ln(rho_pq) / d^2`` with the exact correlations of smoothed noise."""
+    w = np.exp(-sigma * basis.eigenvalues)
+    G, scale = _noise_gram(basis, noise)
+    B = basis.eigenfunctions * w
+    BG = B * scale if G is None else B @ G
+    var = np.einsum("ij,ij->i", BG, B)
+    rho = np.empty(p.size)
+    for rows in _row_blocks(p.size, 2 * basis.n_eigs):
+        rho[rows] = np.einsum("ij,ij->i", BG[p[rows]], B[q[rows]])
+    rho /= np.sqrt(var[p] * var[q])
+    rho = np.clip(rho, 1e-300, 1.0)
+    lam_edge = -2.0 * np.log(rho) / dist2
+    return np.array([lam_edge[ax == a].mean() if np.any(ax == a) else np.nan for a in range(n_axes)])
+
+
+def _pooled_roughness(R, p, q, ax, n_axes, dist2):
+    """Per-axis ``-2 ln(rho) / mean(d^2)`` with ``rho`` pooled over the pairs of the axis and the fields."""
+    cross = np.zeros(p.size)
+    sp_ = np.zeros(p.size)
+    sq_ = np.zeros(p.size)
+    for rows in _row_blocks(p.size, 3 * R.shape[1]):
+        Rp, Rq = R[p[rows]], R[q[rows]]
+        cross[rows] = np.einsum("ij,ij->i", Rp, Rq)
+        sp_[rows] = np.einsum("ij,ij->i", Rp, Rp)
+        sq_[rows] = np.einsum("ij,ij->i", Rq, Rq)
+    out = np.full(n_axes, np.nan)
+    for a in range(n_axes):
+        on = ax == a
+        if not np.any(on):
+            continue
+        denom = math.sqrt(float(sp_[on].sum()) * float(sq_[on].sum()))
+        if denom == 0:
+            raise InputDataError("the residuals are zero on every pair of neighbouring points")
+        rho = min(max(float(cross[on].sum()) / denom, 1e-300), 1.0)
+        out[a] = -2.0 * math.log(rho) / float(dist2[on].mean())
+    return out
 
 
 # ------------------------------------------------------------- filtration
