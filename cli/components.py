@@ -20,7 +20,7 @@ from hksmooth.errors import DomainError, InputDataError
 from hksmooth.image import image_like
 from hksmooth.io import check_output_path, load_nifti, nifti_suffix, save_nifti
 
-from .main import EXIT_OK, UsageError, positive_float, register_subcommand
+from .main import EXIT_OK, UsageError, add_report_argument, check_report_argument, positive_float, register_subcommand
 
 __all__ = ["build", "run"]
 
@@ -47,6 +47,7 @@ def build(p):
         help="bandwidth of the large-sigma smoothing (default: max(1e4, 27.6 / lambda_1))",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the random part of the generic signal (default 0)")
+    add_report_argument(p)
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     p.add_argument("-v", "--verbose", action="count", default=0, help="show stage timings (-vv: debug)")
 
@@ -65,6 +66,7 @@ def run(args) -> int:
         if not nifti_suffix(out):
             raise UsageError(f"hksmooth components: output {out}: name must end in .nii or .nii.gz")
         check_output_path(out, force=args.force, inputs=[path])
+    report_out = check_report_argument(args, inputs=[path], outputs=[out])
     if data.ndim == 4 and data.shape[3] == 1:
         data = data[..., 0]
     if data.ndim not in (2, 3):
@@ -76,12 +78,22 @@ def run(args) -> int:
     except DomainError as exc:
         raise InputDataError(f"mask {path}: {exc}") from None
     result = find_components(domain, sigma=args.sigma, seed=args.seed)
+    qc = None
+    if report_out is not None:
+        from hksmooth.qc import components_report, make_provenance
+
+        qc = components_report(result, img, provenance=make_provenance(command=args.command_line,
+                                                                       inputs=[("mask", path)]))
     if out is not None:
         labels = result.label_volume().reshape(data.shape)
         save_nifti(_label_image(img, labels), out, force=args.force)
+    if qc is not None:
+        qc.write(report_out, force=args.force)
     print(f"{path}: " + result.summary())
     if out is not None:
         print(f"labels: {out}")
+    if report_out is not None:
+        print(f"report: {report_out}")
     logging.getLogger("hksmooth").info("done in %.2f s", time.perf_counter() - t_start)
     return EXIT_OK
 

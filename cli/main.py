@@ -29,6 +29,8 @@ __all__ = [
     "register_subcommand",
     "add_method_arguments",
     "add_basis_cache_arguments",
+    "add_report_argument",
+    "check_report_argument",
     "lumped_from_args",
 ]
 
@@ -128,6 +130,34 @@ def add_basis_cache_arguments(p, *, cache_dir: bool = True):
         p.add_argument("--cache-dir", help="cache directory (default $HKSMOOTH_CACHE_DIR, else ~/.cache/hksmooth)")
 
 
+def add_report_argument(p):
+    """``--report PATH.html``: the quality-control report of the run (one self-contained HTML page)."""
+    p.add_argument(
+        "--report",
+        metavar="PATH.html",
+        help="also write a quality-control report: one self-contained HTML page (figures embedded, no "
+        "JavaScript, nothing fetched) with the input, output, heat kernel, effective smoothness, method and "
+        "provenance; its path is printed after the output's",
+    )
+
+
+def check_report_argument(args, *, inputs=(), outputs=()):
+    """The report path of ``--report``, validated before any work (or None)."""
+    if not getattr(args, "report", None):
+        return None
+    from hksmooth.qc import check_report_path
+
+    path = Path(args.report)
+    for other in outputs:
+        if other is not None and path.resolve() == Path(other).resolve():
+            raise UsageError(f"{_prog(args)}: --report {path} is also another output; choose another name")
+    return check_report_path(path, force=args.force, inputs=inputs)
+
+
+def _prog(args) -> str:
+    return getattr(args, "prog", "hksmooth")
+
+
 def _smooth_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="hksmooth",
@@ -185,6 +215,7 @@ def _smooth_parser() -> argparse.ArgumentParser:
         help="cache directory for tet meshes and eigenbases (default $HKSMOOTH_CACHE_DIR, else ~/.cache/hksmooth)",
     )
     p.add_argument("--no-cache", action="store_true", help="neither read nor write the tet mesh cache")
+    add_report_argument(p)
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     p.add_argument("-v", "--verbose", action="count", default=0, help="show stage timings (-vv: debug)")
     p.add_argument("--version", action="version", version=f"hksmooth {hksmooth.__version__}")
@@ -264,6 +295,7 @@ def _run_smooth(args) -> int:
         if mesh_out.resolve() == out.resolve():
             raise UsageError(f"hksmooth: --save-mesh {mesh_out} is the NIfTI output; choose another name")
         check_tet_mesh_path(mesh_out, force=args.force, inputs=inputs)
+    report_out = check_report_argument(args, inputs=inputs, outputs=[out, mesh_out])
     tet_options = dict(basis_cache=args.cache_basis, cache_dir=args.cache_dir)
     if args.domain == "tet":
         tet_options.update(domain="tet", edge_length=args.edge_length, mesh_cache=not args.no_cache)
@@ -287,6 +319,13 @@ def _run_smooth(args) -> int:
     except HKSmoothError as exc:
         raise HKSmoothError(f"image {image}: {exc}") from None
     report = result.hksmooth_report
+    qc = None
+    if report_out is not None:
+        from hksmooth.qc import make_provenance, volume_report
+
+        prov = make_provenance(command=args.command_line, inputs=[("image", image), ("mask", args.mask)])
+        qc = volume_report(result, img, provenance=prov)
+    written = []
     if mesh_out is not None:
         from hksmooth.io import save_tet_mesh
 
@@ -303,11 +342,19 @@ def _run_smooth(args) -> int:
                   "source": str(image)},
             force=args.force,
         )
+        if not mesh_existed:
+            written.append(mesh_out)
     try:
+        out_existed = out.exists()
         save_nifti(result, out, force=args.force)
+        if not out_existed:
+            written.append(out)
+        if qc is not None:
+            qc.write(report_out, force=args.force)
     except BaseException:
-        if mesh_out is not None and not mesh_existed and mesh_out.exists():
-            mesh_out.unlink()  # nothing half-written: both outputs or neither
+        for path in written:  # nothing half-written: all outputs or none that are new
+            if path.exists():
+                path.unlink()
         raise
     logging.getLogger("hksmooth").info(
         "done in %.2f s: %s (method %s, sigma %g, bc %s)",
@@ -318,6 +365,8 @@ def _run_smooth(args) -> int:
         report.bc,
     )
     print(str(out))
+    if report_out is not None:
+        print(str(report_out))
     return EXIT_OK
 
 
@@ -344,9 +393,11 @@ def main(argv=None) -> int:
             parser = _Parser(prog=f"hksmooth {argv[0]}")
             build(parser)
             args = parser.parse_args(argv[1:])
+            args.command_line, args.prog = ["hksmooth", *argv], parser.prog
             return int(run(args))
         parser = _smooth_parser()
         args = parser.parse_args(argv)
+        args.command_line, args.prog = ["hksmooth", *argv], parser.prog
         return _run_smooth(args)
     except SystemExit as exc:  # --help / --version
         return int(exc.code or 0) if isinstance(exc.code, int) or exc.code is None else EXIT_USAGE

@@ -37,11 +37,13 @@ from .main import (
     positive_float,
     add_basis_cache_arguments,
     add_method_arguments,
+    add_report_argument,
+    check_report_argument,
     lumped_from_args,
     register_subcommand,
 )
 
-__all__ = ["build", "run", "build_domain", "smooth_values"]
+__all__ = ["build", "run", "build_domain", "smooth_values", "hemisphere_of"]
 
 logger = logging.getLogger("hksmooth")
 
@@ -90,6 +92,13 @@ def build(p):
         help="remove unreferenced vertices and degenerate or duplicate faces before smoothing (removed vertices get NaN)",
     )
     add_basis_cache_arguments(p)
+    add_report_argument(p)
+    p.add_argument(
+        "--hemisphere",
+        choices=("left", "right"),
+        help="the report's views are lateral and medial for a hemisphere (default: from an lh./rh. or "
+        "left/right file name, else two views along the surface's thinnest axis)",
+    )
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     p.add_argument("-v", "--verbose", action="count", default=0, help="show stage timings (-vv: debug)")
 
@@ -169,11 +178,12 @@ def build_domain(vertices, faces, path: Path, *, repair: bool, laplacian: str):
 
 
 def smooth_values(domain, values, sigma, *, method, bc, lumped=None, n_eigs=None, tol=1e-6, cache=False,
-                  cache_dir=None):
+                  cache_dir=None, return_info=False):
     """Smooth with the chosen method; returns ``(result, meta)`` (meta: method, n_eigs, error bound).
 
     The choice of method (``'auto'``) is the library's
-    (:func:`hksmooth.smoothing.choose_method`).
+    (:func:`hksmooth.smoothing.choose_method`).  With ``return_info`` also
+    the :class:`~hksmooth.smoothing.SmoothingInfo`: ``(result, meta, info)``.
     """
     from hksmooth.smoothing import heat_kernel_smooth
 
@@ -186,7 +196,17 @@ def smooth_values(domain, values, sigma, *, method, bc, lumped=None, n_eigs=None
         meta["n_eigs"] = info.n_eigs
     else:
         meta["chebyshev_degree"] = int(info.degree)
-    return result, meta
+    return (result, meta, info) if return_info else (result, meta)
+
+
+def hemisphere_of(path: Path):
+    """``'left'`` / ``'right'`` from a FreeSurfer (``lh.``/``rh.``) or a left/right file name, else None."""
+    low = path.name.lower()
+    if low.startswith("lh.") or "_left" in low or "left_" in low or "hemi-l" in low or ".left." in low:
+        return "left"
+    if low.startswith("rh.") or "_right" in low or "right_" in low or "hemi-r" in low or ".right." in low:
+        return "right"
+    return None
 
 
 def run(args) -> int:
@@ -216,6 +236,7 @@ def run(args) -> int:
     out = Path(args.output) if args.output else default_output(source, tag, surface=coords)
     check_output_kind(out, surface=coords)
     check_output_path(out, force=args.force, inputs=inputs)
+    report_out = check_report_argument(args, inputs=inputs, outputs=[out])
 
     domain, fix = build_domain(v_all, f_all, mesh_path, repair=args.repair, laplacian=args.laplacian)
     if coords:
@@ -225,13 +246,24 @@ def run(args) -> int:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # also logged, and shown once by the CLI handler
-            result, meta = smooth_values(
+            result, meta, info = smooth_values(
                 domain, values, sigma, method=args.method, bc=args.bc, lumped=lumped_from_args(args),
                 n_eigs=args.n_eigs, tol=args.tol,
-                cache=args.cache_basis, cache_dir=args.cache_dir,
+                cache=args.cache_basis, cache_dir=args.cache_dir, return_info=True,
             )
     except (HKSmoothError, InputDataError) as exc:
         raise type(exc)(f"mesh {mesh_path}: {exc}") from None
+    qc = None
+    if report_out is not None:
+        from hksmooth.qc import make_provenance, surface_report
+
+        prov = make_provenance(command=args.command_line,
+                               inputs=[("mesh", mesh_path)] + ([] if coords else [("data", Path(args.data))]))
+        qc = surface_report(
+            domain, values, result, info, sigma=sigma, data_name="coordinates" if coords else Path(args.data).name,
+            mesh_name=mesh_path.name, coordinates=coords, hemisphere=args.hemisphere or hemisphere_of(mesh_path),
+            units="mm", provenance=prov,
+        )
     meta = {
         "hksmooth_version": hksmooth.__version__,
         "sigma": sigma,
@@ -255,6 +287,8 @@ def run(args) -> int:
             faces=f_all[faces] if faces is not None else f_all,
             force=args.force,
         )
+    if qc is not None:
+        qc.write(report_out, force=args.force)
     logger.info(
         "done in %.2f s: %s (method %s, sigma %g, bc %s, %s operators)",
         time.perf_counter() - t_start,
@@ -265,6 +299,8 @@ def run(args) -> int:
         args.laplacian,
     )
     print(str(out))
+    if report_out is not None:
+        print(str(report_out))
     return EXIT_OK
 
 

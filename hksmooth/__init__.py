@@ -57,6 +57,7 @@ from .errors import (
 )
 from .heat import fwhm_to_sigma, heat_kernel, heat_kernel_diagonal, heat_trace, sigma_to_fwhm
 from .image import smooth_image
+from .qc import report
 from .smoothing import heat_kernel_smooth
 from .solvers.eigen import Eigenbasis, compute_eigenbasis, estimate_n_modes, weyl_count
 
@@ -98,6 +99,7 @@ __all__ = [
     "weyl_count",
     "heat_kernel_smooth",
     "smooth_image",
+    "report",
     "heat_kernel",
     "heat_kernel_diagonal",
     "heat_trace",

@@ -1,0 +1,83 @@
+"""What a report measures on a domain, with the library's own functions.
+
+* :func:`probe_point`: the point whose heat kernel a report shows (on the
+  boundary when there is one, where leaking would show);
+* :func:`impulse_response`: the heat kernel ``K_sigma(p, .)`` as the
+  smoothing of a unit impulse at ``p`` (:func:`hksmooth.heat_kernel_smooth`);
+* :func:`noise_smoothness`: the FWHM estimated from smoothed white-noise
+  residuals (:func:`hksmooth.effective_smoothness` with ``residuals=``).
+
+They run the exact method with the run's boundary condition, mass and
+tolerance: it solves the same discrete heat equation as the spectral method
+(within ``tol``) without an eigen-solve.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..analysis.variance import effective_smoothness
+from ..smoothing import heat_kernel_smooth
+
+__all__ = ["probe_point", "impulse_response", "noise_smoothness", "N_NOISE_FIELDS"]
+
+#: white-noise fields smoothed for the smoothness estimate (sampling error
+#: about 1 / sqrt(resels x fields) relative; 2-3 % on a few hundred resels)
+N_NOISE_FIELDS = 16
+
+
+def probe_point(domain, *, toward=None) -> int:
+    """The boundary point of the largest connected piece nearest that piece's centroid.
+
+    Without a boundary (a closed surface): the point of the piece farthest
+    along the direction ``toward`` (a camera's) among those within a quarter
+    of the piece's extent of the line through the centroid, so that it faces
+    the viewer; the point nearest the centroid when ``toward`` is None.
+    """
+    pts = np.asarray(domain.points, dtype=float)
+    labels = np.asarray(domain.component_labels)
+    masses = domain.point_masses
+    piece = labels == int(np.argmax(np.bincount(labels, weights=masses)))
+    centroid = masses[piece] @ pts[piece] / masses[piece].sum()
+    on = piece & domain.boundary
+    if on.any() or toward is None:
+        candidates = np.flatnonzero(on if on.any() else piece)
+        d2 = np.sum((pts[candidates] - centroid) ** 2, axis=1)
+        return int(candidates[int(np.argmin(d2))])
+    d = np.asarray(toward, dtype=float)
+    d = d / np.linalg.norm(d)
+    rel = pts - centroid
+    along = rel @ d
+    across = np.linalg.norm(rel - along[:, None] * d, axis=1)
+    extent = float(np.ptp(pts[piece], axis=0).max())
+    near = piece & (across <= 0.25 * extent)
+    candidates = np.flatnonzero(near if near.any() else piece)
+    return int(candidates[int(np.argmax(along[candidates]))])
+
+
+def impulse_response(domain, point: int, sigma: float, *, bc: str, lumped: bool, tol: float):
+    """``K_sigma(p, .)``: the smoothing of a unit impulse at ``point`` (``1 / m_p`` there, 0 elsewhere).
+
+    Returns ``(kernel (n,), info)``; the kernel is a density (1 / measure
+    unit) whose integral is 1 under Neumann conditions and less under
+    Dirichlet conditions (heat leaves through the boundary).
+    """
+    delta = np.zeros(domain.n_points)
+    delta[point] = 1.0 / domain.point_masses[point]
+    return heat_kernel_smooth(delta, domain, sigma, method="exact", bc=bc, lumped=lumped, tol=tol,
+                              return_info=True)
+
+
+def noise_smoothness(domain, sigma: float, *, bc: str, lumped: bool, tol: float,
+                     n_fields: int = N_NOISE_FIELDS, seed: int = 0):
+    """Effective FWHM of smoothed white noise, estimated from ``n_fields`` seeded fields.
+
+    White noise (variance ``1 / m_p`` at point ``p``) is smoothed exactly as
+    the run smoothed its data and measured with
+    :func:`hksmooth.effective_smoothness` (``residuals=``): the smoothness the
+    noise of the output has.
+    """
+    rng = np.random.default_rng(seed)
+    noise = rng.standard_normal((domain.n_points, n_fields)) / np.sqrt(domain.point_masses)[:, None]
+    fields = heat_kernel_smooth(noise, domain, sigma, method="exact", bc=bc, lumped=lumped, tol=tol)
+    return effective_smoothness(domain, sigma, residuals=fields)

@@ -1,0 +1,374 @@
+"""The report of a volume smoothing run (:func:`hksmooth.smooth_image`, ``hksmooth IMAGE --report``)."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputDataError
+from ..heat import sigma_to_fwhm
+from . import figures, style
+from .html import Report, Section, check_report_path, escape, figure_html, make_provenance, table_html
+from .measures import N_NOISE_FIELDS, impulse_response, noise_smoothness, probe_point
+
+__all__ = ["volume_report", "report", "image_units", "method_rows", "timing_rows", "smoothness_section"]
+
+logger = logging.getLogger(__name__)
+
+
+def image_units(img) -> str:
+    """The spatial unit of a NIfTI header (``'mm'``, ``'um'``, ``'m'``), or ``'units'`` when not set."""
+    try:
+        unit = img.header.get_xyzt_units()[0]
+    except Exception:  # not a NIfTI header
+        return "units"
+    return {"mm": "mm", "micron": "um", "meter": "m"}.get(unit, "units")
+
+
+def _spacing(affine, ndim) -> np.ndarray:
+    return np.linalg.norm(np.asarray(affine, dtype=float)[:3, :ndim], axis=0)
+
+
+def display_planes(mask, centre):
+    """Per axis, the plane through ``centre``, or the fullest plane where that one holds little of the domain.
+
+    Returns ``(index per axis, moved per axis)``: a plane moves when the one
+    through ``centre`` holds under half the domain voxels of the fullest plane
+    (a sparse domain, such as a vessel tree, whose centroid is outside it).
+    """
+    mask = np.asarray(mask, dtype=bool)
+    index, moved = [], []
+    for axis in range(mask.ndim):
+        counts = mask.sum(axis=tuple(a for a in range(mask.ndim) if a != axis))
+        c = int(centre[axis])
+        if counts[c] >= 0.5 * counts.max():
+            index.append(c)
+            moved.append(False)
+        else:
+            best = np.flatnonzero(counts == counts.max())
+            index.append(int(best[np.argmin(np.abs(best - c))]))
+            moved.append(True)
+    return np.array(index), moved
+
+
+def crop_box(mask, margin, *, around=None):
+    """Slices of the domain's bounding box grown by ``margin`` voxels (or a box of half-width ``margin`` around a voxel)."""
+    mask = np.asarray(mask, dtype=bool)
+    if around is None:
+        idx = np.argwhere(mask)
+        lo, hi = idx.min(axis=0) - margin, idx.max(axis=0) + margin + 1
+    else:
+        lo, hi = np.asarray(around) - margin, np.asarray(around) + margin + 1
+    lo = np.maximum(lo, 0)
+    hi = np.minimum(hi, mask.shape)
+    return tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
+
+
+def method_rows(info, *, sigma: float, units: str, extra=()):
+    """Rows (quantity, value) that describe how a run smoothed (a SmoothingReport or SmoothingInfo)."""
+    error = float(np.max(getattr(info, "error_estimate", np.nan)))
+    rows = [
+        ("method", info.method),
+        ("why", getattr(info, "reason", "") or "requested"),
+        (f"sigma (diffusion time, {style.power(units, 2)})", float(sigma)),
+        (f"FWHM = 4 sqrt(sigma ln 2) ({units})", float(sigma_to_fwhm(sigma))),
+        ("boundary condition", info.bc),
+        ("mass", info.mass),
+        ("error bound (relative, mass norm)", f"{error:.2e}"),
+    ]
+    tol = getattr(info, "tol", None)
+    if tol is not None:
+        rows.append(("tolerance asked (--tol)", f"{tol:.1e}"))
+    if info.method == "spectral":
+        rows.append(("eigenmodes", int(info.n_eigs)))
+    else:
+        rows.append(("Chebyshev degree", int(info.degree)))
+    rows.extend(extra)
+    return rows
+
+
+def timing_rows(timings: dict):
+    labels = {
+        "assembly": "domain and operators",
+        "assembly_exact": "heat operator of the exact method",
+        "eigenbasis": "eigen-solve",
+        "smoothing": "smoothing",
+    }
+    return [(labels.get(k, k), float(v)) for k, v in timings.items()]
+
+
+def smoothness_section(estimates, sigma: float, *, units: str, axis_names, note: str) -> Section:
+    """The effective-smoothness section: estimated FWHM per axis against the requested one."""
+    nominal = float(sigma_to_fwhm(sigma))
+    fig = figures.smoothness_bars(
+        axis_names, [(label, sm.fwhm) for label, sm in estimates], nominal, units=units,
+        title=f"Effective smoothness: FWHM estimated per axis vs requested ({nominal:.3g} {units})",
+    )
+    if len(axis_names) == 1:
+        header = ["estimate", f"FWHM ({units})", "mean / requested", "resels"]
+    else:
+        header = ["estimate"] + [f"FWHM along {a} ({units})" for a in axis_names] + ["mean / requested", "resels"]
+    rows = [
+        [label] + [float(v) for v in sm.fwhm] + [float(sm.fwhm_mean / nominal), float(sm.resels)]
+        for label, sm in estimates
+    ]
+    rows.append(["requested (flat space)"] + [nominal] * len(axis_names) + [1.0, ""])
+    body = figure_html(figures.png_bytes(fig), alt="bar chart of the estimated FWHM per axis",
+                       caption=note) + table_html(header, rows, table_id="smoothness-table")
+    return Section("smoothness", "Effective smoothness", body)
+
+
+def _check_smoothed(smoothed, original):
+    rep = getattr(smoothed, "hksmooth_report", None)
+    domain = getattr(smoothed, "hksmooth_domain", None)
+    if rep is None or domain is None:
+        raise InputDataError(
+            "smoothed must be the image that hksmooth.smooth_image returned (it carries hksmooth_report "
+            "and hksmooth_domain)"
+        )
+    if tuple(original.shape) != tuple(smoothed.shape):
+        raise InputDataError(f"original image shape {original.shape} differs from the smoothed {smoothed.shape}")
+    return rep, domain
+
+
+def volume_report(smoothed, original, *, provenance=None, n_noise_fields: int = N_NOISE_FIELDS, seed: int = 0,
+                  title: str | None = None) -> Report:
+    """The quality-control report of a volume smoothing run.
+
+    Parameters
+    ----------
+    smoothed : nibabel image
+        What :func:`hksmooth.smooth_image` returned (with ``hksmooth_report``
+        and ``hksmooth_domain``).
+    original : nibabel image
+        The input it smoothed.
+    provenance : Provenance, optional
+        Default: :func:`hksmooth.qc.make_provenance` with the input's file.
+    n_noise_fields, seed : int
+        White-noise fields smoothed for the effective-smoothness estimate.
+    title : str, optional
+
+    Returns
+    -------
+    Report
+        Sections ``slices`` (input, output, difference on three planes
+        through the domain's centroid), ``kernel`` (the heat kernel of a
+        boundary point against the Gaussian of the image box), ``histogram``,
+        ``smoothness``, ``method`` and the provenance.
+    """
+    rep, domain = _check_smoothed(smoothed, original)
+    t0 = time.perf_counter()
+    if provenance is None:
+        provenance = make_provenance(inputs=[("image", original.get_filename())])
+    grid = tuple(domain.grid_shape)
+    mask = np.asarray(domain.grid_mask, dtype=bool)
+    ndim = len(grid)
+    vin = np.asarray(np.asanyarray(original.dataobj), dtype=float).reshape(grid + (-1,))
+    vout = np.asarray(np.asanyarray(smoothed.dataobj), dtype=float).reshape(grid + (-1,))
+    n_vol = vin.shape[-1]
+    units = image_units(original)
+    spacing = _spacing(original.affine, ndim)
+    sigma = float(rep.sigma)
+    fwhm = float(sigma_to_fwhm(sigma))
+    name = Path(original.get_filename()).name if original.get_filename() else "the image"
+    vol_note = f" (volume 0 of {n_vol})" if n_vol > 1 else ""
+    inp, out = vin[..., 0], vout[..., 0]
+    diff = np.where(mask, out - inp, np.nan)
+    centroid = np.clip(np.round(np.argwhere(mask).mean(axis=0)).astype(int), 0, np.array(grid) - 1)
+    planes, moved = display_planes(mask, centroid)
+    box = crop_box(mask, 3)
+    offset = np.array([b.start for b in box])
+    sq, vu = style.power(units, 2), style.power(units, ndim)
+    sections = []
+
+    # ---------------------------------------------------------- slices
+    lim = figures.value_limits(inp[mask], out[mask])
+    dlim = figures.symmetric_limits(diff[mask])
+    fig = figures.slice_grid(
+        [("input", inp[box], style.VALUE_CMAP, lim, "value (image units)"),
+         ("output", out[box], style.VALUE_CMAP, lim, "value (image units)"),
+         ("output - input", diff[box], style.SIGNED_CMAP, dlim, "difference (image units)")],
+        mask[box], planes - offset, spacing, units=units, offset=offset,
+        title=f"{name}{vol_note}: input, output and difference through the domain",
+    )
+    where = ", ".join(f"{a} = {c}" for a, c in zip("ijk", centroid))
+    if any(moved):
+        which = ", ".join("ijk"[a] for a in range(ndim) if moved[a])
+        place = (f"Planes through the domain's centroid (voxel {escape(where)}), except along {which}, where that "
+                 f"plane holds little of the domain and the plane with the most domain voxels is shown")
+    else:
+        place = f"Planes through the domain's centroid (voxel {escape(where)})"
+    caption = (
+        f"{place}; axes in {escape(units)} from the grid's corner voxel, cropped to the domain. The white line is "
+        f"the domain's outline and grey is outside it (the output equals the input there). Input and output "
+        f"share one colour scale (1st to 99th percentile inside the domain), the difference has its own, "
+        f"symmetric about 0. Inside the outline the output should look like a smoothed input and the "
+        f"difference like noise, with no structure along the boundary."
+    )
+    sections.append(Section("slices", "Input, output and difference",
+                            figure_html(figures.png_bytes(fig), alt="slices of input, output and difference",
+                                        caption=caption)))
+
+    # ---------------------------------------------------------- kernel
+    t1 = time.perf_counter()
+    p = probe_point(domain)
+    kernel, kinfo = impulse_response(domain, p, sigma, bc=rep.bc, lumped=rep.lumped, tol=rep.tol or 1e-6)
+    kvol = domain.to_volume(kernel, fill=np.nan)
+    inv = np.linalg.inv(np.asarray(original.affine, dtype=float))
+    xyz = np.zeros(3)
+    xyz[: domain.points.shape[1]] = domain.points[p]
+    ijk = np.round(inv[:3, :3] @ xyz + inv[:3, 3]).astype(int)[:ndim]
+    ijk = np.clip(ijk, 0, np.array(grid) - 1)
+    from scipy import ndimage
+
+    voxel_volume = float(np.prod(spacing))
+    delta = np.zeros(grid)
+    delta[tuple(ijk)] = 1.0 / voxel_volume
+    sd_vox = np.sqrt(2.0 * sigma) / spacing
+    gauss = ndimage.gaussian_filter(delta, sigma=sd_vox, mode="constant", truncate=5.0)
+    heat_integral = float(kernel @ domain.point_masses)
+    gauss_outside = 1.0 - float(gauss[mask].sum()) * voxel_volume
+    t_kernel = time.perf_counter() - t1
+    half = np.maximum(np.ceil(3.5 * sd_vox).astype(int), 6)
+    kbox = crop_box(mask, half, around=ijk)
+    koff = np.array([b.start for b in kbox])
+    fig = figures.kernel_slices(
+        kvol[kbox], gauss[kbox], mask[kbox], ijk - koff, spacing, units=units, offset=koff,
+        title=(f"Heat kernel of a boundary voxel at sigma = {sigma:.4g} {sq}: {100 * heat_integral:.1f}% of it "
+               f"inside the domain; box Gaussian: {100 * gauss_outside:.1f}% outside"),
+        heat_label="heat kernel (hksmooth)", gauss_label="Gaussian of the image box",
+        density_label=f"kernel density (1/{vu})",
+    )
+    bc_text = ("Neumann: no flux through the boundary, so all of it stays in the domain"
+               if rep.bc == "neumann" else "Dirichlet: u = 0 on the boundary, so heat leaves through it")
+    caption = (
+        f"K_sigma(p, .) for the boundary point p (cyan cross, voxel {escape(tuple(int(v) for v in ijk))}) "
+        f"nearest the domain's centroid, on planes through p within 3.5 kernel SDs of it (cyan line: the "
+        f"domain's outline), computed by smoothing a unit impulse at p "
+        f"(exact method, {escape(kinfo.mass)} mass, bc {escape(kinfo.bc)}, error &le; {float(np.max(kinfo.error_estimate)):.1e}). "
+        f"Its integral over the domain is {heat_integral:.4f} ({escape(bc_text)}); it lives only on the domain "
+        f"and follows its shape. For comparison, a Gaussian of the same sigma on the whole image box "
+        f"(scipy.ndimage.gaussian_filter, per-axis SD sqrt(2 sigma)) puts {100 * gauss_outside:.1f}% of its "
+        f"weight outside the mask, where a box blur mixes the outside into the data."
+    )
+    sections.append(Section("kernel", "Heat kernel at the boundary",
+                            figure_html(figures.png_bytes(fig), alt="heat kernel and box Gaussian slices",
+                                        caption=caption)))
+
+    # ---------------------------------------------------------- histogram
+    fig = figures.histogram(
+        [("input", inp[mask]), ("output", out[mask])], xlabel="value (image units)", ylabel="voxels",
+        title=f"Values inside the domain{vol_note}: input and output",
+    )
+    caption = ("Smoothing narrows the distribution (noise averages out) and, with Neumann conditions, keeps "
+               "its mean (the integral is conserved on a uniform voxel grid).")
+    sections.append(Section("histogram", "Histogram inside the domain",
+                            figure_html(figures.png_bytes(fig), alt="histogram of input and output", caption=caption)))
+
+    # ---------------------------------------------------------- smoothness
+    t1 = time.perf_counter()
+    estimates = [(f"smoothed white noise ({n_noise_fields} fields)",
+                  noise_smoothness(domain, sigma, bc=rep.bc, lumped=rep.lumped, tol=rep.tol or 1e-6,
+                                   n_fields=n_noise_fields, seed=seed))]
+    if n_vol >= 3:
+        from ..analysis.variance import effective_smoothness
+
+        pts = domain.from_volume(vout).reshape(domain.n_points, -1)
+        estimates.append((f"residuals of the output ({n_vol} volumes)",
+                          effective_smoothness(domain, sigma, residuals=pts - pts.mean(axis=1, keepdims=True))))
+    t_smooth = time.perf_counter() - t1
+    n_axes = estimates[0][1].fwhm.size
+    axis_names = list("ijk"[:n_axes]) if n_axes > 1 else ["all neighbour pairs"]
+    note = (
+        "The smoothness the run's output noise has: white noise smoothed as the data were (exact method, same "
+        "bc and mass), measured by hksmooth.effective_smoothness from the correlation of neighbouring voxels "
+        "(FWHM = sqrt(4 ln 2 / lambda), lambda = -2 ln(rho) / d^2), per image axis. In a large domain it matches "
+        "the requested 4 sqrt(sigma ln 2); in a thin one (a vessel) the domain confines the kernel and the "
+        "estimate across it exceeds the request. Sampling error about 1/sqrt(resels x fields)."
+    )
+    if n_vol >= 3:
+        note += " The residuals of the output are its deviations from its own mean over the volumes."
+    sections.append(smoothness_section(estimates, sigma, units=units, axis_names=axis_names, note=note))
+
+    # ---------------------------------------------------------- method
+    extra = [
+        ("domain", f"{rep.domain} ({domain.n_points} points)"),
+        ("mask voxels", int(rep.n_voxels)),
+        ("connected pieces", int(rep.n_components)),
+        ("volumes", int(rep.n_volumes)),
+    ]
+    rows = method_rows(rep, sigma=sigma, units=units, extra=extra)
+    timings = timing_rows(rep.timings) + [
+        ("report: heat kernel of the boundary point", t_kernel),
+        ("report: smoothness estimate", t_smooth),
+    ]
+    body = (table_html(("quantity", "value"), rows, table_id="method-table")
+            + table_html(("stage", "seconds"), timings, table_id="timings-table", caption="Stage timings"))
+    sections.append(Section("method", "Method", body))
+
+    sm = estimates[0][1]
+    facts = (
+        ("input", name),
+        ("bandwidth", f"sigma = {sigma:.4g} {sq}, FWHM = {fwhm:.3g} {units}"),
+        ("method", f"{rep.method} ({rep.reason or 'requested'}), error bound {rep.error_estimate:.1e}"),
+        ("boundary, mass", f"{rep.bc}, {rep.mass}"),
+        ("domain", f"{rep.n_voxels} voxels in {rep.n_components} connected piece(s), {rep.domain} domain"),
+        ("effective FWHM", f"{sm.fwhm_mean:.3g} {units} (geometric mean over axes; requested {fwhm:.3g})"),
+        ("boundary kernel", f"{100 * heat_integral:.1f}% inside the domain; box Gaussian {100 * gauss_outside:.1f}% outside"),
+    )
+    logger.info("volume report built in %.2f s", time.perf_counter() - t0)
+    return Report(
+        title=title or f"hksmooth report: {name}",
+        lead=(f"Heat-kernel smoothing of {name} inside its domain at sigma = {sigma:.4g} {sq} "
+              f"(FWHM {fwhm:.3g} {units}), {rep.bc} boundary condition, {rep.method} method."),
+        facts=facts,
+        sections=tuple(sections),
+        provenance=provenance,
+        kind="volume",
+        extra={"heat_integral": heat_integral, "gauss_outside": gauss_outside, "probe": int(p),
+               "smoothness": sm},
+    )
+
+
+def report(path, smoothed, original, *, mask=None, command=None, force: bool = False,
+           n_noise_fields: int = N_NOISE_FIELDS, seed: int = 0) -> Path:
+    """Write the HTML quality-control report of a :func:`hksmooth.smooth_image` run.
+
+    Parameters
+    ----------
+    path : str or Path
+        ``.html`` file to write (refused if it exists, unless ``force``).
+    smoothed : nibabel image
+        What :func:`hksmooth.smooth_image` returned.
+    original : nibabel image
+        Its input.
+    mask : str, Path or nibabel image, optional
+        The mask file, for the provenance (its SHA-256).
+    command : str or sequence of str, optional
+        The command line to record (default ``sys.argv``).
+    force : bool
+    n_noise_fields, seed : int
+        See :func:`volume_report`.
+
+    Returns
+    -------
+    Path
+        The report written: one self-contained HTML page (PNG figures as data
+        URIs, no script, nothing fetched).
+
+    Examples
+    --------
+    >>> out = hk.smooth_image(img, sigma=4.0, mask=mask_img)      # doctest: +SKIP
+    >>> hk.report("run.html", out, img, mask=mask_img)            # doctest: +SKIP
+    """
+    inputs = [original.get_filename()]
+    mask_path = mask if isinstance(mask, (str, Path)) else (mask.get_filename() if mask is not None else None)
+    inputs.append(mask_path)
+    target = check_report_path(path, force=force, inputs=[p for p in inputs if p])
+    _check_smoothed(smoothed, original)
+    prov = make_provenance(command=command, inputs=[("image", inputs[0]), ("mask", mask_path)])
+    rpt = volume_report(smoothed, original, provenance=prov, n_noise_fields=n_noise_fields, seed=seed)
+    return rpt.write(target, force=force)
