@@ -13,6 +13,7 @@ import numpy as np
 from ..errors import InputDataError
 from . import figures
 from .html import Report, Section, escape, figure_html, make_provenance, raw, table_html
+from .volume import crop_box, display_planes
 
 __all__ = ["BatchRecord", "batch_report", "volume_thumbnail"]
 
@@ -50,7 +51,11 @@ class BatchRecord:
 
 
 def volume_thumbnail(img, mask=None, *, size_px: int = 160) -> bytes:
-    """A small PNG of the middle axial plane (through the domain's centroid) of an image's first volume."""
+    """A small PNG of an image's first volume: the axial plane the volume report shows, cropped to the domain.
+
+    The plane through the domain's centroid, or the fullest plane where that
+    one holds little of the domain (see :func:`hksmooth.qc.volume.display_planes`).
+    """
     data = np.asarray(np.asanyarray(img.dataobj), dtype=float)
     if data.ndim == 4:
         data = data[..., 0]
@@ -59,9 +64,14 @@ def volume_thumbnail(img, mask=None, *, size_px: int = 160) -> bytes:
     inside = np.asarray(mask, dtype=bool) if mask is not None else (np.isfinite(data) & (data != 0))
     if inside.shape != data.shape:
         raise InputDataError(f"mask shape {inside.shape} differs from the image's {data.shape}")
+    if not inside.any():
+        raise InputDataError("the image has no domain to show (no finite nonzero voxel and no mask)")
+    box = crop_box(inside, 2)
+    data, inside = data[box], inside[box]
     if data.ndim == 2:
         return figures.thumbnail(data, inside, size_px=size_px)
-    k = int(np.round(np.argwhere(inside).mean(axis=0)[2])) if inside.any() else data.shape[2] // 2
+    centroid = np.round(np.argwhere(inside).mean(axis=0)).astype(int)
+    k = int(display_planes(inside, centroid)[0][2])
     return figures.thumbnail(data[:, :, k], inside[:, :, k], size_px=size_px)
 
 

@@ -97,9 +97,7 @@ def symmetric_limits(*arrays, percentile=99.5):
 
 
 def _cmap(name):
-    cm = _matplotlib().colormaps[name].copy()
-    cm.set_bad(style.OUTSIDE_COLOUR)
-    return cm
+    return _matplotlib().colormaps[name].with_extremes(bad=style.OUTSIDE_COLOUR)
 
 
 # ------------------------------------------------------------ image slices
@@ -291,8 +289,7 @@ def label_projections(labels, spacing, *, units: str, title: str, legend):
     labels = np.asarray(labels)
     k = int(labels.max())
     colours = style.label_colours(k)
-    cmap = ListedColormap(colours)
-    cmap.set_bad(style.OUTSIDE_COLOUR)
+    cmap = ListedColormap(colours).with_extremes(bad=style.OUTSIDE_COLOUR)
     planes = []
     if labels.ndim == 2:
         planes.append(("the mask", (0, 1), labels))

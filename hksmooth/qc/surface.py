@@ -43,7 +43,7 @@ def _views_figure(vertices, faces, panels, views, *, title, colourbars, focus=No
             titles.append(f"{label}, {vname}")
     n_cols = len(views) + (focus is not None)
     fig = figures.panel_grid(images, titles, n_cols=n_cols, title=title, colourbars=colourbars)
-    return figures.png_bytes(fig)
+    return figures.png_bytes(fig), "rendered views: " + "; ".join(titles)
 
 
 def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: str = "data", mesh_name: str = "",
@@ -100,7 +100,7 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
     if coordinates:
         moved = np.linalg.norm(vout2[:, :3] - vin2[:, :3], axis=1)
         mlim = (0.0, float(np.percentile(moved, 99.5)) or 1.0)
-        png = _views_figure(
+        png, alt = _views_figure(
             verts, faces,
             [("input surface", vin2[:, :3], None, None, None, None),
              ("smoothed surface", vout2[:, :3], moved, style.MAGNITUDE_CMAP, mlim, None)],
@@ -115,7 +115,7 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
         a, b = vin2[:, column], vout2[:, column]
         lim = figures.value_limits(a, b)
         dlim = figures.symmetric_limits(b - a)
-        png = _views_figure(
+        png, alt = _views_figure(
             verts, faces,
             [("input", None, a, style.VALUE_CMAP, lim, None),
              ("output", None, b, style.VALUE_CMAP, lim, None),
@@ -130,7 +130,7 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
         hist_series = [("input", a), ("output", b)]
         hist_x = "value (data units)"
     sections.append(Section("views", "Input, output and difference",
-                            figure_html(png, alt="rendered views of the surface", caption=caption)))
+                            figure_html(png, alt=alt, caption=caption)))
 
     # ---------------------------------------------------------- kernel
     t1 = time.perf_counter()
@@ -152,7 +152,7 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
     def shown(k):  # below 1 % of the peak: grey, so that the kernel's support shows
         return np.where(k >= 0.01 * peak, k, np.nan)
 
-    png = _views_figure(
+    png, alt = _views_figure(
         verts, faces,
         [("heat kernel (hksmooth)", None, shown(kernel), style.MAGNITUDE_CMAP, klim, verts[p]),
          ("Euclidean Gaussian", None, shown(euclid), style.MAGNITUDE_CMAP, klim, verts[p])],
@@ -172,8 +172,7 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
         f"weight that jumps across folds and gaps. Grey: below 1% of the peak; the close-up shows a disc of "
         f"radius 2.5 FWHM around p."
     )
-    sections.append(Section("kernel", "Heat kernel of one vertex", figure_html(png, alt="heat kernel on the surface",
-                                                                              caption=caption)))
+    sections.append(Section("kernel", "Heat kernel of one vertex", figure_html(png, alt=alt, caption=caption)))
     t_kernel = time.perf_counter() - t1
 
     # ---------------------------------------------------------- histogram

@@ -14,7 +14,8 @@ from . import figures, style
 from .html import Report, Section, check_report_path, escape, figure_html, make_provenance, table_html
 from .measures import N_NOISE_FIELDS, impulse_response, noise_smoothness, probe_point
 
-__all__ = ["volume_report", "report", "image_units", "method_rows", "timing_rows", "smoothness_section"]
+__all__ = ["volume_report", "report", "image_units", "method_rows", "timing_rows", "smoothness_section",
+           "display_planes", "crop_box"]
 
 logger = logging.getLogger(__name__)
 
@@ -289,6 +290,9 @@ def volume_report(smoothed, original, *, provenance=None, n_noise_fields: int = 
         "the requested 4 sqrt(sigma ln 2); in a thin one (a vessel) the domain confines the kernel and the "
         "estimate across it exceeds the request. Sampling error about 1/sqrt(resels x fields)."
     )
+    if rep.bc == "dirichlet":
+        note += (" Under Dirichlet conditions the smoothed noise vanishes at the boundary and neighbours there "
+                 "are less correlated, so in a thin domain the estimate can fall below the request.")
     if n_vol >= 3:
         note += " The residuals of the output are its deviations from its own mean over the volumes."
     sections.append(smoothness_section(estimates, sigma, units=units, axis_names=axis_names, note=note))

@@ -1,0 +1,281 @@
+"""The quality-control reports: every section present, the provenance of the run, one self-contained page.
+
+Reports are made as a user makes them (the command line in process, or
+``hk.report``) on the shipped samples and small synthetic inputs; what they
+state is checked against an independent computation where there is one
+(``scipy.ndimage.label`` for the pieces, file hashes for the provenance,
+the conservation of heat under Neumann conditions).  The page is opened in a
+browser by ``test_report_browser.py``.
+"""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import shlex
+from pathlib import Path
+
+import nibabel as nib
+import numpy as np
+import pytest
+from scipy import ndimage
+
+import hksmooth
+import hksmooth as hk
+from hksmooth.errors import InputDataError
+from hksmooth.io import OutputFileError, save_surface, save_vertex_data
+from hksmooth.qc import BatchRecord, batch_report, check_report_path, read_provenance, volume_thumbnail
+from hksmooth.qc.render import RenderError, check_rendered
+from clihelpers import default_affine, list_files, run_cli, write_nifti
+from reportparse import ReportPage, assert_self_contained
+
+DATA = Path(__file__).resolve().parents[1] / "examples" / "data"
+VESSELS, VESSELS_MASK = DATA / "vessels.nii.gz", DATA / "vessels_mask.nii.gz"
+VOLUME_SECTIONS = ["slices", "kernel", "histogram", "smoothness", "method", "provenance"]
+
+
+def _sha256(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _check_provenance(text, argv, files):
+    prov = read_provenance(text)
+    assert prov["hksmooth_version"] == hksmooth.__version__
+    assert prov["command"] == shlex.join(["hksmooth", *map(str, argv)])
+    assert {f["role"]: (f["path"], f["sha256"]) for f in prov["inputs"]} == {
+        role: (str(path), _sha256(path)) for role, path in files.items()
+    }
+    created = datetime.datetime.fromisoformat(prov["created"])
+    assert abs((datetime.datetime.now(datetime.timezone.utc) - created).total_seconds()) < 600
+    return prov
+
+
+@pytest.fixture(scope="module")
+def vessel_run(tmp_path_factory):
+    """``hksmooth vessels.nii.gz --sigma 4 --mask vessels_mask.nii.gz --report`` (the issue's command)."""
+    from hksmooth_cli.main import main
+
+    d = tmp_path_factory.mktemp("vessels")
+    out, report = d / "v.nii.gz", d / "vessels.html"
+    argv = [str(VESSELS), "--sigma", "4", "--mask", str(VESSELS_MASK), "-o", str(out), "--report", str(report)]
+    code = main(argv)
+    assert code == 0
+    return argv, out, report
+
+
+def test_volume_report_has_every_section_and_the_provenance_of_the_run(vessel_run):
+    argv, out, report = vessel_run
+    text = report.read_text(encoding="utf-8")
+    page = ReportPage(text)
+    assert page.sections == VOLUME_SECTIONS
+    assert_self_contained(text, page)
+    images = page.decoded_images()
+    assert len(images) == 4  # slices, kernel, histogram, smoothness
+    for img in images:  # every figure has content: not one colour, mostly not blank
+        assert img.shape[0] > 300 and img.shape[1] > 600
+        assert np.unique(img.reshape(-1, 3), axis=0).shape[0] > 50
+    _check_provenance(text, argv, {"image": VESSELS, "mask": VESSELS_MASK})
+    # the method table says what the run did (the same numbers as the NIfTI's run report)
+    result = hk.smooth_image(nib.load(str(VESSELS)), sigma=4.0, mask=nib.load(str(VESSELS_MASK)))
+    rep = result.hksmooth_report
+    method = dict(page.table("method-table")[1:])
+    assert method["method"] == rep.method == "exact"
+    assert method["why"] == rep.reason and "Weyl" in rep.reason
+    assert int(method["Chebyshev degree"]) == rep.degree
+    assert method["boundary condition"] == "neumann" and method["mass"] == "lumped"
+    assert float(method["error bound (relative, mass norm)"]) == pytest.approx(rep.error_estimate, rel=0.01)
+    assert int(method["connected pieces"]) == 7 and int(method["mask voxels"]) == 5712
+    assert float(method["FWHM = 4 sqrt(sigma ln 2) (mm)"]) == pytest.approx(hk.sigma_to_fwhm(4.0), rel=1e-3)
+    stages = [row[0] for row in page.table("timings-table")[1:]]
+    assert stages[:2] == ["domain and operators", "smoothing"]
+    # the smoothness table compares the estimate with the request, per image axis
+    header, *rows = page.table("smoothness-table")
+    assert header[1:4] == ["FWHM along i (mm)", "FWHM along j (mm)", "FWHM along k (mm)"]
+    assert rows[-1][0] == "requested (flat space)" and float(rows[-1][1]) == pytest.approx(6.66, abs=0.01)
+    # stdout lists the outputs: the image, then the report
+    assert out.exists()
+
+
+def test_volume_report_numbers_are_the_library_s(tmp_path):
+    """The boundary kernel's integral is the smoothed constant at its point (the kernel is symmetric):
+    1 under Neumann conditions, less under Dirichlet; the box Gaussian leaks out of the thin tubes."""
+    img, mask = nib.load(str(VESSELS)), nib.load(str(VESSELS_MASK))
+    for bc in ("neumann", "dirichlet"):
+        out = hk.smooth_image(img, sigma=4.0, mask=mask, bc=bc)
+        rpt = hksmooth.qc.volume_report(out, img, n_noise_fields=4)
+        heat, probe = rpt.extra["heat_integral"], rpt.extra["probe"]
+        dom = out.hksmooth_domain
+        assert dom.boundary[probe]
+        ones = hk.heat_kernel_smooth(np.ones(dom.n_points), dom, 4.0, bc=bc, method="exact")
+        assert heat == pytest.approx(ones[probe], abs=1e-5)  # both within the exact method's 1e-6 bound
+        if bc == "neumann":
+            assert heat == pytest.approx(1.0, abs=1e-5)
+        else:
+            assert heat < 0.5  # a boundary voxel of a thin tube loses most of its heat
+        # a tube of radius 2-3 voxels and a Gaussian of SD 2.8 voxels: most of it is outside
+        assert 0.5 < rpt.extra["gauss_outside"] < 1.0
+        if bc == "neumann":  # in a thin tube the kernel is confined across it: the estimate exceeds the request
+            assert rpt.extra["smoothness"].fwhm_mean > hk.sigma_to_fwhm(4.0)
+
+
+def test_cli_report_refused_before_any_work(vessel_run, tmp_path, capsys):
+    _, _, existing = vessel_run
+    out = tmp_path / "o.nii.gz"
+    base = [VESSELS, "--sigma", "4", "--mask", VESSELS_MASK, "-o", out]
+    code, _, err = run_cli(base + ["--report", existing], capsys)  # exists, no --force
+    assert code == 2 and "already exists" in err and "--force" in err
+    code, _, err = run_cli(base + ["--report", tmp_path / "r.txt"], capsys)
+    assert code == 2 and ".html" in err
+    code, _, err = run_cli(base + ["--report", tmp_path / "no" / "r.html"], capsys)
+    assert code == 2 and "does not exist" in err
+    assert list_files(tmp_path) == []  # nothing written, the smoothing never ran
+    code, stdout, err = run_cli(base + ["--report", tmp_path / "r.html"], capsys)
+    assert code == 0, err
+    assert stdout.split() == [str(out), str(tmp_path / "r.html")]
+    first = (tmp_path / "r.html").read_text()
+    code, _, err = run_cli(base + ["--report", tmp_path / "r.html", "--force"], capsys)
+    assert code == 0, err
+    assert read_provenance((tmp_path / "r.html").read_text())["created"] >= read_provenance(first)["created"]
+
+
+def test_hk_report_from_python(tmp_path):
+    img, mask = nib.load(str(VESSELS)), nib.load(str(VESSELS_MASK))
+    out = hk.smooth_image(img, sigma=2.0, mask=mask)
+    path = hk.report(tmp_path / "run.html", out, img, mask=mask, command="python analysis.py --subject 7")
+    text = path.read_text(encoding="utf-8")
+    assert ReportPage(text).sections == VOLUME_SECTIONS
+    prov = read_provenance(text)
+    assert prov["command"] == "python analysis.py --subject 7"
+    assert [(f["role"], f["sha256"]) for f in prov["inputs"]] == [("image", _sha256(VESSELS)), ("mask", _sha256(VESSELS_MASK))]
+    with pytest.raises(OutputFileError, match="already exists"):
+        hk.report(tmp_path / "run.html", out, img, mask=mask)
+    with pytest.raises(InputDataError, match="smooth_image"):
+        hk.report(tmp_path / "other.html", img, img)
+    with pytest.raises(OutputFileError, match=".html"):
+        check_report_path(tmp_path / "run.pdf")
+
+
+def test_report_of_a_2d_image_and_a_4d_series(tmp_path, capsys):
+    """One plane for 2D; a series also gets the smoothness of the output's own residuals."""
+    code, stdout, err = run_cli([DATA / "lshape.nii.gz", "--sigma", "0.01", "-o", tmp_path / "l.nii.gz",
+                                 "--report", tmp_path / "l.html"], capsys)
+    assert code == 0, err
+    page = ReportPage((tmp_path / "l.html").read_text())
+    assert page.sections == VOLUME_SECTIONS
+    header = page.table("smoothness-table")[0]
+    assert header[1:3] == ["FWHM along i (mm)", "FWHM along j (mm)"]  # two axes, the header's unit
+    rng = np.random.default_rng(3)
+    mask = np.zeros((14, 12, 10), bool)
+    mask[2:12, 2:10, 2:8] = True
+    data = np.where(mask[..., None], rng.standard_normal(mask.shape + (4,)), 0.0)
+    write_nifti(tmp_path / "s.nii.gz", data.astype(np.float32), default_affine())
+    write_nifti(tmp_path / "m.nii.gz", mask.astype(np.uint8), default_affine())
+    code, _, err = run_cli([tmp_path / "s.nii.gz", "--mask", tmp_path / "m.nii.gz", "--fwhm", "3",
+                            "--report", tmp_path / "s.html"], capsys)
+    assert code == 0, err
+    rows = ReportPage((tmp_path / "s.html").read_text()).table("smoothness-table")
+    assert rows[0][1] == "FWHM along i (units)"  # no spatial unit in this header
+    assert [r[0] for r in rows[1:]] == ["smoothed white noise (16 fields)", "residuals of the output (4 volumes)",
+                                        "requested (flat space)"]
+
+
+def test_components_report_counts_match_scipy(tmp_path, capsys):
+    argv = ["components", VESSELS_MASK, "--connectivity", "26", "--report", tmp_path / "c.html"]
+    code, stdout, err = run_cli(argv, capsys)
+    assert code == 0, err
+    assert stdout.strip().splitlines()[-1] == f"report: {tmp_path / 'c.html'}"
+    text = (tmp_path / "c.html").read_text()
+    page = ReportPage(text)
+    assert page.sections == ["labels", "counts", "provenance"]
+    assert_self_contained(text, page)
+    assert len(page.decoded_images()) == 1
+    mask = np.asanyarray(nib.load(str(VESSELS_MASK)).dataobj) > 0
+    labels, n = ndimage.label(mask, structure=np.ones((3, 3, 3)))
+    rows = page.table("pieces-table")[1:]
+    assert len(rows) == n == 7
+    # pieces are numbered in raster order of their first voxel, as ndimage.label does
+    assert [int(r[2]) for r in rows] == list(np.bincount(labels.ravel())[1:])
+    assert [int(r[1]) for r in page.table("counts-table")[1:]] == [7, 7, 7]
+    _check_provenance(text, argv, {"mask": VESSELS_MASK})
+    code, _, err = run_cli(argv, capsys)  # exists: refused
+    assert code == 2 and "already exists" in err
+
+
+@pytest.fixture
+def sphere_files(tmp_path, icosphere):
+    v, f = icosphere(10.0, 3)
+    rng = np.random.default_rng(5)
+    signal = np.sin(v[:, 0] / 3.0) + 0.5 * rng.standard_normal(len(v))
+    mesh = save_surface(tmp_path / "lh.sphere.surf.gii", v, f)
+    data = save_vertex_data(tmp_path / "signal.npy", signal)
+    return mesh, data
+
+
+def test_surface_report_renders_every_view(sphere_files, tmp_path, capsys):
+    mesh, data = sphere_files
+    argv = ["surface", mesh, "--data", data, "--sigma", "2", "-o", tmp_path / "o.npy", "--report", tmp_path / "s.html"]
+    code, stdout, err = run_cli(argv, capsys)
+    assert code == 0, err
+    assert "bad X server" not in err
+    text = (tmp_path / "s.html").read_text()
+    page = ReportPage(text)
+    assert page.sections == ["views", "kernel", "histogram", "smoothness", "method", "provenance"]
+    assert_self_contained(text, page)
+    views, kernel = page.decoded_images()[:2]
+    for img in (views, kernel):
+        assert np.unique(img.reshape(-1, 3), axis=0).shape[0] > 200  # rendered shading, not flat colour
+    # an lh. name gives lateral and medial views
+    alts = [img["alt"] for img in page.images]
+    assert "input, lateral" in alts[0] and "input, medial" in alts[0] and "close-up" in alts[1]
+    _check_provenance(text, argv, {"mesh": mesh, "data": data})
+    method = dict(page.table("method-table")[1:])
+    assert method["boundary condition"] == "neumann"
+    # coordinates: the smoothed surface drawn, coloured by the distance moved
+    argv = ["surface", mesh, "--data", "coords", "--sigma", "1", "-o", tmp_path / "c.vtk", "--report",
+            tmp_path / "c.html"]
+    code, _, err = run_cli(argv, capsys)
+    assert code == 0, err
+    text = (tmp_path / "c.html").read_text()
+    assert "smoothed surface, lateral" in text and "how far each vertex moved" in text
+
+
+def test_a_failed_render_is_an_error():
+    with pytest.raises(RenderError, match="blank"):
+        check_rendered(np.full((40, 50, 3), 255, np.uint8))
+    with pytest.raises(RenderError, match="no image"):
+        check_rendered(np.zeros((0, 0)))
+
+
+def test_batch_report_lists_failures_first(tmp_path):
+    img = nib.load(str(VESSELS))
+    thumb = volume_thumbnail(img, np.asanyarray(nib.load(str(VESSELS_MASK)).dataobj) > 0)
+    records = [
+        BatchRecord("sub-01", "ok", {"effective FWHM (mm)": 6.9, "seconds": 1.25}, thumb, link="sub-01.html"),
+        BatchRecord("sub-02", "failed", message="mask is empty: no voxel is inside the domain"),
+        BatchRecord("sub-03", "ok", {"effective FWHM (mm)": 7.1, "error bound": "4.8e-07"}, thumb),
+        BatchRecord("sub-04", "error", message="internal error: MemoryError"),
+    ]
+    rpt = batch_report(records, title="study X")
+    path = rpt.write(tmp_path / "batch.html")
+    text = path.read_text()
+    page = ReportPage(text)
+    assert page.sections == ["subjects", "provenance"]
+    assert_self_contained(text, page)
+    header, *rows = page.table("subjects-table")
+    assert header == ["subject", "status", "thumbnail", "effective FWHM (mm)", "seconds", "error bound", "message"]
+    assert [r[0] for r in rows] == ["sub-02", "sub-04", "sub-01", "sub-03"]
+    assert [r[1] for r in rows] == ["failed", "error", "ok", "ok"]
+    assert rows[0][-1] == "mask is empty: no voxel is inside the domain"
+    assert rows[2][3:6] == ["6.9", "1.25", ""] and rows[3][5] == "4.8e-07"
+    assert "sub-01.html" in page.hrefs
+    thumbs = page.decoded_images()
+    assert len(thumbs) == 2 and all(t.shape[1] == 160 for t in thumbs)
+    for t in thumbs:  # the vessels show: many colours, a good part not the grey outside
+        assert np.unique(t.reshape(-1, 3), axis=0).shape[0] > 30
+        assert np.mean(np.any(np.abs(t.astype(int) - 224) > 8, axis=2)) > 0.03  # a sparse tree: ~5 %
+    facts = dict(rpt.facts)
+    assert facts["subjects"] == "4" and facts["succeeded"] == "2" and ">2</span>" in facts["failed"].html
+    with pytest.raises(InputDataError, match="at least one"):
+        batch_report([])
+    with pytest.raises(InputDataError, match="BatchRecord"):
+        batch_report([{"subject": "x"}])
