@@ -19,6 +19,7 @@ from . import style
 __all__ = [
     "new_figure",
     "suptitle",
+    "colormap",
     "png_bytes",
     "image_slices",
     "slice_grid",
@@ -96,7 +97,8 @@ def symmetric_limits(*arrays, percentile=99.5):
     return -m, m
 
 
-def _cmap(name):
+def colormap(name):
+    """A matplotlib colour map by name, with the style's grey for NaN (outside the domain)."""
     return _matplotlib().colormaps[name].with_extremes(bad=style.OUTSIDE_COLOUR)
 
 
@@ -142,7 +144,7 @@ def _show_plane(ax, plane, mask_plane, spacing, axes_pair, *, cmap, vmin, vmax, 
     o0, o1 = (0, 0) if offset is None else (offset[axes_pair[0]], offset[axes_pair[1]])
     extent = (o0 * h0, (o0 + data.shape[0]) * h0, o1 * h1, (o1 + data.shape[1]) * h1)
     norm = PowerNorm(gamma, vmin=vmin, vmax=vmax) if gamma else Normalize(vmin, vmax)
-    im = ax.imshow(data.T, origin="lower", cmap=_cmap(cmap), norm=norm, extent=extent,
+    im = ax.imshow(data.T, origin="lower", cmap=colormap(cmap), norm=norm, extent=extent,
                    interpolation="nearest", aspect="equal")
     if outline and mask_plane.any() and not mask_plane.all():
         x = (o0 + np.arange(mask_plane.shape[0]) + 0.5) * h0
@@ -338,10 +340,13 @@ def panel_grid(images, titles, *, n_cols: int, title: str, colourbars):
     axes = np.array(fig.subplots(n_rows, n_cols, squeeze=False))
     for ax in axes.ravel():
         ax.set_axis_off()
+    import textwrap
+
+    chars = max(20, int(panel_w * 72 / (0.55 * style.RC["axes.titlesize"])))
     for k, (img, t) in enumerate(zip(images, titles)):
         ax = axes.ravel()[k]
         ax.imshow(img)
-        ax.set_title(t)
+        ax.set_title(t if "$" in t else "\n".join(textwrap.wrap(t, chars)))
     for cmap, (vmin, vmax), label, panels in colourbars:
         sm = ScalarMappable(norm=Normalize(vmin, vmax), cmap=_matplotlib().colormaps[cmap])
         fig.colorbar(sm, ax=[axes.ravel()[i] for i in panels], label=label, shrink=0.85)
@@ -359,6 +364,6 @@ def thumbnail(plane, mask_plane=None, *, size_px: int = 160, cmap: str = style.V
     fig = new_figure(size_px / style.DPI, size_px * aspect / style.DPI)
     fig.set_layout_engine("none")
     ax = fig.add_axes((0, 0, 1, 1))
-    ax.imshow(plane.T, origin="lower", cmap=_cmap(cmap), vmin=vmin, vmax=vmax, aspect="auto")
+    ax.imshow(plane.T, origin="lower", cmap=colormap(cmap), vmin=vmin, vmax=vmax, aspect="auto")
     ax.set_axis_off()
     return png_bytes(fig)

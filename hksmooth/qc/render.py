@@ -19,7 +19,7 @@ import numpy as np
 from ..errors import HKSmoothError
 
 __all__ = ["RenderError", "prepare_offscreen", "offscreen_plotter", "check_rendered", "surface_views",
-           "render_surface", "polydata"]
+           "render_scene", "render_surface", "polydata"]
 
 
 class RenderError(HKSmoothError):
@@ -106,47 +106,33 @@ def _crop_to_content(images, pad: int = 8):
     return [img[r0:r1, c0:c1] for img in images]
 
 
-def render_surface(vertices, faces, scalars=None, *, cmap=None, clim=None, views, size=(640, 520),
-                   colour="lightgrey", marker=None, marker_radius=None, focus=None, crop: bool = True):
-    """Images of a triangle mesh from each view: a list of RGB arrays ``(h, w, 3)``.
+def render_scene(add, *, views, size=(560, 460), focus=None, crop: bool = True, centre=None, extent=None):
+    """Images of a scene from each view: a list of RGB arrays ``(h, w, 3)``.
 
     Parameters
     ----------
-    scalars : ndarray (n_vertices,), optional
-        Colour by these values (``cmap``, ``clim``); NaN is drawn light grey.
+    add : callable
+        ``add(plotter)`` puts the meshes in a fresh off-screen plotter (one per view).
     views : list of (name, direction, up)
-        See :func:`surface_views`; the whole surface is fitted in each.
-    marker : sequence of 3 float, optional
-        Draw a small sphere here (a source point).
+        See :func:`surface_views`; the whole scene is fitted in each.
     focus : (point, radius), optional
         Look at ``point`` along each view's direction, close enough to see a
-        disc of ``radius`` (instead of the whole surface).
+        disc of ``radius``, instead of fitting the scene.
     crop : bool
         Crop the white margins (the same box for every view).
     """
-    mesh = polydata(vertices, faces)
-    centre = np.asarray(mesh.center)
-    extent = float(np.ptp(np.asarray(vertices), axis=0).max())
     out = []
     for name, direction, up in views:
         p = offscreen_plotter(window_size=size, border=False)
         try:
             p.set_background("white")
-            if scalars is None:
-                p.add_mesh(mesh, color=colour, smooth_shading=True)
-            else:
-                m = mesh.copy()
-                m.point_data["values"] = np.asarray(scalars, dtype=float)
-                p.add_mesh(m, scalars="values", cmap=cmap, clim=clim, nan_color="lightgrey",
-                           smooth_shading=True, show_scalar_bar=False)
-            if marker is not None:
-                import pyvista as pv
-
-                r = marker_radius if marker_radius is not None else 0.008 * extent
-                p.add_mesh(pv.Sphere(radius=r, center=tuple(marker)), color="cyan")
+            add(p)
             d = np.asarray(direction, dtype=float)
             if focus is None:
-                p.camera_position = [tuple(centre + 3.0 * extent * d), tuple(centre), tuple(up)]
+                b = np.asarray(p.bounds, dtype=float).reshape(3, 2)
+                c = np.asarray(centre, dtype=float) if centre is not None else b.mean(axis=1)
+                span = float(extent) if extent is not None else float(np.ptp(b, axis=1).max())
+                p.camera_position = [tuple(c + 3.0 * span * d), tuple(c), tuple(up)]
                 p.reset_camera()
             else:
                 point, radius = np.asarray(focus[0], dtype=float), float(focus[1])
@@ -161,3 +147,35 @@ def render_surface(vertices, faces, scalars=None, *, cmap=None, clim=None, views
             p.close()
         out.append(check_rendered(img, f"the view {name!r}")[..., :3])
     return _crop_to_content(out) if crop and focus is None else out
+
+
+def render_surface(vertices, faces, scalars=None, *, cmap=None, clim=None, views, size=(560, 460),
+                   colour="lightgrey", marker=None, marker_radius=None, focus=None, crop: bool = True):
+    """Images of a triangle mesh from each view (see :func:`render_scene`).
+
+    Parameters
+    ----------
+    scalars : ndarray (n_vertices,), optional
+        Colour by these values (``cmap``, ``clim``); NaN is drawn light grey.
+    marker : sequence of 3 float, optional
+        Draw a small sphere here (a source point).
+    """
+    mesh = polydata(vertices, faces)
+    extent = float(np.ptp(np.asarray(vertices), axis=0).max())
+
+    def add(p):
+        if scalars is None:
+            p.add_mesh(mesh, color=colour, smooth_shading=True)
+        else:
+            m = mesh.copy()
+            m.point_data["values"] = np.asarray(scalars, dtype=float)
+            p.add_mesh(m, scalars="values", cmap=cmap, clim=clim, nan_color="lightgrey",
+                       smooth_shading=True, show_scalar_bar=False)
+        if marker is not None:
+            import pyvista as pv
+
+            r = marker_radius if marker_radius is not None else 0.008 * extent
+            p.add_mesh(pv.Sphere(radius=r, center=tuple(marker)), color="cyan")
+
+    return render_scene(add, views=views, size=size, focus=focus, crop=crop, centre=np.asarray(mesh.center),
+                        extent=extent)
