@@ -318,38 +318,53 @@ def label_projections(labels, spacing, *, units: str, title: str, legend):
     return fig
 
 
-def panel_grid(images, titles, *, n_cols: int, title: str, colourbars):
+def panel_grid(images, titles, *, n_cols: int, title: str, colourbars, panel_width: float = 3.6):
     """Rendered images (RGB arrays, e.g. from pyvista) in a grid, with matplotlib colour bars.
 
     Parameters
     ----------
     images : list of ndarray (h, w, 3)
     titles : list of str
+        One per image (long ones are wrapped; put a line break in yourself
+        for mathtext titles).
     n_cols : int
-    colourbars : list of (cmap, (vmin, vmax), label, panel indices)
-        One colour bar per entry, beside the panels it belongs to.
+    colourbars : list of (cmap, (vmin, vmax), label, panel indices[, scale])
+        One colour bar per entry, beside the panels it belongs to (below them
+        for a single row of panels); ``scale`` ``'log'`` for a logarithmic bar.
+    panel_width : float
+        Inches per panel.
     """
     _matplotlib()
+    import textwrap
+
     from matplotlib.cm import ScalarMappable
-    from matplotlib.colors import Normalize
+    from matplotlib.colors import LogNorm, Normalize
 
     n_rows = -(-len(images) // n_cols)
     h, w = images[0].shape[:2]
-    panel_w = 3.6
-    fig = new_figure(panel_w * n_cols + 1.4 * len(colourbars), panel_w * h / w * n_rows + 0.9)
+    below = n_rows == 1
+    height = panel_width * h / w * n_rows + 1.0 + (0.9 * len(colourbars) if below else 0.0)
+    width = panel_width * n_cols + (0.0 if below else 1.4 * len(colourbars))
+    fig = new_figure(width, height)
     axes = np.array(fig.subplots(n_rows, n_cols, squeeze=False))
     for ax in axes.ravel():
         ax.set_axis_off()
-    import textwrap
-
-    chars = max(20, int(panel_w * 72 / (0.55 * style.RC["axes.titlesize"])))
+    chars = max(20, int(panel_width * 72 / (0.55 * style.RC["axes.titlesize"])))
     for k, (img, t) in enumerate(zip(images, titles)):
         ax = axes.ravel()[k]
         ax.imshow(img)
-        ax.set_title(t if "$" in t else "\n".join(textwrap.wrap(t, chars)))
-    for cmap, (vmin, vmax), label, panels in colourbars:
-        sm = ScalarMappable(norm=Normalize(vmin, vmax), cmap=_matplotlib().colormaps[cmap])
-        fig.colorbar(sm, ax=[axes.ravel()[i] for i in panels], label=label, shrink=0.85)
+        ax.set_title(t if "$" in t else "\n".join(textwrap.fill(line, chars) for line in t.split("\n")))
+    for entry in colourbars:
+        cmap, (vmin, vmax), label, panels = entry[:4]
+        norm = LogNorm(vmin, vmax) if len(entry) > 4 and entry[4] == "log" else Normalize(vmin, vmax)
+        sm = ScalarMappable(norm=norm, cmap=_matplotlib().colormaps[cmap])
+        if below:
+            fig.colorbar(sm, ax=[axes.ravel()[i] for i in panels], label=label, location="bottom",
+                         shrink=0.6, aspect=40)
+        else:
+            bar_height = panel_width * h / w * n_rows
+            cb_label = "\n".join(textwrap.wrap(label, max(16, int(bar_height * 72 / (0.6 * style.RC["axes.labelsize"])))))
+            fig.colorbar(sm, ax=[axes.ravel()[i] for i in panels], label=cb_label, shrink=0.85)
     suptitle(fig, title)
     return fig
 
