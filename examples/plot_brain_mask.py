@@ -14,7 +14,7 @@ The figure shows an axial slice of the noisy data, both results and a
 profile across the boundary, and prints the leakage (the signal lost from the
 mask and the signal found outside it).
 
-    python examples/plot_brain_mask.py [--out examples/output/brain_mask.png]
+    python examples/plot_brain_mask.py [--out-dir examples/output]     # writes brain_mask.png
 """
 
 from __future__ import annotations
@@ -44,14 +44,12 @@ def brain_mask():
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="examples/output/brain_mask.png", help="PNG to write")
+    ap.add_argument("--out-dir", type=Path, default=Path(__file__).resolve().parent / "output",
+                    help="directory of the PNG (default examples/output)")
     ap.add_argument("--fwhm", type=float, default=8.0, help="FWHM in mm (default 8)")
     args = ap.parse_args()
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from hksmooth.qc import figures, style
 
     mask, affine, label = brain_mask()
     spacing = np.linalg.norm(affine[:3, :3], axis=0)
@@ -67,10 +65,12 @@ def main():
     blur = ndimage.gaussian_filter(noisy, sigma=np.sqrt(2.0 * sigma) / spacing)
 
     total = noisy[mask].sum()
+    edge = mask & ~ndimage.binary_erosion(mask)
+    leak = {}
     for name, img in (("heat kernel", heat), ("gaussian_filter", blur)):
         lost = 1.0 - img[mask].sum() / total
         outside = img[~mask].sum() / total
-        edge = mask & ~ndimage.binary_erosion(mask)
+        leak[name] = (lost, outside, img[edge].mean())
         print(
             f"{name:15s}: signal lost from the mask {100 * lost:6.2f}%, found outside {100 * outside:6.2f}%, "
             f"mean on the boundary voxels {img[edge].mean():6.1f} (inside truth 100)"
@@ -80,31 +80,49 @@ def main():
 
     k = int(np.argmax(mask.sum(axis=(0, 1))))  # axial slice with most brain
     row = int(np.argmax(mask[:, :, k].sum(axis=0)))
-    fig, axes = plt.subplots(1, 4, figsize=(16, 4.2))
+    extent = (0, mask.shape[0] * spacing[0], 0, mask.shape[1] * spacing[1])
+    fig = figures.new_figure(19.0, 5.4)
+    axes = fig.subplots(1, 4, width_ratios=(1, 1, 1, 1.35))
     vmin, vmax = 0, 140
-    for ax, img, title in zip(
-        axes[:3], (noisy, heat, blur), ("noisy data", f"heat kernel in the mask, FWHM {args.fwhm:g} mm",
-                                       f"gaussian_filter of the box, FWHM {args.fwhm:g} mm")
-    ):
-        ax.imshow(np.where(mask[:, :, k] | (img[:, :, k] != 0), img[:, :, k], np.nan).T, origin="lower",
-                  cmap="viridis", vmin=vmin, vmax=vmax)
-        ax.contour(mask[:, :, k].T, levels=[0.5], colors="w", linewidths=0.8)
-        ax.axhline(row, color="r", lw=0.6)
-        ax.set_title(title, fontsize=10)
-        ax.set_axis_off()
-    x = np.arange(mask.shape[0])
-    axes[3].plot(x, noisy[:, row, k], color="0.7", lw=0.8, label="noisy")
-    axes[3].plot(x, np.where(mask[:, row, k], heat[:, row, k], np.nan), lw=2, label="heat kernel (mask)")
-    axes[3].plot(x, blur[:, row, k], lw=2, label="gaussian_filter (box)")
-    axes[3].fill_between(x, 0, 140, where=~mask[:, row, k], color="0.9", label="outside the mask")
-    axes[3].set_ylim(0, 140)
-    axes[3].set_title("profile along the red line", fontsize=10)
-    axes[3].legend(fontsize=8, loc="lower center")
-    fig.suptitle(f"{label}: smoothing stays inside the domain; the box blur leaks across its boundary")
-    fig.tight_layout()
-    out = Path(args.out)
+    panels = (
+        (noisy, "noisy data (100 + noise inside, 0 outside)"),
+        (heat, f"heat kernel in the mask, FWHM {args.fwhm:g} mm\n"
+               f"signal lost from the mask: {100 * leak['heat kernel'][0]:.2f}%"),
+        (blur, f"gaussian_filter of the box, FWHM {args.fwhm:g} mm\n"
+               f"signal lost from the mask: {100 * leak['gaussian_filter'][0]:.2f}%"),
+    )
+    cmap = figures.colormap(style.VALUE_CMAP)
+    for ax, (img, title) in zip(axes[:3], panels):
+        plane = np.where(mask[:, :, k] | (img[:, :, k] != 0), img[:, :, k], np.nan)
+        im = ax.imshow(plane.T, origin="lower", cmap=cmap, vmin=vmin, vmax=vmax, extent=extent)
+        x = (np.arange(mask.shape[0]) + 0.5) * spacing[0]
+        y = (np.arange(mask.shape[1]) + 0.5) * spacing[1]
+        ax.contour(x, y, mask[:, :, k].T.astype(float), levels=[0.5], colors=style.OUTLINE_COLOUR, linewidths=1.0)
+        ax.axhline((row + 0.5) * spacing[1], color="r", lw=1.0)
+        ax.set_title(title)
+        ax.set_xlabel("along i (mm)")
+        ax.set_ylabel("along j (mm)")
+    fig.colorbar(im, ax=list(axes[:3]), label="value (arbitrary image units)", shrink=0.85)
+    x = (np.arange(mask.shape[0]) + 0.5) * spacing[0]
+    ax = axes[3]
+    outside = ~mask[:, row, k]
+    ax.fill_between(x, 0, 140, where=outside, color="0.9", label="outside the mask", step="mid")
+    ax.plot(x, noisy[:, row, k], color="0.55", lw=0.8, label="noisy")
+    ax.plot(x, np.where(mask[:, row, k], heat[:, row, k], np.nan), lw=2.2, label="heat kernel (mask)")
+    ax.plot(x, blur[:, row, k], lw=2.2, label="gaussian_filter (box)")
+    ax.set_ylim(0, 140)
+    ax.set_xlabel("along i (mm), on the red line")
+    ax.set_ylabel("value (arbitrary image units)")
+    ax.set_title(f"profile along the red line; mean on the boundary voxels:\n"
+                 f"box blur {leak['gaussian_filter'][2]:.0f}, heat kernel {leak['heat kernel'][2]:.0f} (truth 100)")
+    ax.legend(loc="lower center")
+    ax.grid(alpha=0.3)
+    figures.suptitle(fig, f"{label}, axial slice k = {k}: heat-kernel smoothing stays inside the domain; a Gaussian "
+                          f"blur of the whole box loses {100 * leak['gaussian_filter'][0]:.1f}% of the signal across "
+                          "its boundary")
+    out = args.out_dir / "brain_mask.png"
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=90)
+    out.write_bytes(figures.png_bytes(fig))
     print(f"wrote {out}")
 
 

@@ -20,7 +20,7 @@ about ``1e-24`` here).
 Usage::
 
     python examples/plot_vessel_components.py                # examples/output/vessel_components.png
-    python examples/plot_vessel_components.py --out /tmp/v.png --connectivity 26
+    python examples/plot_vessel_components.py --out-dir /tmp/figs --connectivity 26
 
 It takes a few seconds.
 """
@@ -32,19 +32,16 @@ import sys
 import time
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-import hksmooth  # noqa: E402
-from hksmooth.io import load_nifti  # noqa: E402
+import hksmooth
+from hksmooth.io import load_nifti
+from hksmooth.qc import figures, style
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_IMAGE = HERE / "data" / "vessels.nii.gz"
 DEFAULT_MASK = HERE / "data" / "vessels_mask.nii.gz"
-DEFAULT_OUT = HERE / "output" / "vessel_components.png"
+DEFAULT_OUT = HERE / "output"
 SIGMAS = (0.01, 0.1, 1.0, 1e4)
 
 
@@ -58,7 +55,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--image", type=Path, default=DEFAULT_IMAGE, help="noisy signal (NIfTI)")
     parser.add_argument("--mask", type=Path, default=DEFAULT_MASK, help="vessel mask (NIfTI)")
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"PNG to write (default {DEFAULT_OUT})")
+    parser.add_argument("--out-dir", type=Path, default=DEFAULT_OUT, help=f"directory of the PNG (default {DEFAULT_OUT})")
     parser.add_argument("--connectivity", type=int, choices=(6, 18, 26), default=6, help="voxel neighbours")
     parser.add_argument("--view", type=float, nargs=2, default=(22.0, -60.0), metavar=("ELEV", "AZIM"))
     args = parser.parse_args(argv)
@@ -88,32 +85,42 @@ def main(argv=None) -> int:
     # ---------------------------------------------------------------- figure
     shown = domain.boundary  # surface voxels are what one sees
     pts = domain.points[shown]
-    fig = plt.figure(figsize=(15, 4.4), constrained_layout=True)
+    fig = figures.new_figure(17.0, 6.4)
+    fig.set_layout_engine("none")  # 3D axes: placed by hand
     vmin, vmax = np.percentile(values, [1, 99])
-    panels = [(smoothed[:, i], rf"$\sigma$ = {s:g} mm$^2$") for i, s in enumerate(small)]
-    panels.append((None, rf"$\sigma$ = {SIGMAS[-1]:g} mm$^2$: {comps.n_components} components"))
+    panels = [(smoothed[:, i], rf"$\sigma$ = {s:g} mm$^2$" + "\n" + f"(FWHM {hksmooth.sigma_to_fwhm(s):.2g} mm)")
+              for i, s in enumerate(small)]
+    panels.append((None, rf"$\sigma$ = {SIGMAS[-1]:g} mm$^2$" + "\n" + f"constant on each of the {comps.n_components} pieces"))
+    colours = style.label_colours(comps.n_components)
+    axes = []
     for j, (vals, title) in enumerate(panels):
-        ax = fig.add_subplot(1, 4, j + 1, projection="3d")
+        ax = fig.add_axes((0.005 + 0.25 * j, 0.22, 0.235, 0.62), projection="3d")
+        axes.append(ax)
         if vals is None:
-            cmap = plt.get_cmap("tab10")
-            colours = cmap(labels[shown] % 10)
-            ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], c=colours, s=3, depthshade=True, linewidths=0)
+            ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], c=[colours[c] for c in labels[shown]], s=3,
+                       depthshade=True, linewidths=0)
+            from matplotlib.patches import Patch
+
+            fig.legend(handles=[Patch(color=colours[c], label=f"piece {c + 1}: mean {means[c]:.3f}")
+                                for c in range(comps.n_components)], loc="lower right", ncols=3, fontsize=9,
+                       bbox_to_anchor=(0.995, 0.005), title="connected piece (hksmooth.find_components): its mean")
         else:
-            sc = ax.scatter(
-                pts[:, 0], pts[:, 1], pts[:, 2], c=vals[shown], cmap="viridis", vmin=vmin, vmax=vmax,
-                s=3, depthshade=True, linewidths=0,
-            )
-        ax.set_title(title, fontsize=11)
+            sc = ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], c=vals[shown], cmap=style.VALUE_CMAP, vmin=vmin,
+                            vmax=vmax, s=3, depthshade=True, linewidths=0)
+        ax.set_title(title)
         ax.view_init(*args.view)
         ax.set_box_aspect(np.ptp(domain.points, axis=0))
-        ax.set_xticks([])
-        ax.set_yticks([])
-        ax.set_zticks([])
-    fig.colorbar(sc, ax=fig.axes[:3], shrink=0.6, label="smoothed value", location="bottom")
-    fig.suptitle("Heat-kernel smoothing of the noisy coordinate on a 7-piece vessel tree (Neumann)")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=130)
-    plt.close(fig)
+        for setter, name in ((ax.set_xlabel, "x"), (ax.set_ylabel, "y"), (ax.set_zlabel, "z")):
+            setter(f"{name} (mm)", labelpad=-8)
+        ax.tick_params(labelsize=7, pad=-2)
+    cax = fig.add_axes((0.06, 0.09, 0.44, 0.035))
+    fig.colorbar(sc, cax=cax, orientation="horizontal",
+                 label="smoothed value (image units: the normalised coordinate plus noise)")
+    figures.suptitle(fig, "Heat-kernel smoothing of a noisy coordinate on a 7-piece vessel tree (Neumann): the "
+                          "large-sigma limit is the mean of each connected piece")
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    out = args.out_dir / "vessel_components.png"
+    out.write_bytes(figures.png_bytes(fig))
 
     print(f"{domain.n_points} voxels, connectivity {domain.grid.connectivity}")
     print(f"sigma {', '.join(f'{s:g}' for s in small)}: {how}, {t_small:.2f} s")
@@ -123,7 +130,7 @@ def main(argv=None) -> int:
         f"largest deviation from the piece mean {deviation:.2e} ({t_large:.2f} s)"
     )
     print(f"piece means: {', '.join(f'{m:.4f}' for m in means)}")
-    print(f"wrote {args.out} in {time.perf_counter() - t_start:.1f} s")
+    print(f"wrote {out} in {time.perf_counter() - t_start:.1f} s")
     return 0
 
 

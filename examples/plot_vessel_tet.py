@@ -13,8 +13,9 @@ kernel, Neumann conditions, ``sigma = 4 mm^2`` (FWHM 6.7 mm).
 
 The script renders off screen with pyvista, in one PNG of three panels: the
 noisy data at the vertices, the smoothed signal on the mesh's boundary
-surface (same colour range), and the mesh clipped through the middle, with
-the tets' edges, coloured by the smoothed signal.  It prints the mesh figures
+surface, and every piece cut through its own centre (so that all seven
+show), with the tets' edges, coloured by the smoothed signal; one colour
+range and one colour bar for the three.  It prints the mesh figures
 (pieces, tets, volume against the voxel volume, minimum dihedral angle) and
 the timings.  The mesh is cached (``--cache-dir``, default
 ``$HKSMOOTH_CACHE_DIR`` or ``~/.cache/hksmooth``), so a second run skips the
@@ -23,11 +24,10 @@ meshing; ``--no-cache`` turns that off.
 Usage::
 
     python examples/plot_vessel_tet.py                   # examples/output/vessel_tet.png
-    python examples/plot_vessel_tet.py --out /tmp/v.png --edge-length 1.0 --save-mesh /tmp/v.vtu
+    python examples/plot_vessel_tet.py --out-dir /tmp/figs --edge-length 1.0 --save-mesh /tmp/v.vtu
 
-If off-screen rendering is impossible here (no OpenGL), the script says so,
-writes the computed values to ``vessel_tet_values.npz`` beside the PNG and
-exits 0.  Meshing takes about 10-40 s on two cores (once; then the cache).
+A failed off-screen render is an error (exit 1).  Meshing takes about
+10-40 s on two cores (once; then the cache).
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ import hksmooth
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE / "data"
-DEFAULT_OUT = HERE / "output" / "vessel_tet.png"
+DEFAULT_OUT = HERE / "output"
 SIGMA = 4.0  # mm^2
 
 
@@ -75,69 +75,66 @@ def compute(edge_length=None, sigma=SIGMA, cache=True, cache_dir=None):
 
 
 def render(dom, raw, smoothed, out: Path, sigma=SIGMA):
+    """Three panels: data and smoothed signal on the boundary surface, and every piece clipped through its centre."""
     import pyvista as pv
 
-    pv.OFF_SCREEN = True
+    from hksmooth.qc import figures, render, style
+
     cells = np.column_stack([np.full(len(dom.tets), 4), dom.tets]).ravel()
     grid = pv.UnstructuredGrid(cells, np.full(len(dom.tets), pv.CellType.TETRA, dtype=np.uint8), dom.points)
     grid.point_data["data"] = raw
     grid.point_data["smoothed"] = smoothed
-    lo, hi = np.percentile(raw, [1, 99])
+    lim = tuple(float(v) for v in np.percentile(raw, [1, 99]))
     surface = grid.extract_surface(algorithm="dataset_surface")
-    clipped = grid.clip(normal=(0, 0, 1), origin=dom.points.mean(axis=0), crinkle=True)
-    p = pv.Plotter(shape=(1, 3), off_screen=True, window_size=(1800, 650), border=False)
+    # every piece cut through its own centre, so that the tets of all 7 show
+    labels = np.asarray(dom.component_labels)
+    cut = []
+    for c in range(dom.n_components):
+        keep = np.flatnonzero(np.all(labels[dom.tets] == c, axis=1))
+        piece = grid.extract_cells(keep)
+        centre = dom.points[labels == c].mean(axis=0)
+        cut.append(piece.clip(normal=(0, 0, 1), origin=centre, crinkle=True))
+    clipped = cut[0].merge(cut[1:]) if len(cut) > 1 else cut[0]
+    view = [("oblique", np.array([150.0, -190.0, 130.0]) / np.linalg.norm([150.0, -190.0, 130.0]), (0.0, 0.0, 1.0))]
     panels = [
-        ("noisy data at the vertices", surface, "data", False),
-        (f"heat-kernel smoothed, sigma = {sigma:g} mm^2", surface, "smoothed", False),
-        ("clipped mesh (tets), smoothed", clipped, "smoothed", True),
+        ("noisy data at the mesh vertices", surface, "data", False),
+        (f"heat-kernel smoothed, sigma = {sigma:g} mm\u00b2 (FWHM {hksmooth.sigma_to_fwhm(sigma):.2g} mm)",
+         surface, "smoothed", False),
+        (f"all {dom.n_components} pieces cut through their centres: the tets, smoothed", clipped, "smoothed", True),
     ]
-    for k, (title, mesh, scalars, edges) in enumerate(panels):
-        p.subplot(0, k)
-        p.add_mesh(
-            mesh.copy(),
-            scalars=scalars,
-            clim=(lo, hi),
-            cmap="viridis",
-            show_edges=edges,
-            edge_color="black",
-            line_width=0.3,
-            smooth_shading=not edges,
-            scalar_bar_args={"title": f"{scalars} ({k})", "n_labels": 3},
-        )
-        p.add_text(title, font_size=10)
-        p.camera_position = [(150.0, -190.0, 130.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)]
-    p.screenshot(str(out))
-    p.close()
+    images = []
+    for _, mesh, scalars, edges in panels:
+        def add(p, mesh=mesh, scalars=scalars, edges=edges):
+            p.add_mesh(mesh.copy(), scalars=scalars, clim=lim, cmap=style.VALUE_CMAP, show_edges=edges,
+                       edge_color="black", line_width=0.3, smooth_shading=not edges, show_scalar_bar=False)
+        images += render.render_scene(add, views=view, size=(640, 560), centre=dom.points.mean(axis=0),
+                                      extent=float(np.ptp(dom.points, axis=0).max()))
+    fig = figures.panel_grid(
+        images, [t for t, *_ in panels], n_cols=3, panel_width=4.8,
+        colourbars=[(style.VALUE_CMAP, lim, "value (image units: the normalised coordinate plus noise)", [0, 1, 2])],
+        title=f"The vessel tree as a tetrahedral mesh ({dom.n_components} pieces, {len(dom.tets)} tets): "
+              "the noisy signal, its P1 heat-kernel smoothing, and the tets inside",
+    )
+    out.write_bytes(figures.png_bytes(fig))
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default=str(DEFAULT_OUT), help="output PNG")
+    ap.add_argument("--out-dir", type=Path, default=DEFAULT_OUT, help=f"directory of the PNG (default {DEFAULT_OUT})")
     ap.add_argument("--edge-length", type=float, help="target tet edge length, mm (default 1.5)")
     ap.add_argument("--sigma", type=float, default=SIGMA, help="diffusion time, mm^2 (default 4)")
     ap.add_argument("--cache-dir", help="mesh cache directory")
     ap.add_argument("--no-cache", action="store_true", help="do not read or write the mesh cache")
     ap.add_argument("--save-mesh", help="also write the mesh with both signals as a .vtu file")
     args = ap.parse_args(argv)
-    out = Path(args.out)
+    out = args.out_dir / "vessel_tet.png"
     out.parent.mkdir(parents=True, exist_ok=True)
     dom, raw, smoothed = compute(args.edge_length, args.sigma, not args.no_cache, args.cache_dir)
     if args.save_mesh:
         from hksmooth.io import save_tet_mesh
 
         save_tet_mesh(args.save_mesh, dom.points, dom.tets, point_data={"data": raw, "smoothed": smoothed}, force=True)
-    try:
-        render(dom, raw, smoothed, out, args.sigma)
-    except Exception as exc:  # no OpenGL context, no display, broken VTK build
-        npz = out.with_name("vessel_tet_values.npz")
-        np.savez(npz, vertices=dom.points, tets=dom.tets, data=raw, smoothed=smoothed)
-        print(
-            f"plot_vessel_tet: off-screen rendering is not possible here ({type(exc).__name__}: {exc}); "
-            f"the values are in {npz}. Install an OpenGL stack (e.g. apt-get install libgl1-mesa-dri xvfb, "
-            "or the OSMesa VTK wheel) to get the PNG.",
-            file=sys.stderr,
-        )
-        return 0
+    render(dom, raw, smoothed, out, args.sigma)  # a failed render raises hksmooth.qc.RenderError
     print(out)
     return 0
 

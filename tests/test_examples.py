@@ -1,8 +1,10 @@
-"""The shipped samples are what the generator makes, and the quick examples run.
+"""The shipped samples are what the generator makes, and every gallery script draws its figures.
 
 Examples run as scripts in a subprocess (as a user runs them), writing into a
-temporary directory; the slow ones (pyvista rendering, pytetwild meshing) are
-exercised by their modules' own tests instead.
+temporary directory, the pyvista ones off screen (with ``--quick`` where a
+script has it).  A failed render is an error (the scripts exit nonzero), each
+PNG must have content (not one colour, not mostly background), and VTK must
+not complain about a missing X server.
 """
 
 from __future__ import annotations
@@ -20,14 +22,14 @@ ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"
 
 
-def _run(script, *args, cwd=ROOT):
-    env = dict(os.environ, MPLBACKEND="Agg")
+def _run(script, *args, cwd=ROOT, env_extra=None):
+    env = dict(os.environ, MPLBACKEND="Agg", **(env_extra or {}))
     proc = subprocess.run(
         [sys.executable, str(EXAMPLES / script), *map(str, args)],
         cwd=cwd, env=env, capture_output=True, text=True, timeout=300,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
-    return proc.stdout
+    return proc.stdout, proc.stderr
 
 
 def test_shipped_samples_are_reproduced_by_the_generator(tmp_path):
@@ -45,18 +47,58 @@ def test_shipped_samples_are_reproduced_by_the_generator(tmp_path):
     assert proc.returncode != 0
 
 
-@pytest.mark.parametrize(
-    "script, png",
-    [("plot_brain_mask.py", "brain_mask.png"), ("plot_vessel_components.py", "components.png"),
-     ("plot_lshape.py", "lshape.png")],
-)
-def test_quick_examples_write_their_figures(script, png, tmp_path):
-    out = tmp_path / png
-    extra = ("--tol", "1e-2") if script == "plot_lshape.py" else ()
-    stdout = _run(script, "--out", out, *extra)
-    assert out.exists() and out.stat().st_size > 10_000
+def _figure_has_content(path):
+    from PIL import Image
+
+    with Image.open(path) as im:
+        rgb = np.asarray(im.convert("RGB"))
+    assert rgb.shape[0] > 250 and rgb.shape[1] > 500, rgb.shape
+    assert np.unique(rgb[::2, ::2].reshape(-1, 3), axis=0).shape[0] > 300, f"{path.name}: too few colours"
+    assert np.mean(np.all(rgb > 245, axis=2)) < 0.95, f"{path.name}: (nearly) blank"
+
+
+GALLERY = [
+    ("plot_brain_mask.py", ("brain_mask.png",), ()),
+    ("plot_vessel_components.py", ("vessel_components.png",), ()),
+    ("plot_lshape.py", ("lshape_eigenfunctions.png", "lshape_heat_kernel.png"), ("--tol", "1e-2")),
+    ("plot_eigenfunctions.py", ("brain_eigenfunctions.png",), ()),
+    ("plot_surface_smoothing.py", ("surface_smoothing.png",), ("--quick",)),
+    ("plot_hks.py", ("hks_curves.png", "hks_distance.png", "hks_poses_mds.png"), ("--quick",)),
+    ("plot_geodesic.py", ("geodesic.png",), ()),
+    ("plot_vessel_tet.py", ("vessel_tet.png",), ()),
+]
+
+
+@pytest.mark.parametrize("script, pngs, extra", GALLERY, ids=[g[0] for g in GALLERY])
+def test_gallery_scripts_write_their_figures(script, pngs, extra, tmp_path):
+    env_extra = {"HKSMOOTH_CACHE_DIR": str(tmp_path / "cache")}
+    stdout, stderr = _run(script, "--out-dir", tmp_path, *extra, env_extra=env_extra)
+    assert "bad X server" not in stderr and "X server" not in stdout
+    for png in pngs:
+        _figure_has_content(tmp_path / png)
     if script == "plot_brain_mask.py":
         # the heat kernel keeps the signal in the mask; the box blur does not
         lines = {line.split(":")[0].strip(): line for line in stdout.splitlines() if "lost from the mask" in line}
         assert "0.00%" in lines["heat kernel"].split("lost from the mask")[1].split(",")[0]
         assert "0.00%" not in lines["gaussian_filter"].split("lost from the mask")[1].split(",")[0]
+    if script == "plot_hks.py":
+        # the same point in four poses lands in one place of the MDS map (the HKS is isometry-invariant)
+        line = next(line for line in stdout.splitlines() if line.startswith("MDS:"))
+        spread, size = (float(w.rstrip(",")) for w in (line.split()[-4], line.split()[-1]))
+        assert spread < 0.25 * size
+
+
+def test_a_failed_render_fails_the_script(tmp_path):
+    """With rendering broken, a pyvista script exits nonzero instead of writing a PNG without its figure."""
+    (tmp_path / "sitecustomize.py").write_text(
+        "import hksmooth.qc.render as r\n"
+        "def broken(*a, **k):\n"
+        "    raise r.RenderError('off-screen rendering is not possible here (test)')\n"
+        "r.offscreen_plotter = broken\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, str(EXAMPLES / "plot_geodesic.py"), "--out-dir", str(tmp_path)],
+        env=dict(os.environ, MPLBACKEND="Agg", PYTHONPATH=str(tmp_path)), capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode != 0 and "RenderError" in proc.stderr
+    assert not (tmp_path / "geodesic.png").exists()
