@@ -149,8 +149,7 @@ def _show_plane(ax, plane, mask_plane, spacing, axes_pair, *, cmap, vmin, vmax, 
     if outline and mask_plane.any() and not mask_plane.all():
         x = (o0 + np.arange(mask_plane.shape[0]) + 0.5) * h0
         y = (o1 + np.arange(mask_plane.shape[1]) + 0.5) * h1
-        ax.contour(x, y, mask_plane.T.astype(float), levels=[0.5], colors=style.OUTLINE_COLOUR
-                   if cmap != style.MAGNITUDE_CMAP else "cyan", linewidths=1.0)
+        ax.contour(x, y, mask_plane.T.astype(float), levels=[0.5], colors=style.outline_colour(cmap), linewidths=1.0)
     if marker is not None:
         ax.plot((o0 + marker[0] + 0.5) * h0, (o1 + marker[1] + 0.5) * h1, "+", color="cyan", ms=14, mew=2)
     return im

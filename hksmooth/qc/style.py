@@ -26,6 +26,7 @@ __all__ = [
     "RC",
     "DPI",
     "label_colours",
+    "outline_colour",
     "power",
 ]
 
@@ -35,8 +36,9 @@ MAGNITUDE_CMAP = "inferno"
 LABEL_CMAP = "tab10"
 #: what is outside the domain (NaN in an image panel)
 OUTSIDE_COLOUR = "0.88"
-#: the domain's outline on image panels
+#: the domain's outline on image panels (on a signed map, whose 0 is white: dark grey; on a magnitude map: cyan)
 OUTLINE_COLOUR = "white"
+_OUTLINES = {SIGNED_CMAP: "0.2", MAGNITUDE_CMAP: "cyan"}
 #: resolution of the PNG files (pixels per inch of figure size)
 DPI = 100
 
@@ -61,6 +63,11 @@ def label_colours(n: int):
 
     cmap = matplotlib.colormaps[LABEL_CMAP]
     return [cmap(i % cmap.N) for i in range(n)]
+
+
+def outline_colour(cmap: str) -> str:
+    """The colour of the domain's outline drawn over an image in ``cmap``."""
+    return _OUTLINES.get(cmap, OUTLINE_COLOUR)
 
 
 def power(unit: str, exponent: int) -> str:

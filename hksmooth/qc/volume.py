@@ -203,8 +203,8 @@ def volume_report(smoothed, original, *, provenance=None, n_noise_fields: int = 
     else:
         place = f"Planes through the domain's centroid (voxel {escape(where)})"
     caption = (
-        f"{place}; axes in {escape(units)} from the grid's corner voxel, cropped to the domain. The white line is "
-        f"the domain's outline and grey is outside it (the output equals the input there). Input and output "
+        f"{place}; axes in {escape(units)} from the grid's corner voxel, cropped to the domain. The line is "
+        f"the domain's outline (white; dark on the difference) and grey is outside it (the output equals the input there). Input and output "
         f"share one colour scale (1st to 99th percentile inside the domain), the difference has its own, "
         f"symmetric about 0. Inside the outline the output should look like a smoothed input and the "
         f"difference like noise, with no structure along the boundary."
