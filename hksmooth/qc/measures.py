@@ -19,11 +19,26 @@ import numpy as np
 from ..analysis.variance import effective_smoothness
 from ..smoothing import heat_kernel_smooth
 
-__all__ = ["probe_point", "impulse_response", "noise_smoothness", "N_NOISE_FIELDS"]
+__all__ = ["probe_point", "impulse_response", "noise_smoothness", "noise_field_count", "N_NOISE_FIELDS"]
 
-#: white-noise fields smoothed for the smoothness estimate (sampling error
-#: about 1 / sqrt(resels x fields) relative; 2-3 % on a few hundred resels)
+#: most white-noise fields smoothed for the smoothness estimate (its sampling
+#: error is about 1 / sqrt(resels x fields) relative)
 N_NOISE_FIELDS = 16
+#: resels x fields the automatic count aims at (sampling error near 1 %)
+_RESEL_FIELDS = 20000
+
+
+def noise_field_count(domain, sigma: float) -> int:
+    """Fields for a sampling error near 1 %: ``20000 / resels``, between 4 and :data:`N_NOISE_FIELDS`.
+
+    ``resels ~ measure / FWHM^dim``: a small domain (a vessel) gets 16 fields,
+    a whole brain at FWHM 8 mm 6 (memory: fields x points x 8 bytes, thrice).
+    """
+    from ..heat import sigma_to_fwhm
+
+    dim = domain.dim if domain.dim is not None else 1
+    resels = max(1.0, domain.measure / float(sigma_to_fwhm(sigma)) ** dim)
+    return int(min(N_NOISE_FIELDS, max(4, -(-_RESEL_FIELDS // int(resels)))))
 
 
 def probe_point(domain, *, toward=None) -> int:
@@ -68,15 +83,18 @@ def impulse_response(domain, point: int, sigma: float, *, bc: str, lumped: bool,
                               return_info=True)
 
 
-def noise_smoothness(domain, sigma: float, *, bc: str, lumped: bool, tol: float,
-                     n_fields: int = N_NOISE_FIELDS, seed: int = 0):
+def noise_smoothness(domain, sigma: float, *, bc: str, lumped: bool, tol: float, n_fields=None, seed: int = 0):
     """Effective FWHM of smoothed white noise, estimated from ``n_fields`` seeded fields.
+
+    ``n_fields=None``: :func:`noise_field_count`.
 
     White noise (variance ``1 / m_p`` at point ``p``) is smoothed exactly as
     the run smoothed its data and measured with
     :func:`hksmooth.effective_smoothness` (``residuals=``): the smoothness the
     noise of the output has.
     """
+    if n_fields is None:
+        n_fields = noise_field_count(domain, sigma)
     rng = np.random.default_rng(seed)
     noise = rng.standard_normal((domain.n_points, n_fields)) / np.sqrt(domain.point_masses)[:, None]
     fields = heat_kernel_smooth(noise, domain, sigma, method="exact", bc=bc, lumped=lumped, tol=tol)

@@ -16,7 +16,7 @@ from ..errors import InputDataError
 from ..heat import sigma_to_fwhm
 from . import figures, render, style
 from .html import Report, Section, escape, figure_html, make_provenance, table_html
-from .measures import N_NOISE_FIELDS, impulse_response, noise_smoothness, probe_point
+from .measures import impulse_response, noise_field_count, noise_smoothness, probe_point
 from .volume import method_rows, smoothness_section
 
 __all__ = ["surface_report"]
@@ -48,7 +48,7 @@ def _views_figure(vertices, faces, panels, views, *, title, colourbars, focus=No
 
 def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: str = "data", mesh_name: str = "",
                    column: int = 0, coordinates: bool = False, hemisphere=None, units: str = "mm",
-                   provenance=None, n_noise_fields: int = N_NOISE_FIELDS, seed: int = 0,
+                   provenance=None, n_noise_fields=None, seed: int = 0,
                    title: str | None = None) -> Report:
     """The quality-control report of per-vertex smoothing on a triangle surface.
 
@@ -183,13 +183,13 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
 
     # ---------------------------------------------------------- smoothness
     t1 = time.perf_counter()
-    sm = noise_smoothness(domain, sigma, bc=info.bc, lumped=info.lumped, tol=1e-6, n_fields=n_noise_fields,
-                          seed=seed)
+    n_fields = n_noise_fields or noise_field_count(domain, sigma)
+    sm = noise_smoothness(domain, sigma, bc=info.bc, lumped=info.lumped, tol=1e-6, n_fields=n_fields, seed=seed)
     t_smooth = time.perf_counter() - t1
     note = ("White noise smoothed as the data were (exact method, same bc and mass), measured by "
             "hksmooth.effective_smoothness from the correlation of the mesh's neighbouring vertices "
             "(FWHM = sqrt(4 ln 2 / lambda), lambda = -2 ln(rho) / d^2, pooled over all edges).")
-    sections.append(smoothness_section([(f"smoothed white noise ({n_noise_fields} fields)", sm)], sigma,
+    sections.append(smoothness_section([(f"smoothed white noise ({n_fields} fields)", sm)], sigma,
                                        units=units, axis_names=["all edges"], note=note))
 
     # ---------------------------------------------------------- method

@@ -12,7 +12,7 @@ from ..errors import InputDataError
 from ..heat import sigma_to_fwhm
 from . import figures, style
 from .html import Report, Section, check_report_path, escape, figure_html, make_provenance, table_html
-from .measures import N_NOISE_FIELDS, impulse_response, noise_smoothness, probe_point
+from .measures import impulse_response, noise_field_count, noise_smoothness, probe_point
 
 __all__ = ["volume_report", "report", "image_units", "method_rows", "timing_rows", "smoothness_section",
            "display_planes", "crop_box"]
@@ -135,7 +135,7 @@ def _check_smoothed(smoothed, original):
     return rep, domain
 
 
-def volume_report(smoothed, original, *, provenance=None, n_noise_fields: int = N_NOISE_FIELDS, seed: int = 0,
+def volume_report(smoothed, original, *, provenance=None, n_noise_fields=None, seed: int = 0,
                   title: str | None = None) -> Report:
     """The quality-control report of a volume smoothing run.
 
@@ -148,8 +148,12 @@ def volume_report(smoothed, original, *, provenance=None, n_noise_fields: int = 
         The input it smoothed.
     provenance : Provenance, optional
         Default: :func:`hksmooth.qc.make_provenance` with the input's file.
-    n_noise_fields, seed : int
-        White-noise fields smoothed for the effective-smoothness estimate.
+    n_noise_fields : int, optional
+        White-noise fields smoothed for the effective-smoothness estimate
+        (default :func:`hksmooth.qc.measures.noise_field_count`: 4 to 16, for
+        a sampling error near 1 %).
+    seed : int
+        Seed of the noise fields.
     title : str, optional
 
     Returns
@@ -271,9 +275,10 @@ def volume_report(smoothed, original, *, provenance=None, n_noise_fields: int = 
 
     # ---------------------------------------------------------- smoothness
     t1 = time.perf_counter()
-    estimates = [(f"smoothed white noise ({n_noise_fields} fields)",
+    n_fields = n_noise_fields or noise_field_count(domain, sigma)
+    estimates = [(f"smoothed white noise ({n_fields} fields)",
                   noise_smoothness(domain, sigma, bc=rep.bc, lumped=rep.lumped, tol=rep.tol or 1e-6,
-                                   n_fields=n_noise_fields, seed=seed))]
+                                   n_fields=n_fields, seed=seed))]
     if n_vol >= 3:
         from ..analysis.variance import effective_smoothness
 
@@ -338,7 +343,7 @@ def volume_report(smoothed, original, *, provenance=None, n_noise_fields: int = 
 
 
 def report(path, smoothed, original, *, mask=None, command=None, force: bool = False,
-           n_noise_fields: int = N_NOISE_FIELDS, seed: int = 0) -> Path:
+           n_noise_fields=None, seed: int = 0) -> Path:
     """Write the HTML quality-control report of a :func:`hksmooth.smooth_image` run.
 
     Parameters
@@ -354,7 +359,7 @@ def report(path, smoothed, original, *, mask=None, command=None, force: bool = F
     command : str or sequence of str, optional
         The command line to record (default ``sys.argv``).
     force : bool
-    n_noise_fields, seed : int
+    n_noise_fields, seed
         See :func:`volume_report`.
 
     Returns
