@@ -30,10 +30,9 @@ from pathlib import Path
 import numpy as np
 
 import hksmooth
-from hksmooth.io import load_surface
 from hksmooth.qc import figures, render, style
 
-from sample_surfaces import brain_surface
+from sample_surfaces import mesh_or_brain
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "output"
 N_SHOWN = 6
@@ -46,11 +45,7 @@ def main(argv=None) -> int:
     ap.add_argument("--resolution", type=int, choices=(1, 2), default=2, help="MNI152 mask resolution, mm (default 2)")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
-    if args.mesh:
-        vertices, faces = load_surface(args.mesh)
-        label = Path(args.mesh).name
-    else:
-        vertices, faces, label = brain_surface(args.resolution)
+    vertices, faces, label = mesh_or_brain(args.mesh, args.resolution)
     dom = hksmooth.Domain.from_mesh(vertices, faces)
     t0 = time.perf_counter()
     basis = hksmooth.compute_eigenbasis(dom, N_SHOWN + 1)

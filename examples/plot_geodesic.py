@@ -30,10 +30,9 @@ from pathlib import Path
 import numpy as np
 
 import hksmooth
-from hksmooth.io import load_surface
 from hksmooth.qc import figures, render, style
 
-from sample_surfaces import brain_surface
+from sample_surfaces import mesh_or_brain
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "output"
 STEP = 20.0  # mm between isolines
@@ -58,11 +57,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out-dir", type=Path, default=DEFAULT_OUT, help=f"directory of the PNG (default {DEFAULT_OUT})")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
-    if args.mesh:
-        vertices, faces = load_surface(args.mesh)
-        label = Path(args.mesh).name
-    else:
-        vertices, faces, label = brain_surface()
+    vertices, faces, label = mesh_or_brain(args.mesh)
     source = int(np.argmax(vertices[:, 1])) if args.source is None else args.source
     dom = hksmooth.Domain.from_mesh(vertices, faces)
     t0 = time.perf_counter()

@@ -43,7 +43,7 @@ import numpy as np
 import hksmooth
 from hksmooth.qc import figures, render, style
 
-from sample_surfaces import ARMS, starfish_poses
+from sample_surfaces import starfish_poses
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "output"
 #: landmark name -> direction from the centre (the vertex farthest along it)

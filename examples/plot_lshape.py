@@ -70,7 +70,8 @@ def load_mask(path):
 
 def _panel(fig, ax, domain, values, extent, *, title, cmap, lim, label, marker=None):
     image = domain.to_volume(values, fill=np.nan)  # axis 0 = x
-    im = ax.imshow(image.T, origin="lower", cmap=figures.colormap(cmap), extent=extent, vmin=lim[0], vmax=lim[1], interpolation="nearest")
+    im = ax.imshow(image.T, origin="lower", cmap=figures.colormap(cmap), extent=extent, vmin=lim[0], vmax=lim[1],
+                   interpolation="nearest")
     ax.set_title(title)
     ax.set_xlabel("x (length unit)")
     ax.set_ylabel("y (length unit)")

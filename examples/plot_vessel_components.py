@@ -90,7 +90,8 @@ def main(argv=None) -> int:
     vmin, vmax = np.percentile(values, [1, 99])
     panels = [(smoothed[:, i], rf"$\sigma$ = {s:g} mm$^2$" + "\n" + f"(FWHM {hksmooth.sigma_to_fwhm(s):.2g} mm)")
               for i, s in enumerate(small)]
-    panels.append((None, rf"$\sigma$ = {SIGMAS[-1]:g} mm$^2$" + "\n" + f"constant on each of the {comps.n_components} pieces"))
+    panels.append((None, rf"$\sigma$ = {SIGMAS[-1]:g} mm$^2$" + "\n"
+                   + f"constant on each of the {comps.n_components} pieces"))
     colours = style.label_colours(comps.n_components)
     axes = []
     for j, (vals, title) in enumerate(panels):

@@ -42,6 +42,18 @@ def brain_surface(resolution: int = 2):
     return v, f, f"MNI152 brain mask surface, {resolution} mm (nilearn)"
 
 
+def mesh_or_brain(path=None, resolution: int = 2):
+    """``(vertices, faces, label)`` of the mesh file ``path``, or of :func:`brain_surface` when it is None."""
+    if path is None:
+        return brain_surface(resolution)
+    from pathlib import Path
+
+    from hksmooth.io import load_surface
+
+    vertices, faces = load_surface(path)
+    return vertices, faces, Path(path).name
+
+
 def hippocampus(nsub: int = 5, noise: float = 0.02, seed: int = 0):
     """A curved, tapered tube with ridges (a closed surface), plus normal noise.
 

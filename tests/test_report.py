@@ -146,7 +146,8 @@ def test_hk_report_from_python(tmp_path):
     assert ReportPage(text).sections == VOLUME_SECTIONS
     prov = read_provenance(text)
     assert prov["command"] == "python analysis.py --subject 7"
-    assert [(f["role"], f["sha256"]) for f in prov["inputs"]] == [("image", _sha256(VESSELS)), ("mask", _sha256(VESSELS_MASK))]
+    assert [(f["role"], f["sha256"]) for f in prov["inputs"]] == [
+        ("image", _sha256(VESSELS)), ("mask", _sha256(VESSELS_MASK))]
     with pytest.raises(OutputFileError, match="already exists"):
         hk.report(tmp_path / "run.html", out, img, mask=mask)
     with pytest.raises(InputDataError, match="smooth_image"):

@@ -16,7 +16,8 @@ __all__ = ["components_report"]
 
 def _swatch(rgba) -> str:
     r, g, b = (int(round(255 * c)) for c in rgba[:3])
-    return f'<span style="display:inline-block;width:1.2em;height:1em;background:rgb({r},{g},{b});border:1px solid #555"></span>'
+    css = f"display:inline-block;width:1.2em;height:1em;background:rgb({r},{g},{b});border:1px solid #555"
+    return f'<span style="{css}"></span>'
 
 
 def components_report(analysis, mask_img, *, provenance=None, title: str | None = None) -> Report:

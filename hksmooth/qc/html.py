@@ -252,7 +252,11 @@ class Section:
 
 # ------------------------------------------------------------ the page
 def check_report_path(path, *, force: bool = False, inputs=()) -> Path:
-    """Validate a report's path before any work: ``.html``/``.htm``, writable, not an input, not existing unless ``force``."""
+    """Validate a report's path before any work.
+
+    It must end in ``.html``/``.htm``, be writable, not be an input, and not
+    exist unless ``force``.
+    """
     out = Path(path)
     if not has_suffix(out, REPORT_SUFFIXES):
         raise OutputFileError(f"report {out}: name must end in .html (a self-contained HTML page)")

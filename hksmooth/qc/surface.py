@@ -15,9 +15,9 @@ import numpy as np
 from ..errors import InputDataError
 from ..heat import sigma_to_fwhm
 from . import figures, render, style
-from .html import Report, Section, escape, figure_html, make_provenance, table_html
+from .html import Report, Section, escape, make_provenance, table_html
 from .measures import impulse_response, noise_field_count, noise_smoothness, probe_point
-from .volume import method_rows, smoothness_section
+from .volume import figure_section, method_rows, run_facts, run_lead, smoothness_section
 
 __all__ = ["surface_report"]
 
@@ -129,8 +129,7 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
                    "surface's folds or its boundary.")
         hist_series = [("input", a), ("output", b)]
         hist_x = "value (data units)"
-    sections.append(Section("views", "Input, output and difference",
-                            figure_html(png, alt=alt, caption=caption)))
+    sections.append(figure_section("views", "Input, output and difference", png, alt=alt, caption=caption))
 
     # ---------------------------------------------------------- kernel
     t1 = time.perf_counter()
@@ -172,14 +171,14 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
         f"weight that jumps across folds and gaps. Grey: below 1% of the peak; the close-up shows a disc of "
         f"radius 2.5 FWHM around p."
     )
-    sections.append(Section("kernel", "Heat kernel of one vertex", figure_html(png, alt=alt, caption=caption)))
+    sections.append(figure_section("kernel", "Heat kernel of one vertex", png, alt=alt, caption=caption))
     t_kernel = time.perf_counter() - t1
 
     # ---------------------------------------------------------- histogram
-    fig = figures.histogram(hist_series, xlabel=hist_x, ylabel="vertices",
-                            title=f"{data_name} at the vertices" + (f", column {column}" if vin2.shape[1] > 1 and not coordinates else ""))
-    sections.append(Section("histogram", "Histogram", figure_html(figures.png_bytes(fig), alt="histogram",
-                                                                  caption="Smoothing narrows the distribution.")))
+    which = f", column {column}" if vin2.shape[1] > 1 and not coordinates else ""
+    fig = figures.histogram(hist_series, xlabel=hist_x, ylabel="vertices", title=f"{data_name} at the vertices{which}")
+    sections.append(figure_section("histogram", "Histogram", fig, alt="histogram",
+                                   caption="Smoothing narrows the distribution."))
 
     # ---------------------------------------------------------- smoothness
     t1 = time.perf_counter()
@@ -208,16 +207,13 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
     facts = (
         ("surface", f"{label}: {domain.n_points} vertices, {domain.n_components} piece(s)"),
         ("data", data_name),
-        ("bandwidth", f"sigma = {sigma:.4g} {style.power(units, 2)}, FWHM = {fwhm:.3g} {units}"),
-        ("method", f"{info.method} ({info.reason or 'requested'}), error bound {float(np.max(info.error_estimate)):.1e}"),
-        ("boundary, mass", f"{info.bc}, {info.mass}"),
+        *run_facts(info, sigma=sigma, units=units, error_bound=float(np.max(info.error_estimate))),
         ("effective FWHM", f"{sm.fwhm_mean:.3g} {units} (requested {fwhm:.3g})"),
     )
     logger.info("surface report built in %.2f s", time.perf_counter() - t0)
     return Report(
         title=title or f"hksmooth surface report: {label}",
-        lead=(f"Heat-kernel smoothing of {data_name} on {label} at sigma = {sigma:.4g} {style.power(units, 2)} "
-              f"(FWHM {fwhm:.3g} {units}), {info.bc} boundary condition, {info.method} method."),
+        lead=run_lead(data_name, f"on {label}", info, sigma=sigma, units=units),
         facts=facts,
         sections=tuple(sections),
         provenance=provenance,

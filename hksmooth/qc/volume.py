@@ -15,7 +15,7 @@ from .html import Report, Section, check_report_path, escape, figure_html, make_
 from .measures import impulse_response, noise_field_count, noise_smoothness, probe_point
 
 __all__ = ["volume_report", "report", "image_units", "method_rows", "timing_rows", "smoothness_section",
-           "display_planes", "crop_box"]
+           "display_planes", "crop_box", "run_facts", "run_lead", "figure_section"]
 
 logger = logging.getLogger(__name__)
 
@@ -89,6 +89,28 @@ def method_rows(info, *, sigma: float, units: str, extra=()):
         rows.append(("Chebyshev degree", int(info.degree)))
     rows.extend(extra)
     return rows
+
+
+def run_facts(info, *, sigma: float, units: str, error_bound: float):
+    """The key facts every smoothing report shows first: bandwidth, method and why, boundary and mass."""
+    fwhm = float(sigma_to_fwhm(sigma))
+    return (
+        ("bandwidth", f"sigma = {sigma:.4g} {style.power(units, 2)}, FWHM = {fwhm:.3g} {units}"),
+        ("method", f"{info.method} ({getattr(info, 'reason', '') or 'requested'}), error bound {error_bound:.1e}"),
+        ("boundary, mass", f"{info.bc}, {info.mass}"),
+    )
+
+
+def run_lead(what: str, where: str, info, *, sigma: float, units: str) -> str:
+    """The sentence under a smoothing report's title."""
+    return (f"Heat-kernel smoothing of {what} {where} at sigma = {sigma:.4g} {style.power(units, 2)} "
+            f"(FWHM {float(sigma_to_fwhm(sigma)):.3g} {units}), {info.bc} boundary condition, {info.method} method.")
+
+
+def figure_section(key: str, title: str, fig, *, alt: str, caption: str) -> Section:
+    """A report section holding one figure (a matplotlib Figure or PNG bytes) and its caption."""
+    png = fig if isinstance(fig, (bytes, bytearray)) else figures.png_bytes(fig)
+    return Section(key, title, figure_html(png, alt=alt, caption=caption))
 
 
 def timing_rows(timings: dict):
@@ -208,14 +230,13 @@ def volume_report(smoothed, original, *, provenance=None, n_noise_fields=None, s
         place = f"Planes through the domain's centroid (voxel {escape(where)})"
     caption = (
         f"{place}; axes in {escape(units)} from the grid's corner voxel, cropped to the domain. The line is "
-        f"the domain's outline (white; dark on the difference) and grey is outside it (the output equals the input there). Input and output "
-        f"share one colour scale (1st to 99th percentile inside the domain), the difference has its own, "
+        f"the domain's outline (white; dark on the difference) and grey is outside it (the output equals the "
+        f"input there). Input and output share one colour scale (1st to 99th percentile inside the domain), the difference has its own, "
         f"symmetric about 0. Inside the outline the output should look like a smoothed input and the "
         f"difference like noise, with no structure along the boundary."
     )
-    sections.append(Section("slices", "Input, output and difference",
-                            figure_html(figures.png_bytes(fig), alt="slices of input, output and difference",
-                                        caption=caption)))
+    sections.append(figure_section("slices", "Input, output and difference", fig,
+                                   alt="slices of input, output and difference", caption=caption))
 
     # ---------------------------------------------------------- kernel
     t1 = time.perf_counter()
@@ -253,15 +274,15 @@ def volume_report(smoothed, original, *, provenance=None, n_noise_fields=None, s
         f"K_sigma(p, .) for the boundary point p (cyan cross, voxel {escape(tuple(int(v) for v in ijk))}) "
         f"nearest the domain's centroid, on planes through p within 3.5 kernel SDs of it (cyan line: the "
         f"domain's outline), computed by smoothing a unit impulse at p "
-        f"(exact method, {escape(kinfo.mass)} mass, bc {escape(kinfo.bc)}, error &le; {float(np.max(kinfo.error_estimate)):.1e}). "
+        f"(exact method, {escape(kinfo.mass)} mass, bc {escape(kinfo.bc)}, "
+        f"error &le; {float(np.max(kinfo.error_estimate)):.1e}). "
         f"Its integral over the domain is {heat_integral:.4f} ({escape(bc_text)}); it lives only on the domain "
         f"and follows its shape. For comparison, a Gaussian of the same sigma on the whole image box "
         f"(scipy.ndimage.gaussian_filter, per-axis SD sqrt(2 sigma)) puts {100 * gauss_outside:.1f}% of its "
         f"weight outside the mask, where a box blur mixes the outside into the data."
     )
-    sections.append(Section("kernel", "Heat kernel at the boundary",
-                            figure_html(figures.png_bytes(fig), alt="heat kernel and box Gaussian slices",
-                                        caption=caption)))
+    sections.append(figure_section("kernel", "Heat kernel at the boundary", fig,
+                                   alt="heat kernel and box Gaussian slices", caption=caption))
 
     # ---------------------------------------------------------- histogram
     fig = figures.histogram(
@@ -270,8 +291,8 @@ def volume_report(smoothed, original, *, provenance=None, n_noise_fields=None, s
     )
     caption = ("Smoothing narrows the distribution (noise averages out) and, with Neumann conditions, keeps "
                "its mean (the integral is conserved on a uniform voxel grid).")
-    sections.append(Section("histogram", "Histogram inside the domain",
-                            figure_html(figures.png_bytes(fig), alt="histogram of input and output", caption=caption)))
+    sections.append(figure_section("histogram", "Histogram inside the domain", fig,
+                                   alt="histogram of input and output", caption=caption))
 
     # ---------------------------------------------------------- smoothness
     t1 = time.perf_counter()
@@ -321,18 +342,16 @@ def volume_report(smoothed, original, *, provenance=None, n_noise_fields=None, s
     sm = estimates[0][1]
     facts = (
         ("input", name),
-        ("bandwidth", f"sigma = {sigma:.4g} {sq}, FWHM = {fwhm:.3g} {units}"),
-        ("method", f"{rep.method} ({rep.reason or 'requested'}), error bound {rep.error_estimate:.1e}"),
-        ("boundary, mass", f"{rep.bc}, {rep.mass}"),
+        *run_facts(rep, sigma=sigma, units=units, error_bound=rep.error_estimate),
         ("domain", f"{rep.n_voxels} voxels in {rep.n_components} connected piece(s), {rep.domain} domain"),
         ("effective FWHM", f"{sm.fwhm_mean:.3g} {units} (geometric mean over axes; requested {fwhm:.3g})"),
-        ("boundary kernel", f"{100 * heat_integral:.1f}% inside the domain; box Gaussian {100 * gauss_outside:.1f}% outside"),
+        ("boundary kernel",
+         f"{100 * heat_integral:.1f}% inside the domain; box Gaussian {100 * gauss_outside:.1f}% outside"),
     )
     logger.info("volume report built in %.2f s", time.perf_counter() - t0)
     return Report(
         title=title or f"hksmooth report: {name}",
-        lead=(f"Heat-kernel smoothing of {name} inside its domain at sigma = {sigma:.4g} {sq} "
-              f"(FWHM {fwhm:.3g} {units}), {rep.bc} boundary condition, {rep.method} method."),
+        lead=run_lead(name, "inside its domain", rep, sigma=sigma, units=units),
         facts=facts,
         sections=tuple(sections),
         provenance=provenance,
