@@ -1,7 +1,8 @@
 """What a report measures on a domain, with the library's own functions.
 
 * :func:`probe_point`: the point whose heat kernel a report shows (on the
-  boundary when there is one, where leaking would show);
+  boundary when there is one, or next to it where Dirichlet conditions
+  eliminate it: where leaking would show);
 * :func:`impulse_response`: the heat kernel ``K_sigma(p, .)`` as the
   smoothing of a unit impulse at ``p`` (:func:`hksmooth.heat_kernel_smooth`);
 * :func:`noise_smoothness`: the FWHM estimated from smoothed white-noise
@@ -17,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..analysis.variance import effective_smoothness
+from ..errors import InputDataError
 from ..smoothing import heat_kernel_smooth
 
 __all__ = ["probe_point", "impulse_response", "noise_smoothness", "noise_field_count", "N_NOISE_FIELDS"]
@@ -41,44 +43,72 @@ def noise_field_count(domain, sigma: float) -> int:
     return int(min(N_NOISE_FIELDS, max(4, -(-_RESEL_FIELDS // int(resels)))))
 
 
-def probe_point(domain, *, toward=None) -> int:
+def probe_point(domain, *, bc: str = "neumann", toward=None) -> int:
     """The boundary point of the largest connected piece nearest that piece's centroid.
 
-    Without a boundary (a closed surface): the point of the piece farthest
-    along the direction ``toward`` (a camera's) among those within a quarter
-    of the piece's extent of the line through the centroid, so that it faces
-    the viewer; the point nearest the centroid when ``toward`` is None.
+    Where ``bc`` eliminates the boundary points (Dirichlet on a mesh: ``u = 0``
+    there), the nearest unknown next to the boundary instead.  Without a
+    boundary (a closed surface): the point of the piece farthest along the
+    direction ``toward`` (a camera's) among those within a quarter of the
+    piece's extent of the line through the centroid, so that it faces the
+    viewer; the point nearest the centroid when ``toward`` is None.
     """
     pts = np.asarray(domain.points, dtype=float)
     labels = np.asarray(domain.component_labels)
     masses = domain.point_masses
     piece = labels == int(np.argmax(np.bincount(labels, weights=masses)))
     centroid = masses[piece] @ pts[piece] / masses[piece].sum()
-    on = piece & domain.boundary
-    if on.any() or toward is None:
-        candidates = np.flatnonzero(on if on.any() else piece)
-        d2 = np.sum((pts[candidates] - centroid) ** 2, axis=1)
-        return int(candidates[int(np.argmin(d2))])
-    d = np.asarray(toward, dtype=float)
-    d = d / np.linalg.norm(d)
-    rel = pts - centroid
-    along = rel @ d
-    across = np.linalg.norm(rel - along[:, None] * d, axis=1)
-    extent = float(np.ptp(pts[piece], axis=0).max())
-    near = piece & (across <= 0.25 * extent)
-    candidates = np.flatnonzero(near if near.any() else piece)
-    return int(candidates[int(np.argmax(along[candidates]))])
+    boundary = np.asarray(domain.boundary, dtype=bool)
+    if piece[boundary].any():
+        free = np.zeros(domain.n_points, dtype=bool)
+        free[domain.operators(bc).free] = True
+        on = piece & boundary & free
+        if not on.any():  # the boundary is eliminated: its unknown neighbours
+            touches = np.abs(domain.stiffness()) @ boundary.astype(float) != 0
+            on = piece & free & touches
+        candidates = np.flatnonzero(on if on.any() else piece & free)
+    elif toward is None:
+        candidates = np.flatnonzero(piece)
+    else:
+        d = np.asarray(toward, dtype=float)
+        d = d / np.linalg.norm(d)
+        rel = pts - centroid
+        along = rel @ d
+        across = np.linalg.norm(rel - along[:, None] * d, axis=1)
+        extent = float(np.ptp(pts[piece], axis=0).max())
+        near = piece & (across <= 0.25 * extent)
+        candidates = np.flatnonzero(near if near.any() else piece)
+        return int(candidates[int(np.argmax(along[candidates]))])
+    d2 = np.sum((pts[candidates] - centroid) ** 2, axis=1)
+    return int(candidates[int(np.argmin(d2))])
 
 
 def impulse_response(domain, point: int, sigma: float, *, bc: str, lumped: bool, tol: float):
-    """``K_sigma(p, .)``: the smoothing of a unit impulse at ``point`` (``1 / m_p`` there, 0 elsewhere).
+    """``K_sigma(p, .)``: the smoothing of a unit impulse at ``point``.
 
-    Returns ``(kernel (n,), info)``; the kernel is a density (1 / measure
-    unit) whose integral is 1 under Neumann conditions and less under
-    Dirichlet conditions (heat leaves through the boundary).
+    The impulse is ``A^-1 e_p`` on the unknowns (``1 / m_p`` at ``p`` with a
+    diagonal mass; one sparse solve with the consistent mass), so that the
+    smoothing ``K A f`` is exactly the kernel's column ``K e_p``.  Returns
+    ``(kernel (n,), info)``; the kernel is a density (1 / measure unit) whose
+    integral is 1 under Neumann conditions and less under Dirichlet
+    conditions (heat leaves through the boundary).
     """
+    ops = domain.operators(bc, lumped=lumped)
+    free = np.asarray(ops.free)
+    where = np.flatnonzero(free == point)
+    if where.size == 0:
+        raise InputDataError(f"point {point} is not an unknown under {bc} conditions (it is on the boundary)")
+    _, mass = ops.reduced
+    e = np.zeros(free.size)
+    e[where[0]] = 1.0
+    if ops.lumped:
+        impulse = e / mass.diagonal()
+    else:
+        import scipy.sparse.linalg as spla
+
+        impulse = spla.spsolve(mass.tocsc(), e)
     delta = np.zeros(domain.n_points)
-    delta[point] = 1.0 / domain.point_masses[point]
+    delta[free] = impulse
     return heat_kernel_smooth(delta, domain, sigma, method="exact", bc=bc, lumped=lumped, tol=tol,
                               return_info=True)
 

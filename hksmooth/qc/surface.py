@@ -133,7 +133,7 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
 
     # ---------------------------------------------------------- kernel
     t1 = time.perf_counter()
-    p = probe_point(domain, toward=views[0][1])
+    p = probe_point(domain, bc=info.bc, toward=views[0][1])
     kernel, kinfo = impulse_response(domain, p, sigma, bc=info.bc, lumped=info.lumped, tol=1e-6)
     d2 = np.sum((verts - verts[p]) ** 2, axis=1)
     euclid = np.exp(-d2 / (4.0 * sigma))
@@ -144,7 +144,7 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
     far = ~(geo <= 2.0 * fwhm)
     heat_far = float(kernel[far] @ domain.point_masses[far])
     euclid_far = float(euclid[far] @ domain.point_masses[far])
-    heat_integral = float(kernel @ domain.point_masses)
+    heat_integral = float(np.sum(domain.mass(kinfo.lumped) @ kernel))  # the mass the smoothing used
     peak = float(max(kernel.max(), euclid.max()))
     klim = (0.0, peak)
 
@@ -160,8 +160,12 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
                f"beyond 2 FWHM along the surface; Euclidean Gaussian {100 * euclid_far:.2f}%"),
         colourbars=[(style.MAGNITUDE_CMAP, klim, f"kernel density (1/{style.power(units, 2)})", [0, 1, 2, 3, 4, 5])],
     )
-    where = ("on the boundary, nearest the centroid" if domain.has_boundary
-             else "no boundary: the point facing the first view, near the centroid's line of sight")
+    if not domain.has_boundary:
+        where = "no boundary: the point facing the first view, near the centroid's line of sight"
+    elif domain.boundary[p]:
+        where = "on the boundary, nearest the centroid"
+    else:
+        where = "next to the boundary (Dirichlet: u = 0 on it), nearest the centroid"
     caption = (
         f"K_sigma(p, .) for vertex p (cyan sphere, {escape(where)}), computed by smoothing a unit impulse at p "
         f"(exact method, {escape(kinfo.mass)} mass, bc {escape(kinfo.bc)}); its integral over the surface is "
@@ -218,5 +222,6 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
         sections=tuple(sections),
         provenance=provenance,
         kind="surface",
-        extra={"heat_far": heat_far, "euclid_far": euclid_far, "probe": p, "smoothness": sm},
+        extra={"heat_far": heat_far, "euclid_far": euclid_far, "probe": p, "smoothness": sm,
+               "heat_integral": heat_integral},
     )

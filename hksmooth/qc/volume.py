@@ -240,7 +240,7 @@ def volume_report(smoothed, original, *, provenance=None, n_noise_fields=None, s
 
     # ---------------------------------------------------------- kernel
     t1 = time.perf_counter()
-    p = probe_point(domain)
+    p = probe_point(domain, bc=rep.bc)
     kernel, kinfo = impulse_response(domain, p, sigma, bc=rep.bc, lumped=rep.lumped, tol=rep.tol or 1e-6)
     kvol = domain.to_volume(kernel, fill=np.nan)
     inv = np.linalg.inv(np.asarray(original.affine, dtype=float))
@@ -255,7 +255,7 @@ def volume_report(smoothed, original, *, provenance=None, n_noise_fields=None, s
     delta[tuple(ijk)] = 1.0 / voxel_volume
     sd_vox = np.sqrt(2.0 * sigma) / spacing
     gauss = ndimage.gaussian_filter(delta, sigma=sd_vox, mode="constant", truncate=5.0)
-    heat_integral = float(kernel @ domain.point_masses)
+    heat_integral = float(np.sum(domain.mass(kinfo.lumped) @ kernel))  # the mass the smoothing used
     gauss_outside = 1.0 - float(gauss[mask].sum()) * voxel_volume
     t_kernel = time.perf_counter() - t1
     half = np.maximum(np.ceil(3.5 * sd_vox).astype(int), 6)
