@@ -8,7 +8,8 @@ time in length^2 and ``FWHM = 4 sqrt(sigma ln 2)``.
 Layout (data flow): ``io`` (files) -> ``fem`` (discretisations) and
 ``meshing`` (tet meshes of masks) -> ``domains`` (one class per kind of
 domain, owning its operators) -> ``solvers`` (eigenbases, Chebyshev action of
-the heat semigroup) -> ``smoothing`` / ``image`` -> ``analysis``.
+the heat semigroup) -> ``smoothing`` / ``image`` -> ``analysis`` -> ``qc``
+(self-contained HTML quality-control reports, ``hksmooth.report``).
 """
 
 import logging
