@@ -39,6 +39,8 @@ __all__ = [
     "register_subcommand",
     "add_method_arguments",
     "add_basis_cache_arguments",
+    "add_report_argument",
+    "check_report_argument",
     "lumped_from_args",
 ]
 
@@ -176,6 +178,34 @@ def _usage() -> str:
     )
 
 
+def add_report_argument(p):
+    """``--report PATH.html``: the quality-control report of the run (one self-contained HTML page)."""
+    p.add_argument(
+        "--report",
+        metavar="PATH.html",
+        help="also write a quality-control report: one self-contained HTML page (figures embedded, no "
+        "JavaScript, nothing fetched) with the input, output, heat kernel, effective smoothness, method and "
+        "provenance; its path is printed after the output's",
+    )
+
+
+def check_report_argument(args, *, inputs=(), outputs=()):
+    """The report path of ``--report``, validated before any work (or None)."""
+    if not getattr(args, "report", None):
+        return None
+    from hksmooth.qc import check_report_path
+
+    path = Path(args.report)
+    for other in outputs:
+        if other is not None and path.resolve() == Path(other).resolve():
+            raise UsageError(f"{_prog(args)}: --report {path} is also another output; choose another name")
+    return check_report_path(path, force=args.force, inputs=inputs)
+
+
+def _prog(args) -> str:
+    return getattr(args, "prog", "hksmooth")
+
+
 def _smooth_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="hksmooth",
@@ -239,6 +269,7 @@ def _smooth_parser() -> argparse.ArgumentParser:
         help="cache directory for tet meshes and eigenbases (default $HKSMOOTH_CACHE_DIR, else ~/.cache/hksmooth)",
     )
     p.add_argument("--no-cache", action="store_true", help="neither read nor write the tet mesh cache")
+    add_report_argument(p)
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     p.add_argument("-v", "--verbose", action="count", default=0, help="show stage timings (-vv: debug)")
     p.add_argument("--version", action="version", version=f"hksmooth {hksmooth.__version__}")
@@ -319,6 +350,7 @@ def _run_smooth(args) -> int:
         if mesh_out.resolve() == out.resolve():
             raise UsageError(f"hksmooth: --save-mesh {mesh_out} is the NIfTI output; choose another name")
         check_tet_mesh_path(mesh_out, force=args.force, inputs=inputs)
+    report_out = check_report_argument(args, inputs=inputs, outputs=[out, mesh_out])
     tet_options = dict(basis_cache=args.cache_basis, cache_dir=args.cache_dir)
     if args.domain == "tet":
         tet_options.update(domain="tet", edge_length=args.edge_length, mesh_cache=not args.no_cache)
@@ -344,7 +376,13 @@ def _run_smooth(args) -> int:
     except HKSmoothError as exc:
         raise HKSmoothError(f"image {image}: {exc}") from None
     report = result.hksmooth_report
-    with write_all_or_none():  # the NIfTI and the mesh: both or neither
+    qc = None
+    if report_out is not None:
+        from hksmooth.qc import make_provenance, volume_report
+
+        prov = make_provenance(command=args.command_line, inputs=[("image", image), ("mask", args.mask)])
+        qc = volume_report(result, img, provenance=prov)
+    with write_all_or_none():  # the NIfTI, the mesh and the report: all or none
         if mesh_out is not None:
             from hksmooth.io import save_tet_mesh
 
@@ -361,6 +399,8 @@ def _run_smooth(args) -> int:
                 force=args.force,
             )
         save_nifti(result, out, force=args.force)
+        if qc is not None:
+            qc.write(report_out, force=args.force)
     logging.getLogger("hksmooth").info(
         "done in %.2f s: %s (method %s, sigma %g, bc %s)",
         time.perf_counter() - t_start,
@@ -370,6 +410,8 @@ def _run_smooth(args) -> int:
         report.bc,
     )
     print(str(out))
+    if report_out is not None:
+        print(str(report_out))
     return EXIT_OK
 
 
@@ -430,9 +472,11 @@ def main(argv=None) -> int:
                     parser = _Parser(prog=f"hksmooth {argv[0]}")
                     build(parser)
                     args = parser.parse_args(argv[1:])
+                    args.command_line, args.prog = ["hksmooth", *argv], parser.prog
                     return int(run(args))
                 parser = _smooth_parser()
                 args = parser.parse_args(argv)
+                args.command_line, args.prog = ["hksmooth", *argv], parser.prog
                 return _run_smooth(args)
             except KeyboardInterrupt as exc:
                 return _interrupted(exc, written)

@@ -32,6 +32,7 @@ from hksmooth.analysis.retrieval import (
 from hksmooth.domains.surface import LAPLACIANS
 from hksmooth.errors import HKSmoothError
 from hksmooth.io import PYVISTA_SUFFIXES, atomic_write, check_output_path, load_labels, load_surface, save_table
+from hksmooth.io.files import write_all_or_none
 from hksmooth.solvers.eigen import compute_eigenbasis
 
 from .main import EXIT_OK, UsageError, positive_float, positive_int, register_subcommand
@@ -190,9 +191,10 @@ def run(args) -> int:
         buffer = io.BytesIO()
         fig.savefig(buffer, format="png", dpi=120)
         image = buffer.getvalue()
-    save_table(out, ["class", "rank", "precision", "recall", "average_precision"], rows, force=args.force)
-    if image is not None:
-        atomic_write(png, lambda tmp: Path(tmp).write_bytes(image), suffix=".png")
+    with write_all_or_none():  # the CSV and the PNG: both or neither
+        save_table(out, ["class", "rank", "precision", "recall", "average_precision"], rows, force=args.force)
+        if image is not None:
+            atomic_write(png, lambda tmp: Path(tmp).write_bytes(image), suffix=".png", force=args.force)
     logger.info("done in %.2f s: %d meshes, %d classes", time.perf_counter() - t_start, len(paths), classes.size)
     print(f"mean average precision {curves.mean_average_precision:.4f}; leave-one-out {args.k}-NN accuracy "
           f"{accuracy:.4f} ({int(np.sum(predicted == labels))}/{len(paths)}; largest class {np.max(counts) / len(paths):.4f})")

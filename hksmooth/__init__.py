@@ -8,7 +8,8 @@ time in length^2 and ``FWHM = 4 sqrt(sigma ln 2)``.
 Layout (data flow): ``io`` (files) -> ``fem`` (discretisations) and
 ``meshing`` (tet meshes of masks) -> ``domains`` (one class per kind of
 domain, owning its operators) -> ``solvers`` (eigenbases, Chebyshev action of
-the heat semigroup) -> ``smoothing`` / ``image`` -> ``analysis``.
+the heat semigroup) -> ``smoothing`` / ``image`` -> ``analysis`` -> ``qc``
+(self-contained HTML quality-control reports, ``hksmooth.report``).
 """
 
 import logging
@@ -69,6 +70,7 @@ from .errors import (
 )
 from .heat import fwhm_to_sigma, heat_kernel, heat_kernel_diagonal, heat_trace, sigma_to_fwhm
 from .image import smooth_image
+from .qc import report
 from .smoothing import heat_kernel_smooth
 from .solvers.eigen import Eigenbasis, compute_eigenbasis, estimate_n_modes, weyl_count
 
@@ -110,6 +112,7 @@ __all__ = [
     "weyl_count",
     "heat_kernel_smooth",
     "smooth_image",
+    "report",
     "heat_kernel",
     "heat_kernel_diagonal",
     "heat_trace",

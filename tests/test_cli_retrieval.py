@@ -6,6 +6,7 @@ import csv
 
 import numpy as np
 import pytest
+from clihelpers import in_tmp_cwd  # noqa: F401 (autouse: outputs stay in tmp_path)
 
 import hksmooth as hk
 from hksmooth.io import load_surface, save_surface

@@ -11,6 +11,7 @@ mode at sigma 1e20 (a zero image out, exit 0).
 
 import numpy as np
 import pytest
+from clihelpers import in_tmp_cwd  # noqa: F401 (autouse: outputs stay in tmp_path)
 
 import hksmooth as hk
 from hksmooth.fem.tetfem import box_tets

@@ -84,4 +84,4 @@ def save_table(path, header, rows, *, force: bool = False) -> Path:
     for row in rows:
         writer.writerow([f"{x:.10g}" if isinstance(x, float) else x for x in row])
     text = buf.getvalue()
-    return atomic_write(out, lambda tmp: Path(tmp).write_text(text), suffix=".csv")
+    return atomic_write(out, lambda tmp: Path(tmp).write_text(text), suffix=".csv", force=force)
