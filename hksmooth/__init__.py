@@ -56,8 +56,8 @@ from .errors import (
     MemoryBudgetError,
 )
 from .heat import fwhm_to_sigma, heat_kernel, heat_kernel_diagonal, heat_trace, sigma_to_fwhm
-from .image import smooth_image
-from .smoothing import heat_kernel_smooth
+from .image import ImageSmoother, smooth_image
+from .smoothing import HeatSmoother, heat_kernel_smooth
 from .solvers.eigen import Eigenbasis, compute_eigenbasis, estimate_n_modes, weyl_count
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
@@ -97,7 +97,9 @@ __all__ = [
     "estimate_n_modes",
     "weyl_count",
     "heat_kernel_smooth",
+    "HeatSmoother",
     "smooth_image",
+    "ImageSmoother",
     "heat_kernel",
     "heat_kernel_diagonal",
     "heat_trace",

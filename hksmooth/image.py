@@ -12,12 +12,10 @@ from ._version import __version__
 from .domains import Domain
 from .errors import DomainError, InputDataError
 from .heat import fwhm_to_sigma
-from .smoothing import choose_method
-from .solvers.eigen import compute_eigenbasis
-from .solvers.exact import ExactHeatSmoother
+from .smoothing import HeatSmoother
 from .validation import check_bc, check_lumped, check_method, check_sigma, check_sigmas, check_tol
 
-__all__ = ["smooth_image", "resolve_sigma", "image_domain_mask", "image_like", "SmoothingReport"]
+__all__ = ["smooth_image", "ImageSmoother", "resolve_sigma", "image_domain_mask", "image_like", "SmoothingReport"]
 
 logger = logging.getLogger(__name__)
 
@@ -74,17 +72,20 @@ def _spatial_view(data: np.ndarray):
     if data.dtype.fields is not None or data.dtype.kind not in "biuf":
         kind = "complex" if data.dtype.kind == "c" else ("RGB/structured" if data.dtype.fields else str(data.dtype))
         raise InputDataError(f"image data are {kind}; hksmooth smooths real scalar images only")
-    if data.ndim == 2:
-        spatial = data.shape
-        return data.reshape(spatial + (1,)), spatial
-    if data.ndim == 3:
-        spatial = data.shape[:2] if data.shape[2] == 1 else data.shape
-        return data.reshape(spatial + (1,)), spatial
-    if data.ndim == 4:
-        spatial = data.shape[:2] if data.shape[2] == 1 else data.shape[:3]
-        return data.reshape(spatial + (data.shape[3],)), spatial
+    spatial = _spatial_shape(data.shape)
+    n_vol = data.shape[3] if data.ndim == 4 else 1
+    return data.reshape(spatial + (n_vol,)), spatial
+
+
+def _spatial_shape(shape) -> tuple:
+    """The spatial part (2D or 3D) of an image shape; ``(X, Y, 1)`` and ``(X, Y, 1, T)`` are 2D."""
+    shape = tuple(shape)
+    if len(shape) == 2:
+        return shape
+    if len(shape) in (3, 4):
+        return shape[:2] if shape[2] == 1 else shape[:3]
     raise InputDataError(
-        f"image is {data.ndim}D with shape {data.shape}; hksmooth takes 2D, 3D or 4D (a series of volumes)"
+        f"image is {len(shape)}D with shape {shape}; hksmooth takes 2D, 3D or 4D (a series of volumes)"
     )
 
 
@@ -232,21 +233,10 @@ def smooth_image(
         domain ``hksmooth_vertex_values`` the smoothed values at the mesh
         vertices, shape ``(n_vertices, T)``.
     """
-    import nibabel as nib
-
-    if not isinstance(img, (nib.Nifti1Image, nib.Nifti2Image)):
-        raise InputDataError(f"img must be a nibabel NIfTI image, got {type(img).__name__}")
+    img = _check_image(img)
     sigma = resolve_sigma(sigma, fwhm)
-    bc = check_bc(bc)
-    tol = check_tol(tol)
-    lumped = check_lumped(lumped)
-    check_method(method)
-    if method == "exact" and n_eigs is not None:
-        raise InputDataError("n_eigs applies to the spectral method only (the exact method uses no modes)")
-    if domain not in ("voxel", "tet"):
-        raise InputDataError(f"domain must be 'voxel' or 'tet', got {domain!r}")
-    domain_kind = domain
-    timings = {}
+    check_bc(bc), check_tol(tol), check_lumped(lumped)  # every option is checked before the data are read
+    _check_options(method, n_eigs, domain)
     data = np.asanyarray(img.dataobj)
     data4, spatial = _spatial_view(data)
     if mask is None:
@@ -257,107 +247,248 @@ def smooth_image(
     else:
         m = _mask_array(mask, spatial, img.affine, threshold=mask_threshold)
         source = "the mask"
-        inside = data4[m]
-        if not np.all(np.isfinite(inside)):
-            raise InputDataError(
-                f"{int(np.sum(~np.isfinite(inside).all(axis=-1)))} voxels inside the mask are NaN or Inf; "
-                "fix the data or exclude them from the mask"
-            )
-    t0 = time.perf_counter()
-    if domain_kind == "tet" and len(spatial) != 3:
-        raise InputDataError(f"domain='tet' needs a 3D image, this one is 2D {tuple(spatial)}; use domain='voxel'")
-    try:
-        if domain_kind == "tet":
-            domain = Domain.from_mask_tetra(
-                m, affine=img.affine, edge_length=edge_length, cache=mesh_cache, cache_dir=cache_dir
-            )
-        else:
-            domain = Domain.from_mask(m, affine=img.affine, connectivity=connectivity)
-    except DomainError as exc:
-        raise InputDataError(str(exc)) from None
-    timings["assembly"] = time.perf_counter() - t0
-    bc = domain.effective_bc(bc)
-    lumped = domain.resolve_lumped(lumped)
-    logger.info(
-        "%s domain from %s: %d points, %d mask voxels in %d connected pieces",
-        domain.description, source, domain.n_points, int(m.sum()), domain.n_components,
+        _check_inside(data4, m)
+    smoother = ImageSmoother(
+        m, affine=img.affine, sigma=sigma, bc=bc, n_eigs=n_eigs, tol=tol, connectivity=connectivity,
+        memory_budget=memory_budget, method=method, lumped=lumped, dtype=dtype, domain=domain,
+        edge_length=edge_length, mesh_cache=mesh_cache, basis_cache=basis_cache, cache_dir=cache_dir,
+        source=source,
     )
-    n_vol = data4.shape[-1]
-    method, reason = choose_method(domain, sigma, tol=tol, n_eigs=n_eigs, method=method)
-    logger.info("method %s (%s)", method, reason)
-    values = domain.from_volume(data4).reshape(domain.n_points, -1)  # (n_points, T)
-    point_values = np.empty(values.shape) if domain_kind == "tet" else None
-    out = np.array(data4, dtype=np.float32)
-    t0 = time.perf_counter()
-    if method == "spectral":
-        basis = compute_eigenbasis(
-            domain, n_eigs, bc=bc, lumped=lumped, sigma=sigma, tol=tol, memory_budget=memory_budget,
-            cache=basis_cache, cache_dir=cache_dir,
+    return smoother._smooth_data(img, data, data4, progress)
+
+
+def _check_image(img):
+    import nibabel as nib
+
+    if not isinstance(img, (nib.Nifti1Image, nib.Nifti2Image)):
+        raise InputDataError(f"img must be a nibabel NIfTI image, got {type(img).__name__}")
+    return img
+
+
+def _check_options(method, n_eigs, domain):
+    check_method(method)
+    if method == "exact" and n_eigs is not None:
+        raise InputDataError("n_eigs applies to the spectral method only (the exact method uses no modes)")
+    if domain not in ("voxel", "tet"):
+        raise InputDataError(f"domain must be 'voxel' or 'tet', got {domain!r}")
+
+
+def _check_inside(data4, m):
+    inside = data4[m]
+    if not np.all(np.isfinite(inside)):
+        raise InputDataError(
+            f"{int(np.sum(~np.isfinite(inside).all(axis=-1)))} voxels inside the mask are NaN or Inf; "
+            "fix the data or exclude them from the mask"
         )
-        timings["eigenbasis"] = time.perf_counter() - t0
-        n_eigs_used, degree, ran = basis.n_eigs, None, "spectral"
-        err = float(basis.truncation_error(sigma)[0])
-        sigmas = np.array([sigma])
 
-        def smooth(block):
-            return basis.smooth(block.astype(np.float64), sigmas)[..., 0]
 
-        chunk = max(1, min(n_vol, int(2**27 // max(1, domain.n_points))))
-    else:
-        smoother = ExactHeatSmoother(domain, bc=bc, lumped=lumped, dtype=dtype)
+def _mask_spatial_shape(shape) -> tuple:
+    """Spatial shape of a mask array: ``(X, Y, 1)`` is 2D."""
+    if len(shape) not in (2, 3):
+        raise InputDataError(f"mask must be 2D or 3D, got shape {tuple(shape)}")
+    return _spatial_shape(shape)
+
+
+class ImageSmoother:
+    """Heat-kernel smoothing of many images on one mask: the domain and its operator are built once.
+
+    The domain of the mask (voxel graph or tet mesh), the choice of method
+    and its eigenbasis or exact operator (:class:`hksmooth.smoothing.HeatSmoother`)
+    are built on construction; :meth:`smooth` then smooths any image on the
+    mask's grid (same spatial shape and affine) at the cost of one projection
+    or one Chebyshev recurrence per volume.  :func:`smooth_image` is one
+    ``ImageSmoother`` used once; :func:`hksmooth.smooth_cohort` sends one to
+    every worker of a cluster.
+
+    Parameters
+    ----------
+    mask : nibabel image or array_like
+        The domain: 0/1 or boolean values (or any values with
+        ``mask_threshold``), 2D, ``X x Y x 1`` or 3D.  A nibabel image gives
+        the affine.
+    affine : array_like, shape (4, 4), optional
+        Voxel-to-world transform of an array mask (default: that of the mask
+        image; the identity for an array).
+    sigma, fwhm, mask_threshold, bc, n_eigs, tol, connectivity, memory_budget, method, lumped, dtype, domain,
+    edge_length, mesh_cache, basis_cache, cache_dir
+        As in :func:`smooth_image`.
+    source : str
+        What the mask is, for the log.
+
+    Attributes
+    ----------
+    mask : ndarray of bool
+        The domain's voxels, the spatial shape of the images.
+    affine : ndarray, shape (4, 4)
+    domain : Domain
+    smoother : HeatSmoother
+    """
+
+    def __init__(self, mask, *, affine=None, sigma=None, fwhm=None, mask_threshold=None, bc: str = "neumann",
+                 n_eigs=None, tol: float = 1e-6, connectivity: int = 6, memory_budget=None, method: str = "auto",
+                 lumped=None, dtype=np.float64, domain: str = "voxel", edge_length=None, mesh_cache: bool = True,
+                 basis_cache: bool = False, cache_dir=None, source: str = "the mask"):
+        import nibabel as nib
+
+        self.sigma = resolve_sigma(sigma, fwhm)
+        bc = check_bc(bc)
+        tol = check_tol(tol)
+        lumped = check_lumped(lumped)
+        _check_options(method, n_eigs, domain)
+        if isinstance(mask, nib.spatialimages.SpatialImage):
+            mask_affine = np.asarray(mask.affine, dtype=float)
+            if affine is not None and not np.allclose(affine, mask_affine, atol=1e-4, rtol=1e-6):
+                raise InputDataError("affine differs from the mask image's; give one of them")
+            affine = mask_affine
+            spatial = _mask_spatial_shape(mask.shape)
+        else:
+            spatial = _mask_spatial_shape(np.shape(mask))
+            affine = np.eye(4) if affine is None else np.asarray(affine, dtype=float)
+        self.affine = affine
+        self.mask = _mask_array(mask, spatial, affine, threshold=mask_threshold)
+        self.tol = tol
+        self.domain_kind = domain
+        timings = {}
+        if domain == "tet" and self.mask.ndim != 3:
+            raise InputDataError(
+                f"domain='tet' needs a 3D image, this one is 2D {tuple(self.mask.shape)}; use domain='voxel'"
+            )
+        t0 = time.perf_counter()
+        try:
+            if domain == "tet":
+                dom = Domain.from_mask_tetra(
+                    self.mask, affine=affine, edge_length=edge_length, cache=mesh_cache, cache_dir=cache_dir
+                )
+            else:
+                dom = Domain.from_mask(self.mask, affine=affine, connectivity=connectivity)
+        except DomainError as exc:
+            raise InputDataError(str(exc)) from None
+        timings["assembly"] = time.perf_counter() - t0
+        self.domain = dom
+        logger.info(
+            "%s domain from %s: %d points, %d mask voxels in %d connected pieces",
+            dom.description, source, dom.n_points, int(self.mask.sum()), dom.n_components,
+        )
+        self.smoother = HeatSmoother(
+            dom, self.sigma, method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs, dtype=dtype,
+            memory_budget=memory_budget, cache=basis_cache, cache_dir=cache_dir,
+        )
+        logger.info("method %s (%s)", self.smoother.method, self.smoother.reason)
+        timings.update(self.smoother.timings)
+        self.timings = timings
+
+    @property
+    def method(self) -> str:
+        """``'spectral'`` or ``'exact'``."""
+        return self.smoother.method
+
+    @property
+    def bc(self) -> str:
+        """The boundary condition used (a closed domain has no Dirichlet boundary)."""
+        return self.smoother.bc
+
+    @property
+    def lumped(self) -> bool:
+        return self.smoother.lumped
+
+    def check_grid(self, img):
+        """Raise :class:`~hksmooth.errors.InputDataError` unless ``img`` lies on the mask's grid."""
+        if _spatial_shape(img.shape) != tuple(self.mask.shape):
+            raise InputDataError(
+                f"image shape {tuple(img.shape)} does not match the mask's {tuple(self.mask.shape)}; "
+                "resample the image onto the mask's grid"
+            )
+        if not np.allclose(img.affine, self.affine, atol=1e-4, rtol=1e-6):
+            raise InputDataError(
+                "image and mask have different affines (voxel-to-world transforms); "
+                "resample the image onto the mask's grid"
+            )
+
+    def smooth(self, img, *, progress=None):
+        """Smooth a NIfTI image on the mask's grid.
+
+        Parameters
+        ----------
+        img : nibabel.Nifti1Image or Nifti2Image
+            2D, 3D or 4D; its spatial shape and affine must be the mask's,
+            and its data finite inside the mask.
+        progress : callable, optional
+            ``progress(done, total)`` called as volumes are smoothed.
+
+        Returns
+        -------
+        nibabel image
+            As :func:`smooth_image` returns.
+        """
+        img = _check_image(img)
+        self.check_grid(img)
+        data = np.asanyarray(img.dataobj)
+        data4, _ = _spatial_view(data)
+        _check_inside(data4, self.mask)
+        return self._smooth_data(img, data, data4, progress)
+
+    def _smooth_data(self, img, data, data4, progress):
+        """:meth:`smooth` on data already read and checked."""
+        dom, m, smoother = self.domain, self.mask, self.smoother
+        timings = dict(self.timings)
+        n_vol = data4.shape[-1]
+        values = dom.from_volume(data4).reshape(dom.n_points, -1)  # (n_points, T)
+        point_values = np.empty(values.shape) if self.domain_kind == "tet" else None
+        out = np.array(data4, dtype=np.float32)
+        if smoother.method == "spectral":
+            chunk = max(1, min(n_vol, int(2**27 // max(1, dom.n_points))))
+        else:
+            chunk = max(1, min(n_vol, 32))
         infos = []
-
-        def smooth(block):
-            res, info = smoother.apply(block, sigma, tol=tol)
+        t0 = time.perf_counter()
+        for start in range(0, n_vol, chunk):
+            stop = min(n_vol, start + chunk)
+            smoothed, info = smoother.smooth(values[:, start:stop])
             infos.append(info)
-            return res
-
-        chunk = max(1, min(n_vol, 32))
-    t0 = time.perf_counter()
-    for start in range(0, n_vol, chunk):
-        stop = min(n_vol, start + chunk)
-        smoothed = smooth(values[:, start:stop])
+            if point_values is not None:
+                point_values[:, start:stop] = smoothed
+            out[m, start:stop] = dom.to_mask_values(smoothed)
+            if progress is not None:
+                progress(stop, n_vol)
+        timings["smoothing"] = time.perf_counter() - t0
+        if smoother.method == "spectral":
+            ran, degree, n_eigs_used = "spectral", None, smoother.basis.n_eigs
+            err = float(infos[0].error_estimate[0])
+        else:
+            ran = infos[0].method if len({i.method for i in infos}) == 1 else "exact-mixed"
+            degree = max(int(i.degree) for i in infos)
+            n_eigs_used = infos[0].n_eigs
+            err = float(max(np.max(i.error_estimate) for i in infos))
+            timings["assembly_exact"] = smoother.exact.assembly_seconds
+        report = SmoothingReport(
+            sigma=self.sigma,
+            bc=smoother.bc,
+            method=ran,
+            n_voxels=int(m.sum()),
+            n_components=dom.n_components,
+            n_volumes=n_vol,
+            n_eigs=n_eigs_used,
+            degree=degree,
+            error_estimate=err,
+            timings=timings,
+            domain=self.domain_kind,
+            n_points=dom.n_points,
+            lumped=smoother.lumped,
+        )
+        logger.info(
+            "smoothed %d volume(s): method %s, %s mass, %s, error <= %.2e; %s",
+            n_vol,
+            ran,
+            report.mass,
+            f"{n_eigs_used} modes" if ran == "spectral" else f"Chebyshev degree {degree}",
+            err,
+            ", ".join(f"{k} {v:.3f} s" for k, v in timings.items()),
+        )
+        result = _output_image(img, out.reshape(data.shape), report)
+        result.hksmooth_domain = dom
         if point_values is not None:
-            point_values[:, start:stop] = smoothed
-        out[m, start:stop] = domain.to_mask_values(smoothed)
-        if progress is not None:
-            progress(stop, n_vol)
-    timings["smoothing"] = time.perf_counter() - t0
-    if method == "exact":
-        ran = infos[0].method if len({i.method for i in infos}) == 1 else "exact-mixed"
-        degree = max(int(i.degree) for i in infos)
-        n_eigs_used = infos[0].n_modes
-        err = float(max(np.max(i.error_estimate) for i in infos))
-        timings["assembly_exact"] = smoother.assembly_seconds
-    report = SmoothingReport(
-        sigma=sigma,
-        bc=bc,
-        method=ran,
-        n_voxels=int(m.sum()),
-        n_components=domain.n_components,
-        n_volumes=n_vol,
-        n_eigs=n_eigs_used,
-        degree=degree,
-        error_estimate=err,
-        timings=timings,
-        domain=domain_kind,
-        n_points=domain.n_points,
-        lumped=lumped,
-    )
-    logger.info(
-        "smoothed %d volume(s): method %s, %s mass, %s, error <= %.2e; %s",
-        n_vol,
-        ran,
-        report.mass,
-        f"{n_eigs_used} modes" if ran == "spectral" else f"Chebyshev degree {degree}",
-        err,
-        ", ".join(f"{k} {v:.3f} s" for k, v in timings.items()),
-    )
-    result = _output_image(img, out.reshape(data.shape), report)
-    result.hksmooth_domain = domain
-    if point_values is not None:
-        result.hksmooth_vertex_values = point_values
-    return result
+            result.hksmooth_vertex_values = point_values
+        return result
 
 
 def image_like(template, data, *, dtype=np.float32, descrip: str = ""):

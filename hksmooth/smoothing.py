@@ -29,11 +29,22 @@ import numpy as np
 from .domains import Domain
 from .errors import InputDataError
 from .solvers.eigen import Eigenbasis, compute_eigenbasis, estimate_n_modes
-from .solvers.exact import heat_apply
-from .validation import METHODS, check_bc, check_lumped, check_method, check_sigmas, check_tol, check_values
+from .solvers.exact import ExactHeatSmoother, heat_apply
+from .validation import (
+    METHODS,
+    check_bc,
+    check_dtype,
+    check_lumped,
+    check_method,
+    check_sigma,
+    check_sigmas,
+    check_tol,
+    check_values,
+)
 
 __all__ = [
     "heat_kernel_smooth",
+    "HeatSmoother",
     "choose_method",
     "SmoothingInfo",
     "AUTO_MAX_MODES",
@@ -209,17 +220,7 @@ def heat_kernel_smooth(
 
     if method == "exact":
         out, xinfo = heat_apply(domain, f, sigmas if not scalar else float(sigmas[0]), bc=bc, lumped=lumped, tol=tol)
-        info = SmoothingInfo(
-            method=xinfo.method,
-            sigma=sigmas,
-            error_estimate=np.asarray(xinfo.error_estimate, dtype=float),
-            bc=xinfo.bc,
-            lumped=xinfo.lumped,
-            degree=int(xinfo.degree),
-            n_eigs=xinfo.n_modes,
-            elapsed=time.perf_counter() - t0,
-            reason=reason,
-        )
+        info = _exact_info(xinfo, sigmas, reason, time.perf_counter() - t0)
     else:
         if basis is None:
             positive = sigmas[sigmas > 0]
@@ -230,31 +231,158 @@ def heat_kernel_smooth(
                 tol=tol, cache=cache, cache_dir=cache_dir,
             )
         out = basis.smooth(f, sigmas)
-        err = basis.truncation_error(sigmas)
-        info = SmoothingInfo(
-            method="spectral",
-            sigma=sigmas,
-            error_estimate=err,
-            bc=basis.bc,
-            lumped=basis.lumped,
-            n_eigs=basis.n_eigs,
-            elapsed=time.perf_counter() - t0,
-            reason=reason,
-        )
-        if basis.eigenvalues.size and not basis.complete and np.any(err > 1e-2):
-            logger.warning(
-                "truncated basis: exp(-sigma lambda_k) = %.3g is large; use more modes or a larger sigma",
-                float(err.max()),
-            )
+        info = _spectral_info(basis, sigmas, reason, time.perf_counter() - t0)
+        _warn_truncation(basis, info.error_estimate)
         out = out[..., 0] if scalar else out
+    _log_info(info)
+    return (out, info) if return_info else out
+
+
+def _spectral_info(basis, sigmas, reason, elapsed) -> SmoothingInfo:
+    """The :class:`SmoothingInfo` of a spectral smoothing with ``basis``."""
+    err = basis.truncation_error(sigmas)
+    return SmoothingInfo(
+        method="spectral",
+        sigma=sigmas,
+        error_estimate=err,
+        bc=basis.bc,
+        lumped=basis.lumped,
+        n_eigs=basis.n_eigs,
+        elapsed=elapsed,
+        reason=reason,
+    )
+
+
+def _warn_truncation(basis, err):
+    if basis.eigenvalues.size and not basis.complete and np.any(err > 1e-2):
+        logger.warning(
+            "truncated basis: exp(-sigma lambda_k) = %.3g is large; use more modes or a larger sigma",
+            float(np.max(err)),
+        )
+
+
+def _exact_info(xinfo, sigmas, reason, elapsed) -> SmoothingInfo:
+    """The :class:`SmoothingInfo` of an exact smoothing from its :class:`~hksmooth.solvers.exact.ExactInfo`."""
+    return SmoothingInfo(
+        method=xinfo.method,
+        sigma=sigmas,
+        error_estimate=np.asarray(xinfo.error_estimate, dtype=float),
+        bc=xinfo.bc,
+        lumped=xinfo.lumped,
+        degree=int(xinfo.degree),
+        n_eigs=xinfo.n_modes,
+        elapsed=elapsed,
+        reason=reason,
+    )
+
+
+def _log_info(info: SmoothingInfo):
     logger.info(
         "%s smoothing (%s, %s mass): sigma %s, %s, error <= %s, %.3f s",
         info.method,
         info.reason,
         info.mass,
-        np.array2string(sigmas, precision=4),
+        np.array2string(info.sigma, precision=4),
         f"{info.n_eigs} modes" if info.method == "spectral" else f"Chebyshev degree {info.degree}",
         np.array2string(info.error_estimate, precision=2),
         info.elapsed,
     )
-    return (out, info) if return_info else out
+
+
+class HeatSmoother:
+    """Reusable heat-kernel smoothing of one domain at one bandwidth.
+
+    The method is chosen once (:func:`choose_method`) and its expensive part
+    is built once, on construction: the eigenbasis (spectral) or the exact
+    heat operator (:class:`~hksmooth.solvers.exact.ExactHeatSmoother`).  Each
+    :meth:`smooth` then costs one projection or one Chebyshev recurrence.  The
+    object pickles, so a cohort sends one to every worker
+    (:func:`hksmooth.smooth_cohort`).
+
+    Parameters
+    ----------
+    domain : Domain
+    sigma : float
+        Bandwidth, diffusion time in length^2 (positive).
+    method : {'auto', 'spectral', 'exact'}
+        As in :func:`heat_kernel_smooth`.
+    bc : {'neumann', 'dirichlet'}
+    lumped : bool or None
+        Mass (``None``: the domain's default), the same for every method.
+    tol : float
+        Truncation weight (spectral) or relative error bound (exact).
+    n_eigs : int, optional
+        Modes of the spectral basis (default from ``sigma`` and ``tol``).
+    dtype : {numpy.float64, numpy.float32}
+        Arithmetic of the exact method.
+    memory_budget : int, optional
+        Bytes allowed for the eigenfunctions.
+    cache, cache_dir
+        On-disk cache of the eigenbasis (see :func:`hksmooth.compute_eigenbasis`).
+
+    Attributes
+    ----------
+    method : {'spectral', 'exact'}
+        The method chosen; ``reason`` says why.
+    basis : Eigenbasis or None
+        The eigenbasis of the spectral method.
+    exact : ExactHeatSmoother or None
+        The operator of the exact method.
+    timings : dict
+        Seconds of the construction (``'eigenbasis'`` or ``'assembly_exact'``).
+    """
+
+    def __init__(self, domain, sigma, *, method: str = "auto", bc: str = "neumann", lumped=None, tol: float = 1e-6,
+                 n_eigs=None, dtype=np.float64, memory_budget=None, cache: bool = False, cache_dir=None):
+        if not isinstance(domain, Domain):
+            raise InputDataError(f"domain must be a hksmooth.Domain, got {type(domain).__name__}")
+        self.sigma = check_sigma(sigma, what="HeatSmoother")
+        self.tol = check_tol(tol)
+        self.dtype = check_dtype(dtype)
+        self.domain = domain
+        self.bc = domain.effective_bc(check_bc(bc))
+        self.lumped = domain.resolve_lumped(check_lumped(lumped))
+        self.method, self.reason = choose_method(domain, self.sigma, tol=self.tol, n_eigs=n_eigs, method=method)
+        self.basis = self.exact = None
+        self.timings = {}
+        t0 = time.perf_counter()
+        if self.method == "spectral":
+            self.basis = compute_eigenbasis(
+                domain, n_eigs, bc=self.bc, lumped=self.lumped, sigma=self.sigma, tol=self.tol,
+                memory_budget=memory_budget, cache=cache, cache_dir=cache_dir,
+            )
+            self.timings["eigenbasis"] = time.perf_counter() - t0
+            _warn_truncation(self.basis, self.basis.truncation_error(self.sigma))
+        else:
+            self.exact = ExactHeatSmoother(domain, bc=self.bc, lumped=self.lumped, dtype=self.dtype)
+            self.exact.lambda_max  # builds the single-signal operator now, not on the first subject
+            self.timings["assembly_exact"] = self.exact.assembly_seconds
+
+    @property
+    def n_points(self) -> int:
+        return self.domain.n_points
+
+    def smooth(self, values):
+        """Smooth values with the heat kernel at :attr:`sigma`.
+
+        Parameters
+        ----------
+        values : array_like, shape (n,) or (n, m)
+            One value (or ``m`` signals) per point of the domain, finite.
+
+        Returns
+        -------
+        result : ndarray
+            Shape of ``values`` (float64; ``dtype`` for the exact method).
+        info : SmoothingInfo
+        """
+        t0 = time.perf_counter()
+        sigmas = np.array([self.sigma])
+        if self.basis is not None:
+            f = check_values(values, self.n_points, min_columns=1)
+            out = self.basis.smooth(f, sigmas)[..., 0]
+            info = _spectral_info(self.basis, sigmas, self.reason, time.perf_counter() - t0)
+        else:
+            out, xinfo = self.exact.apply(values, self.sigma, tol=self.tol)
+            info = _exact_info(xinfo, sigmas, self.reason, time.perf_counter() - t0)
+        return out, info
