@@ -21,7 +21,7 @@ import numpy as np
 
 import hksmooth
 from hksmooth.errors import HKSmoothError
-from hksmooth.io import check_output_path, load_nifti, nifti_suffix, save_nifti
+from hksmooth.io import check_output_path, load_nifti, nifti_output_name, nifti_suffix, save_nifti
 
 __all__ = [
     "main",
@@ -191,12 +191,6 @@ def _smooth_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _default_output(image: Path, tag: str) -> Path:
-    suffix = nifti_suffix(image) or ".nii.gz"
-    stem = image.name[: len(image.name) - len(suffix)] if nifti_suffix(image) else image.stem
-    return image.with_name(f"{stem}_hksmooth-{tag}{suffix}")
-
-
 def _progress_only(record: logging.LogRecord) -> bool:
     """Without -v: warnings, plus the library's announcements of slow stages."""
     return record.levelno >= logging.WARNING or bool(getattr(record, "progress", False))
@@ -244,7 +238,7 @@ def _run_smooth(args) -> int:
     if args.mask:
         mask, _ = load_nifti(args.mask, what="mask")
     tag = f"sigma{args.sigma:g}" if args.sigma is not None else f"fwhm{args.fwhm:g}"
-    out = Path(args.output) if args.output else _default_output(image, tag)
+    out = Path(args.output) if args.output else nifti_output_name(image, tag)
     if not nifti_suffix(out):
         raise UsageError(f"hksmooth: output {out}: name must end in .nii or .nii.gz")
     inputs = [image] + ([Path(args.mask)] if args.mask else [])

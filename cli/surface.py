@@ -20,14 +20,15 @@ from hksmooth.domains import Domain
 from hksmooth.errors import HKSmoothError, InputDataError
 from hksmooth.image import resolve_sigma
 from hksmooth.io import (
-    PYVISTA_SUFFIXES,
     SURFACE_OUTPUT_SUFFIXES,
     VERTEX_OUTPUT_SUFFIXES,
     check_output_path,
     load_surface,
     load_vertex_data,
+    freesurfer_style_name,
     save_surface,
     save_vertex_data,
+    vertex_output_name,
 )
 from hksmooth.domains.meshcheck import MeshWarning, repair_mesh
 
@@ -44,9 +45,6 @@ from .main import (
 __all__ = ["build", "run", "build_domain", "smooth_values"]
 
 logger = logging.getLogger("hksmooth")
-
-_COMPOUND = (".func.gii", ".shape.gii", ".surf.gii", ".label.gii", ".gii.gz", ".gii")
-
 
 def build(p):
     p.description = (
@@ -95,49 +93,15 @@ def build(p):
 
 
 # --------------------------------------------------------------- helpers
-def _split_name(path: Path):
-    """``(stem, suffix)`` keeping compound suffixes such as ``.func.gii`` together."""
-    name = path.name
-    low = name.lower()
-    for s in _COMPOUND + PYVISTA_SUFFIXES + tuple(VERTEX_OUTPUT_SUFFIXES):
-        if low.endswith(s):
-            return name[: len(name) - len(s)], name[len(name) - len(s):]
-    return name, ""
-
-
-def _freesurfer_style(path: Path) -> bool:
-    low = path.name.lower()
-    return low.startswith(("lh.", "rh.")) and not _split_name(path)[1]
-
-
-def default_output(source: Path, tag: str, *, surface: bool) -> Path:
-    """Output name beside ``source``: ``STEM_hksmooth-TAG`` plus a writable suffix."""
-    stem, suffix = _split_name(source)
-    low = suffix.lower()
-    if _freesurfer_style(source):
-        return source.with_name(f"{source.name}_hksmooth-{tag}")
-    if surface:
-        if low == ".gii.gz" or low.endswith(".gii"):
-            low = ".surf.gii"
-        elif low not in PYVISTA_SUFFIXES:
-            low = ".surf.gii"
-    else:
-        if low in (".gii.gz", ".surf.gii", ".label.gii", ".gii"):
-            low = ".func.gii"
-        elif not low or not any(low.endswith(s) for s in VERTEX_OUTPUT_SUFFIXES):
-            low = ".func.gii"
-    return source.with_name(f"{stem}_hksmooth-{tag}{low}")
-
-
 def check_output_kind(out: Path, *, surface: bool):
     low = out.name.lower()
     if surface:
-        ok = _freesurfer_style(out) or any(low.endswith(s) for s in SURFACE_OUTPUT_SUFFIXES)
+        ok = freesurfer_style_name(out) or any(low.endswith(s) for s in SURFACE_OUTPUT_SUFFIXES)
         allowed = ", ".join(SURFACE_OUTPUT_SUFFIXES) + ", lh.* / rh.* (FreeSurfer)"
         if not ok:
             raise UsageError(f"hksmooth surface: output {out}: --data coords writes a surface; use one of {allowed}")
     else:
-        ok = _freesurfer_style(out) or any(low.endswith(s) for s in VERTEX_OUTPUT_SUFFIXES)
+        ok = freesurfer_style_name(out) or any(low.endswith(s) for s in VERTEX_OUTPUT_SUFFIXES)
         allowed = ", ".join(VERTEX_OUTPUT_SUFFIXES) + ", lh.* / rh.* (FreeSurfer morphometry)"
         if not ok:
             raise UsageError(f"hksmooth surface: output {out}: unknown per-vertex format; use one of {allowed}")
@@ -213,7 +177,7 @@ def run(args) -> int:
         vd = load_vertex_data(data_path, n_vertices=len(v_all), mesh_name=str(mesh_path))
         data, names = vd.values, vd.names
     source = mesh_path if coords else Path(args.data)
-    out = Path(args.output) if args.output else default_output(source, tag, surface=coords)
+    out = Path(args.output) if args.output else vertex_output_name(source, tag, surface=coords)
     check_output_kind(out, surface=coords)
     check_output_path(out, force=args.force, inputs=inputs)
 

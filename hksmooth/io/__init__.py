@@ -9,17 +9,19 @@
 """
 
 from .files import InputFileError, OutputFileError, atomic_write, check_output_path
-from .nifti import NIFTI_SUFFIXES, load_nifti, nifti_suffix, save_nifti
+from .nifti import NIFTI_SUFFIXES, load_nifti, nifti_output_name, nifti_suffix, save_nifti
 from .surfaces import (
     PYVISTA_SUFFIXES,
     SURFACE_OUTPUT_SUFFIXES,
     VERTEX_DATA_SUFFIXES,
     VERTEX_OUTPUT_SUFFIXES,
     VertexData,
+    freesurfer_style_name,
     load_surface,
     load_vertex_data,
     save_surface,
     save_vertex_data,
+    vertex_output_name,
 )
 from .tetmesh import TET_MESH_SUFFIXES, check_tet_mesh_path, save_tet_mesh
 
@@ -28,6 +30,7 @@ __all__ = [
     "OutputFileError",
     "NIFTI_SUFFIXES",
     "nifti_suffix",
+    "nifti_output_name",
     "load_nifti",
     "check_output_path",
     "save_nifti",
@@ -37,6 +40,8 @@ __all__ = [
     "load_vertex_data",
     "save_vertex_data",
     "save_surface",
+    "vertex_output_name",
+    "freesurfer_style_name",
     "PYVISTA_SUFFIXES",
     "VERTEX_DATA_SUFFIXES",
     "VERTEX_OUTPUT_SUFFIXES",

@@ -12,7 +12,7 @@ import numpy as np
 
 from .files import InputFileError, OutputFileError, atomic_write
 
-__all__ = ["NIFTI_SUFFIXES", "nifti_suffix", "load_nifti", "save_nifti", "verify_gzip"]
+__all__ = ["NIFTI_SUFFIXES", "nifti_suffix", "nifti_output_name", "load_nifti", "save_nifti", "verify_gzip"]
 
 logger = logging.getLogger(__name__)
 
@@ -26,6 +26,17 @@ def nifti_suffix(path) -> str:
         if name.endswith(suffix):
             return suffix
     return ""
+
+
+def nifti_output_name(image, tag: str) -> Path:
+    """Output name beside ``image``: ``STEM_hksmooth-TAG`` with the input's NIfTI suffix (default ``.nii.gz``).
+
+    ``tag`` names the bandwidth, e.g. ``'fwhm6'`` or ``'sigma0.1'``.
+    """
+    image = Path(image)
+    suffix = nifti_suffix(image) or ".nii.gz"
+    stem = image.name[: len(image.name) - len(suffix)] if nifti_suffix(image) else image.stem
+    return image.with_name(f"{stem}_hksmooth-{tag}{suffix}")
 
 
 def verify_gzip(p: Path, what: str):

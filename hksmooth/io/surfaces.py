@@ -31,6 +31,8 @@ __all__ = [
     "VERTEX_DATA_SUFFIXES",
     "VERTEX_OUTPUT_SUFFIXES",
     "SURFACE_OUTPUT_SUFFIXES",
+    "vertex_output_name",
+    "freesurfer_style_name",
 ]
 
 logger = logging.getLogger(__name__)
@@ -633,3 +635,51 @@ def save_surface(path, vertices, faces, *, meta=None, point_data=None, force: bo
 
 
 #: suffixes of tetrahedral-mesh outputs (pyvista / VTK unstructured grids)
+
+
+# ======================================================================
+# Output names
+# ======================================================================
+_COMPOUND = (".func.gii", ".shape.gii", ".surf.gii", ".label.gii", ".gii.gz", ".gii")
+
+
+def _split_name(path: Path):
+    """``(stem, suffix)`` keeping compound suffixes such as ``.func.gii`` together."""
+    name = path.name
+    low = name.lower()
+    for s in _COMPOUND + PYVISTA_SUFFIXES + tuple(VERTEX_OUTPUT_SUFFIXES):
+        if low.endswith(s):
+            return name[: len(name) - len(s)], name[len(name) - len(s):]
+    return name, ""
+
+
+def freesurfer_style_name(path: Path) -> bool:
+    """Whether a file name is FreeSurfer style: ``lh.*`` / ``rh.*`` with no known suffix."""
+    path = Path(path)
+    low = path.name.lower()
+    return low.startswith(("lh.", "rh.")) and not _split_name(path)[1]
+
+
+def vertex_output_name(source: Path, tag: str, *, surface: bool) -> Path:
+    """Output name beside ``source``: ``STEM_hksmooth-TAG`` plus a writable suffix.
+
+    ``surface=True`` for a smoothed mesh (a surface format), else per-vertex
+    data (GIfTI func by default); FreeSurfer-style names (``lh.thickness``)
+    get the tag appended.
+    """
+    source = Path(source)
+    stem, suffix = _split_name(source)
+    low = suffix.lower()
+    if freesurfer_style_name(source):
+        return source.with_name(f"{source.name}_hksmooth-{tag}")
+    if surface:
+        if low == ".gii.gz" or low.endswith(".gii"):
+            low = ".surf.gii"
+        elif low not in PYVISTA_SUFFIXES:
+            low = ".surf.gii"
+    else:
+        if low in (".gii.gz", ".surf.gii", ".label.gii", ".gii"):
+            low = ".func.gii"
+        elif not low or not any(low.endswith(s) for s in VERTEX_OUTPUT_SUFFIXES):
+            low = ".func.gii"
+    return source.with_name(f"{stem}_hksmooth-{tag}{low}")
