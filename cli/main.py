@@ -36,7 +36,7 @@ __all__ = [
 SUBCOMMANDS: dict = {}
 
 #: modules of ``hksmooth_cli`` that register subcommands when imported
-SUBCOMMAND_MODULES = ("components", "surface", "hks", "ttest")
+SUBCOMMAND_MODULES = ("components", "surface", "hks", "ttest", "batch")
 
 EXIT_OK, EXIT_INTERNAL, EXIT_USAGE = 0, 1, 2
 

@@ -46,6 +46,7 @@ from .analysis.variance import (
     variance_filtration,
     variance_reduction_ratio,
 )
+from .cohort import CohortRecord, CohortSummary, smooth_cohort
 from .domains import Domain, GraphDomain, Operators, SurfaceDomain, TetDomain, VoxelDomain, VoxelGrid
 from .domains.meshcheck import MeshError, MeshReport, MeshWarning, check_mesh, orient_faces, repair_mesh
 from .errors import (
@@ -100,6 +101,9 @@ __all__ = [
     "HeatSmoother",
     "smooth_image",
     "ImageSmoother",
+    "smooth_cohort",
+    "CohortSummary",
+    "CohortRecord",
     "heat_kernel",
     "heat_kernel_diagonal",
     "heat_trace",

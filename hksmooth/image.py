@@ -404,7 +404,7 @@ class ImageSmoother:
                 "resample the image onto the mask's grid"
             )
 
-    def smooth(self, img, *, progress=None):
+    def smooth(self, img, *, data=None, progress=None):
         """Smooth a NIfTI image on the mask's grid.
 
         Parameters
@@ -412,6 +412,9 @@ class ImageSmoother:
         img : nibabel.Nifti1Image or Nifti2Image
             2D, 3D or 4D; its spatial shape and affine must be the mask's,
             and its data finite inside the mask.
+        data : ndarray, optional
+            ``img``'s data when already read (as :func:`hksmooth.io.load_nifti`
+            returns them), so that they are not read again.
         progress : callable, optional
             ``progress(done, total)`` called as volumes are smoothed.
 
@@ -422,7 +425,9 @@ class ImageSmoother:
         """
         img = _check_image(img)
         self.check_grid(img)
-        data = np.asanyarray(img.dataobj)
+        data = np.asanyarray(img.dataobj) if data is None else np.asanyarray(data)
+        if data.shape != tuple(img.shape):
+            raise InputDataError(f"data of shape {data.shape} do not belong to an image of shape {tuple(img.shape)}")
         data4, _ = _spatial_view(data)
         _check_inside(data4, self.mask)
         return self._smooth_data(img, data, data4, progress)

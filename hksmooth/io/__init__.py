@@ -8,7 +8,7 @@
 * :mod:`~hksmooth.io.cache`: the on-disk cache of meshes and eigenbases.
 """
 
-from .files import InputFileError, OutputFileError, atomic_write, check_output_path
+from .files import InputFileError, OutputFileError, atomic_write, check_output_path, file_sha256
 from .nifti import NIFTI_SUFFIXES, load_nifti, nifti_output_name, nifti_suffix, save_nifti
 from .surfaces import (
     PYVISTA_SUFFIXES,
@@ -35,6 +35,7 @@ __all__ = [
     "check_output_path",
     "save_nifti",
     "atomic_write",
+    "file_sha256",
     "VertexData",
     "load_surface",
     "load_vertex_data",

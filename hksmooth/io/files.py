@@ -7,6 +7,7 @@ existing file is never replaced unless asked.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import tempfile
@@ -19,6 +20,7 @@ __all__ = [
     "OutputFileError",
     "check_output_path",
     "atomic_write",
+    "file_sha256",
     "has_suffix",
     "meta_strings",
     "output_suffix",
@@ -95,6 +97,29 @@ def atomic_write(path, write, *, suffix: str = "") -> Path:
         raise
     logger.info("wrote %s", out)
     return out
+
+
+def file_sha256(path, *, what: str = "input") -> str:
+    """SHA-256 (hex) of a file's bytes.
+
+    Raises
+    ------
+    InputFileError
+        The file is missing, a directory or unreadable.
+    """
+    p = Path(path)
+    h = hashlib.sha256()
+    try:
+        with open(p, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    except FileNotFoundError:
+        raise InputFileError(f"{what} {p}: no such file; check the path") from None
+    except IsADirectoryError:
+        raise InputFileError(f"{what} {p}: is a directory, not a file") from None
+    except OSError as exc:
+        raise InputFileError(f"{what} {p}: cannot be read ({exc.strerror})") from None
+    return h.hexdigest()
 
 
 def has_suffix(path, suffixes) -> str:

@@ -1,0 +1,211 @@
+"""``hksmooth batch``: smooth a cohort on Dask, with a manifest and restarts.
+
+``hksmooth batch INPUT... (--sigma S | --fwhm F) [--mask MASK] -o OUTDIR``
+smooths every input (paths or glob patterns, or ``--list FILE``) with one
+domain and operator per distinct mask, on a local Dask cluster started and
+stopped by the command (``--workers N``), or on a running cluster given by
+``--scheduler tcp://host:port``.  ``--surface MESH --data A B ...`` smooths
+per-vertex data files of one surface (one eigenbasis for all).  Outputs are
+named as ``hksmooth`` names them, in OUTDIR, and ``OUTDIR/manifest.tsv`` has
+one row per input.  A bad input fails alone (its row says why; exit 2 at
+the end); ``--resume`` skips what an earlier run of the same batch did.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hksmooth.cohort import MANIFEST_NAME, read_input_list, smooth_cohort
+
+from .main import (
+    EXIT_OK,
+    EXIT_USAGE,
+    UsageError,
+    add_basis_cache_arguments,
+    add_method_arguments,
+    lumped_from_args,
+    positive_float,
+    positive_int,
+    register_subcommand,
+)
+
+__all__ = ["build", "run"]
+
+EXIT_INTERRUPTED = 130
+
+
+def build(p):
+    p.description = (
+        "Heat-kernel smoothing of a cohort on Dask: one domain and operator (or eigenbasis) per distinct "
+        "mask, sent to every worker once; one task per subject, read and written by the workers. Writes "
+        "the outputs and OUTDIR/manifest.tsv (one row per input: status, method, error bound, seconds)."
+    )
+    p.epilog = (
+        "Examples: hksmooth batch 'sub-*/anat/*_T1w.nii.gz' --mask mask.nii.gz --fwhm 6 -o smoothed; "
+        "hksmooth batch --list subjects.txt --fwhm 6 --mask mask.nii.gz -o smoothed --scheduler tcp://node1:8786; "
+        "hksmooth batch --surface lh.white --data s1.thickness s2.thickness --fwhm 10 -o thick10. "
+        "Exit codes: 0 all done, 2 bad usage or some inputs failed (see the manifest), 130 interrupted."
+    )
+    p.add_argument("inputs", nargs="*", metavar="INPUT", help="input files or glob patterns (quote patterns)")
+    p.add_argument("--list", dest="input_list", metavar="FILE",
+                   help="file with one input per line (or INPUT<TAB>MASK); # comments and blank lines skipped")
+    p.add_argument("--data", nargs="+", metavar="FILE", default=[],
+                   help="per-vertex data files of --surface (the same as giving them as INPUT)")
+    dom = p.add_mutually_exclusive_group()
+    dom.add_argument("--mask", help="domain mask of every input (0/1 NIfTI on the inputs' grid); default: the "
+                     "finite nonzero voxels of each input (then nothing is shared between subjects)")
+    dom.add_argument("--surface", metavar="MESH", help="triangle surface; the inputs are per-vertex data files of it")
+    bw = p.add_mutually_exclusive_group(required=True)
+    bw.add_argument("--sigma", type=positive_float, help="bandwidth as diffusion time (units^2)")
+    bw.add_argument("--fwhm", type=positive_float, help="bandwidth as full width at half maximum (units)")
+    p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output directory (created if missing)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run on a running Dask cluster (tcp://host:port from `dask scheduler` or dask-jobqueue) "
+                   "instead of a local one")
+    p.add_argument("--workers", type=positive_int, help="workers of the local cluster (default: one per CPU)")
+    p.add_argument("--resume", action="store_true",
+                   help="skip inputs whose output exists with a done row of OUTDIR/manifest.tsv for the same "
+                   "options and the same input content")
+    p.add_argument("--mask-threshold", type=float, help="use MASK > T as the domain (probability or label map)")
+    p.add_argument("--bc", choices=("neumann", "dirichlet"), default="neumann",
+                   help="boundary condition (default neumann)")
+    add_method_arguments(p)
+    p.add_argument("--precision", choices=("float64", "float32"), default="float64",
+                   help="arithmetic of the exact method (as for hksmooth; default float64)")
+    p.add_argument("--connectivity", type=int, choices=(4, 6, 8, 18, 26), default=6,
+                   help="voxel neighbours (3D: 6/18/26, 2D: 4/8)")
+    p.add_argument("--domain", choices=("voxel", "tet"), default="voxel",
+                   help="voxel graph of the mask or a tetrahedral mesh of it, built once per mask (default voxel)")
+    p.add_argument("--edge-length", type=positive_float, help="target tet edge length (--domain tet)")
+    p.add_argument("--laplacian", choices=("cotan", "robust"), default="cotan",
+                   help="surface operators (--surface; default cotan)")
+    add_basis_cache_arguments(p)
+    p.add_argument("--force", action="store_true", help="overwrite existing outputs and start a new manifest")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="show stage timings (-vv: debug)")
+
+
+def _inputs(args):
+    inputs, masks = list(args.inputs) + list(args.data), None
+    if args.data and not args.surface:
+        raise UsageError("hksmooth batch: --data names per-vertex data files of --surface; give --surface MESH")
+    if args.input_list:
+        listed, listed_masks = read_input_list(args.input_list)
+        if any(m is not None for m in listed_masks):
+            if args.surface:
+                raise UsageError(f"hksmooth batch: --list {args.input_list} names masks; --surface takes none")
+            masks = [None] * len(inputs) + listed_masks
+            masks = [m if m is not None else args.mask for m in masks]
+            if any(m is None for m in masks) and args.mask is None:
+                raise UsageError(
+                    f"hksmooth batch: some lines of --list {args.input_list} name a mask and others do not; "
+                    "give a mask on every line, or --mask for the others"
+                )
+        inputs += listed
+    if not inputs:
+        raise UsageError("hksmooth batch: give the inputs (INPUT..., --data or --list FILE)")
+    return inputs, masks if masks is not None else args.mask
+
+
+def _progress_printer(enabled: bool):
+    if not enabled:
+        return None
+    state = {"last": 0.0}
+
+    def show(p):
+        now = time.perf_counter()
+        if p.remaining and now - state["last"] < 1.0:
+            return
+        state["last"] = now
+        eta = "" if not math.isfinite(p.eta) or not p.remaining else f", about {_duration(p.eta)} left"
+        skipped = f", {p.skipped} already done" if p.skipped else ""
+        print(f"hksmooth batch: {p.done}/{p.total} done, {p.failed} failed{skipped}, {p.remaining} remaining{eta}",
+              file=sys.stderr, flush=True)
+
+    return show
+
+
+def _duration(seconds: float) -> str:
+    seconds = int(round(seconds))
+    if seconds < 60:
+        return f"{seconds} s"
+    if seconds < 3600:
+        return f"{seconds // 60} min {seconds % 60:02d} s"
+    return f"{seconds // 3600} h {seconds % 3600 // 60:02d} min"
+
+
+def _terminate(signum, frame):  # a batch scheduler's SIGTERM (walltime) stops the run like Ctrl-C
+    raise KeyboardInterrupt
+
+
+def run(args) -> int:
+    if args.mask_threshold is not None and not args.mask and not args.input_list:
+        raise UsageError("hksmooth batch: --mask-threshold needs --mask")
+    if args.surface and args.domain != "voxel":
+        raise UsageError("hksmooth batch: --domain applies to NIfTI inputs, not to --surface")
+    if args.edge_length is not None and args.domain != "tet":
+        raise UsageError("hksmooth batch: --edge-length needs --domain tet")
+    if args.scheduler and args.workers:
+        raise UsageError("hksmooth batch: --workers sizes the local cluster; a --scheduler has its own workers")
+    inputs, mask = _inputs(args)
+    out_dir = Path(args.output)
+    previous = signal.getsignal(signal.SIGTERM)
+    try:
+        signal.signal(signal.SIGTERM, _terminate)
+    except ValueError:  # not the main thread (an embedding application)
+        previous = None
+    try:
+        summary = smooth_cohort(
+            inputs,
+            out_dir,
+            sigma=args.sigma,
+            fwhm=args.fwhm,
+            mask=mask,
+            mask_threshold=args.mask_threshold,
+            surface=args.surface,
+            laplacian=args.laplacian,
+            bc=args.bc,
+            method=args.method,
+            n_eigs=args.n_eigs,
+            tol=args.tol,
+            lumped=lumped_from_args(args),
+            connectivity=args.connectivity,
+            dtype=np.float32 if args.precision == "float32" else np.float64,
+            domain=args.domain,
+            edge_length=args.edge_length,
+            basis_cache=args.cache_basis,
+            cache_dir=args.cache_dir,
+            scheduler=args.scheduler,
+            n_workers=args.workers,
+            resume=args.resume,
+            force=args.force,
+            progress=_progress_printer(args.verbose > 0 or sys.stderr.isatty()),
+        )
+    except KeyboardInterrupt:
+        manifest = out_dir / MANIFEST_NAME
+        where = f"; {manifest} lists what was done (continue with --resume)" if manifest.exists() else ""
+        print(f"hksmooth batch: interrupted; the cluster is stopped{where}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+    print(f"hksmooth batch: {summary.describe()}")
+    failed = summary.failed
+    if failed:
+        first = failed[0]
+        more = f" (and {len(failed) - 1} more)" if len(failed) > 1 else ""
+        print(
+            f"hksmooth batch: {len(failed)} of {len(summary)} inputs failed; first: {first.message}{more}; "
+            f"see {summary.manifest}",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
+    return EXIT_OK
+
+
+register_subcommand("batch", build, run)

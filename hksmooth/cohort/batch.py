@@ -1,0 +1,656 @@
+"""Smoothing a cohort on Dask: one domain and operator per distinct mask, one task per subject.
+
+:func:`smooth_cohort` reads no subject itself.  It builds, once per distinct
+mask (by content) or surface, the domain with its eigenbasis or exact
+operator (an :class:`~hksmooth.image.ImageSmoother` or a
+:class:`~hksmooth.smoothing.HeatSmoother`), sends that object to every worker
+once (``Client.scatter(..., broadcast=True)``), and submits one task per
+input that names the input and output paths: the worker reads the subject,
+smooths it with the shared object and writes the output atomically.  A worker
+thread therefore holds one subject at a time plus the shared object, and no
+image passes through the scheduler or the client.
+
+A task that fails (corrupt file, wrong grid, NaN inside the domain) fails
+alone: its row of the manifest says why and every other subject is done.  A
+task whose worker dies is run again by Dask.  Outputs appear at their final
+path only when complete (:func:`hksmooth.io.atomic_write`).  The manifest
+(:mod:`hksmooth.cohort.manifest`) is written before the first task starts and
+rewritten as tasks finish, so an interrupted batch leaves the rows of what
+was done, and ``resume=True`` skips them.
+"""
+
+from __future__ import annotations
+
+import glob
+import logging
+import math
+import os
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .._version import __version__
+from ..domains import Domain
+from ..errors import HKSmoothError, InputDataError
+from ..heat import sigma_to_fwhm
+from ..image import ImageSmoother, resolve_sigma, smooth_image
+from ..io import (
+    InputFileError,
+    OutputFileError,
+    check_output_path,
+    file_sha256,
+    load_nifti,
+    load_surface,
+    load_vertex_data,
+    nifti_output_name,
+    save_nifti,
+    save_vertex_data,
+    vertex_output_name,
+)
+from ..io.cache import content_key
+from ..smoothing import HeatSmoother
+from ..validation import check_bc, check_dtype, check_lumped, check_method, check_tol
+from .cluster import cohort_client, import_distributed
+from .manifest import MANIFEST_NAME, CohortRecord, read_manifest, records_as_dicts, write_manifest
+
+__all__ = ["smooth_cohort", "CohortSummary", "CohortProgress", "expand_inputs", "read_input_list"]
+
+logger = logging.getLogger(__name__)
+
+#: the manifest is rewritten at most this often while tasks finish (and at the end)
+MANIFEST_FLUSH_SECONDS = 1.0
+#: times Dask runs a task again after an error raised out of it (a dead worker is retried anyway)
+TASK_RETRIES = 1
+_GLOB_CHARS = set("*?[")
+
+
+# ------------------------------------------------------------------ inputs
+def expand_inputs(inputs) -> list:
+    """Paths from paths and glob patterns (``sub-*/anat/*.nii.gz``, ``**`` recursive), in order.
+
+    A pattern's matches are sorted; a pattern that matches nothing is an
+    error, a plain path is kept even if missing (its row fails).
+    """
+    if isinstance(inputs, (str, os.PathLike)):
+        inputs = [inputs]
+    out = []
+    for item in inputs:
+        text = os.fspath(item)
+        if _GLOB_CHARS & set(text):
+            matches = sorted(glob.glob(text, recursive=True))
+            matches = [m for m in matches if not os.path.isdir(m)]
+            if not matches:
+                raise InputDataError(f"input pattern {text!r} matches no file; check the pattern and quote it")
+            out.extend(Path(m) for m in matches)
+        else:
+            out.append(Path(text))
+    if not out:
+        raise InputDataError("no inputs given")
+    seen = {}
+    for p in out:
+        key = os.path.abspath(p)
+        if key in seen:
+            raise InputDataError(f"input {p} is given twice (also as {seen[key]}); give each file once")
+        seen[key] = p
+    return out
+
+
+def read_input_list(path):
+    """Inputs of a list file: one path per line, optionally ``PATH<TAB>MASK``.
+
+    Blank lines and lines starting with ``#`` are skipped; relative paths are
+    relative to the list file's directory.
+
+    Returns
+    -------
+    inputs : list of Path
+    masks : list of (Path or None)
+        The mask of each line (``None`` where the line names none).
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputFileError(f"input list {p}: no such file; check the path") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(f"input list {p}: cannot be read ({exc})") from None
+    inputs, masks = [], []
+    for line in text.splitlines():
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        parts = [s.strip() for s in line.split("\t")]
+        if len(parts) > 2 or not parts[0]:
+            raise InputFileError(f"input list {p}: line {line!r} must be PATH or PATH<TAB>MASK")
+        inputs.append(p.parent / parts[0])
+        masks.append(p.parent / parts[1] if len(parts) == 2 and parts[1] else None)
+    if not inputs:
+        raise InputFileError(f"input list {p}: lists no input")
+    return inputs, masks
+
+
+def _output_paths(inputs, out_dir: Path, tag: str, surface: bool):
+    """Output of each input in ``out_dir``, keeping the inputs' layout below their common directory."""
+    parents = [os.path.dirname(os.path.abspath(p)) for p in inputs]
+    common = os.path.commonpath(parents)
+    outs, seen = [], {}
+    for p, parent in zip(inputs, parents):
+        name = vertex_output_name(p, tag, surface=False).name if surface else nifti_output_name(p, tag).name
+        out = out_dir / os.path.relpath(parent, common) / name
+        out = Path(os.path.normpath(out))
+        key = os.path.abspath(out)
+        if key in seen:
+            raise InputDataError(f"inputs {seen[key]} and {p} would both be written to {out}; rename one of them")
+        if key == os.path.abspath(p):
+            raise InputDataError(f"input {p} would be overwritten by its output; choose another output directory")
+        seen[key] = p
+        outs.append(out)
+    return outs
+
+
+# ---------------------------------------------------------- shared objects
+class _VolumeWork:
+    """Smooths NIfTI files on one mask with a prebuilt :class:`ImageSmoother` (sent to the workers once)."""
+
+    def __init__(self, smoother: ImageSmoother):
+        self.smoother = smoother
+
+    def smooth_file(self, src: Path, out: Path) -> dict:
+        img, data = load_nifti(src, what="image")
+        try:
+            result = self.smoother.smooth(img, data=data)
+        except InputDataError as exc:
+            raise InputDataError(f"image {src}: {exc}") from None
+        save_nifti(result, out, force=True)
+        return _report_fields(result.hksmooth_report)
+
+
+class _OwnDomainWork:
+    """Smooths each NIfTI file inside its own finite nonzero voxels (no mask: nothing to share)."""
+
+    def __init__(self, options: dict):
+        self.options = options
+
+    def smooth_file(self, src: Path, out: Path) -> dict:
+        img, _ = load_nifti(src, what="image")
+        try:
+            result = smooth_image(img, **self.options)
+        except InputDataError as exc:
+            raise InputDataError(f"image {src}: {exc}") from None
+        save_nifti(result, out, force=True)
+        return _report_fields(result.hksmooth_report)
+
+
+class _SurfaceWork:
+    """Smooths per-vertex data files of one surface with a prebuilt :class:`HeatSmoother`."""
+
+    def __init__(self, smoother: HeatSmoother, vertices, faces, mesh: str, laplacian: str):
+        self.smoother = smoother
+        self.vertices = vertices
+        self.faces = faces
+        self.mesh = mesh
+        self.laplacian = laplacian
+
+    def smooth_file(self, src: Path, out: Path) -> dict:
+        vd = load_vertex_data(src, n_vertices=len(self.vertices), mesh_name=self.mesh)
+        try:
+            result, info = self.smoother.smooth(vd.values)
+        except InputDataError as exc:
+            raise InputDataError(f"data {src}: {exc}") from None
+        fields = {
+            "sigma": self.smoother.sigma, "bc": info.bc, "mass": info.mass, "method": info.method,
+            "error_bound": float(np.max(info.error_estimate)),
+        }
+        meta = {
+            "hksmooth_version": __version__,
+            "sigma": self.smoother.sigma,
+            "fwhm": float(sigma_to_fwhm(self.smoother.sigma)),
+            "laplacian": self.laplacian,
+            "method": info.method,
+            "bc": info.bc,
+            "mass": info.mass,
+            "error_bound": fields["error_bound"],
+            **({"n_eigs": info.n_eigs} if info.method == "spectral" else {"chebyshev_degree": int(info.degree)}),
+            "mesh": Path(self.mesh).name,
+            "data": src.name,
+        }
+        save_vertex_data(out, result, names=vd.names, meta=meta, vertices=self.vertices, faces=self.faces, force=True)
+        return fields
+
+
+def _report_fields(report) -> dict:
+    return {"sigma": report.sigma, "bc": report.bc, "mass": report.mass, "method": report.method,
+            "error_bound": float(report.error_estimate)}
+
+
+@dataclass(frozen=True)
+class _Job:
+    input: str
+    output: str
+    expected_sha256: str = ""  # resume: skip when the input still has this hash and the output exists
+
+
+def run_job(job: _Job, work) -> dict:
+    """Run one input on a worker: hash, (skip,) read, smooth, write.  Never raises for a bad input."""
+    t0 = time.perf_counter()
+    digest = ""
+    try:
+        digest = file_sha256(job.input, what="input")
+        if job.expected_sha256 and digest == job.expected_sha256 and os.path.exists(job.output):
+            return {"status": "skipped", "input_sha256": digest}
+        fields = work.smooth_file(Path(job.input), Path(job.output))
+        return {"status": "done", "input_sha256": digest, "seconds": time.perf_counter() - t0, **fields}
+    except HKSmoothError as exc:
+        message = str(exc)
+    except MemoryError:
+        message = "out of memory on the worker; give the workers more memory or use fewer threads per worker"
+    except Exception as exc:  # an internal error fails this input, not the batch
+        message = f"internal error: {type(exc).__name__}: {exc} (please report it)"
+    return {"status": "failed", "message": message, "input_sha256": digest, "seconds": time.perf_counter() - t0}
+
+
+# ----------------------------------------------------------------- results
+@dataclass(frozen=True)
+class CohortProgress:
+    """Where a batch stands: counts of inputs and an estimated time to the end (seconds, NaN until known)."""
+
+    done: int
+    failed: int
+    skipped: int
+    total: int
+    elapsed: float
+    eta: float
+
+    @property
+    def remaining(self) -> int:
+        return self.total - self.done - self.failed - self.skipped
+
+
+@dataclass(frozen=True)
+class CohortSummary:
+    """The result of :func:`smooth_cohort`: one :class:`CohortRecord` per input, in input order.
+
+    A sequence of records (``len``, indexing, iteration); :meth:`to_frame`
+    gives a pandas DataFrame when pandas is installed.
+
+    Attributes
+    ----------
+    records : tuple of CohortRecord
+    manifest : Path
+        The manifest written in the output directory.
+    elapsed : float
+        Wall-clock seconds of the batch.
+    """
+
+    records: tuple
+    manifest: Path
+    elapsed: float = 0.0
+
+    def __len__(self):
+        return len(self.records)
+
+    def __iter__(self):
+        return iter(self.records)
+
+    def __getitem__(self, i):
+        return self.records[i]
+
+    def count(self, status: str) -> int:
+        """Inputs with this status (``'done'``, ``'skipped'``, ``'failed'``, ``'pending'``)."""
+        return sum(r.status == status for r in self.records)
+
+    @property
+    def failed(self) -> list:
+        """The records of the inputs that failed."""
+        return [r for r in self.records if r.status == "failed"]
+
+    @property
+    def ok(self) -> bool:
+        """Whether every input has its output (done now or skipped as already done)."""
+        return all(r.ok for r in self.records)
+
+    def describe(self) -> str:
+        """One line: counts by status and where the manifest is."""
+        parts = [f"{self.count(s)} {s}" for s in ("done", "skipped", "failed", "pending") if self.count(s)]
+        return f"{len(self)} inputs: {', '.join(parts) or 'none'} in {self.elapsed:.1f} s (manifest {self.manifest})"
+
+    def to_frame(self):
+        """The records as a ``pandas.DataFrame`` (pandas is not a dependency of hksmooth)."""
+        try:
+            import pandas as pd
+        except ImportError as exc:
+            raise ImportError("CohortSummary.to_frame needs pandas: pip install pandas") from exc
+        return pd.DataFrame(records_as_dicts(self.records))
+
+
+# --------------------------------------------------------------- the batch
+def _options_text(**options) -> str:
+    """``key=value`` pairs (sorted) of the options that determine an output."""
+    def fmt(v):
+        return f"{v:.10g}" if isinstance(v, float) else str(v)
+    return " ".join(f"{k}={fmt(v)}" for k, v in sorted(options.items()))
+
+
+def _mask_key(mask, threshold):
+    """``(key, mask_object)``: a content hash of a mask given as a path, an image or an array."""
+    import nibabel as nib
+
+    if isinstance(mask, (str, os.PathLike)):
+        img, data = load_nifti(mask, what="mask")
+        obj, affine = img, img.affine
+    elif isinstance(mask, nib.spatialimages.SpatialImage):
+        obj, affine, data = mask, mask.affine, np.asanyarray(mask.dataobj)
+    else:
+        obj = data = np.asarray(mask)
+        affine = np.eye(4)
+    key = content_key({"affine": np.round(np.asarray(affine, float), 6).tolist(), "threshold": threshold}, data)
+    return key, obj
+
+
+def _per_input_masks(mask, n):
+    if isinstance(mask, (list, tuple)):
+        if len(mask) != n:
+            raise InputDataError(f"mask: {len(mask)} masks given for {n} inputs; give one mask, or one per input")
+        return list(mask)
+    return [mask] * n
+
+
+def smooth_cohort(
+    inputs,
+    out_dir,
+    *,
+    sigma=None,
+    fwhm=None,
+    mask=None,
+    mask_threshold=None,
+    surface=None,
+    laplacian: str = "cotan",
+    bc: str = "neumann",
+    method: str = "auto",
+    n_eigs=None,
+    tol: float = 1e-6,
+    lumped=None,
+    connectivity: int = 6,
+    dtype=np.float64,
+    domain: str = "voxel",
+    edge_length=None,
+    basis_cache: bool = False,
+    cache_dir=None,
+    client=None,
+    scheduler=None,
+    n_workers=None,
+    resume: bool = False,
+    force: bool = False,
+    progress=None,
+) -> CohortSummary:
+    """Heat-kernel smoothing of many subjects on Dask, with a manifest and restarts.
+
+    Parameters
+    ----------
+    inputs : str, Path or sequence of them
+        NIfTI images (or, with ``surface``, per-vertex data files); glob
+        patterns are expanded (:func:`expand_inputs`).
+    out_dir : str or Path
+        Output directory (created if missing).  Outputs are named as
+        ``hksmooth`` names them (``STEM_hksmooth-fwhm6.nii.gz``), in the
+        inputs' layout below their common directory; ``manifest.tsv`` lists
+        every input (:mod:`hksmooth.cohort.manifest`).
+    sigma, fwhm : float
+        Bandwidth: diffusion time (length^2) or full width at half maximum
+        (length); exactly one.
+    mask : path, nibabel image, ndarray, or a list of them, optional
+        The domain of every input, or one mask per input.  The domain and its
+        operator or eigenbasis are built once per distinct mask (by content)
+        and sent to each worker once.  Without a mask, each image is smoothed
+        inside its own finite nonzero voxels (nothing is shared).
+    mask_threshold : float, optional
+        Take ``mask > mask_threshold`` (see :func:`hksmooth.smooth_image`).
+    surface : path, optional
+        A triangle surface: the inputs are per-vertex data files of it,
+        smoothed with one :class:`~hksmooth.smoothing.HeatSmoother` (one
+        eigenbasis for the spectral method).
+    laplacian : {'cotan', 'robust'}
+        Surface operators.
+    bc, method, n_eigs, tol, lumped, connectivity, dtype, domain, edge_length, basis_cache, cache_dir
+        As in :func:`hksmooth.smooth_image` (``dtype`` is the exact method's
+        arithmetic; ``domain='tet'`` meshes each mask once).
+    client : distributed.Client, optional
+        Run on this client's cluster (left open).
+    scheduler : str, optional
+        Address of a running Dask scheduler (``tcp://host:port``).
+    n_workers : int, optional
+        Size of the local cluster started (and stopped) when neither
+        ``client`` nor ``scheduler`` is given (default: one worker per CPU).
+    resume : bool
+        Skip the inputs whose output exists with a ``done``/``skipped`` row of
+        the manifest in ``out_dir`` for the same options and input content.
+    force : bool
+        Overwrite existing outputs and start a new manifest.
+    progress : callable, optional
+        ``progress(CohortProgress)`` called as inputs finish.
+
+    Returns
+    -------
+    CohortSummary
+        One record per input (status ``done``, ``skipped``, ``failed`` with a
+        message); bad inputs fail alone, they never stop the batch.
+
+    Raises
+    ------
+    InputDataError, InputFileError, OutputFileError
+        Bad options, a bad shared mask or surface, outputs that exist
+        (without ``force`` or ``resume``): raised before any subject is read.
+    KeyboardInterrupt
+        After cancelling the tasks, stopping the cluster and writing the
+        manifest (unfinished rows ``pending``).
+    """
+    t_start = time.perf_counter()
+    # ---- options (cheap checks first)
+    sigma = resolve_sigma(sigma, fwhm)
+    tag = f"fwhm{fwhm:g}" if fwhm is not None else f"sigma{sigma:g}"
+    bc = check_bc(bc)
+    tol = check_tol(tol)
+    lumped = check_lumped(lumped)
+    check_method(method)
+    dtype = check_dtype(dtype)
+    if method == "exact" and n_eigs is not None:
+        raise InputDataError("n_eigs applies to the spectral method only (the exact method uses no modes)")
+    if surface is not None and mask is not None:
+        raise InputDataError("give mask (NIfTI inputs) or surface (per-vertex data inputs), not both")
+    if laplacian not in ("cotan", "robust"):
+        raise InputDataError(f"laplacian must be 'cotan' or 'robust', got {laplacian!r}")
+    paths = expand_inputs(inputs)
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise OutputFileError(f"output directory {out_dir}: is a file; give a directory")
+    outputs = _output_paths(paths, out_dir, tag, surface is not None)
+    manifest_path = out_dir / MANIFEST_NAME
+
+    # ---- what an earlier run left
+    earlier = {}
+    if manifest_path.exists():
+        if resume:
+            earlier = {os.path.abspath(r.input): r for r in read_manifest(manifest_path)}
+        elif not force:
+            raise OutputFileError(
+                f"output directory {out_dir}: holds the manifest of an earlier batch; use --resume (resume=True) "
+                "to continue it, --force to start again, or another directory"
+            )
+    common = {"sigma": sigma, "bc": bc, "method": method, "tol": tol, "n_eigs": n_eigs,
+              "mass": {None: "default", True: "lumped", False: "consistent"}[lumped]}
+
+    # ---- the shared objects: one per distinct mask (or the surface)
+    groups, works, options = [], {}, {}
+    if surface is not None:
+        vertices, faces = load_surface(surface)
+        key = content_key({"laplacian": laplacian}, vertices, faces)
+        opts = _options_text(**common, surface=key[:16], laplacian=laplacian, precision=dtype.name)
+        try:
+            dom = Domain.from_mesh(vertices, faces, laplacian=laplacian)
+        except HKSmoothError as exc:
+            raise type(exc)(f"mesh {surface}: {exc}") from None
+        heat = HeatSmoother(dom, sigma, method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs, dtype=dtype,
+                            cache=basis_cache, cache_dir=cache_dir)
+        works[key] = _SurfaceWork(heat, vertices, faces, str(surface), laplacian)
+        options[key] = opts
+        groups = [key] * len(paths)
+    else:
+        image_options = dict(bc=bc, method=method, n_eigs=n_eigs, tol=tol, lumped=lumped,
+                             connectivity=connectivity, dtype=dtype, domain=domain, edge_length=edge_length)
+        volume_opts = dict(common, connectivity=connectivity, precision=dtype.name, domain=domain,
+                           edge_length=edge_length, mask_threshold=mask_threshold)
+        masks = _per_input_masks(mask, len(paths))
+        failed_groups, keys_of = {}, {}  # keys_of: a mask object or path -> its key, so each is read once
+        for m in masks:
+            if m is None:
+                key = "own"
+                if key not in works:
+                    works[key] = _OwnDomainWork(dict(image_options, sigma=sigma))
+                    options[key] = _options_text(**volume_opts, mask="own")
+                groups.append(key)
+                continue
+            ident = os.path.abspath(m) if isinstance(m, (str, os.PathLike)) else id(m)
+            if ident not in keys_of:
+                try:
+                    keys_of[ident] = _mask_key(m, mask_threshold)
+                except HKSmoothError as exc:
+                    keys_of[ident] = (f"bad:{m}", None)
+                    failed_groups[f"bad:{m}"] = str(exc)
+            key, obj = keys_of[ident]
+            if key not in works and key not in failed_groups:
+                try:
+                    smoother = ImageSmoother(obj, sigma=sigma, mask_threshold=mask_threshold, basis_cache=basis_cache,
+                                             cache_dir=cache_dir, source=f"mask {m}" if isinstance(m, (str, os.PathLike)) else "the mask",
+                                             **image_options)
+                except HKSmoothError as exc:
+                    failed_groups[key] = f"mask {m}: {exc}" if isinstance(m, (str, os.PathLike)) else str(exc)
+                else:
+                    works[key] = _VolumeWork(smoother)
+                    options[key] = _options_text(**volume_opts, mask=key[:16])
+            groups.append(key)
+        if failed_groups and all(g in failed_groups for g in groups):
+            raise InputDataError(next(iter(failed_groups.values())))
+
+    # ---- rows: skip (resume), to do, or failed by a bad mask; outputs in the way
+    records, jobs, in_the_way = [], {}, []
+    for i, (src, out, key) in enumerate(zip(paths, outputs, groups)):
+        base = CohortRecord(input=str(src), output=str(out), sigma=sigma, bc=bc, options=options.get(key, ""))
+        if key not in works:
+            records.append(base.updated(status="failed", message=failed_groups[key]))
+            continue
+        old = earlier.get(os.path.abspath(src))
+        if old is not None and old.ok and old.options == base.options and os.path.abspath(old.output) == \
+                os.path.abspath(out) and out.exists() and old.input_sha256:
+            records.append(old.updated(input=str(src), output=str(out)))
+            jobs[i] = _Job(str(src), str(out), expected_sha256=old.input_sha256)
+            continue
+        if out.exists() and not force and not (old is not None and os.path.abspath(old.output) == os.path.abspath(out)):
+            in_the_way.append(out)
+        records.append(base)
+        jobs[i] = _Job(str(src), str(out))
+    if in_the_way:
+        raise OutputFileError(
+            f"output {in_the_way[0]}: already exists" + (f" (and {len(in_the_way) - 1} more)" if len(in_the_way) > 1
+                                                         else "")
+            + "; use --force to overwrite, --resume to continue the batch that wrote it, or another directory"
+        )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for d in sorted({o.parent for o in outputs}):
+        d.mkdir(parents=True, exist_ok=True)
+    check_output_path(manifest_path, force=True)
+    this = {os.path.abspath(p) for p in paths}
+    kept = [r for k, r in earlier.items() if k not in this]  # rows of an earlier batch's other inputs
+
+    def save():
+        write_manifest(manifest_path, records + kept)
+
+    save()
+    n_skip = sum(1 for j in jobs.values() if j.expected_sha256)
+    logger.info(
+        "cohort: %d inputs in %d group(s), %d to smooth, %d to check for resume, %d failed before starting; "
+        "sigma %g, outputs in %s",
+        len(paths), len(works), len(jobs) - n_skip, n_skip, sum(r.status == "failed" for r in records),
+        sigma, out_dir,
+    )
+    if jobs:
+        _run(jobs, groups, works, records, save, progress, client, scheduler, n_workers, t_start)
+    save()
+    _remove_stale_temporaries(outputs)
+    summary = CohortSummary(records=tuple(records), manifest=manifest_path, elapsed=time.perf_counter() - t_start)
+    logger.info("cohort: %s", summary.describe())
+    return summary
+
+
+def _run(jobs, groups, works, records, save, progress, client, scheduler, n_workers, t_start):
+    distributed = import_distributed()
+    token = uuid.uuid4().hex[:8]
+    counts = {"done": 0, "failed": 0, "skipped": 0}
+    counts["failed"] = sum(r.status == "failed" for r in records)
+    total = len(records)
+    with cohort_client(client, scheduler=scheduler, n_workers=n_workers) as c:
+        t_run = time.perf_counter()
+        shared = {}
+        for key in sorted({groups[i] for i in jobs}):
+            # sent to every worker once; each task names it instead of carrying it
+            shared[key] = c.scatter(works[key], broadcast=True, hash=False)
+        futures = {}
+        for i, job in jobs.items():
+            fut = c.submit(run_job, job, shared[groups[i]], key=f"hksmooth-batch-{token}-{i}", pure=False,
+                           retries=TASK_RETRIES)
+            futures[fut] = i
+        last_save = time.perf_counter()
+        n_work = 0
+        try:
+            for fut in distributed.as_completed(list(futures)):
+                i = futures.pop(fut)
+                try:
+                    res = fut.result()
+                except Exception as exc:  # the task itself never raises: a lost worker, a cancelled task
+                    res = {"status": "failed", "message": f"the worker running it failed ({type(exc).__name__}: "
+                                                          f"{exc}); run again with --resume"}
+                records[i] = _merge(records[i], res)
+                counts[res["status"]] += 1
+                if res["status"] != "skipped":
+                    n_work += 1
+                fut.release()
+                now = time.perf_counter()
+                if now - last_save >= MANIFEST_FLUSH_SECONDS:
+                    save()
+                    last_save = now
+                if progress is not None:
+                    remaining = total - sum(counts.values())
+                    rate = n_work / max(now - t_run, 1e-9)
+                    eta = remaining / rate if n_work else math.nan
+                    progress(CohortProgress(done=counts["done"], failed=counts["failed"], skipped=counts["skipped"],
+                                            total=total, elapsed=now - t_start, eta=eta))
+        except BaseException:
+            c.cancel(list(futures))
+            for i in futures.values():
+                if records[i].status == "pending":  # a row to check for resume keeps its earlier status
+                    records[i] = records[i].updated(message="not run: the batch was interrupted")
+            save()
+            raise
+        finally:
+            for fut in shared.values():
+                fut.release()
+
+
+def _merge(record: CohortRecord, res: dict) -> CohortRecord:
+    status = res["status"]
+    if status == "skipped":  # the earlier run's row, still valid
+        return record.updated(status="skipped", message="", input_sha256=res["input_sha256"])
+    changes = {k: res[k] for k in ("sigma", "bc", "mass", "method", "error_bound", "seconds") if k in res}
+    return record.updated(status=status, message=res.get("message", ""), input_sha256=res.get("input_sha256", ""),
+                          **changes)
+
+
+def _remove_stale_temporaries(outputs):
+    """Temporary files of :func:`hksmooth.io.atomic_write` left by workers that were killed mid-write."""
+    for out in outputs:
+        for tmp in glob.glob(os.path.join(glob.escape(str(out.parent)), f".{glob.escape(out.name)}.*.tmp*")):
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
