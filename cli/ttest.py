@@ -11,10 +11,15 @@ With ``--surface MESH`` instead of ``--mask`` the subjects are per-vertex
 data files of that mesh (GIfTI func/shape, FreeSurfer morphometry, .mgh,
 .npy, .csv/.txt, VTK point data) and the four maps are per-vertex files
 (default ``.func.gii``; ``--suffix`` picks another format).
+
+``--scheduler tcp://host:port`` (a running Dask cluster) or ``--workers N``
+(a local one) spreads the permutations over the workers; with a fixed
+``--seed`` the maps are identical to the single-process run.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from pathlib import Path
@@ -35,6 +40,7 @@ from hksmooth.io import (
     save_vertex_data,
 )
 from hksmooth.analysis.inference import TAILS, two_sample_test
+from hksmooth.cohort import cohort_client
 
 from .main import (
     EXIT_OK,
@@ -91,6 +97,11 @@ def build(p):
     p.add_argument("--seed", type=int, default=0, help="seed of the permutations (default 0)")
     p.add_argument("--tail", choices=TAILS, default="two-sided", help="alternative hypothesis (default two-sided)")
     p.add_argument("--alpha", type=_alpha, default=0.05, help="level reported in the summary (default 0.05)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="spread the permutations over a running Dask cluster (tcp://host:port); the result is "
+                   "identical to the single-process run")
+    p.add_argument("--workers", type=positive_int,
+                   help="spread the permutations over a local Dask cluster of N workers started for the test")
     p.add_argument("--bc", choices=("neumann", "dirichlet"), default="neumann", help="boundary condition (default neumann)")
     add_method_arguments(p)
     p.add_argument("--connectivity", type=int, choices=(4, 6, 8, 18, 26), default=6, help="voxel neighbours (--mask)")
@@ -263,6 +274,8 @@ def _load_vertex_data(args, groups, outputs):
 def run(args) -> int:
     t_start = time.perf_counter()
     log = logging.getLogger("hksmooth")
+    if args.scheduler and args.workers:
+        raise UsageError("hksmooth ttest: --workers sizes a local cluster; a --scheduler has its own workers")
     groups = _check_groups(args)
     sigma = resolve_sigma(args.sigma, args.fwhm)
     outputs = _output_paths(args.output, args.suffix, Path(args.mask) if args.mask else None)
@@ -282,9 +295,14 @@ def run(args) -> int:
     method = info["method"] + (f" ({info['n_eigs']} modes)" if "n_eigs" in info else "")
     log.info("smoothing (%s, error bound %.2e): %.2f s", method, info["error_bound"], time.perf_counter() - t0)
     t0 = time.perf_counter()
-    result = two_sample_test(
-        smoothed[:, :na].T, smoothed[:, na:].T, n_perm=args.n_perm, seed=args.seed, tail=args.tail, alpha=args.alpha
-    )
+    with contextlib.ExitStack() as stack:
+        client = None
+        if args.scheduler or args.workers:
+            client = stack.enter_context(cohort_client(scheduler=args.scheduler, n_workers=args.workers))
+        result = two_sample_test(
+            smoothed[:, :na].T, smoothed[:, na:].T, n_perm=args.n_perm, seed=args.seed, tail=args.tail,
+            alpha=args.alpha, client=client,
+        )
     log.info("permutation test: %.2f s", time.perf_counter() - t0)
 
     # ---- write

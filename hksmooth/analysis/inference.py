@@ -28,6 +28,8 @@ __all__ = [
     "permutation_test",
     "two_sample_test",
     "PermutationResult",
+    "NullModel",
+    "null_maxima",
     "fdr_bh",
 ]
 
@@ -35,6 +37,9 @@ logger = logging.getLogger(__name__)
 
 #: bytes of temporaries allowed per block of the permutations
 _BLOCK_BYTES = 32 * 1024**2
+#: at most this many permutations per block: the unit of work sent to a worker
+#: with ``client=`` (the blocks, hence the results, are the same without one)
+PERMUTATION_BLOCK = 128
 
 
 # ------------------------------------------------------------ group tests
@@ -269,6 +274,7 @@ def permutation_test(
     seed: int = 0,
     tail: str = "two-sided",
     alpha: float = 0.05,
+    client=None,
 ) -> PermutationResult:
     """GLM contrast t-map with permutation max-statistic FWER and BH FDR.
 
@@ -295,6 +301,12 @@ def permutation_test(
     tail : {'two-sided', 'greater', 'less'}
     alpha : float
         Level for :attr:`PermutationResult.threshold` and ``significant``.
+    client : distributed.Client, optional
+        Spread the permutations over this Dask cluster's workers: the
+        residuals are sent to each worker once and each task computes the
+        maxima of one block of permutations.  The permutations are drawn
+        here, from ``seed``, in the same blocks as without a client, so the
+        result is identical to the single-process run.
 
     Returns
     -------
@@ -328,23 +340,19 @@ def permutation_test(
     # (r + 1) x N matrix [u; Q.T] P with Rz per permutation, O(r N n).
     W = np.vstack([u[None, :], Q.T])  # (r + 1, N)
     r1 = W.shape[0]
+    model = NullModel(W=W, Rz=Rz, base_effect=base_effect, total=total, df=df, q=q, tail=tail)
     rng = np.random.default_rng(seed)
-    batch = int(max(1, min(n_perm, _BLOCK_BYTES // (8 * r1 * n))))
-    max_null = np.empty(n_perm)
-    done = 0
-    while done < n_perm:
-        b = min(batch, n_perm - done)
-        perms = rng.permuted(np.tile(np.arange(N), (b, 1)), axis=1)  # (b, N)
-        inv = np.argsort(perms, axis=1)
-        WP = W[:, inv].transpose(1, 0, 2).reshape(b * r1, N)  # rows of W P, permutation by permutation
-        prod = (WP @ Rz).reshape(b, r1, n)
-        eff = prod[:, 0] + base_effect  # (b, n)
-        fitted = prod[:, 1:]
-        rss = np.maximum(total - np.einsum("brj,brj->bj", fitted, fitted), 0.0)
-        t_b, _ = _t_from(eff, rss, df, q)
-        s_b = _stat(t_b, tail)
-        max_null[done : done + b] = s_b.max(axis=1)
-        done += b
+    batch = int(max(1, min(n_perm, _BLOCK_BYTES // (8 * r1 * n), PERMUTATION_BLOCK)))
+    sizes = [min(batch, n_perm - start) for start in range(0, n_perm, batch)]
+    blocks = (rng.permuted(np.tile(np.arange(N), (b, 1)), axis=1) for b in sizes)  # (b, N) each, in order
+    if client is None:
+        max_null = np.concatenate([null_maxima(perms, model) for perms in blocks])
+    else:
+        shared = client.scatter(model, broadcast=True, hash=False)  # the residuals go to each worker once
+        futures = [client.submit(null_maxima, perms, shared, pure=False) for perms in blocks]
+        max_null = np.concatenate(client.gather(futures))
+        logger.info("permutations in %d blocks on %d Dask worker(s)", len(futures),
+                    len(client.scheduler_info().get("workers", {})))
     # p_fwer(p) = (1 + #{b : max_b >= stat(p)}) / (n_perm + 1)
     # ties (a relabelling equivalent to the observed one gives the same
     # statistic up to rounding) count as exceedances
@@ -387,7 +395,67 @@ def permutation_test(
     )
 
 
-def two_sample_test(a, b, *, n_perm: int = 1000, seed: int = 0, tail: str = "two-sided", alpha: float = 0.05):
+@dataclass(frozen=True, eq=False)
+class NullModel:
+    """What each permutation of :func:`permutation_test` needs (sent once to each Dask worker).
+
+    For a permutation ``P`` the refitted data are ``Yz + P Rz``: the effect is
+    ``u P Rz + u Yz`` and the residual sum of squares
+    ``||Rz||^2 - ||Q.T P Rz||^2``, one product of ``W P = [u; Q.T] P`` with ``Rz``.
+
+    Attributes
+    ----------
+    W : ndarray, shape (r + 1, N)
+        ``[u; Q.T]``: the effect row and an orthonormal basis of the design.
+    Rz : ndarray, shape (N, n)
+        Residuals of the nuisance model (permuted).
+    base_effect : ndarray, shape (n,)
+        ``u Yz``.
+    total : ndarray, shape (n,)
+        ``||Rz||^2`` per point.
+    df : int
+    q : float
+        ``c.T (X.T X)^+ c``.
+    tail : str
+    """
+
+    W: np.ndarray
+    Rz: np.ndarray
+    base_effect: np.ndarray
+    total: np.ndarray
+    df: int
+    q: float
+    tail: str
+
+
+def null_maxima(perms, model: NullModel) -> np.ndarray:
+    """Maximum statistic over points of each permutation in a block.
+
+    Parameters
+    ----------
+    perms : ndarray of int, shape (b, N)
+        One permutation of the subjects per row.
+    model : NullModel
+
+    Returns
+    -------
+    ndarray, shape (b,)
+    """
+    b, N = perms.shape
+    W, n = model.W, model.Rz.shape[1]
+    r1 = W.shape[0]
+    inv = np.argsort(perms, axis=1)
+    WP = W[:, inv].transpose(1, 0, 2).reshape(b * r1, N)  # rows of W P, permutation by permutation
+    prod = (WP @ model.Rz).reshape(b, r1, n)
+    eff = prod[:, 0] + model.base_effect  # (b, n)
+    fitted = prod[:, 1:]
+    rss = np.maximum(model.total - np.einsum("brj,brj->bj", fitted, fitted), 0.0)
+    t_b, _ = _t_from(eff, rss, model.df, model.q)
+    return _stat(t_b, model.tail).max(axis=1)
+
+
+def two_sample_test(a, b, *, n_perm: int = 1000, seed: int = 0, tail: str = "two-sided", alpha: float = 0.05,
+                    client=None):
     """Two-sample t-map (A minus B) with permutation FWER and BH FDR p-values.
 
     The design is the two group indicators with contrast ``(1, -1)``; the t
@@ -398,7 +466,7 @@ def two_sample_test(a, b, *, n_perm: int = 1000, seed: int = 0, tail: str = "two
     ----------
     a : array_like, shape (N_a, n), ``N_a >= 2``
     b : array_like, shape (N_b, n), ``N_b >= 2``
-    n_perm, seed, tail, alpha
+    n_perm, seed, tail, alpha, client
         As in :func:`permutation_test`.
 
     Returns
@@ -414,7 +482,8 @@ def two_sample_test(a, b, *, n_perm: int = 1000, seed: int = 0, tail: str = "two
     X = np.zeros((na + nb, 2))
     X[:na, 0] = 1.0
     X[na:, 1] = 1.0
-    return permutation_test(np.vstack([A, B]), X, [1.0, -1.0], n_perm=n_perm, seed=seed, tail=tail, alpha=alpha)
+    return permutation_test(np.vstack([A, B]), X, [1.0, -1.0], n_perm=n_perm, seed=seed, tail=tail, alpha=alpha,
+                            client=client)
 
 
 def fdr_bh(p_values) -> np.ndarray:
