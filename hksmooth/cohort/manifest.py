@@ -86,7 +86,7 @@ _FLOATS = {"sigma", "error_bound", "seconds"}
 
 def _cell(name, value) -> str:
     if name in _FLOATS:
-        return "" if value is None or not math.isfinite(float(value)) else f"{float(value):.10g}"
+        return "" if value is None or not math.isfinite(float(value)) else repr(float(value))  # round-trips
     return " ".join(str(value).split())  # one line, no tabs
 
 

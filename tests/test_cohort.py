@@ -1,0 +1,455 @@
+"""Cohort smoothing on Dask (``hksmooth batch``, ``hk.smooth_cohort``) and permutations over workers.
+
+Every cluster here is on 127.0.0.1, has at most 2 workers, and is torn down
+in a ``finally``: a module-scoped ``LocalCluster``, the local cluster that
+``hksmooth batch`` starts itself, and one ``dask scheduler`` / ``dask worker``
+pair started as subprocesses on free ports.  Masks are tiny (a few hundred
+voxels), so each test takes seconds.
+
+References: the batch outputs are compared with single ``hksmooth`` runs (the
+same code path, to 1e-6) and with ``scipy.linalg.expm`` of the domain's
+operators (independent of the Chebyshev and eigen solvers), so a batch that
+skipped smoothing or used a wrong sigma fails.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import distributed
+import nibabel as nib
+import numpy as np
+import pytest
+import scipy.linalg as la
+
+import hksmooth as hk
+from hksmooth.cohort import COLUMNS, MANIFEST_NAME, read_manifest
+from hksmooth.io import load_vertex_data, save_surface, save_vertex_data
+from clihelpers import default_affine, run_cli, write_nifti
+
+
+FWHM = 4.0
+SIGMA = float(hk.fwhm_to_sigma(FWHM))
+AFFINE = default_affine(spacing=(1.5, 1.0, 2.0))
+TAG = "fwhm4"
+SEED = 20261215
+
+
+def _mask() -> np.ndarray:
+    """An L-shaped 3D block of 172 voxels (anisotropic spacing, one reentrant corner)."""
+    m = np.zeros((11, 9, 6), dtype=bool)
+    m[1:10, 1:8, 1:5] = True
+    m[5:10, 4:8, 1:5] = False
+    return m
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """A 2-worker LocalCluster on 127.0.0.1 (processes, one thread each), closed after the module."""
+    c = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                 dashboard_address=None)
+    try:
+        client = distributed.Client(c)
+        try:
+            yield client
+        finally:
+            client.close()
+    finally:
+        c.close()
+
+
+@pytest.fixture
+def cohort(tmp_path):
+    """A mask and 6 noisy subjects on its grid (NaN outside the mask in one, zeros in the others)."""
+    rng = np.random.default_rng(SEED)
+    m = _mask()
+    mask = write_nifti(tmp_path / "mask.nii.gz", m.astype(np.uint8), AFFINE)
+    subjects = []
+    for i in range(6):
+        data = np.zeros(m.shape, dtype=np.float32)
+        x = np.arange(m.shape[0])[:, None, None]
+        data[m] = (np.sin(x / 2.0) + rng.normal(0.0, 1.0, m.shape))[m]
+        if i == 3:
+            data[~m] = np.nan
+        subjects.append(write_nifti(tmp_path / f"sub-{i:02d}.nii.gz", data, AFFINE))
+    return tmp_path, mask, subjects
+
+
+def _reference(data: np.ndarray, m: np.ndarray, sigma: float) -> np.ndarray:
+    """``expm(-sigma A^-1 C) f`` inside the mask, by scipy (dense), on the voxel domain's operators."""
+    dom = hk.Domain.from_mask(m, affine=AFFINE)
+    ops = dom.operators("neumann")
+    C = ops.stiffness.toarray()
+    a = ops.mass.diagonal()
+    f = dom.from_volume(data)
+    return dom.to_mask_values(la.expm(-sigma * C / a[:, None]) @ f)
+
+
+def _single_run(src: Path, mask: Path, out: Path, capsys, *extra):
+    code, _, err = run_cli([src, "--mask", mask, "--fwhm", FWHM, "-o", out, *extra], capsys)
+    assert code == 0, err
+    return np.asanyarray(nib.load(str(out)).dataobj)
+
+
+def _batch_outputs(out_dir: Path, subjects):
+    return [out_dir / f"{s.name[: -len('.nii.gz')]}_hksmooth-{TAG}.nii.gz" for s in subjects]
+
+
+# --------------------------------------------------------------- batch runs
+def test_batch_equals_single_runs_and_expm(cohort, capsys):
+    """Default local cluster (started and stopped by the command): outputs = hksmooth runs = expm."""
+    d, mask, subjects = cohort
+    code, out, err = run_cli(["batch", *subjects, "--mask", mask, "--fwhm", FWHM, "-o", d / "out", "--workers", 2],
+                             capsys)
+    assert code == 0, err
+    assert "6 inputs: 6 done" in out
+    m = _mask()
+    for src, res in zip(subjects, _batch_outputs(d / "out", subjects)):
+        img = nib.load(str(res))
+        got = np.asanyarray(img.dataobj)
+        assert got.dtype == np.float32 and np.allclose(img.affine, AFFINE)
+        single = _single_run(src, mask, d / f"single_{src.name}", capsys)
+        np.testing.assert_allclose(got, single, rtol=0, atol=1e-6, equal_nan=True)
+        data = np.asanyarray(nib.load(str(src)).dataobj).astype(float)
+        ref = _reference(data, m, SIGMA)
+        # Chebyshev bound 1e-6 relative (mass norm) plus float32 storage (~1e-7 x |value|)
+        np.testing.assert_allclose(got[m], ref, rtol=0, atol=2e-6 * np.abs(data[m]).max())
+        # the smoothing is real: sigma 25% off is far outside that tolerance, as is no smoothing
+        assert np.abs(_reference(data, m, 1.25 * SIGMA) - ref).max() > 100 * 2e-6 * np.abs(data[m]).max()
+        assert np.abs(data[m] - ref).max() > 0.3
+        # outside the mask: the input unchanged (zeros, or NaN for sub-03)
+        np.testing.assert_array_equal(got[~m], data[~m].astype(np.float32))
+
+
+def test_manifest_rows(cohort, cluster):
+    d, mask, subjects = cohort
+    summary = hk.smooth_cohort([str(d / "sub-*.nii.gz")], d / "out", fwhm=FWHM, mask=mask, client=cluster)
+    assert summary.ok and len(summary) == 6 and summary.count("done") == 6
+    assert summary.manifest == d / "out" / MANIFEST_NAME
+    header = (d / "out" / MANIFEST_NAME).read_text().splitlines()[0].split("\t")
+    assert tuple(header) == COLUMNS
+    assert header[:10] == ["input", "output", "sigma", "bc", "mass", "method", "error_bound", "seconds", "status",
+                           "message"]
+    rows = read_manifest(summary.manifest)
+    auto, _ = hk.smoothing.choose_method(hk.Domain.from_mask(_mask(), affine=AFFINE), SIGMA)
+    assert [r.input for r in rows] == [str(s) for s in subjects]  # glob matches in sorted order
+    for row, src, res in zip(rows, subjects, _batch_outputs(d / "out", subjects)):
+        assert row.output == str(res) and res.exists()
+        assert row.status == "done" and row.message == ""
+        assert row.sigma == pytest.approx(SIGMA, rel=1e-9)
+        assert (row.bc, row.mass, row.method) == ("neumann", "lumped", auto)
+        assert 0 <= row.error_bound <= 1e-6
+        assert 0 < row.seconds < 60
+        assert row.input_sha256 == hashlib.sha256(src.read_bytes()).hexdigest()
+        assert "sigma=" in row.options and "bc=neumann" in row.options
+    assert rows == list(summary.records)
+    frame = summary.to_frame()  # pandas is installed with the test extra (nilearn needs it)
+    assert list(frame.columns) == list(COLUMNS) and (frame["status"] == "done").all()
+
+
+@pytest.mark.parametrize("method", ["spectral", "exact"])
+def test_each_method_equals_single_runs(cohort, cluster, capsys, method):
+    d, mask, subjects = cohort
+    summary = hk.smooth_cohort(subjects[:3], d / "out", fwhm=FWHM, mask=mask, method=method, client=cluster)
+    assert summary.ok
+    assert {r.method for r in summary} == {method}
+    for src, res in zip(subjects[:3], _batch_outputs(d / "out", subjects[:3])):
+        single = _single_run(src, mask, d / f"single_{src.name}", capsys, "--method", method)
+        np.testing.assert_allclose(np.asanyarray(nib.load(str(res)).dataobj), single, rtol=0, atol=1e-6,
+                                   equal_nan=True)
+
+
+def test_bad_subjects_fail_alone(cohort, capsys):
+    d, mask, subjects = cohort
+    m = _mask()
+    corrupt = d / "sub-90.nii.gz"
+    corrupt.write_bytes(subjects[0].read_bytes()[:400])  # truncated gzip
+    shape = write_nifti(d / "sub-91.nii.gz", np.zeros((11, 9, 7), np.float32), AFFINE)
+    affine = write_nifti(d / "sub-92.nii.gz", np.ones(m.shape, np.float32), default_affine(spacing=(1, 1, 1)))
+    nan = np.ones(m.shape, np.float32)
+    nan[tuple(np.argwhere(m)[7])] = np.nan
+    nan_in = write_nifti(d / "sub-93.nii.gz", nan, AFFINE)
+    missing = d / "sub-94.nii.gz"
+    bad = [corrupt, shape, affine, nan_in, missing]
+    code, out, err = run_cli(["batch", *subjects, *bad, "--mask", mask, "--fwhm", FWHM, "-o", d / "out",
+                              "--workers", 2], capsys)
+    assert code == 2
+    lines = [ln for ln in err.splitlines() if ln.startswith("hksmooth batch:") and "failed;" in ln]
+    assert len(lines) == 1 and lines[0].startswith("hksmooth batch: 5 of 11 inputs failed; first: image ")
+    rows = {Path(r.input).name: r for r in read_manifest(d / "out" / MANIFEST_NAME)}
+    assert all(rows[s.name].status == "done" and Path(rows[s.name].output).exists() for s in subjects)
+    expect = {
+        corrupt.name: "corrupt or truncated",
+        shape.name: "does not match the mask",
+        affine.name: "different affines",
+        nan_in.name: "NaN or Inf",
+        missing.name: "no such file",
+    }
+    for name, words in expect.items():
+        row = rows[name]
+        assert row.status == "failed" and words in row.message and name in row.message, row
+        assert not Path(row.output).exists()
+    # nothing half-written anywhere
+    assert not [p for p in (d / "out").iterdir() if p.name.startswith(".")]
+
+
+def test_resume_redoes_nothing_then_only_what_changed(cohort, cluster):
+    d, mask, subjects = cohort
+    out_dir = d / "out"
+    first = hk.smooth_cohort(subjects, out_dir, fwhm=FWHM, mask=mask, client=cluster)
+    assert first.count("done") == 6
+    outputs = _batch_outputs(out_dir, subjects)
+    stamps = [p.stat().st_mtime_ns for p in outputs]
+    with pytest.raises(hk.HKSmoothError, match="manifest of an earlier batch"):
+        hk.smooth_cohort(subjects, out_dir, fwhm=FWHM, mask=mask, client=cluster)
+    again = hk.smooth_cohort(subjects, out_dir, fwhm=FWHM, mask=mask, client=cluster, resume=True)
+    assert again.count("skipped") == 6 and again.ok
+    assert [p.stat().st_mtime_ns for p in outputs] == stamps  # nothing rewritten
+    assert [r.seconds for r in again] == [r.seconds for r in first]  # the earlier rows, kept
+    # one input changes: only it is redone
+    data = np.asanyarray(nib.load(str(subjects[2])).dataobj) * 2
+    write_nifti(subjects[2], data, AFFINE)
+    third = hk.smooth_cohort(subjects, out_dir, fwhm=FWHM, mask=mask, client=cluster, resume=True)
+    assert [r.status for r in third] == ["skipped", "skipped", "done", "skipped", "skipped", "skipped"]
+    assert [p.stat().st_mtime_ns for i, p in enumerate(outputs) if i != 2] == stamps[:2] + stamps[3:]
+    # other options (same output names): everything is redone
+    fourth = hk.smooth_cohort(subjects, out_dir, fwhm=FWHM, mask=mask, client=cluster, resume=True, bc="dirichlet")
+    assert fourth.count("done") == 6 and {r.bc for r in fourth} == {"dirichlet"}
+
+
+def test_interrupted_batch_leaves_pending_rows_and_resume_finishes(cohort, cluster, monkeypatch):
+    """Ctrl-C after the first finished subject: tasks cancelled, manifest written, resume does the rest."""
+    d, mask, subjects = cohort
+    calls = []
+
+    def interrupt(progress):
+        calls.append(progress)
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        hk.smooth_cohort(subjects, d / "out", fwhm=FWHM, mask=mask, client=cluster, progress=interrupt)
+    rows = read_manifest(d / "out" / MANIFEST_NAME)
+    assert len(rows) == 6 and len(calls) == 1
+    statuses = [r.status for r in rows]
+    assert statuses.count("done") >= 1 and set(statuses) <= {"done", "pending"}
+    assert all(Path(r.output).exists() for r in rows if r.status == "done")
+    resumed = hk.smooth_cohort(subjects, d / "out", fwhm=FWHM, mask=mask, client=cluster, resume=True)
+    assert resumed.ok and resumed.count("skipped") == statuses.count("done")
+
+
+def _die_mid_write(marker: str):
+    """Installed on the workers: the first NIfTI write anywhere kills its worker half-way."""
+    import hksmooth.io.nifti as nifti
+
+    original = nifti.atomic_write
+
+    def dying(path, write, *, suffix=""):
+        if os.path.exists(marker):
+            return original(path, write, suffix=suffix)
+
+        def half(tmp):
+            open(marker, "w").close()
+            write(tmp)
+            with open(tmp, "r+b") as fh:
+                fh.truncate(os.path.getsize(tmp) // 2)
+            os._exit(1)  # the worker dies with a half-written temporary file
+
+        return original(path, half, suffix=suffix)
+
+    nifti.atomic_write = dying
+
+
+def test_worker_killed_mid_write_is_retried_and_no_partial_output(cohort, cluster):
+    d, mask, subjects = cohort
+    marker = d / "died"
+    cluster.run(_die_mid_write, str(marker))
+    summary = hk.smooth_cohort(subjects, d / "out", fwhm=FWHM, mask=mask, client=cluster)
+    assert marker.exists()  # a worker did die
+    assert summary.ok and summary.count("done") == 6, [r.message for r in summary]
+    m = _mask()
+    for src, res in zip(subjects, _batch_outputs(d / "out", subjects)):
+        data = np.asanyarray(nib.load(str(src)).dataobj).astype(float)
+        got = np.asanyarray(nib.load(str(res)).dataobj)  # complete files: nibabel reads them
+        np.testing.assert_allclose(got[m], _reference(data, m, SIGMA), atol=2e-6 * np.abs(data[m]).max())
+    assert not [p for p in (d / "out").iterdir() if p.name.startswith(".")]  # the dead worker's temporary is gone
+    cluster.wait_for_workers(2, timeout=30)
+
+
+def test_masks_grouped_by_content_and_surface_eigenbasis_solved_once(tmp_path, cluster, monkeypatch, icosphere):
+    import hksmooth.smoothing as smoothing
+
+    solves = []
+    real = smoothing.compute_eigenbasis
+    monkeypatch.setattr(smoothing, "compute_eigenbasis", lambda *a, **k: solves.append(1) or real(*a, **k))
+    v, f = icosphere(10.0, 3)
+    mesh = save_surface(tmp_path / "lh.sphere.surf.gii", v, f)
+    rng = np.random.default_rng(SEED)
+    files = [save_vertex_data(tmp_path / f"s{i}.func.gii", rng.normal(size=len(v)), names=["thickness"])
+             for i in range(4)]
+    summary = hk.smooth_cohort(files, tmp_path / "out", sigma=4.0, surface=mesh, method="spectral", client=cluster)
+    assert summary.ok and {r.method for r in summary} == {"spectral"}
+    assert len(solves) == 1  # one eigenbasis for the 4 subjects (the workers only receive it)
+    dom = hk.Domain.from_mesh(v, f)
+    basis = real(dom, None, sigma=4.0, tol=1e-6)
+    for src, row in zip(files, summary):
+        assert Path(row.output).name == f"{src.name[: -len('.func.gii')]}_hksmooth-sigma4.func.gii"
+        got = load_vertex_data(row.output).values
+        ref = hk.heat_kernel_smooth(load_vertex_data(src).values, basis, 4.0)
+        np.testing.assert_allclose(got.ravel(), ref.ravel(), rtol=0, atol=1e-6)
+    # two masks with equal content and one other: two domains, two groups
+    m = _mask()
+    m2 = m.copy()
+    m2[1, 1, 1] = False
+    masks = [write_nifti(tmp_path / n, a.astype(np.uint8), AFFINE) for n, a in (("a.nii", m), ("b.nii", m),
+                                                                                   ("c.nii", m2))]
+    subjects = [write_nifti(tmp_path / f"v{i}.nii.gz", rng.normal(size=m.shape).astype(np.float32), AFFINE)
+                for i in range(3)]
+    import hksmooth.cohort.batch as batch
+
+    built = []
+
+    class Counting(hk.ImageSmoother):
+        def __init__(self, *a, **k):
+            built.append(1)
+            super().__init__(*a, **k)
+
+    monkeypatch.setattr(batch, "ImageSmoother", Counting)
+    res = hk.smooth_cohort(subjects, tmp_path / "vol", sigma=SIGMA, mask=masks, client=cluster)
+    assert res.ok and len(built) == 2
+    assert len({r.options for r in res}) == 2 and res[0].options == res[1].options
+
+
+# ------------------------------------------------------------ errors first
+def test_usage_errors_write_nothing(cohort, capsys):
+    d, mask, subjects = cohort
+    code, _, err = run_cli(["batch", d / "nothing-*.nii.gz", "--mask", mask, "--fwhm", 4, "-o", d / "o1"], capsys)
+    assert code == 2 and "matches no file" in err and not (d / "o1").exists()
+    code, _, err = run_cli(["batch", subjects[0], "--data", subjects[1], "--fwhm", 4, "-o", d / "o2"], capsys)
+    assert code == 2 and "--surface" in err
+    code, _, err = run_cli(["batch", subjects[0], "--mask", mask, "--fwhm", 4, "-o", d / "o3", "--scheduler",
+                            "tcp://127.0.0.1:1", "--workers", "2"], capsys)
+    assert code == 2 and "--workers" in err
+    empty = write_nifti(d / "empty.nii.gz", np.zeros(_mask().shape, np.uint8), AFFINE)
+    code, _, err = run_cli(["batch", *subjects, "--mask", empty, "--fwhm", 4, "-o", d / "o4"], capsys)
+    assert code == 2 and "empty" in err and not (d / "o4").exists()
+    (d / "o5").mkdir()
+    clash = _batch_outputs(d / "o5", subjects[:1])[0]
+    clash.write_bytes(b"not mine")
+    code, _, err = run_cli(["batch", *subjects, "--mask", mask, "--fwhm", 4, "-o", d / "o5"], capsys)
+    assert code == 2 and "already exists" in err and clash.read_bytes() == b"not mine"
+    assert sorted(p.name for p in (d / "o5").iterdir()) == [clash.name]
+
+
+def test_input_list_file(cohort, cluster):
+    d, mask, subjects = cohort
+    listing = d / "subjects.txt"
+    listing.write_text("# cohort\n" + "\n".join(f"{s.name}\t{mask.name}" for s in subjects[:3]) + "\n\n")
+    inputs, masks = hk.cohort.read_input_list(listing)
+    assert inputs == subjects[:3] and masks == [mask] * 3
+    summary = hk.smooth_cohort(inputs, d / "out", fwhm=FWHM, mask=masks, client=cluster)
+    assert summary.count("done") == 3
+
+
+# ---------------------------------------------------- a cluster by address
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _dask_command():
+    exe = Path(sys.executable).with_name("dask")
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "dask"]
+
+
+@contextlib.contextmanager
+def _scheduler_and_worker(tmp_path):
+    """``dask scheduler`` and one ``dask worker`` on 127.0.0.1, free ports, stopped on exit."""
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    logs = [open(tmp_path / "scheduler.log", "w"), open(tmp_path / "worker.log", "w")]
+    procs = []
+    try:
+        procs.append(subprocess.Popen(
+            _dask_command() + ["scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+            stdout=logs[0], stderr=subprocess.STDOUT, env=env))
+        procs.append(subprocess.Popen(
+            _dask_command() + ["worker", address, "--host", "127.0.0.1", "--nworkers", "1", "--nthreads", "1",
+                               "--no-dashboard", "--local-directory", str(tmp_path / "dask-worker")],
+            stdout=logs[1], stderr=subprocess.STDOUT, env=env))
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                with distributed.Client(address, timeout=5) as c:
+                    c.wait_for_workers(1, timeout=max(1.0, deadline - time.monotonic()))
+                break
+            except (OSError, TimeoutError):
+                if time.monotonic() > deadline or any(p.poll() is not None for p in procs):
+                    raise RuntimeError("dask scheduler/worker did not start: "
+                                       + (tmp_path / "scheduler.log").read_text()[-2000:]
+                                       + (tmp_path / "worker.log").read_text()[-2000:])
+                time.sleep(0.2)
+        yield address
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in reversed(procs):
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(timeout=10)
+        for fh in logs:
+            fh.close()
+
+
+def test_cluster_by_address_batch_and_ttest(cohort, capsys):
+    d, mask, subjects = cohort
+    with _scheduler_and_worker(d) as address:
+        code, out, err = run_cli(["batch", *subjects, "--mask", mask, "--fwhm", FWHM, "-o", d / "out",
+                                  "--scheduler", address], capsys)
+        assert code == 0, err
+        for src, res in zip(subjects, _batch_outputs(d / "out", subjects)):
+            single = _single_run(src, mask, d / f"single_{src.name}", capsys)
+            np.testing.assert_allclose(np.asanyarray(nib.load(str(res)).dataobj), single, atol=1e-6,
+                                       equal_nan=True)
+        args = ["ttest", "--a", *subjects[:3], "--b", *subjects[3:], "--mask", mask, "--fwhm", FWHM, "--n-perm",
+                "300", "--seed", "7"]
+        (d / "dist").mkdir()
+        code, _, err = run_cli(args + ["-o", d / "dist" / "g", "--scheduler", address], capsys)
+        assert code == 0, err
+    (d / "one").mkdir()
+    code, _, err = run_cli(args + ["-o", d / "one" / "g"], capsys)
+    assert code == 0, err
+    for key in ("t", "p", "pfwer", "pfdr"):
+        a = np.asanyarray(nib.load(str(d / "dist" / f"g_{key}.nii.gz")).dataobj)
+        b = np.asanyarray(nib.load(str(d / "one" / f"g_{key}.nii.gz")).dataobj)
+        np.testing.assert_array_equal(a, b)
+
+
+def test_permutation_test_over_workers_is_identical(cluster):
+    rng = np.random.default_rng(SEED)
+    N, n = 14, 700
+    data = rng.normal(size=(N, n))
+    data[:7, :50] += 1.0
+    design = np.column_stack([np.ones(N), np.r_[np.ones(7), np.zeros(7)], rng.normal(size=N)])  # a nuisance too
+    one = hk.permutation_test(data, design, [0, 1, 0], n_perm=999, seed=3)
+    many = hk.permutation_test(data, design, [0, 1, 0], n_perm=999, seed=3, client=cluster)
+    for name in ("t", "p_uncorrected", "p_fwer", "p_fdr", "max_null"):
+        np.testing.assert_array_equal(getattr(many, name), getattr(one, name))
+    assert many.threshold == one.threshold
+    assert one.max_null.size == 999 and len(set(np.round(one.max_null, 12))) > 900  # real permutations
+    other = hk.permutation_test(data, design, [0, 1, 0], n_perm=999, seed=4, client=cluster)
+    assert not np.array_equal(other.max_null, one.max_null)
+    a, b = data[:7], data[7:]
+    np.testing.assert_array_equal(hk.two_sample_test(a, b, n_perm=200, seed=1, client=cluster).p_fwer,
+                                  hk.two_sample_test(a, b, n_perm=200, seed=1).p_fwer)
