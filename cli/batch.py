@@ -112,20 +112,24 @@ def _inputs(args):
     return inputs, masks if masks is not None else args.mask
 
 
-def _progress_printer(enabled: bool):
-    if not enabled:
+def _progress_printer(verbose: bool, terminal: bool):
+    """``-v``: a line per finished input; on a terminal otherwise: one status line, rewritten in place."""
+    if not verbose and not terminal:
         return None
     state = {"last": 0.0}
 
     def show(p):
-        now = time.perf_counter()
-        if p.remaining and now - state["last"] < 1.0:
-            return
-        state["last"] = now
         eta = "" if not math.isfinite(p.eta) or not p.remaining else f", about {_duration(p.eta)} left"
         skipped = f", {p.skipped} already done" if p.skipped else ""
-        print(f"hksmooth batch: {p.done}/{p.total} done, {p.failed} failed{skipped}, {p.remaining} remaining{eta}",
-              file=sys.stderr, flush=True)
+        text = f"hksmooth batch: {p.done}/{p.total} done, {p.failed} failed{skipped}, {p.remaining} remaining{eta}"
+        if verbose:
+            print(text, file=sys.stderr, flush=True)
+            return
+        now = time.perf_counter()
+        if p.remaining and now - state["last"] < 0.1:
+            return
+        state["last"] = now
+        print("\r" + text + "\033[K", end="" if p.remaining else "\n", file=sys.stderr, flush=True)
 
     return show
 
@@ -184,7 +188,7 @@ def run(args) -> int:
             n_workers=args.workers,
             resume=args.resume,
             force=args.force,
-            progress=_progress_printer(args.verbose > 0 or sys.stderr.isatty()),
+            progress=_progress_printer(args.verbose > 0, sys.stderr.isatty()),
         )
     except KeyboardInterrupt:
         manifest = out_dir / MANIFEST_NAME

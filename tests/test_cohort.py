@@ -55,7 +55,7 @@ def _mask() -> np.ndarray:
 def cluster():
     """A 2-worker LocalCluster on 127.0.0.1 (processes, one thread each), closed after the module."""
     c = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                 dashboard_address=None)
+                                 dashboard_address=":0")
     try:
         client = distributed.Client(c)
         try:
@@ -267,11 +267,27 @@ def _die_mid_write(marker: str):
     nifti.atomic_write = dying
 
 
-def test_worker_killed_mid_write_is_retried_and_no_partial_output(cohort, cluster):
+@contextlib.contextmanager
+def _one_worker_client():
+    c = distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                 dashboard_address=":0")
+    try:
+        with distributed.Client(c) as client:
+            yield client
+    finally:
+        c.close()
+
+
+@pytest.mark.parametrize("workers", [2, 1])
+def test_worker_killed_mid_write_is_retried_and_no_partial_output(cohort, cluster, workers):
+    """Two workers: Dask runs the task again; one worker: the shared object died with it and is sent again."""
     d, mask, subjects = cohort
     marker = d / "died"
-    cluster.run(_die_mid_write, str(marker))
-    summary = hk.smooth_cohort(subjects, d / "out", fwhm=FWHM, mask=mask, client=cluster)
+    with contextlib.ExitStack() as stack:
+        client = cluster if workers == 2 else stack.enter_context(_one_worker_client())
+        client.run(_die_mid_write, str(marker))
+        summary = hk.smooth_cohort(subjects, d / "out", fwhm=FWHM, mask=mask, client=client)
+        client.wait_for_workers(workers, timeout=30)
     assert marker.exists()  # a worker did die
     assert summary.ok and summary.count("done") == 6, [r.message for r in summary]
     m = _mask()
@@ -280,7 +296,6 @@ def test_worker_killed_mid_write_is_retried_and_no_partial_output(cohort, cluste
         got = np.asanyarray(nib.load(str(res)).dataobj)  # complete files: nibabel reads them
         np.testing.assert_allclose(got[m], _reference(data, m, SIGMA), atol=2e-6 * np.abs(data[m]).max())
     assert not [p for p in (d / "out").iterdir() if p.name.startswith(".")]  # the dead worker's temporary is gone
-    cluster.wait_for_workers(2, timeout=30)
 
 
 def test_masks_grouped_by_content_and_surface_eigenbasis_solved_once(tmp_path, cluster, monkeypatch, icosphere):
@@ -453,3 +468,74 @@ def test_permutation_test_over_workers_is_identical(cluster):
     a, b = data[:7], data[7:]
     np.testing.assert_array_equal(hk.two_sample_test(a, b, n_perm=200, seed=1, client=cluster).p_fwer,
                                   hk.two_sample_test(a, b, n_perm=200, seed=1).p_fwer)
+
+
+def test_without_mask_each_subject_is_its_own_domain(cohort, cluster, capsys):
+    """No mask: each image inside its finite nonzero voxels, as ``hksmooth IMAGE`` does."""
+    d, _, subjects = cohort
+    summary = hk.smooth_cohort(subjects[2:4], d / "out", fwhm=FWHM, client=cluster)
+    assert summary.ok and "mask=own" in summary[0].options
+    for src, row in zip(subjects[2:4], summary):
+        code, _, err = run_cli([src, "--fwhm", FWHM, "-o", d / f"single_{src.name}"], capsys)
+        assert code == 0, err
+        np.testing.assert_allclose(np.asanyarray(nib.load(row.output).dataobj),
+                                   np.asanyarray(nib.load(str(d / f"single_{src.name}")).dataobj), atol=1e-6,
+                                   equal_nan=True)
+
+
+def test_progress_lines_with_verbose(cohort, capsys):
+    d, mask, subjects = cohort
+    code, _, err = run_cli(["batch", *subjects[:3], "--mask", mask, "--fwhm", FWHM, "-o", d / "out",
+                            "--workers", 1, "-v"], capsys)
+    assert code == 0, err
+    assert "local Dask cluster" in err
+    last = [ln for ln in err.splitlines() if ln.startswith("hksmooth batch: 3/3 done")]
+    assert last == ["hksmooth batch: 3/3 done, 0 failed, 0 remaining"]
+
+
+def test_ctrl_c_stops_the_cluster_and_leaves_the_manifest(cohort):
+    """SIGINT to ``hksmooth batch`` while one input (a FIFO nobody writes) can never be read."""
+    import threading
+
+    import psutil
+
+    d, mask, subjects = cohort
+    fifo = d / "sub-99.nii.gz"
+    os.mkfifo(fifo)
+    cmd = [sys.executable, "-m", "hksmooth_cli", "batch", *map(str, subjects), str(fifo), "--mask", str(mask),
+           "--fwhm", str(FWHM), "-o", str(d / "out"), "--workers", "2", "-v"]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=dict(os.environ, OPENBLAS_NUM_THREADS="1"))
+    lines = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)
+    reader.start()
+    children = []
+    try:
+        deadline = time.monotonic() + 60
+        while not any(" done, " in ln for ln in lines) and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        assert any(" done, " in ln for ln in lines), "".join(lines)[-3000:]
+        children = psutil.Process(proc.pid).children(recursive=True)
+        assert children  # the local cluster's workers
+        proc.send_signal(2)  # SIGINT, as Ctrl-C
+        time.sleep(0.2)
+        with contextlib.suppress(OSError):  # let the worker blocked on the FIFO go, so it stops at once
+            os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
+        assert proc.wait(timeout=60) == 130
+        reader.join(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    text = "".join(lines)
+    assert "interrupted; the cluster is stopped" in text and "--resume" in text
+    gone, alive = psutil.wait_procs(children, timeout=30)
+    assert not alive, alive
+    rows = {Path(r.input).name: r for r in read_manifest(d / "out" / MANIFEST_NAME)}
+    assert rows[fifo.name].status == "pending" and "interrupted" in rows[fifo.name].message
+    done = [r for r in rows.values() if r.status == "done"]
+    assert done and all(Path(r.output).exists() for r in done)
+    assert {r.status for r in rows.values()} <= {"done", "pending"}
+    for r in rows.values():  # a task already running when cancelled may finish: its output is whole
+        if Path(r.output).exists():
+            assert np.asanyarray(nib.load(r.output).dataobj).shape == _mask().shape
+    assert not [p for p in (d / "out").iterdir() if p.name.startswith(".")]

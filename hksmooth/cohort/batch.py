@@ -64,6 +64,9 @@ logger = logging.getLogger(__name__)
 MANIFEST_FLUSH_SECONDS = 1.0
 #: times Dask runs a task again after an error raised out of it (a dead worker is retried anyway)
 TASK_RETRIES = 1
+#: times a subject is submitted in all when its worker died with the only copies of the shared
+#: object (a one-worker cluster): the object is sent again and the subject resubmitted
+TASK_ATTEMPTS = 3
 _GLOB_CHARS = set("*?[")
 
 
@@ -152,31 +155,23 @@ def _output_paths(inputs, out_dir: Path, tag: str, surface: bool):
 
 # ---------------------------------------------------------- shared objects
 class _VolumeWork:
-    """Smooths NIfTI files on one mask with a prebuilt :class:`ImageSmoother` (sent to the workers once)."""
+    """Smooths NIfTI files on one mask with a prebuilt :class:`ImageSmoother` (sent to the workers once).
 
-    def __init__(self, smoother: ImageSmoother):
+    Without a smoother, each image is smoothed inside its own finite nonzero
+    voxels by :func:`smooth_image` with ``options`` (no mask: nothing to share).
+    """
+
+    def __init__(self, smoother: ImageSmoother | None = None, options: dict | None = None):
         self.smoother = smoother
+        self.options = options
 
     def smooth_file(self, src: Path, out: Path) -> dict:
         img, data = load_nifti(src, what="image")
         try:
-            result = self.smoother.smooth(img, data=data)
-        except InputDataError as exc:
-            raise InputDataError(f"image {src}: {exc}") from None
-        save_nifti(result, out, force=True)
-        return _report_fields(result.hksmooth_report)
-
-
-class _OwnDomainWork:
-    """Smooths each NIfTI file inside its own finite nonzero voxels (no mask: nothing to share)."""
-
-    def __init__(self, options: dict):
-        self.options = options
-
-    def smooth_file(self, src: Path, out: Path) -> dict:
-        img, _ = load_nifti(src, what="image")
-        try:
-            result = smooth_image(img, **self.options)
+            if self.smoother is not None:
+                result = self.smoother.smooth(img, data=data)
+            else:
+                result = smooth_image(img, **self.options)
         except InputDataError as exc:
             raise InputDataError(f"image {src}: {exc}") from None
         save_nifti(result, out, force=True)
@@ -507,7 +502,7 @@ def smooth_cohort(
             if m is None:
                 key = "own"
                 if key not in works:
-                    works[key] = _OwnDomainWork(dict(image_options, sigma=sigma))
+                    works[key] = _VolumeWork(options=dict(image_options, sigma=sigma))
                     options[key] = _options_text(**volume_opts, mask="own")
                 groups.append(key)
                 continue
@@ -595,19 +590,34 @@ def _run(jobs, groups, works, records, save, progress, client, scheduler, n_work
         for key in sorted({groups[i] for i in jobs}):
             # sent to every worker once; each task names it instead of carrying it
             shared[key] = c.scatter(works[key], broadcast=True, hash=False)
-        futures = {}
-        for i, job in jobs.items():
-            fut = c.submit(run_job, job, shared[groups[i]], key=f"hksmooth-batch-{token}-{i}", pure=False,
-                           retries=TASK_RETRIES)
+        futures, attempts = {}, {}
+
+        def submit(i):
+            attempts[i] = attempts.get(i, 0) + 1
+            fut = c.submit(run_job, jobs[i], shared[groups[i]], key=f"hksmooth-batch-{token}-{i}-{attempts[i]}",
+                           pure=False, retries=TASK_RETRIES)
             futures[fut] = i
+            return fut
+
+        for i in jobs:
+            submit(i)
         last_save = time.perf_counter()
         n_work = 0
         try:
-            for fut in distributed.as_completed(list(futures)):
+            pending = distributed.as_completed(list(futures))
+            for fut in pending:
                 i = futures.pop(fut)
                 try:
                     res = fut.result()
                 except Exception as exc:  # the task itself never raises: a lost worker, a cancelled task
+                    key = groups[i]
+                    if shared[key].status != "finished" and attempts[i] < TASK_ATTEMPTS:
+                        # every worker holding the shared object died: send it again, run the subject again
+                        logger.warning("the workers holding the shared domain were lost; sending it again")
+                        shared[key] = c.scatter(works[key], broadcast=True, hash=False)
+                    if fut.status == "cancelled" and attempts[i] < TASK_ATTEMPTS:
+                        pending.add(submit(i))
+                        continue
                     res = {"status": "failed", "message": f"the worker running it failed ({type(exc).__name__}: "
                                                           f"{exc}); run again with --resume"}
                 records[i] = _merge(records[i], res)

@@ -118,6 +118,11 @@ def cohort_client(client=None, *, scheduler=None, n_workers=None):
             n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=":0",
         )
         own = distributed.Client(cluster)
+        # Ctrl-C on a terminal signals the whole process group: the workers leave it
+        # to this process, which cancels the tasks and stops them in order
+        from .workers import IgnoreInterrupt
+
+        own.register_plugin(IgnoreInterrupt(), name="hksmooth-ignore-sigint")
     try:
         if scheduler is not None:
             try:
