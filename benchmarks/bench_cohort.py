@@ -63,6 +63,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import hksmooth as hk  # noqa: E402
 import hksmooth.smoothing as smoothing  # noqa: E402
+from hksmooth.cohort import cohort_client  # noqa: E402
 from hksmooth.io import load_nifti, load_surface, load_vertex_data, save_nifti, save_vertex_data  # noqa: E402
 
 TARGETS = {"volume_throughput_ratio": 1.7, "surface_eigen_solves": 1}
@@ -191,10 +192,9 @@ def main(argv=None):
         res["volume"]["method"] = out.hksmooth_report.method
 
         t0 = time.perf_counter()
-        cluster = distributed.LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
-                                           host="127.0.0.1", dashboard_address=":0")
-        client = distributed.Client(cluster)
-        try:
+        # the local cluster that smooth_cohort (hksmooth batch) starts by default, held open here so
+        # that its start is timed apart and its workers can be asked for their memory
+        with cohort_client(n_workers=args.workers) as client:
             res["cluster_start_s"] = round(time.perf_counter() - t0, 3)
             client.run(_install_solve_counter)
             base_rss = client.run(_peak_rss_mb)
@@ -279,9 +279,6 @@ def main(argv=None):
                     "worker_peak_rss_mb": {w.rsplit(":", 1)[-1]: round(x, 1)
                                            for w, x in client.run(_peak_rss_mb).items()},
                 }
-        finally:
-            client.close()
-            cluster.close()
     res["client_peak_rss_mb"] = round(_peak_rss_mb(), 1)
     res["meets"] = {
         "volume_throughput_ratio": res["volume"]["throughput_ratio"] >= TARGETS["volume_throughput_ratio"],

@@ -114,9 +114,15 @@ def cohort_client(client=None, *, scheduler=None, n_workers=None):
         if n < 1:
             raise InputDataError(f"n_workers must be at least 1, got {n_workers}")
         logger.info("starting a local Dask cluster of %d worker(s)", n, extra={"progress": True})
-        cluster = distributed.LocalCluster(
-            n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=":0",
-        )
+        import dask
+
+        # the statistical profiler samples every worker thread each 10 ms: CPU that a
+        # batch of short tasks on a busy machine does not spare (the dashboard keeps its
+        # other pages)
+        with dask.config.set({"distributed.worker.profile.enabled": False}):
+            cluster = distributed.LocalCluster(
+                n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=":0",
+            )
         own = distributed.Client(cluster)
         # Ctrl-C on a terminal signals the whole process group: the workers leave it
         # to this process, which cancels the tasks and stops them in order
