@@ -363,7 +363,7 @@ def test_usage_errors_write_nothing(cohort, capsys):
     assert sorted(p.name for p in (d / "o5").iterdir()) == [clash.name]
 
 
-def test_input_list_file(cohort, cluster):
+def test_input_list_file(cohort, cluster, capsys):
     d, mask, subjects = cohort
     listing = d / "subjects.txt"
     listing.write_text("# cohort\n" + "\n".join(f"{s.name}\t{mask.name}" for s in subjects[:3]) + "\n\n")
@@ -371,6 +371,13 @@ def test_input_list_file(cohort, cluster):
     assert inputs == subjects[:3] and masks == [mask] * 3
     summary = hk.smooth_cohort(inputs, d / "out", fwhm=FWHM, mask=masks, client=cluster)
     assert summary.count("done") == 3
+    # the same list on the command line, on the fixture's cluster by its address
+    code, out, err = run_cli(["batch", "--list", listing, "--fwhm", FWHM, "-o", d / "cli", "--scheduler",
+                              cluster.scheduler.address], capsys)
+    assert code == 0, err
+    for row, res in zip(summary, _batch_outputs(d / "cli", subjects[:3])):
+        np.testing.assert_array_equal(np.asanyarray(nib.load(str(res)).dataobj),
+                                      np.asanyarray(nib.load(row.output).dataobj))
 
 
 # ---------------------------------------------------- a cluster by address
