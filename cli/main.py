@@ -28,7 +28,15 @@ import numpy as np
 
 import hksmooth
 from hksmooth.errors import HKSmoothError, MaskError
-from hksmooth.io import check_output_path, load_nifti, nifti_suffix, record_outputs, save_nifti, write_all_or_none
+from hksmooth.io import (
+    check_output_path,
+    load_nifti,
+    nifti_output_name,
+    nifti_suffix,
+    record_outputs,
+    save_nifti,
+    write_all_or_none,
+)
 
 __all__ = [
     "main",
@@ -48,7 +56,7 @@ __all__ = [
 SUBCOMMANDS: dict = {}
 
 #: modules of ``hksmooth_cli`` that register subcommands when imported
-SUBCOMMAND_MODULES = ("components", "surface", "hks", "ttest", "retrieval")
+SUBCOMMAND_MODULES = ("components", "surface", "hks", "ttest", "retrieval", "batch")
 
 EXIT_OK, EXIT_INTERNAL, EXIT_USAGE = 0, 1, 2
 
@@ -276,13 +284,6 @@ def _smooth_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _default_output(image: Path, tag: str) -> Path:
-    """``STEM_hksmooth-TAG.nii[.gz]`` in the current directory (never beside an input that may be read-only)."""
-    suffix = nifti_suffix(image) or ".nii.gz"
-    stem = image.name[: len(image.name) - len(suffix)] if nifti_suffix(image) else image.stem
-    return Path(f"{stem}_hksmooth-{tag}{suffix}")
-
-
 def _progress_only(record: logging.LogRecord) -> bool:
     """Without -v: warnings, plus the library's announcements of slow stages."""
     return record.levelno >= logging.WARNING or bool(getattr(record, "progress", False))
@@ -330,7 +331,7 @@ def _run_smooth(args) -> int:
     if args.mask:
         mask, _ = load_nifti(args.mask, what="mask")
     tag = f"sigma{args.sigma:g}" if args.sigma is not None else f"fwhm{args.fwhm:g}"
-    out = Path(args.output) if args.output else _default_output(image, tag)
+    out = Path(args.output) if args.output else nifti_output_name(image, tag)
     if not nifti_suffix(out):
         raise UsageError(f"hksmooth: output {out}: name must end in .nii or .nii.gz")
     inputs = [image] + ([Path(args.mask)] if args.mask else [])

@@ -59,6 +59,7 @@ from .analysis.variance import (
     variance_filtration,
     variance_reduction_ratio,
 )
+from .cohort import CohortRecord, CohortSummary, smooth_cohort
 from .domains import Domain, GraphDomain, Operators, SurfaceDomain, TetDomain, VoxelDomain, VoxelGrid
 from .domains.meshcheck import MeshError, MeshReport, MeshWarning, check_mesh, orient_faces, repair_mesh
 from .errors import (
@@ -69,9 +70,9 @@ from .errors import (
     MemoryBudgetError,
 )
 from .heat import fwhm_to_sigma, heat_kernel, heat_kernel_diagonal, heat_trace, sigma_to_fwhm
-from .image import smooth_image
+from .image import ImageSmoother, smooth_image
 from .qc import report
-from .smoothing import heat_kernel_smooth
+from .smoothing import HeatSmoother, heat_kernel_smooth
 from .solvers.eigen import Eigenbasis, compute_eigenbasis, estimate_n_modes, weyl_count
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
@@ -111,8 +112,13 @@ __all__ = [
     "estimate_n_modes",
     "weyl_count",
     "heat_kernel_smooth",
+    "HeatSmoother",
     "smooth_image",
     "report",
+    "ImageSmoother",
+    "smooth_cohort",
+    "CohortSummary",
+    "CohortRecord",
     "heat_kernel",
     "heat_kernel_diagonal",
     "heat_trace",

@@ -88,7 +88,12 @@ def test_volume_report_has_every_section_and_the_provenance_of_the_run(vessel_ru
     assert int(method["connected pieces"]) == 7 and int(method["mask voxels"]) == 5712
     assert float(method["FWHM = 4 sqrt(sigma ln 2) (mm)"]) == pytest.approx(hk.sigma_to_fwhm(4.0), rel=1e-3)
     stages = [row[0] for row in page.table("timings-table")[1:]]
-    assert stages[:2] == ["domain and operators", "smoothing"]
+    # the run's stages in pipeline order (the exact method's operator, when built, before the
+    # smoothing), then the report's own
+    run = [s for s in stages if not s.startswith("report:")]
+    assert run[0] == "domain and operators" and run[-1] == "smoothing"
+    assert set(run) <= {"domain and operators", "heat operator of the exact method", "smoothing"}
+    assert stages[: len(run)] == run
     # the smoothness table compares the estimate with the request, per image axis
     header, *rows = page.table("smoothness-table")
     assert header[1:4] == ["FWHM along i (mm)", "FWHM along j (mm)", "FWHM along k (mm)"]

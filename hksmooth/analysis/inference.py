@@ -31,6 +31,8 @@ __all__ = [
     "PermutationResult",
     "PermutationPlan",
     "plan_permutations",
+    "NullModel",
+    "null_maxima",
     "fdr_bh",
 ]
 
@@ -38,6 +40,9 @@ logger = logging.getLogger(__name__)
 
 #: bytes of temporaries allowed per block of the permutations
 _BLOCK_BYTES = 32 * 1024**2
+#: at most this many permutations per block: the unit of work sent to a worker
+#: with ``client=`` (the blocks, hence the results, are the same without one)
+PERMUTATION_BLOCK = 128
 
 
 # ------------------------------------------------------------ group tests
@@ -414,6 +419,7 @@ def permutation_test(
     seed: int = 0,
     tail: str = "two-sided",
     alpha: float = 0.05,
+    client=None,
 ) -> PermutationResult:
     """GLM contrast t-map with permutation max-statistic FWER and BH FDR.
 
@@ -443,6 +449,12 @@ def permutation_test(
     tail : {'two-sided', 'greater', 'less'}
     alpha : float
         Level for :attr:`PermutationResult.threshold` and ``significant``.
+    client : distributed.Client, optional
+        Spread the permutations over this Dask cluster's workers: the
+        residuals are sent to each worker once and each task computes the
+        maxima of one block of permutations.  The permutations are drawn
+        here, from ``seed``, in the same blocks as without a client, so the
+        result is identical to the single-process run.
 
     Returns
     -------
@@ -460,14 +472,14 @@ def permutation_test(
     Y = _check_group_data(data, "data", min_rows=2)
     X, c, pinv, df = _check_design(design, contrast, Y.shape[0])
     plan = plan_permutations(n_perm, n_subjects=Y.shape[0])
-    return _run_permutations(Y, X, c, pinv, df, plan, seed=seed, tail=tail, alpha=alpha)
+    return _run_permutations(Y, X, c, pinv, df, plan, seed=seed, tail=tail, alpha=alpha, client=client)
 
 
 #: seed of the generic probe data that find the labellings equivalent to the observed one
 _PROBE_SEED = 20240917
 
 
-def _run_permutations(Y, X, c, pinv, df, plan, *, seed, tail, alpha, group_sizes=None) -> PermutationResult:
+def _run_permutations(Y, X, c, pinv, df, plan, *, seed, tail, alpha, group_sizes=None, client=None) -> PermutationResult:
     N, n = Y.shape
     t0 = time.perf_counter()
     if plan.exact:
@@ -502,26 +514,22 @@ def _run_permutations(Y, X, c, pinv, df, plan, *, seed, tail, alpha, group_sizes
     r1 = W.shape[0]
     n_cols = Y.shape[1]
     n_null = plan.n_null
+    model = NullModel(W=W, Rz=Rz, base_effect=base_effect, total=total, df=df, q=q, tail=tail, n_points=n)
     rng = np.random.default_rng(seed)
-    batch = int(max(1, min(max(n_null, 1), _BLOCK_BYTES // (8 * r1 * n_cols))))
-    max_null = np.empty(n_null)
-    n_equivalent = 1  # the observed labelling
-    done = 0
-    for perms in _labellings(plan, N, group_sizes, rng, batch):
-        b = perms.shape[0]
-        inv = np.argsort(perms, axis=1)
-        WP = W[:, inv].transpose(1, 0, 2).reshape(b * r1, N)  # rows of W P, permutation by permutation
-        prod = (WP @ Rz).reshape(b, r1, n_cols)
-        eff = prod[:, 0] + base_effect  # (b, n_cols)
-        fitted = prod[:, 1:]
-        rss = np.maximum(total - np.einsum("brj,brj->bj", fitted, fitted), 0.0)
-        t_b, _ = _t_from(eff, rss, df, q)
-        s_b = _stat(t_b, tail)
-        max_null[done : done + b] = s_b[:, :n].max(axis=1)
-        if plan.exact:
-            same = np.abs(s_b[:, n:] - stat_probe) <= 1e-9 * np.maximum(1.0, np.abs(stat_probe))
-            n_equivalent += int(np.sum(same.all(axis=1)))
-        done += b
+    # the same blocks with or without a client: the result does not depend on where they run
+    batch = int(max(1, min(max(n_null, 1), _BLOCK_BYTES // (8 * r1 * n_cols), PERMUTATION_BLOCK)))
+    blocks = _labellings(plan, N, group_sizes, rng, batch)
+    if client is None:
+        parts = [null_maxima(perms, model, probe=stat_probe if plan.exact else None) for perms in blocks]
+    else:
+        shared = client.scatter(model, broadcast=True, hash=False)  # the residuals go to each worker once
+        probe = stat_probe if plan.exact else None
+        futures = [client.submit(null_maxima, perms, shared, probe=probe, pure=False) for perms in blocks]
+        parts = client.gather(futures)
+        logger.info("permutations in %d blocks on %d Dask worker(s)", len(futures),
+                    len(client.scheduler_info().get("workers", {})))
+    max_null = np.concatenate([m for m, _ in parts]) if parts else np.empty(0)
+    n_equivalent = 1 + sum(e for _, e in parts)  # the observed labelling and those equivalent to it
     # p_fwer(p) = (1 + #{b : max_b >= stat(p)}) / (n_perm + 1)
     # ties (a relabelling equivalent to the observed one gives the same
     # statistic up to rounding) count as exceedances
@@ -568,7 +576,83 @@ def _run_permutations(Y, X, c, pinv, df, plan, *, seed, tail, alpha, group_sizes
     )
 
 
-def two_sample_test(a, b, *, n_perm: int = 1000, seed: int = 0, tail: str = "two-sided", alpha: float = 0.05):
+@dataclass(frozen=True, eq=False)
+class NullModel:
+    """What each permutation of :func:`permutation_test` needs (sent once to each Dask worker).
+
+    For a permutation ``P`` the refitted data are ``Yz + P Rz``: the effect is
+    ``u P Rz + u Yz`` and the residual sum of squares
+    ``||Rz||^2 - ||Q.T P Rz||^2``, one product of ``W P = [u; Q.T] P`` with ``Rz``.
+
+    Attributes
+    ----------
+    W : ndarray, shape (r + 1, N)
+        ``[u; Q.T]``: the effect row and an orthonormal basis of the design.
+    Rz : ndarray, shape (N, n)
+        Residuals of the nuisance model (permuted).
+    base_effect : ndarray, shape (n,)
+        ``u Yz``.
+    total : ndarray, shape (n,)
+        ``||Rz||^2`` per point.
+    df : int
+    q : float
+        ``c.T (X.T X)^+ c``.
+    tail : str
+    n_points : int
+        Columns of ``Rz`` that are data; the rest (exact tests) are probe
+        columns that find the labellings equivalent to the observed one.
+    """
+
+    W: np.ndarray
+    Rz: np.ndarray
+    base_effect: np.ndarray
+    total: np.ndarray
+    df: int
+    q: float
+    tail: str
+    n_points: int = -1
+
+
+def null_maxima(perms, model: NullModel, *, probe=None):
+    """Maximum statistic over the data points of each permutation in a block.
+
+    Parameters
+    ----------
+    perms : ndarray of int, shape (b, N)
+        One permutation of the subjects per row.
+    model : NullModel
+    probe : ndarray, optional
+        The observed statistics of the probe columns (exact tests).
+
+    Returns
+    -------
+    maxima : ndarray, shape (b,)
+    n_equivalent : int
+        Permutations of the block whose probe statistics equal ``probe``
+        (labellings equivalent to the observed one); 0 without a probe.
+    """
+    b, N = perms.shape
+    W = model.W
+    n_cols = model.Rz.shape[1]
+    n = n_cols if model.n_points < 0 else model.n_points
+    r1 = W.shape[0]
+    inv = np.argsort(perms, axis=1)
+    WP = W[:, inv].transpose(1, 0, 2).reshape(b * r1, N)  # rows of W P, permutation by permutation
+    prod = (WP @ model.Rz).reshape(b, r1, n_cols)
+    eff = prod[:, 0] + model.base_effect  # (b, n_cols)
+    fitted = prod[:, 1:]
+    rss = np.maximum(model.total - np.einsum("brj,brj->bj", fitted, fitted), 0.0)
+    t_b, _ = _t_from(eff, rss, model.df, model.q)
+    s_b = _stat(t_b, model.tail)
+    n_equivalent = 0
+    if probe is not None:
+        same = np.abs(s_b[:, n:] - probe) <= 1e-9 * np.maximum(1.0, np.abs(probe))
+        n_equivalent = int(np.sum(same.all(axis=1)))
+    return s_b[:, :n].max(axis=1), n_equivalent
+
+
+def two_sample_test(a, b, *, n_perm: int = 1000, seed: int = 0, tail: str = "two-sided", alpha: float = 0.05,
+                    client=None):
     """Two-sample t-map (A minus B) with permutation FWER and BH FDR p-values.
 
     The design is the two group indicators with contrast ``(1, -1)``; the t
@@ -583,7 +667,7 @@ def two_sample_test(a, b, *, n_perm: int = 1000, seed: int = 0, tail: str = "two
     ----------
     a : array_like, shape (N_a, n), ``N_a >= 2``
     b : array_like, shape (N_b, n), ``N_b >= 2``
-    n_perm, seed, tail, alpha
+    n_perm, seed, tail, alpha, client
         As in :func:`permutation_test`.
 
     Returns
@@ -602,7 +686,8 @@ def two_sample_test(a, b, *, n_perm: int = 1000, seed: int = 0, tail: str = "two
     Y = np.vstack([A, B])
     X, c, pinv, df = _check_design(X, [1.0, -1.0], na + nb)
     plan = plan_permutations(n_perm, n_subjects=na + nb, group_sizes=(na, nb))
-    return _run_permutations(Y, X, c, pinv, df, plan, seed=seed, tail=tail, alpha=alpha, group_sizes=(na, nb))
+    return _run_permutations(Y, X, c, pinv, df, plan, seed=seed, tail=tail, alpha=alpha, group_sizes=(na, nb),
+                             client=client)
 
 
 def fdr_bh(p_values) -> np.ndarray:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import errno
+import hashlib
 import logging
 import os
 import tempfile
@@ -26,6 +27,8 @@ __all__ = [
     "atomic_write",
     "write_all_or_none",
     "record_outputs",
+    "file_sha256",
+    "temporary_files",
     "has_suffix",
     "meta_strings",
     "output_suffix",
@@ -153,8 +156,7 @@ def _already_exists(out: Path) -> OutputFileError:
 def _write_temporary(out: Path, write, suffix: str) -> str:
     """``write(tmp)`` into a new hidden file beside ``out``; the file is removed if ``write`` fails."""
     parent = out.parent if str(out.parent) else Path(".")
-    # the temporary name must fit the file system's limit whenever the output name does
-    prefix = f".{out.name[:64]}."
+    prefix = _temporary_prefix(out)
     try:
         fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=f".tmp{suffix}", dir=parent)
     except OSError as exc:
@@ -210,6 +212,20 @@ def _committed(out: Path) -> None:
     for written in _RECORDERS.get():
         written.append(out)
     logger.info("wrote %s", out)
+
+
+def _temporary_prefix(out: Path) -> str:
+    # the temporary name must fit the file system's limit whenever the output name does
+    return f".{out.name[:64]}."
+
+
+def temporary_files(path) -> list:
+    """The temporary files :func:`atomic_write` may have left beside ``path`` (a killed writer)."""
+    import glob
+
+    out = Path(path)
+    pattern = os.path.join(glob.escape(str(out.parent)), glob.escape(_temporary_prefix(out)) + "*.tmp*")
+    return sorted(glob.glob(pattern))
 
 
 def atomic_write(path, write, *, suffix: str = "", force: bool = False) -> Path:
@@ -332,6 +348,27 @@ def record_outputs():
         yield written
     finally:
         _RECORDERS.reset(token)
+def file_sha256(path, *, what: str = "input") -> str:
+    """SHA-256 (hex) of a file's bytes.
+
+    Raises
+    ------
+    InputFileError
+        The file is missing, a directory or unreadable.
+    """
+    p = Path(path)
+    h = hashlib.sha256()
+    try:
+        with open(p, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    except FileNotFoundError:
+        raise InputFileError(f"{what} {p}: no such file; check the path") from None
+    except IsADirectoryError:
+        raise InputFileError(f"{what} {p}: is a directory, not a file") from None
+    except OSError as exc:
+        raise InputFileError(f"{what} {p}: cannot be read ({exc.strerror})") from None
+    return h.hexdigest()
 
 
 def has_suffix(path, suffixes) -> str:

@@ -13,7 +13,7 @@ import numpy as np
 
 from .files import InputFileError, OutputFileError, atomic_write, check_input_path
 
-__all__ = ["NIFTI_SUFFIXES", "nifti_suffix", "load_nifti", "save_nifti", "verify_gzip"]
+__all__ = ["NIFTI_SUFFIXES", "nifti_suffix", "nifti_output_name", "load_nifti", "save_nifti", "verify_gzip"]
 
 logger = logging.getLogger(__name__)
 
@@ -32,6 +32,18 @@ def nifti_suffix(path) -> str:
 def _one_line(exc) -> str:
     """An exception's message on one line (nibabel's messages may span several)."""
     return " ".join(str(exc).split())
+def nifti_output_name(image, tag: str) -> Path:
+    """The default output file name for ``image``: ``STEM_hksmooth-TAG`` with its NIfTI suffix (default ``.nii.gz``).
+
+    A bare name, without a directory: the command line writes it in the
+    current directory (never beside an input that may sit in a read-only
+    or package folder), a batch in its output directory.  ``tag`` names the
+    bandwidth, e.g. ``'fwhm6'`` or ``'sigma0.1'``.
+    """
+    image = Path(image)
+    suffix = nifti_suffix(image) or ".nii.gz"
+    stem = image.name[: len(image.name) - len(suffix)] if nifti_suffix(image) else image.stem
+    return Path(f"{stem}_hksmooth-{tag}{suffix}")
 
 
 def verify_gzip(p: Path, what: str):

@@ -32,6 +32,8 @@ __all__ = [
     "VERTEX_OUTPUT_SUFFIXES",
     "SURFACE_OUTPUT_SUFFIXES",
     "check_output_columns",
+    "vertex_output_name",
+    "freesurfer_style_name",
 ]
 
 logger = logging.getLogger(__name__)
@@ -538,7 +540,7 @@ def save_vertex_data(
     import nibabel as nib
 
     out = Path(path)
-    fs = _freesurfer_name(out)
+    fs = freesurfer_style_name(out)
     suffix = "" if fs else output_suffix(out, VERTEX_OUTPUT_SUFFIXES, "per-vertex data")
     refuse_existing(out, force)
     a, names = _columns(values, names)
@@ -605,18 +607,11 @@ def check_output_columns(path, n_columns: int):
     the other per-vertex formats hold any number.
     """
     out = Path(path)
-    if _freesurfer_name(out) and int(n_columns) != 1:
+    if freesurfer_style_name(out) and int(n_columns) != 1:
         raise OutputFileError(
             f"output {out}: a FreeSurfer morphometry file holds one signal, got {int(n_columns)}; "
             "write .func.gii, .npy or .csv instead"
         )
-
-
-def _freesurfer_name(path) -> bool:
-    name = _lower_name(path)
-    return (name.startswith("lh.") or name.startswith("rh.")) and not has_suffix(
-        path, SURFACE_OUTPUT_SUFFIXES + VERTEX_OUTPUT_SUFFIXES
-    )
 
 
 def save_surface(path, vertices, faces, *, meta=None, point_data=None, force: bool = False) -> Path:
@@ -646,7 +641,7 @@ def save_surface(path, vertices, faces, *, meta=None, point_data=None, force: bo
     import nibabel as nib
 
     out = Path(path)
-    fs = _freesurfer_name(out)
+    fs = freesurfer_style_name(out)
     suffix = "" if fs else output_suffix(out, SURFACE_OUTPUT_SUFFIXES, "a surface")
     refuse_existing(out, force)
     v = np.asarray(vertices, dtype=float)
@@ -678,3 +673,54 @@ def save_surface(path, vertices, faces, *, meta=None, point_data=None, force: bo
 
 
 #: suffixes of tetrahedral-mesh outputs (pyvista / VTK unstructured grids)
+
+
+# ======================================================================
+# Output names
+# ======================================================================
+_COMPOUND = (".func.gii", ".shape.gii", ".surf.gii", ".label.gii", ".gii.gz", ".gii")
+
+
+def _split_name(path: Path):
+    """``(stem, suffix)`` keeping compound suffixes such as ``.func.gii`` together."""
+    name = path.name
+    low = name.lower()
+    for s in _COMPOUND + PYVISTA_SUFFIXES + tuple(VERTEX_OUTPUT_SUFFIXES):
+        if low.endswith(s):
+            return name[: len(name) - len(s)], name[len(name) - len(s):]
+    return name, ""
+
+
+def freesurfer_style_name(path: Path) -> bool:
+    """Whether a file name is FreeSurfer style: ``lh.*`` / ``rh.*`` with no known suffix."""
+    path = Path(path)
+    low = path.name.lower()
+    return low.startswith(("lh.", "rh.")) and not _split_name(path)[1]
+
+
+def vertex_output_name(source: Path, tag: str, *, surface: bool) -> Path:
+    """The default output file name for ``source``: ``STEM_hksmooth-TAG`` plus a writable suffix.
+
+    A bare name, without a directory (the command line writes it in the
+    current directory, a batch in its output directory).
+
+    ``surface=True`` for a smoothed mesh (a surface format), else per-vertex
+    data (GIfTI func by default); FreeSurfer-style names (``lh.thickness``)
+    get the tag appended.
+    """
+    source = Path(source)
+    stem, suffix = _split_name(source)
+    low = suffix.lower()
+    if freesurfer_style_name(source):
+        return Path(f"{source.name}_hksmooth-{tag}")
+    if surface:
+        if low == ".gii.gz" or low.endswith(".gii"):
+            low = ".surf.gii"
+        elif low not in PYVISTA_SUFFIXES:
+            low = ".surf.gii"
+    else:
+        if low in (".gii.gz", ".surf.gii", ".label.gii", ".gii"):
+            low = ".func.gii"
+        elif not low or not any(low.endswith(s) for s in VERTEX_OUTPUT_SUFFIXES):
+            low = ".func.gii"
+    return Path(f"{stem}_hksmooth-{tag}{low}")
