@@ -32,6 +32,7 @@ from ..domains import Domain
 from ..errors import ConvergenceError, InputDataError, MemoryBudgetError
 from ..validation import check_bc, check_lumped, check_positive_int, check_sigma, check_sigmas, check_tol
 from .factor import factorize, inertia_count
+from .krylov import block_fits, block_krylov_schur
 
 __all__ = [
     "Eigenbasis",
@@ -306,31 +307,57 @@ def check_memory(n_points: int, k: int, budget: int, *, sigma=None, dense_unknow
         )
 
 
+#: columns per chunk of the Rayleigh-Ritz and residual products (bounds their workspace)
+_COLUMN_CHUNK = 32
+
+
+def _column_chunks(k):
+    return [(c0, min(k, c0 + _COLUMN_CHUNK)) for c0 in range(0, k, _COLUMN_CHUNK)]
+
+
 def _rayleigh_ritz(C, A, V):
-    """A-orthonormal Ritz pairs of the pencil (C, A) on the span of ``V``."""
-    CV = C @ V
-    AV = A @ V
-    Cs = V.T @ CV
-    As = V.T @ AV
+    """A-orthonormal Ritz pairs of the pencil (C, A) on the span of ``V``.
+
+    The products ``C V`` and ``A V`` are formed a few columns at a time and
+    ``V`` is rotated in place (row chunks) when it owns its memory, so the
+    workspace stays far below one more ``n x k`` array.
+    """
+    k = V.shape[1]
+    Cs = np.empty((k, k))
+    As = np.empty((k, k))
+    for c0, c1 in _column_chunks(k):
+        Vc = V[:, c0:c1]
+        Cs[:, c0:c1] = V.T @ (C @ Vc)
+        As[:, c0:c1] = V.T @ (A @ Vc)
     Cs = 0.5 * (Cs + Cs.T)
     As = 0.5 * (As + As.T)
     lam, Q = la.eigh(Cs, As)
-    return lam, V @ Q
+    if not V.flags.writeable:
+        return lam, V @ Q
+    rows = max(1, (1 << 21) // max(k, 1))
+    for r0 in range(0, V.shape[0], rows):
+        V[r0:r0 + rows] = V[r0:r0 + rows] @ Q
+    return lam, V
 
 
 def _residuals(C, A, lam, V, normC, normA):
-    R = C @ V - (A @ V) * lam
+    num = np.empty(V.shape[1])
+    for c0, c1 in _column_chunks(V.shape[1]):
+        Vc = V[:, c0:c1]
+        num[c0:c1] = np.linalg.norm(C @ Vc - (A @ Vc) * lam[c0:c1], axis=0)
     denom = (normC + np.abs(lam) * normA) * np.linalg.norm(V, axis=0)
-    num = np.linalg.norm(R, axis=0)
     # denom is 0 only when C = 0 and lambda = 0, where R = 0 exactly
     return np.divide(num, denom, out=np.zeros_like(num), where=denom > 0)
 
 
 def _fix_signs(V):
-    """Deterministic signs: the entry of largest magnitude of each column is positive."""
+    """Deterministic signs: the entry of largest magnitude of each column is positive (in place when possible)."""
     idx = np.argmax(np.abs(V), axis=0)
     signs = np.sign(V[idx, np.arange(V.shape[1])])
     signs[signs == 0] = 1.0
+    if V.flags.writeable:
+        V *= signs
+        return V
     return V * signs
 
 
@@ -341,13 +368,28 @@ def _solve_dense(C, A, k):
     return lam, V
 
 
-def _solve_sparse(C, A, k, *, shift, backend, timings):
+#: sparse solvers of :func:`compute_eigenbasis`
+SOLVERS = ("auto", "block", "lanczos")
+#: ``solver='auto'``: the block Krylov-Schur solver from this many computed pairs on, ARPACK below
+BLOCK_MIN_MODES = 48
+
+
+def _solve_sparse(C, A, k, *, shift, backend, timings, solver="lanczos", lumped=False):
     n = C.shape[0]
     t0 = time.perf_counter()
     M = (C + shift * A).tocsr()
     solve, used = factorize(M, backend)
     timings["factorisation"] = time.perf_counter() - t0
     logger.info("factorised C + %.3g A (%d unknowns) with %s in %.3f s", shift, n, used, timings["factorisation"])
+    if solver == "block":
+        t0 = time.perf_counter()
+        parts = {}
+        lam, V, n_solves = block_krylov_schur(C, A, k, solve=solve, shift=shift, timings=parts,
+                                              a_diag=A.diagonal() if lumped else None)
+        timings["eigensolve"] = time.perf_counter() - t0
+        logger.info("block Krylov-Schur: %d pairs, %d solves (%s)", k, n_solves,
+                    ", ".join(f"{key} {val:.2f} s" for key, val in parts.items()))
+        return lam, V, used
     op = spla.LinearOperator((n, n), matvec=solve, matmat=solve, dtype=float)
     v0 = np.random.default_rng(0).standard_normal(n)
     t0 = time.perf_counter()
@@ -378,6 +420,7 @@ def compute_eigenbasis(
     cache_dir=None,
     low_modes: bool = False,
     verify: bool = True,
+    solver: str = "auto",
 ) -> Eigenbasis:
     """Compute the first eigenpairs of ``C psi = lambda A psi`` on a domain.
 
@@ -401,8 +444,10 @@ def compute_eigenbasis(
         Bytes allowed for the solve (default :func:`default_memory_budget`):
         the eigenfunctions, and for the dense solver dense ``C``, ``A`` and
         its workspace.
-    factorization : {'auto', 'cholespy', 'superlu'}
-        Sparse factorisation for shift-invert.
+    factorization : {'auto', 'pardiso', 'cholespy', 'superlu'}
+        Sparse factorisation for shift-invert (``'auto'``: the first
+        installed of PARDISO, cholespy, SuperLU; see
+        :mod:`hksmooth.solvers.factor`).
     dense : bool, optional
         Force (True) or forbid (False) the dense solver; default by size.
     cache : bool
@@ -424,6 +469,15 @@ def compute_eigenbasis(
         cut-off by an inertia (one more sparse factorisation) and raise
         :class:`ConvergenceError` if the solver missed any
         (:attr:`Eigenbasis.inertia`).
+    solver : {'auto', 'block', 'lanczos'}
+        Sparse eigen-solver: ``'block'``, thick-restart block Lanczos
+        (:func:`hksmooth.solvers.krylov.block_krylov_schur`: multi-vector
+        solves, BLAS-3 orthogonalisation, in-place restarts; several times
+        faster than ARPACK for hundreds of modes), or ``'lanczos'``, ARPACK's
+        shift-invert Lanczos (:func:`scipy.sparse.linalg.eigsh`, the
+        reference).  ``'auto'``: block from :data:`BLOCK_MIN_MODES` computed
+        pairs on.  Both feed the same Rayleigh-Ritz refinement, residual
+        guard and inertia check.
 
     Returns
     -------
@@ -442,6 +496,8 @@ def compute_eigenbasis(
     bc = check_bc(bc)
     lumped = check_lumped(lumped)
     tol = check_tol(tol)
+    if solver not in SOLVERS:
+        raise InputDataError(f"solver must be one of {', '.join(map(repr, SOLVERS))}, got {solver!r}")
     auto = n_eigs is None
     if auto:
         if sigma is None:
@@ -521,7 +577,12 @@ def compute_eigenbasis(
             backend = "dense"
             timings["eigensolve"] = time.perf_counter() - t0
         else:
-            lam, V, backend = _solve_sparse(C, A, k_solve, shift=shift, backend=factorization, timings=timings)
+            kind = solver if solver != "auto" else ("block" if k_solve >= BLOCK_MIN_MODES else "lanczos")
+            if kind == "block" and not block_fits(k_solve, n_free):
+                kind = "lanczos"  # the block basis would not fit: ARPACK handles k close to n
+            lam, V, backend = _solve_sparse(C, A, k_solve, shift=shift, backend=factorization, timings=timings,
+                                            solver=kind, lumped=ops.lumped)
+            backend = f"{kind}/{backend}"
         lam, V = _rayleigh_ritz(C, A, V)
         if low_modes:
             k_keep = lam.size
@@ -556,7 +617,8 @@ def compute_eigenbasis(
         worst = int(np.argmax(res))
         raise ConvergenceError(
             f"eigenpair {worst} (lambda = {lam[worst]:.6g}) has backward error {res[worst]:.2e}, above "
-            f"{RESIDUAL_TOL:g}: the {backend} solver did not converge; try dense=True or another factorization"
+            f"{RESIDUAL_TOL:g}: the {backend} solver did not converge; try dense=True, solver='lanczos' "
+            "or another factorization"
         )
     inertia = None
     if backend != "dense" and verify and not low_modes and lam_next is not None:

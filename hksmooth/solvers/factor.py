@@ -1,10 +1,25 @@
-"""Sparse factorisations of symmetric positive definite matrices.
+"""Sparse factorisations of symmetric matrices, and inertia counts.
 
-``cholespy`` (a wheel-installable sparse Cholesky; measured faster than
-SuperLU on our masks, see ``benchmarks/bench_eigensolver.py``) or SuperLU.
+Backends:
+
+* ``'pardiso'``: Intel MKL PARDISO through the ``pypardiso`` package (optional:
+  ``pip install hksmooth[pardiso]``), with a nested-dissection (METIS)
+  ordering and a supernodal factorisation.  Measured on the 2 mm MNI152 brain
+  mask (235,375 voxels, one thread): 8.5 s against 151 s for cholespy, whose
+  minimum-degree ordering fills in badly on 3D grids; on a 163,842-vertex
+  surface 1.4 s against 3.2 s (``benchmarks/bench_issue15.py``).  Its
+  symmetric-indefinite mode also gives the inertia of ``C - mu A`` at the cost
+  of one factorisation.
+* ``'cholespy'``: a wheel-installable sparse Cholesky (fast on surfaces).
+* ``'superlu'``: SciPy's SuperLU (always available).
+
+``'auto'`` takes the first installed of pardiso, cholespy, superlu.
 """
 
 from __future__ import annotations
+
+import ctypes
+import logging
 
 import numpy as np
 import scipy.sparse as sp
@@ -12,13 +27,153 @@ import scipy.sparse.linalg as spla
 
 from ..errors import InputDataError
 
-__all__ = ["factorize", "inertia_count", "FACTORIZATIONS"]
+__all__ = ["factorize", "inertia_count", "FACTORIZATIONS", "PardisoFactor", "pardiso_available"]
 
-FACTORIZATIONS = ("auto", "cholespy", "superlu")
+logger = logging.getLogger(__name__)
+
+FACTORIZATIONS = ("auto", "pardiso", "cholespy", "superlu")
+
+_PARDISO_LIB = []  # the loaded mkl_rt pardiso function, once
+
+
+def _pardiso_function():
+    """MKL's ``pardiso`` entry point (located by pypardiso), or raise ImportError."""
+    if _PARDISO_LIB:
+        return _PARDISO_LIB[0]
+    import pypardiso  # optional dependency: ImportError propagates with the hint below
+
+    fn = pypardiso.PyPardisoSolver().libmkl.pardiso
+    i32p = ctypes.POINTER(ctypes.c_int32)
+    fn.argtypes = [ctypes.POINTER(ctypes.c_int64), i32p, i32p, i32p, i32p, i32p, ctypes.c_void_p, i32p, i32p, i32p,
+                   i32p, i32p, i32p, ctypes.c_void_p, ctypes.c_void_p, i32p]
+    fn.restype = None
+    _PARDISO_LIB.append(fn)
+    return fn
+
+
+def pardiso_available() -> bool:
+    """Whether the PARDISO backend can be used (``pypardiso`` and MKL installed)."""
+    try:
+        _pardiso_function()
+    except (ImportError, OSError, AttributeError):
+        return False
+    return True
+
+
+class PardisoFactor:
+    """A PARDISO factorisation of a real symmetric matrix (upper triangle, one-based CSR).
+
+    Parameters
+    ----------
+    M : scipy.sparse matrix, shape (n, n)
+        Symmetric (only the upper triangle is read).
+    definite : bool
+        True: positive definite (Cholesky, ``mtype=2``); False: symmetric
+        indefinite (Bunch-Kaufman ``L D L^T``, ``mtype=-2``), which also
+        gives the inertia.
+
+    Attributes
+    ----------
+    n_positive, n_negative : int
+        Inertia of ``M`` (indefinite mode).
+    n_perturbed : int
+        Pivots PARDISO perturbed (then the inertia is not reliable).
+    """
+
+    def __init__(self, M, *, definite: bool = True):
+        self._fn = _pardiso_function()
+        U = sp.triu(sp.csr_matrix(M), format="csr")
+        U.sum_duplicates()
+        U.sort_indices()
+        self.n = int(U.shape[0])
+        self.mtype = 2 if definite else -2
+        self._data = np.ascontiguousarray(U.data, dtype=np.float64)
+        self._ia = (U.indptr + 1).astype(np.int32)
+        self._ja = (U.indices + 1).astype(np.int32)
+        self._perm = np.zeros(self.n, dtype=np.int32)
+        self._pt = np.zeros(64, dtype=np.int64)
+        iparm = np.zeros(64, dtype=np.int32)
+        iparm[0] = 1  # user-set parameters
+        iparm[1] = 2  # nested dissection (METIS)
+        iparm[7] = 0  # no iterative refinement unless needed
+        iparm[9] = 8 if definite else 13  # pivot perturbation 1e-8 / 1e-13
+        iparm[10] = 0 if definite else 1  # symmetric scaling (indefinite)
+        iparm[12] = 0 if definite else 1  # weighted matching (indefinite)
+        iparm[20] = 1  # Bunch-Kaufman 1x1 and 2x2 pivots
+        iparm[23] = 0
+        iparm[26] = 0
+        iparm[34] = 0  # one-based indices
+        self._iparm = iparm
+        self._alive = False
+        self._call(12, np.zeros(1), 1)
+        self._alive = True
+
+    def _call(self, phase, b, nrhs):
+        x = np.zeros_like(b)
+        err = ctypes.c_int32(0)
+        i32 = ctypes.c_int32
+        i32p = ctypes.POINTER(ctypes.c_int32)
+        self._fn(self._pt.ctypes.data_as(ctypes.POINTER(ctypes.c_int64)), ctypes.byref(i32(1)), ctypes.byref(i32(1)),
+                 ctypes.byref(i32(self.mtype)), ctypes.byref(i32(phase)), ctypes.byref(i32(self.n)),
+                 self._data.ctypes.data, self._ia.ctypes.data_as(i32p), self._ja.ctypes.data_as(i32p),
+                 self._perm.ctypes.data_as(i32p), ctypes.byref(i32(nrhs)), self._iparm.ctypes.data_as(i32p),
+                 ctypes.byref(i32(0)), b.ctypes.data, x.ctypes.data, ctypes.byref(err))
+        if err.value != 0:
+            what = {-2: "not enough memory", -4: "zero pivot (singular matrix)", -3: "reordering failed"}.get(
+                err.value, "error")
+            if err.value == -2:
+                raise MemoryError(f"PARDISO: {what}")
+            raise RuntimeError(f"PARDISO phase {phase}: {what} (code {err.value})")
+        return x
+
+    @property
+    def n_positive(self) -> int:
+        return int(self._iparm[21])
+
+    @property
+    def n_negative(self) -> int:
+        return int(self._iparm[22])
+
+    @property
+    def n_perturbed(self) -> int:
+        return int(self._iparm[13])
+
+    def solve(self, b):
+        """``M^-1 b`` for ``b`` of shape (n,) or (n, m)."""
+        b = np.asarray(b, dtype=np.float64)
+        if b.ndim == 1:
+            return self._call(33, np.ascontiguousarray(b), 1)
+        return self._call(33, np.asfortranarray(b), b.shape[1])
+
+    def __call__(self, b):
+        return self.solve(b)
+
+    def __del__(self):
+        if getattr(self, "_alive", False):
+            self._alive = False
+            try:
+                self._call(-1, np.zeros(1), 1)
+            except Exception:  # pragma: no cover - best effort at interpreter exit
+                pass
 
 
 def factorize(M: sp.csr_matrix, backend: str):
-    """Return ``solve(b)`` for the SPD matrix ``M`` and the backend used."""
+    """Return ``solve(b)`` for the SPD matrix ``M`` and the backend used.
+
+    ``solve`` takes ``b`` of shape ``(n,)`` or ``(n, m)`` (several right-hand
+    sides at once are cheaper per column).
+    """
+    if backend not in FACTORIZATIONS:
+        raise InputDataError(f"factorization must be one of {', '.join(map(repr, FACTORIZATIONS))}, got {backend!r}")
+    if backend in ("auto", "pardiso"):
+        try:
+            factor = PardisoFactor(M, definite=True)
+        except (ImportError, OSError, AttributeError):
+            if backend == "pardiso":
+                raise ImportError("factorization='pardiso' needs MKL PARDISO: pip install pypardiso "
+                                  "(or pip install hksmooth[pardiso])") from None
+        else:
+            return factor.solve, "pardiso"
     if backend in ("auto", "cholespy"):
         try:
             import cholespy
@@ -43,17 +198,18 @@ def factorize(M: sp.csr_matrix, backend: str):
                 return x
 
             return solve, "cholespy"
-    if backend not in ("auto", "superlu"):
-        raise InputDataError(f"factorization must be 'auto', 'cholespy' or 'superlu', got {backend!r}")
     lu = spla.splu(M.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
     return lu.solve, "superlu"
 
 
-def inertia_count(C, A, mu: float) -> int:
+def inertia_count(C, A, mu: float, *, backend: str = "auto") -> int:
     """The number of eigenvalues of the pencil ``(C, A)`` below ``mu`` (Sylvester's law of inertia).
 
-    ``C - mu A = L D L^T`` by SuperLU in symmetric mode with diagonal pivots
-    only, so ``U = D L^T`` and the count is the number of negative entries of
+    ``C - mu A = L D L^T`` by PARDISO's symmetric-indefinite factorisation
+    (``backend='pardiso'``, the default when installed: nested-dissection
+    ordering, Bunch-Kaufman pivots; refused if it perturbed a pivot), or by
+    SuperLU in symmetric mode with diagonal pivots only (``'superlu'``), so
+    that ``U = D L^T`` and the count is the number of negative entries of
     ``diag(U)``.  An independent check that an iterative eigen-solver missed
     no eigenvalue below ``mu``.
 
@@ -62,8 +218,21 @@ def inertia_count(C, A, mu: float) -> int:
     RuntimeError
         ``mu`` is (numerically) an eigenvalue, so ``C - mu A`` is singular.
     """
-    M = (sp.csr_matrix(C) - float(mu) * sp.csr_matrix(A)).tocsc()
-    lu = spla.splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    M = sp.csr_matrix(C) - float(mu) * sp.csr_matrix(A)
+    if backend in ("auto", "pardiso"):
+        try:
+            f = PardisoFactor(M, definite=False)
+        except (ImportError, OSError, AttributeError):
+            if backend == "pardiso":
+                raise ImportError("backend='pardiso' needs MKL PARDISO: pip install pypardiso") from None
+        else:
+            try:
+                if f.n_perturbed == 0 and f.n_positive + f.n_negative == M.shape[0]:
+                    return f.n_negative
+            finally:
+                del f
+            logger.info("PARDISO perturbed pivots of C - %.6g A; counting the inertia with SuperLU", mu)
+    lu = spla.splu(M.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     if not np.array_equal(lu.perm_r, lu.perm_c):  # pragma: no cover - an off-diagonal pivot was taken
         raise RuntimeError("the factorisation pivoted off the diagonal; the inertia is unknown")
     return int(np.count_nonzero(lu.U.diagonal() < 0))

@@ -1,0 +1,290 @@
+"""Thick-restart block Lanczos (block Krylov-Schur) for many low eigenpairs of ``C psi = lambda A psi``.
+
+The operator is the shift-invert ``T = (C + s A)^-1 A`` (``s > 0``), which is
+self-adjoint in the ``A``-inner product and has the eigenvalues
+``theta = 1 / (lambda + s)``: the lowest ``lambda`` are its largest
+``theta``.  Compared with ARPACK's single-vector implicitly restarted Lanczos
+(:func:`scipy.sparse.linalg.eigsh`), which spends most of its time in
+memory-bound ``dgemv`` reorthogonalisation and restarts when ``k`` is in the
+hundreds, this solver
+
+* applies ``T`` to a block of ``b`` vectors at once (one multi-right-hand-side
+  solve with the sparse factor: 2-3x cheaper per vector than single solves);
+* orthogonalises blocks against the basis with two passes of classical
+  Gram-Schmidt in the ``A``-inner product and Cholesky-QR inside the block
+  (``dgemm``: BLAS-3);
+* restarts by keeping the wanted Ritz vectors (Krylov-Schur: the basis is
+  rotated in place, row chunk by row chunk, so the basis is the only
+  ``n x m`` array).
+
+The basis is stored as rows (``(m, n)``, C order), so that the first ``k``
+rows, the result, are shrunk in place at the end without a copy.
+Convergence is judged on the Krylov-Schur residual of every wanted pair,
+``||T y - theta y||_A <= rtol theta``; the caller refines the result by a
+Rayleigh-Ritz step on ``(C, A)`` and checks explicit residuals and an inertia
+count (:mod:`hksmooth.solvers.eigen`), so a pair this solver got wrong never
+goes unnoticed.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+import scipy.linalg as la
+
+from ..errors import ConvergenceError
+
+__all__ = ["block_krylov_schur", "block_fits", "default_block_size", "default_basis_size"]
+
+logger = logging.getLogger(__name__)
+
+#: rows per chunk of the in-place basis rotation (about 16 MB of workspace at m = 400)
+_ROW_CHUNK = 4096
+#: after the two sweeps of classical Gram-Schmidt ("twice is enough"), a third where a row's
+#: A-norm still dropped below this fraction in the second (Daniel-Gragg-Kaufman-Stewart).  A
+#: single sweep with a looser test was tried (0.1: half the orthogonalisation time on fsaverage5)
+#: and lost orthogonality geometrically on a cube's repeated eigenvalues
+_DGKS = 0.7
+#: block directions with a Gram eigenvalue below this fraction of the largest are dependent
+_RANK_RTOL = 1e-20
+
+
+def default_block_size(k: int) -> int:
+    """Block size for ``k`` wanted pairs: ``k / 16`` between 4 and 8.
+
+    Measured on fsaverage5 (220 pairs): block 8 needs 680 solves, 16 needs
+    944 and 24 needs 1128; the larger blocks' cheaper solves do not pay for
+    the extra ones."""
+    return int(min(8, max(4, k // 16)))
+
+
+def default_basis_size(k: int, block: int, n: int) -> int:
+    """Basis columns for ``k`` wanted pairs: ``k`` plus the larger of ``k / 2`` and 3 blocks (at most ``n``)."""
+    m = k + max(int(math.ceil(0.5 * k)), 3 * block)
+    m = int(math.ceil(m / block)) * block
+    return int(min(m, n - (n % block) if n > block else n))
+
+
+def block_fits(k: int, n: int) -> bool:
+    """Whether the default basis for ``k`` pairs fits ``n`` unknowns (else use ARPACK or the dense solver)."""
+    b = default_block_size(k)
+    m = int(math.ceil(max(k + max(int(math.ceil(0.5 * k)), 3 * b), k + 2 * b) / b)) * b
+    return m + b < n
+
+
+def _a_products(A, W, a_diag):
+    """``A @ W`` for a block of rows ``W`` (``(b, n)``): ``(b, n)``."""
+    if a_diag is not None:
+        return W * a_diag
+    return np.ascontiguousarray((A @ W.T).T)
+
+
+def _gram_schmidt(W, basis, A, a_diag):
+    """Sweeps of block classical Gram-Schmidt of the rows of ``W`` against ``basis`` (in place): the coefficients."""
+    h = np.zeros((basis.shape[0], W.shape[0]))
+    AW = _a_products(A, W, a_diag)
+    before = np.einsum("ij,ij->i", W, AW)
+    start = before
+    for sweep in range(3):
+        c = basis @ AW.T
+        W -= c.T @ basis
+        h += c
+        AW = _a_products(A, W, a_diag)
+        after = np.einsum("ij,ij->i", W, AW)
+        if sweep >= 1 and np.all(after > _DGKS * _DGKS * before):
+            break
+        before = after
+    # a row (numerically) in the span of the basis: the Krylov space is invariant there
+    W[after <= 1e-24 * start] = 0.0
+    return h
+
+
+def _orthogonalize(W, basis, A, a_diag):
+    """Orthogonalise the new block ``W`` against ``basis`` and A-orthonormalise it, in place.
+
+    Returns ``(h, R)`` with ``W_old.T = basis.T @ h + W_new.T @ R`` (column form).
+    An ill-conditioned block is swept against the basis once more after
+    its normalisation, so the amplified rounding does not leave it
+    non-orthogonal to the basis.
+    """
+    h = _gram_schmidt(W, basis, A, a_diag)
+    R, cond = _orthonormalize_block(W, A, a_diag, basis)
+    if cond > 1e4:
+        h2 = _gram_schmidt(W, basis, A, a_diag)
+        R2, _ = _orthonormalize_block(W, A, a_diag, basis)
+        h = h + h2 @ R
+        R = R2 @ R
+    return h, R
+
+
+def _orthonormalize_block(W, A, a_diag, basis):
+    """A-orthonormalise the rows of ``W`` in place; returns ``R`` with ``W_old = R.T @ W_new``.
+
+    By the eigen-decomposition of the block's Gram matrix (twice: stable for
+    any conditioning).  Directions of the block that are numerically
+    dependent (the Krylov space is exhausted or a multiple eigenvalue has
+    more copies than the block has vectors) are replaced by random rows
+    orthogonalised against ``basis`` and the rest of the block; their entries
+    in ``R`` are zero, so the Krylov-Schur relation stays exact.
+    """
+    b = W.shape[0]
+    rng = np.random.default_rng(b + basis.shape[0])
+    R_total = np.eye(b)
+    cond = 1.0
+    for sweep in range(2):
+        G = W @ _a_products(A, W, a_diag).T
+        G = 0.5 * (G + G.T)
+        sig, U = la.eigh(G)
+        sig, U = sig[::-1], U[:, ::-1]
+        top = max(float(sig[0]), 1e-300)
+        good = sig > _RANK_RTOL * top
+        if sweep == 0:
+            cond = math.sqrt(top / max(float(sig[-1]), 1e-300))
+        if good.all():
+            Wn = (U / np.sqrt(sig)).T @ W
+            R = (U * np.sqrt(sig)).T  # W = R.T @ Wn
+        else:
+            g = int(good.sum())
+            Wn = np.empty_like(W)
+            Wn[:g] = (U[:, :g] / np.sqrt(sig[:g])).T @ W
+            R = np.zeros((b, b))
+            R[:g] = (U[:, :g] * np.sqrt(sig[:g])).T
+            fresh = rng.standard_normal((b - g, W.shape[1]))
+            for _ in range(3):
+                for Q in (basis, Wn[:g]):
+                    if Q.shape[0]:
+                        fresh -= (Q @ _a_products(A, fresh, a_diag).T).T @ Q
+            Gf = fresh @ _a_products(A, fresh, a_diag).T
+            sf, Uf = la.eigh(0.5 * (Gf + Gf.T))
+            Wn[g:] = (Uf / np.sqrt(np.maximum(sf, 1e-300))).T @ fresh
+        W[:] = Wn
+        R_total = R @ R_total
+    return R_total, cond
+
+
+def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None = None, basis_size: int | None = None,
+                       rtol: float = 1e-12, seed: int = 0, max_restarts: int = 200, a_diag=None, timings=None):
+    """The ``k`` lowest eigenpairs of ``C psi = lambda A psi`` by block Krylov-Schur on ``(C + s A)^-1 A``.
+
+    Parameters
+    ----------
+    C, A : scipy.sparse matrix, shape (n, n)
+        Stiffness (symmetric positive semi-definite) and mass (symmetric
+        positive definite).
+    k : int
+        Number of wanted pairs (``k < n``).
+    solve : callable
+        ``solve(B)`` returns ``(C + s A)^-1 B`` for ``B`` of shape ``(n,)`` or
+        ``(n, m)``.
+    shift : float
+        ``s > 0``.
+    block, basis_size : int, optional
+        Block size and number of basis columns (defaults:
+        :func:`default_block_size`, :func:`default_basis_size`).
+    rtol : float
+        Convergence: ``||T y - theta y||_A <= rtol theta`` for every wanted pair.
+    seed : int
+        Seed of the random start block.
+    max_restarts : int
+    a_diag : ndarray, shape (n,), optional
+        The diagonal of ``A`` when ``A`` is diagonal (lumped): products by scaling.
+    timings : dict, optional
+        Filled with ``'solves'``, ``'orthogonalisation'`` and ``'restarts'`` seconds.
+
+    Returns
+    -------
+    lam : ndarray, shape (k,)
+        Ascending Ritz values ``1 / theta - s``.
+    V : ndarray, shape (n, k)
+        A-orthonormal Ritz vectors (a transposed view of a C-ordered ``(k, n)`` array).
+    n_solves : int
+        Columns solved with the factor.
+
+    Raises
+    ------
+    ConvergenceError
+        Not converged after ``max_restarts`` restarts.
+    """
+    import time
+
+    n = C.shape[0]
+    k = int(k)
+    b = int(block) if block else default_block_size(k)
+    b = max(1, min(b, max(1, (n - k) // 2)))
+    m = int(basis_size) if basis_size else default_basis_size(k, b, n)
+    m = max(m, k + 2 * b)
+    m = int(math.ceil(m / b)) * b
+    if m + b > n:
+        raise ValueError(f"the block Krylov solver needs n > m + b ({n} <= {m} + {b}); use the dense solver")
+    if timings is None:
+        timings = {}
+    for key in ("solves", "orthogonalisation", "restarts"):
+        timings.setdefault(key, 0.0)
+    rng = np.random.default_rng(seed)
+    # the basis, rows are vectors: m columns plus the next block
+    V = np.empty((m + b, n))
+    H = np.zeros((m + b, m))
+    V[:b] = rng.standard_normal((b, n))
+    # project the start onto range(T): one solve removes the high modes' noise
+    t0 = time.perf_counter()
+    V[:b] = solve(_a_products(A, V[:b], a_diag).T).T
+    timings["solves"] += time.perf_counter() - t0
+    n_solves = b
+    _orthonormalize_block(V[:b], A, a_diag, V[:0])
+    p = 0  # vectors kept from the last restart (their H block is diagonal)
+    n_conv = 0
+    for restart in range(max_restarts + 1):
+        j = p
+        while j < m:
+            # expand: W = T V_j (b new vectors), then orthogonalise against V[:j + b]
+            t0 = time.perf_counter()
+            AVj = _a_products(A, V[j:j + b], a_diag)
+            W = np.ascontiguousarray(solve(AVj.T).T)
+            timings["solves"] += time.perf_counter() - t0
+            n_solves += b
+            t0 = time.perf_counter()
+            basis = V[:j + b]
+            h, R = _orthogonalize(W, basis, A, a_diag)
+            H[:j + b, j:j + b] = h
+            H[j + b:j + 2 * b, j:j + b] = R
+            V[j + b:j + 2 * b] = W
+            timings["orthogonalisation"] += time.perf_counter() - t0
+            j += b
+        # Rayleigh-Ritz on the basis: largest theta first
+        t0 = time.perf_counter()
+        Hm = H[:m, :m]
+        Hs = 0.5 * (Hm + Hm.T)
+        theta, S = la.eigh(Hs)
+        theta, S = theta[::-1], S[:, ::-1]
+        B = H[m:m + b, m - b:m]  # coupling of the next block
+        coupling = B @ S[m - b:m]  # (b, m): residual of each Ritz pair along V[m:m + b]
+        res = np.linalg.norm(coupling, axis=0)
+        ok = res <= rtol * np.abs(theta)
+        n_conv = int(np.argmin(ok)) if not ok.all() else m
+        logger.debug("block Krylov-Schur restart %d: %d of %d wanted pairs converged", restart, min(n_conv, k), k)
+        done = n_conv >= k
+        # keep the wanted pairs plus half the rest of the basis (Krylov-Schur),
+        # a whole number of blocks so that the expansion ends at m
+        keep = k if done else min(m - b, int(math.ceil((k + max(b, (m - k) // 2)) / b)) * b)
+        # rotate the basis in place: V[:keep] = S[:, :keep].T @ V[:m], row chunk by row chunk
+        Sk = np.ascontiguousarray(S[:, :keep].T)
+        for c0 in range(0, n, _ROW_CHUNK):
+            c1 = min(n, c0 + _ROW_CHUNK)
+            V[:keep, c0:c1] = Sk @ V[:m, c0:c1]
+        timings["restarts"] += time.perf_counter() - t0
+        if done:
+            lam = 1.0 / theta[:k] - shift  # ascending, since theta is descending
+            del basis, W, AVj
+            V.resize((k, n), refcheck=False)  # in place: no second n x k array
+            return lam, V.T, n_solves
+        V[keep:keep + b] = V[m:m + b]
+        H[:] = 0.0
+        H[np.arange(keep), np.arange(keep)] = theta[:keep]
+        H[keep:keep + b, :keep] = coupling[:, :keep]
+        p = keep
+    raise ConvergenceError(
+        f"the block Krylov-Schur solver did not converge {k} eigenpairs in {max_restarts} restarts "
+        f"({n_conv} converged); use solver='lanczos'"
+    )
