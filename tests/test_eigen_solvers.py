@@ -1,0 +1,138 @@
+"""The block Krylov-Schur eigen-solver against the ARPACK shift-invert Lanczos reference.
+
+Issue 15's agreement criteria: eigenvalues to 1e-10 relative, eigenspaces to
+1e-8 (sine of the largest principal angle in the mass inner product), with
+repeated eigenvalues (a sphere: icosahedral symmetry keeps exact multiplicities
+3, 4 and 5 of ``l (l + 1)``, more than the solver's block of 4 vectors) and
+several zero modes (the vessel sample's pieces).  Subspaces are compared per
+cluster of equal eigenvalues, never single eigenvectors of a repeated one.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import nibabel as nib
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from hksmooth import Domain, compute_eigenbasis
+from hksmooth.errors import ConvergenceError
+from hksmooth.solvers import krylov
+from hksmooth.solvers.factor import factorize, inertia_count, pardiso_available
+
+DATA = Path(__file__).resolve().parents[1] / "examples" / "data"
+
+
+def _vessels():
+    img = nib.load(str(DATA / "vessels_mask.nii.gz"))
+    return Domain.from_mask(np.asanyarray(img.dataobj) > 0, affine=img.affine)
+
+
+def _agree(block, ref, subspace_distance, clusters):
+    assert block.n_eigs == ref.n_eigs
+    lam, lam_ref = block.eigenvalues, ref.eigenvalues
+    scale = float(lam_ref[-1])
+    assert np.max(np.abs(lam - lam_ref)) <= 1e-10 * scale
+    k = block.n_eigs
+    groups = clusters(lam_ref, rtol=1e-6)  # near-degenerate (relative gap < 1e-6) modes form one space
+    for g in groups:
+        d = subspace_distance(block.eigenfunctions[:, g], ref.eigenfunctions[:, g], mass=ref.mass)
+        assert d <= 1e-8, (g, d)
+    assert subspace_distance(block.eigenfunctions, ref.eigenfunctions, mass=ref.mass) <= 1e-8
+    G = block.eigenfunctions.T @ (block.mass @ block.eigenfunctions)
+    assert np.abs(G - np.eye(k)).max() <= 1e-10
+    return groups
+
+
+def test_block_solver_matches_lanczos_on_the_sphere(icosphere, subspace_distance, clusters):
+    v, f = icosphere(nsub=3)  # 642 vertices
+    dom = Domain.from_mesh(v, f)
+    block = compute_eigenbasis(dom, 60, dense=False, solver="block")
+    ref = compute_eigenbasis(dom, 60, dense=False, solver="lanczos")
+    groups = _agree(block, ref, subspace_distance, clusters)
+    # the test means something: clusters larger than the block (4 vectors) are present
+    assert max(g.stop - g.start for g in groups) > krylov.default_block_size(block.n_eigs + 6)
+    # and the spectrum is the sphere's: l (l + 1) with multiplicity 2 l + 1, to the mesh's accuracy
+    lam = block.eigenvalues
+    assert lam[0] == 0.0
+    np.testing.assert_allclose(lam[1:4], 2.0, rtol=0.02)
+    np.testing.assert_allclose(lam[4:9], 6.0, rtol=0.03)
+    assert block.inertia == block.n_eigs
+
+
+@pytest.mark.parametrize("bc", ["neumann", "dirichlet"])
+def test_block_solver_matches_lanczos_on_the_vessels(bc, subspace_distance, clusters):
+    dom = _vessels()
+    assert dom.n_components > 1
+    block = compute_eigenbasis(dom, 60, bc=bc, solver="block")
+    ref = compute_eigenbasis(dom, 60, bc=bc, solver="lanczos")
+    _agree(block, ref, subspace_distance, clusters)
+    n_zero = int(np.sum(block.eigenvalues == 0.0))
+    assert n_zero == (dom.n_components if bc == "neumann" else 0)
+    assert block.inertia == block.n_eigs
+
+
+def test_block_solver_exact_multiplicities_of_a_cube(subspace_distance, clusters):
+    """A 6^3 voxel cube: multiplicities of 6 and more (sums of three 1D spectra), a random start of 4 vectors."""
+    dom = Domain.from_mask(np.ones((6, 6, 6), bool))
+    C, A = dom.operators("neumann").reduced
+    lam_d, V_d = np.linalg.eigh(C.toarray() / dom.voxel_volume)
+    s = 1e-3 * dom.stiffness_scale
+    solve, _ = factorize((C + s * A).tocsr(), "superlu")
+    k = 70
+    lam, V, _ = krylov.block_krylov_schur(C, A, k, solve=solve, shift=s, a_diag=A.diagonal())
+    groups = clusters(lam_d[: k + 1], rtol=1e-8)
+    g_end = [g.stop for g in groups if g.stop <= k][-1]
+    np.testing.assert_allclose(lam[:g_end], lam_d[:g_end], rtol=0, atol=1e-10 * lam_d[g_end])
+    assert max(g.stop - g.start for g in groups if g.stop <= g_end) >= 6
+    Vd = V_d / np.sqrt(dom.voxel_volume)
+    for g in groups:
+        if g.stop <= g_end:
+            assert subspace_distance(V[:, g], Vd[:, g], mass=A) <= 1e-8
+
+
+def test_block_solver_refuses_a_basis_larger_than_the_problem():
+    dom = Domain.from_mask(np.ones((4, 4), bool))
+    C, A = dom.operators("neumann").reduced
+    solve, _ = factorize((C + 0.01 * A).tocsr(), "superlu")
+    with pytest.raises(ValueError, match="dense solver"):
+        krylov.block_krylov_schur(C, A, 10, solve=solve, shift=0.01)
+    assert not krylov.block_fits(10, 16)
+
+
+def test_block_solver_reports_non_convergence():
+    dom = _vessels()
+    C, A = dom.operators("neumann").reduced
+    s = 1e-3 * dom.stiffness_scale
+    solve, _ = factorize((C + s * A).tocsr(), "auto")
+    with pytest.raises(ConvergenceError, match="did not converge"):
+        krylov.block_krylov_schur(C, A, 60, solve=solve, shift=s, max_restarts=0)
+
+
+def test_inertia_backends_agree_with_a_dense_count():
+    """Sylvester counts of C - mu A: SuperLU's L D L^T and (when installed) PARDISO's, against eigvalsh."""
+    dom = Domain.from_mask(np.ones((7, 6, 5), bool))
+    C, A = dom.operators("neumann").reduced
+    lam = np.linalg.eigvalsh(C.toarray() / dom.voxel_volume)
+    backends = ["superlu"] + (["pardiso"] if pardiso_available() else [])
+    for mu in (0.3, 1.7, 4.05):
+        expected = int(np.sum(lam < mu))
+        assert abs(lam - mu).min() > 1e-3  # mu is not an eigenvalue
+        for backend in backends:
+            assert inertia_count(C, A, mu, backend=backend) == expected, (backend, mu)
+
+
+def test_factorizations_solve_several_right_hand_sides():
+    dom = _vessels()
+    C, A = dom.operators("neumann").reduced
+    M = (C + 1e-3 * dom.stiffness_scale * A).tocsr()
+    B = np.random.default_rng(0).standard_normal((M.shape[0], 5))
+    backends = ["cholespy", "superlu"] + (["pardiso"] if pardiso_available() else [])
+    for backend in backends:
+        solve, used = factorize(M, backend)
+        assert used == backend
+        X = solve(B)
+        assert X.shape == B.shape
+        assert np.abs(M @ X - B).max() <= 1e-10 * np.abs(B).max() * sp.linalg.norm(M, 1)
