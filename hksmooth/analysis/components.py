@@ -30,6 +30,7 @@ import numpy as np
 from ..domains import Domain
 from ..domains.base import canonical_labels
 from ..errors import ConvergenceError, DomainError, HKSmoothError, InputDataError
+from ..solvers.coarse import coarse_kernel
 from ..solvers.eigen import ZERO_RTOL, compute_eigenbasis
 from ..solvers.exact import heat_apply
 from ..validation import check_sigma
@@ -42,6 +43,8 @@ __all__ = [
     "reference_labels",
     "canonical_labels",
     "DEFAULT_LARGE_SIGMA",
+    "COARSE_MIN_POINTS",
+    "ZERO_MODE_METHODS",
 ]
 
 logger = logging.getLogger(__name__)
@@ -56,6 +59,11 @@ _MAX_DECAY = 1e-8
 NONZERO_RTOL = 1e-8
 #: relative tolerance for grouping the smoothed constants
 _GROUP_RTOL = 1e-6
+#: ``zero_modes='auto'`` counts the zero modes on a coarse Galerkin operator from this many points
+#: on: a shift-invert solve needs a sparse factorisation, which fills in on large 3D masks (the 1 mm
+#: MNI152 brain did not finish in 15 minutes at 7.7 GB; the coarse count takes seconds)
+COARSE_MIN_POINTS = 100_000
+ZERO_MODE_METHODS = ("auto", "shift-invert", "coarse")
 
 
 class ComponentMismatchError(HKSmoothError):
@@ -204,6 +212,7 @@ def find_components(
     seed: int = 0,
     method: str = "spectral",
     memory_budget=None,
+    zero_modes: str = "auto",
 ) -> ComponentAnalysis:
     """Count and label the connected pieces of a domain, cross-checked three ways.
 
@@ -222,6 +231,17 @@ def find_components(
         with :func:`hksmooth.solvers.exact.heat_apply` (no eigenvectors).
     memory_budget : int, optional
         Bytes allowed for the eigenfunctions.
+    zero_modes : {'auto', 'shift-invert', 'coarse'}
+        How the zero Neumann eigenvalues are counted: ``'shift-invert'``, a
+        few eigenpairs near 0 (Lanczos on a sparse factorisation);
+        ``'coarse'``, the zero eigenvalues of the Galerkin operator
+        ``P^T C P`` on connected aggregates of a coarse grid
+        (:func:`hksmooth.solvers.coarse.coarse_kernel`: the same kernel,
+        exactly, in seconds on millions of voxels).  With ``'coarse'`` the
+        large-sigma smoothing is its limit, the projection onto the kernel
+        (``sigma = inf``), and ``first_nonzero_eigenvalue`` is the coarse
+        operator's, an upper bound of the fine one.  ``'auto'``: coarse from
+        :data:`COARSE_MIN_POINTS` points on.
 
     Returns
     -------
@@ -254,16 +274,34 @@ def find_components(
     t0 = time.perf_counter()
     scale = domain.stiffness_scale
     zero_tol, nonzero_tol = ZERO_RTOL * scale, NONZERO_RTOL * scale
-    k = min(n, n_ref + 4)
-    while True:
-        basis = compute_eigenbasis(domain, k, bc="neumann", low_modes=True, memory_budget=memory_budget)
-        lam = basis.eigenvalues
-        nonzero = np.flatnonzero(lam > zero_tol)
-        if nonzero.size or k >= n:
-            break
-        k = min(n, 2 * k)
-        logger.info("all %d computed eigenvalues are zero: extending to %d modes", lam.size, k)
-    n_zero = int(np.sum(lam <= zero_tol))
+    if zero_modes not in ZERO_MODE_METHODS:
+        raise InputDataError(f"zero_modes must be one of {', '.join(map(repr, ZERO_MODE_METHODS))}, got {zero_modes!r}")
+    if zero_modes == "auto":
+        zero_modes = "coarse" if n >= COARSE_MIN_POINTS and sigma is None else "shift-invert"
+    if zero_modes == "coarse":
+        ops = domain.operators("neumann")
+        ck = coarse_kernel(ops.stiffness, ops.mass, domain.points, zero_tol=zero_tol)
+        lam = ck.eigenvalues
+        zero_basis = ck.basis
+        n_zero = ck.n_zero
+        if ck.kernel_residual > 1e-10:
+            raise ComponentMismatchError(
+                f"the coarse kernel vectors are not annihilated by the stiffness (relative {ck.kernel_residual:.2e}); "
+                "please report it"
+            )
+    else:
+        k = min(n, n_ref + 4)
+        while True:
+            basis = compute_eigenbasis(domain, k, bc="neumann", low_modes=True, memory_budget=memory_budget)
+            lam = basis.eigenvalues
+            nonzero = np.flatnonzero(lam > zero_tol)
+            if nonzero.size or k >= n:
+                break
+            k = min(n, 2 * k)
+            logger.info("all %d computed eigenvalues are zero: extending to %d modes", lam.size, k)
+        n_zero = int(np.sum(lam <= zero_tol))
+        zero_basis = np.asarray(basis.eigenfunctions[:, :n_zero])
+    nonzero = np.flatnonzero(lam > zero_tol)
     if nonzero.size:
         lam1 = float(lam[nonzero[0]])
         if lam1 <= nonzero_tol:
@@ -277,24 +315,32 @@ def find_components(
 
     # 2. large-sigma smoothing of a generic signal
     t0 = time.perf_counter()
-    if sigma is None:
-        sig = DEFAULT_LARGE_SIGMA if not math.isfinite(lam1) else max(DEFAULT_LARGE_SIGMA, math.log(1 / _TARGET_DECAY) / lam1)
-    else:
-        sig = sigma
-    decay = 0.0 if not math.isfinite(lam1) else math.exp(-sig * lam1)
-    if sigma is not None and decay > _MAX_DECAY:
-        raise InputDataError(
-            f"sigma = {sigma:g} is too small for the large-bandwidth limit: the first non-zero eigenvalue "
-            f"is {lam1:.4g}, so exp(-sigma lambda_1) = {decay:.3g}; use sigma >= {math.log(1 / _TARGET_DECAY) / lam1:.4g} "
-            "or leave sigma unset"
-        )
     signal = _generic_signal(domain, seed)
-    used = "spectral"
-    if method == "exact":
-        smoothed, _info = heat_apply(domain, signal, sig, bc="neumann")
-        used = "exact"
+    if zero_modes == "coarse":
+        # the limit sigma -> inf: the A-orthogonal projection onto the kernel
+        if sigma is not None:
+            raise InputDataError("sigma applies to zero_modes='shift-invert' (the coarse count smooths at sigma = inf)")
+        sig, decay, used = math.inf, 0.0, "kernel projection"
+        mass = domain.operators("neumann").mass
+        smoothed = zero_basis @ (zero_basis.T @ (mass @ signal))
     else:
-        smoothed = basis.smooth(signal, np.array([sig]))[..., 0]
+        if sigma is None:
+            sig = DEFAULT_LARGE_SIGMA if not math.isfinite(lam1) else max(DEFAULT_LARGE_SIGMA, math.log(1 / _TARGET_DECAY) / lam1)
+        else:
+            sig = sigma
+        decay = 0.0 if not math.isfinite(lam1) else math.exp(-sig * lam1)
+        if sigma is not None and decay > _MAX_DECAY:
+            raise InputDataError(
+                f"sigma = {sigma:g} is too small for the large-bandwidth limit: the first non-zero eigenvalue "
+                f"is {lam1:.4g}, so exp(-sigma lambda_1) = {decay:.3g}; use sigma >= {math.log(1 / _TARGET_DECAY) / lam1:.4g} "
+                "or leave sigma unset"
+            )
+        used = "spectral"
+        if method == "exact":
+            smoothed, _info = heat_apply(domain, signal, sig, bc="neumann")
+            used = "exact"
+        else:
+            smoothed = basis.smooth(signal, np.array([sig]))[..., 0]
     groups = _group_rows(smoothed, _GROUP_RTOL)
     n_groups = int(groups.max()) + 1
     timings["smoothing"] = time.perf_counter() - t0
@@ -316,7 +362,7 @@ def find_components(
     # n_ref independent piecewise constants, they span the piece indicators
     sizes = np.bincount(ref, minlength=n_ref)
     if n_zero:
-        Z = np.asarray(basis.eigenfunctions[:, :n_zero])
+        Z = zero_basis
         means = np.zeros((n_ref, n_zero))
         np.add.at(means, ref, Z)
         means /= sizes[:, None]
