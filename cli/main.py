@@ -124,14 +124,15 @@ def tolerance(text: str) -> float:
 
 def add_method_arguments(p):
     """``--method``, ``--n-eigs`` and ``--tol``: the same for every smoothing command."""
-    from hksmooth.smoothing import AUTO_MAX_MODES, METHODS
+    from hksmooth.smoothing import METHODS
 
     p.add_argument(
         "--method",
         choices=METHODS,
         default="auto",
         help="spectral (eigenbasis), exact (Chebyshev action of the heat operator, no eigenvectors) "
-        f"or auto: spectral when Weyl's law needs at most {AUTO_MAX_MODES} modes, exact otherwise (default auto)",
+        "or auto: the cheaper by estimated cost (eigen-solve and its factorisation fill against the Chebyshev "
+        "degree; a cached basis is free; -v says why) (default auto)",
     )
     p.add_argument(
         "--n-eigs", type=positive_int, help="eigenmodes of the spectral method (default: from sigma and --tol)"

@@ -307,7 +307,8 @@ def smooth_image(
         domain.description, source, domain.n_points, int(m.sum()), domain.n_components,
     )
     n_vol = data4.shape[-1]
-    method, reason = choose_method(domain, sigma, tol=tol, n_eigs=n_eigs, method=method)
+    method, reason = choose_method(domain, sigma, tol=tol, n_eigs=n_eigs, method=method, bc=bc, lumped=lumped,
+                                   cache=basis_cache, cache_dir=cache_dir)
     logger.info("method %s (%s)", method, reason)
     values = domain.from_volume(data4).reshape(domain.n_points, -1)  # (n_points, T)
     point_values = np.empty(values.shape) if domain_kind == "tet" else None

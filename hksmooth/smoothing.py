@@ -21,6 +21,7 @@ mass norm): what large domains and small bandwidths need.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass
 
@@ -28,7 +29,18 @@ import numpy as np
 
 from .domains import Domain
 from .errors import InputDataError
-from .solvers.eigen import Eigenbasis, compute_eigenbasis, estimate_n_modes
+from .solvers.chebyshev import MAX_DEGREE, chebyshev_degree
+from .solvers.eigen import (
+    DENSE_MAX_POINTS,
+    SPECTRAL_MAX_FRACTION,
+    Eigenbasis,
+    cached_basis_exists,
+    compute_eigenbasis,
+    default_memory_budget,
+    eigen_solve_is_dense,
+    estimate_eigen_cost,
+    estimate_n_modes,
+)
 from .solvers.exact import heat_apply
 from .validation import METHODS, check_bc, check_lumped, check_method, check_sigmas, check_tol, check_values
 
@@ -38,17 +50,13 @@ __all__ = [
     "SmoothingInfo",
     "AUTO_MAX_MODES",
     "METHODS",
+    "estimate_method_costs",
 ]
 
 logger = logging.getLogger(__name__)
 
-#: ``method='auto'`` runs the spectral method when Weyl's law estimates at
-#: most this many modes, the exact (Chebyshev) method otherwise.  Around this
-#: count the shift-invert eigen-solve and a Chebyshev application of typical
-#: degree cost about the same on the samples; above it the eigen-solve grows
-#: like ``n k^2`` while the exact method does not depend on ``k`` at all.
-#: Both methods smooth the same discrete heat equation, so the choice changes
-#: the cost, never the answer beyond ``tol``.
+#: kept for compatibility: ``method='auto'`` chose by this mode count before it chose by
+#: estimated cost (:func:`choose_method`)
 AUTO_MAX_MODES = 200
 
 
@@ -102,12 +110,58 @@ class SmoothingInfo:
         return "lumped" if self.lumped else "consistent"
 
 
-def choose_method(domain, sigma, *, tol: float = 1e-6, n_eigs=None, method: str = "auto"):
-    """Resolve ``method='auto'`` for a domain and bandwidth(s).
+def estimate_method_costs(domain, sigma, *, tol: float = 1e-6, bc: str = "neumann", lumped=None,
+                          cache: bool = False, cache_dir=None):
+    """Estimated seconds of the spectral and the exact method on a domain, before either runs.
 
-    Spectral when ``n_eigs`` is given or Weyl's law
-    (:func:`hksmooth.estimate_n_modes`, for the smallest sigma) needs at most
-    :data:`AUTO_MAX_MODES` modes; exact otherwise.
+    Spectral: the eigen-solve for the Weyl's-law mode count of the smallest
+    sigma (:func:`hksmooth.solvers.eigen.estimate_eigen_cost`: the
+    factorisation, whose fill grows like ``n^2`` on 3D masks, the solves and
+    the orthogonalisation ``n k^2``), or 0 for a basis in the cache; ``inf``
+    when it needs more than half the unknowns or more memory than the budget.
+    Exact: the Chebyshev degree of the largest sigma (about
+    ``sqrt(sigma lambda_max)``) times the domain's cost per point and step
+    (stencil, CSR, or CSR with consistent-mass solves); above the largest
+    degree the exact method computes the few surviving low modes instead,
+    costed as an eigen-solve.
+
+    Returns
+    -------
+    dict
+        ``spectral_s``, ``exact_s``, ``n_modes``, ``degree`` (-1: low modes), ``cached``.
+    """
+    sigmas, _ = check_sigmas(sigma)
+    n = domain.n_points
+    s_min, s_max = float(sigmas.min()), float(sigmas.max())
+    k = estimate_n_modes(domain, s_min, tol)
+    cached = bool(cache) and cached_basis_exists(domain, None, bc=bc, lumped=lumped, sigma=s_min, tol=tol,
+                                                 cache_dir=cache_dir)
+    dense = eigen_solve_is_dense(n, k)
+    spectral, nbytes = estimate_eigen_cost(n, k, dense=dense, dim=domain.dim)
+    if cached:
+        spectral = 0.0
+    elif (n > DENSE_MAX_POINTS and k > SPECTRAL_MAX_FRACTION * n) or nbytes > default_memory_budget():
+        spectral = math.inf
+    spectral += 4e-9 * n * k  # the projection and expansion
+    lam_max = domain.spectral_upper_bound(domain.effective_bc(bc), lumped=lumped)
+    degrees, _ = chebyshev_degree(np.array([s_max]), lam_max, tol, max_degree=MAX_DEGREE)
+    degree = int(degrees[0])
+    if degree < 0:  # the exact method's low-mode path: an eigen-solve for the largest sigma's modes
+        k_low = estimate_n_modes(domain, s_max, tol)
+        exact = estimate_eigen_cost(n, k_low, dense=eigen_solve_is_dense(n, k_low), dim=domain.dim)[0]
+    else:
+        exact = degree * n * domain.exact_step_seconds(lumped)
+    return {"spectral_s": spectral, "exact_s": exact, "n_modes": k, "degree": degree, "cached": cached}
+
+
+def choose_method(domain, sigma, *, tol: float = 1e-6, n_eigs=None, method: str = "auto", bc: str = "neumann",
+                  lumped=None, cache: bool = False, cache_dir=None):
+    """Resolve ``method='auto'`` for a domain and bandwidth(s): the cheaper by estimated cost.
+
+    Spectral when ``n_eigs`` is given; otherwise the method with the smaller
+    estimate of :func:`estimate_method_costs` (a cached basis makes spectral
+    free).  Both smooth the same discrete heat equation, so the choice changes
+    the cost, never the answer beyond ``tol``.
 
     Returns
     -------
@@ -121,11 +175,17 @@ def choose_method(domain, sigma, *, tol: float = 1e-6, n_eigs=None, method: str 
         return method, f"method {method} requested"
     if n_eigs is not None:
         return "spectral", f"n_eigs = {n_eigs} given"
-    sigmas, _ = check_sigmas(sigma)
-    k = estimate_n_modes(domain, float(sigmas.min()), tol)
-    if k <= AUTO_MAX_MODES:
-        return "spectral", f"Weyl's law estimates {k} modes <= {AUTO_MAX_MODES}"
-    return "exact", f"Weyl's law estimates {k} modes > {AUTO_MAX_MODES}"
+    cost = estimate_method_costs(domain, sigma, tol=tol, bc=bc, lumped=lumped, cache=cache, cache_dir=cache_dir)
+
+    def said(seconds):
+        return "not feasible" if not math.isfinite(seconds) else f"~{seconds:.2g} s"
+
+    spectral = f"spectral {said(cost['spectral_s'])} ({cost['n_modes']} modes{', cached basis' if cost['cached'] else ''})"
+    exact = (f"exact {said(cost['exact_s'])} (" +
+             (f"Chebyshev degree {cost['degree']})" if cost["degree"] >= 0 else "low modes)"))
+    if cost["spectral_s"] <= cost["exact_s"]:
+        return "spectral", f"estimated {spectral} <= {exact}"
+    return "exact", f"estimated {exact} < {spectral}"
 
 
 def heat_kernel_smooth(
@@ -204,7 +264,8 @@ def heat_kernel_smooth(
         domain = basis
         bc = domain.effective_bc(check_bc(bc))
         lumped = domain.resolve_lumped(lumped)
-        method, reason = choose_method(domain, sigma, tol=tol, n_eigs=n_eigs, method=method)
+        method, reason = choose_method(domain, sigma, tol=tol, n_eigs=n_eigs, method=method, bc=bc, lumped=lumped,
+                                       cache=cache, cache_dir=cache_dir)
         n_points = domain.n_points
         basis = None
     else:

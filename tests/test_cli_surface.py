@@ -51,13 +51,13 @@ def test_methods_agree_and_auto_picks_exact_for_small_sigma(surface, tmp_path, c
     results = {}
     for method in ("spectral", "exact", "auto"):
         out = tmp_path / f"{method}.npy"
-        # sigma = 2 needs all 642 modes (> AUTO_MAX_MODES): auto runs the exact method
+        # sigma = 2 needs all 642 modes (a dense solve, more than half the unknowns): auto runs the exact method
         code, _, err = _run(["surface", mesh, "--data", data, "--sigma", "2", "--method", method, "-o", out,
                              "--tol", "1e-8", "-v"], capsys)
         assert code == 0, err
         results[method] = np.load(out)
         if method == "auto":
-            assert "exact smoothing (Weyl's law estimates" in err
+            assert "exact smoothing (estimated exact" in err
         assert "consistent mass" in err  # the same mass for every method
     # one heat equation: the two methods agree to their tolerances (mass norm), no O(h^2) gap
     M = hksmooth.Domain.from_mesh(v, f).mass()

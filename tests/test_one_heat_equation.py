@@ -136,8 +136,16 @@ def test_graph_mass_is_the_identity():
 def test_auto_is_continuous_across_its_threshold(icosphere, monkeypatch, lumped):
     """Sweep sigma across the point where auto switches method: auto equals exact at every step."""
     dom = hk.Domain.from_mesh(*icosphere(1.0, 3))  # 642 vertices
-    # a low threshold keeps the spectral side cheap; the property does not depend on its value
-    monkeypatch.setattr(smoothing, "AUTO_MAX_MODES", 40)
+    # auto chooses by estimated cost; a cost crossing at 40 modes keeps the spectral side cheap
+    # (the property does not depend on where the crossing is)
+    real = smoothing.estimate_method_costs
+
+    def costs(*args, **kwargs):
+        c = dict(real(*args, **kwargs))
+        c["spectral_s"], c["exact_s"] = float(c["n_modes"]), 40.0
+        return c
+
+    monkeypatch.setattr(smoothing, "estimate_method_costs", costs)
     f = np.random.default_rng(4).standard_normal(dom.n_points)
     mass = dom.mass(lumped)
     norm = a_norm(f, mass)

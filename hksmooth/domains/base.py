@@ -340,6 +340,15 @@ class Domain:
             return 1.0, 1.0
         return 1.0 / (self.simplex_dim + 2), 1.0
 
+    #: seconds per point and Chebyshev step of the exact method's CSR operator (lumped mass),
+    #: one signal, measured on this project's 2-core machines; the consistent mass's inner
+    #: solves cost about ten times more
+    exact_step_seconds_csr = 8e-9
+
+    def exact_step_seconds(self, lumped=None) -> float:
+        """Estimated seconds per point and Chebyshev step of the exact method (one signal), for ``method='auto'``."""
+        return self.exact_step_seconds_csr * (1.0 if self.resolve_lumped(lumped) else 10.0)
+
     def heat_operator(self, bc: str, *, lumped=None, dtype=np.float64, n_columns: int = 1, prefer: str = "auto"):
         """The operator the exact (Chebyshev) method applies, for ``bc`` and the mass choice.
 

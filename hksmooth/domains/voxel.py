@@ -231,6 +231,10 @@ class VoxelDomain(Domain):
             bound = 2.0 * self.stencil.total_weight
         return bound * (1.0 + 1e-9)
 
+    def exact_step_seconds(self, lumped=None) -> float:
+        """The matrix-free stencil: about 3e-9 s per voxel and step (1 mm MNI152 brain, float64)."""
+        return 3e-9
+
     def heat_operator(self, bc: str, *, lumped=None, dtype=np.float64, n_columns: int = 1, prefer: str = "auto"):
         """The matrix-free stencil for few signals, CSR for many (or when asked).
 

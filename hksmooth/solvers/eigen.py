@@ -46,6 +46,11 @@ __all__ = [
     "weyl_count",
     "default_memory_budget",
     "DENSE_MAX_POINTS",
+    "SOLVERS",
+    "BLOCK_MIN_MODES",
+    "eigen_solve_is_dense",
+    "cached_basis_exists",
+    "SPECTRAL_MAX_FRACTION",
 ]
 
 logger = logging.getLogger(__name__)
@@ -57,10 +62,15 @@ DENSE_MAX_POINTS = 1500
 #: disguise, while the exact method gives the same smoothing in seconds
 SPECTRAL_MAX_FRACTION = 0.5
 #: seconds per unit of the cost model of :func:`estimate_eigen_cost`, measured on
-#: this project's 2-core machines (OPENBLAS_NUM_THREADS=1): Lanczos ``n k^2``
-#: (fsaverage5, 200 modes: 6.9 s), dense ``eigh`` ``n^3``, a 3D sparse Cholesky
-#: ``n^2`` (52,608 voxels: 3.5 s), a surface's ``n log2 n``
-_COST_LANCZOS, _COST_DENSE, _COST_FACTOR_3D, _COST_FACTOR_2D = 1.7e-8, 2e-9, 1.3e-9, 5e-7
+#: this project's 2-core machines (OPENBLAS_NUM_THREADS=1, MKL_NUM_THREADS=1): ARPACK
+#: Lanczos ``n k^2`` (fsaverage5, 200 modes: 6.9 s), the block Krylov-Schur solver ``n k^2``
+#: (fsaverage5: 2.3 s; 163,842 vertices: 60 s, 220 pairs), dense ``eigh`` ``n^3``, a 3D sparse
+#: Cholesky ``n^2`` (cholespy: 151 s on 235,375 voxels; PARDISO 8.5 s), a surface's
+#: ``n log2 n``; one solve per column ``n^(4/3)`` in 3D (PARDISO, 235,375 voxels: 0.035 s in
+#: blocks) and ``n log2 n`` on surfaces (0.017 s at 163,842 vertices); about 3.5 solves per pair
+_COST_LANCZOS, _COST_DENSE, _COST_FACTOR_3D, _COST_FACTOR_2D = 1.7e-8, 2e-9, 2.7e-9, 5e-7
+_COST_BLOCK, _COST_FACTOR_3D_PARDISO = 6e-9, 1.5e-10
+_COST_SOLVE_3D, _COST_SOLVE_2D, _SOLVES_PER_PAIR = 2.3e-9, 6e-9, 3.5
 #: default budget for the eigenfunction array, bytes (override with
 #: the environment variable ``HKSMOOTH_MEMORY_BUDGET``, e.g. ``8G``)
 DEFAULT_MEMORY_BUDGET = 4 * 1024**3
@@ -261,21 +271,38 @@ def estimate_n_modes(domain: Domain, sigma: float, tol: float = 1e-6) -> int:
     return int(math.ceil(k))
 
 
-def estimate_eigen_cost(n_unknowns: int, k: int, *, dense: bool, dim=None):
+def estimate_eigen_cost(n_unknowns: int, k: int, *, dense: bool, dim=None, solver: str = "auto",
+                        factorization: str = "auto"):
     """Rough ``(seconds, bytes)`` of an eigen-solve, said before it starts.
 
-    Dense: ``n^3`` (``eigh``); sparse: one Cholesky (``n^2`` for a 3D
-    volume, ``n log n`` otherwise) plus Lanczos ``n k^2``.  An order of
+    Dense: ``n^3`` (``eigh``); sparse: one factorisation (``n^2`` for a 3D
+    volume, with a much smaller constant for PARDISO's nested dissection;
+    ``n log n`` otherwise), about 3.5 solves per pair, and the Lanczos
+    orthogonalisation ``n k^2`` (ARPACK or the block solver).  An order of
     magnitude, calibrated on this project's machines; bytes as
     :func:`memory_needed`.
     """
+    from .factor import pardiso_available
+
     n, k = float(n_unknowns), float(k)
     if dense:
         seconds = _COST_DENSE * n**3
     else:
-        factor = _COST_FACTOR_3D * n * n if dim == 3 else _COST_FACTOR_2D * n * math.log2(max(n, 2.0))
-        seconds = factor + _COST_LANCZOS * n * k * k
+        pardiso = factorization == "pardiso" or (factorization == "auto" and pardiso_available())
+        if dim == 3:
+            factor = (_COST_FACTOR_3D_PARDISO if pardiso else _COST_FACTOR_3D) * n * n
+            solve = _COST_SOLVE_3D * n ** (4.0 / 3.0) * (1.0 if pardiso else 4.0)
+        else:
+            factor = _COST_FACTOR_2D * n * math.log2(max(n, 2.0))
+            solve = _COST_SOLVE_2D * n * math.log2(max(n, 2.0))
+        block = solver == "block" or (solver == "auto" and k >= BLOCK_MIN_MODES)
+        seconds = factor + _SOLVES_PER_PAIR * k * solve + (_COST_BLOCK if block else _COST_LANCZOS) * n * k * k
     return seconds, memory_needed(int(n), int(k), dense_unknowns=int(n) if dense else 0)
+
+
+def eigen_solve_is_dense(n_free: int, k: int) -> bool:
+    """Whether :func:`compute_eigenbasis` (``dense=None``) uses the dense solver for ``k`` modes of ``n_free`` unknowns."""
+    return n_free <= DENSE_MAX_POINTS or min(n_free, k + max(4, k // 10)) >= n_free - 1
 
 
 def _duration(seconds: float) -> str:
@@ -532,7 +559,8 @@ def compute_eigenbasis(
         return n_free <= DENSE_MAX_POINTS or solve_size(k) >= n_free - (2 if low_modes else 1)
 
     if auto and n_free > DENSE_MAX_POINTS and k > SPECTRAL_MAX_FRACTION * n_free:
-        seconds, _ = estimate_eigen_cost(n_free, k, dense=dense_for(k), dim=domain.dim)
+        seconds, _ = estimate_eigen_cost(n_free, k, dense=dense_for(k), dim=domain.dim, solver=solver,
+                                         factorization=factorization)
         raise InputDataError(
             f"sigma = {sigma:g} needs about {k} of {n_free} modes (Weyl's law, tol {tol:g}): the spectral "
             f"method would compute nearly the whole spectrum (roughly {_duration(seconds)}); use the exact "
@@ -547,7 +575,8 @@ def compute_eigenbasis(
         if hit is not None:
             return hit
 
-    seconds, nbytes = estimate_eigen_cost(n_free, k, dense=dense_for(k), dim=domain.dim)
+    seconds, nbytes = estimate_eigen_cost(n_free, k, dense=dense_for(k), dim=domain.dim, solver=solver,
+                                          factorization=factorization)
     logger.info(
         "computing %d eigenpairs of %d unknowns (bc=%s, %s mass): about %s and %.2g GB...", k, n_free, bc,
         "lumped" if ops.lumped else "consistent", _duration(seconds), nbytes / 1e9, extra={"progress": True},
@@ -653,6 +682,15 @@ def compute_eigenbasis(
                        residuals=res, complete=np.array(basis.complete)):
             logger.info("eigenbasis written to the cache %s", path)
     return basis
+
+
+def cached_basis_exists(domain: Domain, n_eigs=None, *, bc="neumann", lumped=None, sigma=None, tol=1e-6,
+                        cache_dir=None) -> bool:
+    """Whether :func:`compute_eigenbasis` with ``cache=True`` and these arguments would find a cache entry."""
+    ops = domain.operators(check_bc(bc), lumped=check_lumped(lumped))
+    C, A = ops.reduced
+    path, _ = _basis_cache_entry(ops, C, A, n_eigs, sigma, tol, cache_dir, False)
+    return path.exists()
 
 
 def _check_inertia(C, A, lam, lam_next, k_keep, timings):
