@@ -1,0 +1,262 @@
+"""Issue 15 targets: eigenbases at cortical and whole-brain scale, components, the smoothing pipeline.
+
+Prints one JSON object with a row per target of issue 15, each with its figure,
+the baseline run in the same process (LaPy + its cholespy factorisation, the
+ARPACK reference, ``scipy.ndimage``), the ratio, the target, whether it holds,
+the peak memory (``tracemalloc`` peak of Python/NumPy allocations during the
+row, and the process's resident high-water mark so far), and the load average
+when the row started.
+
+    OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 python benchmarks/bench_issue15.py [--rows a,b,...] [--out FILE]
+
+Rows: surface_163k, surface_10k, mni2_100_modes, components_1mm, smooth_image_ellipsoid,
+cli_1mm, auto_2mm.  The 163k row takes minutes (LaPy alone about 150 s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+import hksmooth as hk
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+
+def _load():
+    return os.getloadavg()[0]
+
+
+def _rss_gb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
+
+
+def _measure(fn):
+    tracemalloc.reset_peak()
+    base = tracemalloc.get_traced_memory()[0]
+    t0 = time.perf_counter()
+    out = fn()
+    dt = time.perf_counter() - t0
+    peak = tracemalloc.get_traced_memory()[1] - base
+    return dt, peak / 1e9, out
+
+
+def _row(name, target, figure, baseline=None, ratio=None, holds=None, **extra):
+    row = {"row": name, "target": target, "seconds": round(figure, 3)}
+    if baseline is not None:
+        row["baseline_seconds"] = round(baseline, 3)
+    if ratio is not None:
+        row["ratio"] = round(ratio, 3)
+    row["holds"] = holds
+    row.update(extra)
+    row["rss_high_water_gb"] = round(_rss_gb(), 3)
+    print(json.dumps(row), file=sys.stderr, flush=True)
+    return row
+
+
+def _surface(levels):
+    from bench_surface import _subdivide, _surface_10k
+
+    name, v, f = _surface_10k()
+    if levels:
+        v, f = _subdivide(v, f, levels)
+    return name, v, f
+
+
+def row_surface(levels, k, target_ratio, label, memory_target=True):
+    load = _load()
+    _, v, f = _surface(levels)
+    dom = hk.Domain.from_mesh(v, f)
+    t, peak, basis = _measure(lambda: hk.compute_eigenbasis(dom, k, dense=False))
+    from lapy import Solver, TriaMesh
+
+    t_lap, peak_lap, (lam, _) = _measure(lambda: Solver(TriaMesh(v, f)).eigs(k=k))
+    lam = np.sort(lam)
+    eig_bytes = dom.n_points * k * 8 / 1e9
+    diff = float(np.max(np.abs(lam[:k] - basis.eigenvalues[:k])) / basis.eigenvalues[k - 1])
+    ratio = t / t_lap
+    target = f"<= {target_ratio} x LaPy + cholespy (assembly + eigs)" + ("; memory <= 2 x eigenfunctions"
+                                                                        if memory_target else "")
+    holds = ratio <= target_ratio and (peak <= 2 * eig_bytes or not memory_target)
+    return _row(label, target, t, baseline=t_lap, ratio=ratio, holds=bool(holds),
+                n_points=dom.n_points, n_eigs=k, modes_returned=basis.n_eigs, inertia=basis.inertia,
+                tracemalloc_peak_gb=round(peak, 3), lapy_tracemalloc_peak_gb=round(peak_lap, 3),
+                eigenfunction_array_gb=round(eig_bytes, 3), memory_ratio=round(peak / eig_bytes, 2),
+                max_eigenvalue_difference_rel=diff, max_residual=float(basis.residuals.max()), load=load)
+
+
+def _mni(resolution):
+    from nilearn import datasets
+
+    img = datasets.load_mni152_brain_mask(resolution=resolution)
+    return np.asanyarray(img.dataobj) > 0, img.affine
+
+
+def row_mni2_modes():
+    load = _load()
+    mask, affine = _mni(2)
+    dom = hk.Domain.from_mask(mask, affine=affine)
+    t, peak, basis = _measure(lambda: hk.compute_eigenbasis(dom, 100, bc="neumann"))
+    return _row("mni2_100_neumann_modes", "<= 40 s", t, holds=bool(t <= 40), n_points=dom.n_points,
+                modes_returned=basis.n_eigs, inertia=basis.inertia, max_residual=float(basis.residuals.max()),
+                tracemalloc_peak_gb=round(peak, 3), load=load,
+                baseline_note="ARPACK + cholespy took about 180 s (issue 15); cholespy's factorisation alone 151 s here")
+
+
+def _mask_file(resolution, tmp):
+    import nibabel as nib
+
+    mask, affine = _mni(resolution)
+    path = Path(tmp) / f"mni{resolution}_mask.nii.gz"
+    nib.save(nib.Nifti1Image(mask.astype(np.uint8), affine), str(path))
+    return path, mask
+
+
+def _run_cli(args):
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "hksmooth_cli", *args], capture_output=True, text=True)
+    dt = time.perf_counter() - t0
+    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return dt, max(peak, before) / 1e6, proc
+
+
+def row_components(tmp):
+    from scipy import ndimage
+
+    load = _load()
+    path, mask = _mask_file(1, tmp)
+    t_lab, _, (_, n_label) = _measure(lambda: ndimage.label(mask))
+    dt, rss, proc = _run_cli(["components", str(path)])
+    ok = proc.returncode == 0 and f"scipy.ndimage.label: {n_label}" in proc.stdout
+    return _row("components_1mm_cli", "<= 15 s wall and <= 3 GB, zero-mode count cross-checked", dt,
+                baseline=t_lab, ratio=dt / t_lab, holds=bool(ok and dt <= 15 and rss <= 3),
+                child_peak_rss_gb=round(rss, 3), n_label=int(n_label), output=proc.stdout.strip().splitlines(),
+                load=load)
+
+
+def row_smooth_image():
+    import nibabel as nib
+    from scipy.ndimage import gaussian_filter
+
+    load = _load()
+    shape = (197, 233, 189)
+    z, y, x = np.ogrid[: shape[0], : shape[1], : shape[2]]
+    c = [(s - 1) / 2 for s in shape]
+    mask = ((z - c[0]) / 70) ** 2 + ((y - c[1]) / 88) ** 2 + ((x - c[2]) / 72) ** 2 < 1
+    rng = np.random.default_rng(0)
+    data = np.where(mask, rng.standard_normal(shape) + 5.0, 0.0).astype(np.float32)
+    img = nib.Nifti1Image(data, np.eye(4))
+    sd = 6.0 / (2 * np.sqrt(2 * np.log(2)))
+    times, gtimes = [], []
+    for _ in range(3):
+        t, peak, out = _measure(lambda: hk.smooth_image(img, fwhm=6.0))
+        tg, peak_g, _ = _measure(lambda: gaussian_filter(data, sd))
+        times.append(t)
+        gtimes.append(tg)
+    t, tg = min(times), min(gtimes)
+    rep = out.hksmooth_report
+    return _row("smooth_image_ellipsoid_1.86M", "<= 1.5 x scipy.ndimage.gaussian_filter", t, baseline=tg,
+                ratio=t / tg, holds=bool(t / tg <= 1.5), n_voxels=int(mask.sum()), method=rep.method,
+                timings={k: round(v, 3) for k, v in rep.timings.items()}, tracemalloc_peak_gb=round(peak, 3),
+                gaussian_tracemalloc_peak_gb=round(peak_g, 3), all_times=[round(x, 3) for x in times], load=load)
+
+
+def row_cli_1mm(tmp):
+    import nibabel as nib
+    from nilearn import datasets
+
+    load = _load()
+    path, _ = _mask_file(1, tmp)
+    t1 = Path(tmp) / "mni1_t1.nii.gz"
+    nib.save(datasets.load_mni152_template(resolution=1), str(t1))
+    out = Path(tmp) / "out.nii.gz"
+    dt, rss, proc = _run_cli([str(t1), "--fwhm", "6", "--mask", str(path), "-o", str(out), "--force"])
+    return _row("cli_1mm_fwhm6_fresh_process", "<= 3 s wall", dt, holds=bool(proc.returncode == 0 and dt <= 3),
+                child_peak_rss_gb=round(rss, 3), returncode=proc.returncode, stderr=proc.stderr.strip()[-300:],
+                load=load)
+
+
+def row_auto(tmp):
+    import nibabel as nib
+    from nilearn import datasets
+
+    mask, affine = _mni(2)
+    tmpl = datasets.load_mni152_template(resolution=2)
+    img = nib.Nifti1Image(np.asanyarray(tmpl.dataobj).astype(np.float32), affine)
+    rows = []
+    for fwhm in (6.0, 20.0, 80.0, 1e9):
+        load = _load()
+        res = {}
+        for method in ("auto", "exact", "spectral"):
+            try:
+                t, peak, out = _measure(lambda: hk.smooth_image(img, fwhm=fwhm, mask=mask, method=method))
+                res[method] = (t, peak, out.hksmooth_report.method)
+            except Exception as exc:  # spectral infeasible (too many modes): say so
+                res[method] = (float("inf"), 0.0, f"refused: {type(exc).__name__}: {str(exc)[:120]}")
+        best = min(res["exact"][0], res["spectral"][0])
+        ratio = res["auto"][0] / best
+        rows.append(_row(f"auto_2mm_fwhm{fwhm:g}", "auto <= 1.5 x the faster method", res["auto"][0], baseline=best,
+                         ratio=ratio, holds=bool(ratio <= 1.5), auto_ran=res["auto"][2],
+                         exact_s=round(res["exact"][0], 3), spectral_s=(round(res["spectral"][0], 3)
+                                                                        if np.isfinite(res["spectral"][0]) else None),
+                         spectral_note=res["spectral"][2],
+                         tracemalloc_peak_gb={m: round(v[1], 3) for m, v in res.items()}, load=load))
+    return rows
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rows", default="surface_10k,surface_163k,mni2_100_modes,components_1mm,smooth_image_ellipsoid,"
+                                      "cli_1mm,auto_2mm")
+    ap.add_argument("--out", help="also write the JSON here")
+    args = ap.parse_args()
+    wanted = args.rows.split(",")
+    from hksmooth.solvers.factor import pardiso_available
+
+    tracemalloc.start()
+    result = {
+        "cpu_count": os.cpu_count(),
+        "threads": {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS")},
+        "pardiso": pardiso_available(),
+        "hksmooth": hk.__version__,
+        "rows": [],
+    }
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in wanted:
+            if name == "surface_10k":
+                result["rows"].append(row_surface(0, 200, 0.5, "surface_fsaverage5_10k_200_modes",
+                                                  memory_target=False))
+            elif name == "surface_163k":
+                result["rows"].append(row_surface(2, 200, 0.33, "surface_163k_200_modes"))
+            elif name == "mni2_100_modes":
+                result["rows"].append(row_mni2_modes())
+            elif name == "components_1mm":
+                result["rows"].append(row_components(tmp))
+            elif name == "smooth_image_ellipsoid":
+                result["rows"].append(row_smooth_image())
+            elif name == "cli_1mm":
+                result["rows"].append(row_cli_1mm(tmp))
+            elif name == "auto_2mm":
+                result["rows"].extend(row_auto(tmp))
+            else:
+                raise SystemExit(f"unknown row {name!r}")
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text)
+
+
+if __name__ == "__main__":
+    main()
