@@ -81,7 +81,7 @@ def test_volume_report_has_every_section_and_the_provenance_of_the_run(vessel_ru
     rep = result.hksmooth_report
     method = dict(page.table("method-table")[1:])
     assert method["method"] == rep.method == "exact"
-    assert method["why"] == rep.reason and "Weyl" in rep.reason
+    assert method["why"] == rep.reason and "estimated exact" in rep.reason  # auto chose by estimated cost
     assert int(method["Chebyshev degree"]) == rep.degree
     assert method["boundary condition"] == "neumann" and method["mass"] == "lumped"
     assert float(method["error bound (relative, mass norm)"]) == pytest.approx(rep.error_estimate, rel=0.01)

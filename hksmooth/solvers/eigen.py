@@ -32,6 +32,7 @@ from ..domains import Domain
 from ..errors import ConvergenceError, InputDataError, MemoryBudgetError
 from ..validation import check_bc, check_lumped, check_positive_int, check_sigma, check_sigmas, check_tol
 from .factor import factorize, inertia_count
+from .krylov import block_fits, block_krylov_schur
 
 __all__ = [
     "Eigenbasis",
@@ -45,6 +46,11 @@ __all__ = [
     "weyl_count",
     "default_memory_budget",
     "DENSE_MAX_POINTS",
+    "SOLVERS",
+    "BLOCK_MIN_MODES",
+    "eigen_solve_is_dense",
+    "cached_basis_exists",
+    "SPECTRAL_MAX_FRACTION",
 ]
 
 logger = logging.getLogger(__name__)
@@ -56,10 +62,15 @@ DENSE_MAX_POINTS = 1500
 #: disguise, while the exact method gives the same smoothing in seconds
 SPECTRAL_MAX_FRACTION = 0.5
 #: seconds per unit of the cost model of :func:`estimate_eigen_cost`, measured on
-#: this project's 2-core machines (OPENBLAS_NUM_THREADS=1): Lanczos ``n k^2``
-#: (fsaverage5, 200 modes: 6.9 s), dense ``eigh`` ``n^3``, a 3D sparse Cholesky
-#: ``n^2`` (52,608 voxels: 3.5 s), a surface's ``n log2 n``
-_COST_LANCZOS, _COST_DENSE, _COST_FACTOR_3D, _COST_FACTOR_2D = 1.7e-8, 2e-9, 1.3e-9, 5e-7
+#: this project's 2-core machines (OPENBLAS_NUM_THREADS=1, MKL_NUM_THREADS=1): ARPACK
+#: Lanczos ``n k^2`` (fsaverage5, 200 modes: 6.9 s), the block Krylov-Schur solver ``n k^2``
+#: (fsaverage5: 2.3 s; 163,842 vertices: 60 s, 220 pairs), dense ``eigh`` ``n^3``, a 3D sparse
+#: Cholesky ``n^2`` (cholespy: 151 s on 235,375 voxels; PARDISO 8.5 s), a surface's
+#: ``n log2 n``; one solve per column ``n^(4/3)`` in 3D (PARDISO, 235,375 voxels: 0.035 s in
+#: blocks) and ``n log2 n`` on surfaces (0.017 s at 163,842 vertices); about 3.5 solves per pair
+_COST_LANCZOS, _COST_DENSE, _COST_FACTOR_3D, _COST_FACTOR_2D = 1.7e-8, 2e-9, 2.7e-9, 5e-7
+_COST_BLOCK, _COST_FACTOR_3D_PARDISO = 6e-9, 1.5e-10
+_COST_SOLVE_3D, _COST_SOLVE_2D, _SOLVES_PER_PAIR = 2.3e-9, 6e-9, 3.5
 #: default budget for the eigenfunction array, bytes (override with
 #: the environment variable ``HKSMOOTH_MEMORY_BUDGET``, e.g. ``8G``)
 DEFAULT_MEMORY_BUDGET = 4 * 1024**3
@@ -260,21 +271,38 @@ def estimate_n_modes(domain: Domain, sigma: float, tol: float = 1e-6) -> int:
     return int(math.ceil(k))
 
 
-def estimate_eigen_cost(n_unknowns: int, k: int, *, dense: bool, dim=None):
+def estimate_eigen_cost(n_unknowns: int, k: int, *, dense: bool, dim=None, solver: str = "auto",
+                        factorization: str = "auto"):
     """Rough ``(seconds, bytes)`` of an eigen-solve, said before it starts.
 
-    Dense: ``n^3`` (``eigh``); sparse: one Cholesky (``n^2`` for a 3D
-    volume, ``n log n`` otherwise) plus Lanczos ``n k^2``.  An order of
+    Dense: ``n^3`` (``eigh``); sparse: one factorisation (``n^2`` for a 3D
+    volume, with a much smaller constant for PARDISO's nested dissection;
+    ``n log n`` otherwise), about 3.5 solves per pair, and the Lanczos
+    orthogonalisation ``n k^2`` (ARPACK or the block solver).  An order of
     magnitude, calibrated on this project's machines; bytes as
     :func:`memory_needed`.
     """
+    from .factor import pardiso_available
+
     n, k = float(n_unknowns), float(k)
     if dense:
         seconds = _COST_DENSE * n**3
     else:
-        factor = _COST_FACTOR_3D * n * n if dim == 3 else _COST_FACTOR_2D * n * math.log2(max(n, 2.0))
-        seconds = factor + _COST_LANCZOS * n * k * k
+        pardiso = factorization == "pardiso" or (factorization == "auto" and pardiso_available())
+        if dim == 3:
+            factor = (_COST_FACTOR_3D_PARDISO if pardiso else _COST_FACTOR_3D) * n * n
+            solve = _COST_SOLVE_3D * n ** (4.0 / 3.0) * (1.0 if pardiso else 4.0)
+        else:
+            factor = _COST_FACTOR_2D * n * math.log2(max(n, 2.0))
+            solve = _COST_SOLVE_2D * n * math.log2(max(n, 2.0))
+        block = solver == "block" or (solver == "auto" and k >= BLOCK_MIN_MODES)
+        seconds = factor + _SOLVES_PER_PAIR * k * solve + (_COST_BLOCK if block else _COST_LANCZOS) * n * k * k
     return seconds, memory_needed(int(n), int(k), dense_unknowns=int(n) if dense else 0)
+
+
+def eigen_solve_is_dense(n_free: int, k: int) -> bool:
+    """Whether :func:`compute_eigenbasis` (``dense=None``) uses the dense solver for ``k`` modes of ``n_free`` unknowns."""
+    return n_free <= DENSE_MAX_POINTS or min(n_free, k + max(4, k // 10)) >= n_free - 1
 
 
 def _duration(seconds: float) -> str:
@@ -306,31 +334,57 @@ def check_memory(n_points: int, k: int, budget: int, *, sigma=None, dense_unknow
         )
 
 
+#: columns per chunk of the Rayleigh-Ritz and residual products (bounds their workspace)
+_COLUMN_CHUNK = 32
+
+
+def _column_chunks(k):
+    return [(c0, min(k, c0 + _COLUMN_CHUNK)) for c0 in range(0, k, _COLUMN_CHUNK)]
+
+
 def _rayleigh_ritz(C, A, V):
-    """A-orthonormal Ritz pairs of the pencil (C, A) on the span of ``V``."""
-    CV = C @ V
-    AV = A @ V
-    Cs = V.T @ CV
-    As = V.T @ AV
+    """A-orthonormal Ritz pairs of the pencil (C, A) on the span of ``V``.
+
+    The products ``C V`` and ``A V`` are formed a few columns at a time and
+    ``V`` is rotated in place (row chunks) when it owns its memory, so the
+    workspace stays far below one more ``n x k`` array.
+    """
+    k = V.shape[1]
+    Cs = np.empty((k, k))
+    As = np.empty((k, k))
+    for c0, c1 in _column_chunks(k):
+        Vc = V[:, c0:c1]
+        Cs[:, c0:c1] = V.T @ (C @ Vc)
+        As[:, c0:c1] = V.T @ (A @ Vc)
     Cs = 0.5 * (Cs + Cs.T)
     As = 0.5 * (As + As.T)
     lam, Q = la.eigh(Cs, As)
-    return lam, V @ Q
+    if not V.flags.writeable:
+        return lam, V @ Q
+    rows = max(1, (1 << 21) // max(k, 1))
+    for r0 in range(0, V.shape[0], rows):
+        V[r0:r0 + rows] = V[r0:r0 + rows] @ Q
+    return lam, V
 
 
 def _residuals(C, A, lam, V, normC, normA):
-    R = C @ V - (A @ V) * lam
+    num = np.empty(V.shape[1])
+    for c0, c1 in _column_chunks(V.shape[1]):
+        Vc = V[:, c0:c1]
+        num[c0:c1] = np.linalg.norm(C @ Vc - (A @ Vc) * lam[c0:c1], axis=0)
     denom = (normC + np.abs(lam) * normA) * np.linalg.norm(V, axis=0)
-    num = np.linalg.norm(R, axis=0)
     # denom is 0 only when C = 0 and lambda = 0, where R = 0 exactly
     return np.divide(num, denom, out=np.zeros_like(num), where=denom > 0)
 
 
 def _fix_signs(V):
-    """Deterministic signs: the entry of largest magnitude of each column is positive."""
+    """Deterministic signs: the entry of largest magnitude of each column is positive (in place when possible)."""
     idx = np.argmax(np.abs(V), axis=0)
     signs = np.sign(V[idx, np.arange(V.shape[1])])
     signs[signs == 0] = 1.0
+    if V.flags.writeable:
+        V *= signs
+        return V
     return V * signs
 
 
@@ -341,13 +395,28 @@ def _solve_dense(C, A, k):
     return lam, V
 
 
-def _solve_sparse(C, A, k, *, shift, backend, timings):
+#: sparse solvers of :func:`compute_eigenbasis`
+SOLVERS = ("auto", "block", "lanczos")
+#: ``solver='auto'``: the block Krylov-Schur solver from this many computed pairs on, ARPACK below
+BLOCK_MIN_MODES = 48
+
+
+def _solve_sparse(C, A, k, *, shift, backend, timings, solver="lanczos", lumped=False):
     n = C.shape[0]
     t0 = time.perf_counter()
     M = (C + shift * A).tocsr()
     solve, used = factorize(M, backend)
     timings["factorisation"] = time.perf_counter() - t0
     logger.info("factorised C + %.3g A (%d unknowns) with %s in %.3f s", shift, n, used, timings["factorisation"])
+    if solver == "block":
+        t0 = time.perf_counter()
+        parts = {}
+        lam, V, n_solves = block_krylov_schur(C, A, k, solve=solve, shift=shift, timings=parts,
+                                              a_diag=A.diagonal() if lumped else None)
+        timings["eigensolve"] = time.perf_counter() - t0
+        logger.info("block Krylov-Schur: %d pairs, %d solves (%s)", k, n_solves,
+                    ", ".join(f"{key} {val:.2f} s" for key, val in parts.items()))
+        return lam, V, used
     op = spla.LinearOperator((n, n), matvec=solve, matmat=solve, dtype=float)
     v0 = np.random.default_rng(0).standard_normal(n)
     t0 = time.perf_counter()
@@ -378,6 +447,7 @@ def compute_eigenbasis(
     cache_dir=None,
     low_modes: bool = False,
     verify: bool = True,
+    solver: str = "auto",
 ) -> Eigenbasis:
     """Compute the first eigenpairs of ``C psi = lambda A psi`` on a domain.
 
@@ -401,8 +471,10 @@ def compute_eigenbasis(
         Bytes allowed for the solve (default :func:`default_memory_budget`):
         the eigenfunctions, and for the dense solver dense ``C``, ``A`` and
         its workspace.
-    factorization : {'auto', 'cholespy', 'superlu'}
-        Sparse factorisation for shift-invert.
+    factorization : {'auto', 'pardiso', 'cholespy', 'superlu'}
+        Sparse factorisation for shift-invert (``'auto'``: the first
+        installed of PARDISO, cholespy, SuperLU; see
+        :mod:`hksmooth.solvers.factor`).
     dense : bool, optional
         Force (True) or forbid (False) the dense solver; default by size.
     cache : bool
@@ -424,6 +496,15 @@ def compute_eigenbasis(
         cut-off by an inertia (one more sparse factorisation) and raise
         :class:`ConvergenceError` if the solver missed any
         (:attr:`Eigenbasis.inertia`).
+    solver : {'auto', 'block', 'lanczos'}
+        Sparse eigen-solver: ``'block'``, thick-restart block Lanczos
+        (:func:`hksmooth.solvers.krylov.block_krylov_schur`: multi-vector
+        solves, BLAS-3 orthogonalisation, in-place restarts; several times
+        faster than ARPACK for hundreds of modes), or ``'lanczos'``, ARPACK's
+        shift-invert Lanczos (:func:`scipy.sparse.linalg.eigsh`, the
+        reference).  ``'auto'``: block from :data:`BLOCK_MIN_MODES` computed
+        pairs on.  Both feed the same Rayleigh-Ritz refinement, residual
+        guard and inertia check.
 
     Returns
     -------
@@ -442,6 +523,8 @@ def compute_eigenbasis(
     bc = check_bc(bc)
     lumped = check_lumped(lumped)
     tol = check_tol(tol)
+    if solver not in SOLVERS:
+        raise InputDataError(f"solver must be one of {', '.join(map(repr, SOLVERS))}, got {solver!r}")
     auto = n_eigs is None
     if auto:
         if sigma is None:
@@ -476,7 +559,8 @@ def compute_eigenbasis(
         return n_free <= DENSE_MAX_POINTS or solve_size(k) >= n_free - (2 if low_modes else 1)
 
     if auto and n_free > DENSE_MAX_POINTS and k > SPECTRAL_MAX_FRACTION * n_free:
-        seconds, _ = estimate_eigen_cost(n_free, k, dense=dense_for(k), dim=domain.dim)
+        seconds, _ = estimate_eigen_cost(n_free, k, dense=dense_for(k), dim=domain.dim, solver=solver,
+                                         factorization=factorization)
         raise InputDataError(
             f"sigma = {sigma:g} needs about {k} of {n_free} modes (Weyl's law, tol {tol:g}): the spectral "
             f"method would compute nearly the whole spectrum (roughly {_duration(seconds)}); use the exact "
@@ -491,7 +575,8 @@ def compute_eigenbasis(
         if hit is not None:
             return hit
 
-    seconds, nbytes = estimate_eigen_cost(n_free, k, dense=dense_for(k), dim=domain.dim)
+    seconds, nbytes = estimate_eigen_cost(n_free, k, dense=dense_for(k), dim=domain.dim, solver=solver,
+                                          factorization=factorization)
     logger.info(
         "computing %d eigenpairs of %d unknowns (bc=%s, %s mass): about %s and %.2g GB...", k, n_free, bc,
         "lumped" if ops.lumped else "consistent", _duration(seconds), nbytes / 1e9, extra={"progress": True},
@@ -521,7 +606,12 @@ def compute_eigenbasis(
             backend = "dense"
             timings["eigensolve"] = time.perf_counter() - t0
         else:
-            lam, V, backend = _solve_sparse(C, A, k_solve, shift=shift, backend=factorization, timings=timings)
+            kind = solver if solver != "auto" else ("block" if k_solve >= BLOCK_MIN_MODES else "lanczos")
+            if kind == "block" and not block_fits(k_solve, n_free):
+                kind = "lanczos"  # the block basis would not fit: ARPACK handles k close to n
+            lam, V, backend = _solve_sparse(C, A, k_solve, shift=shift, backend=factorization, timings=timings,
+                                            solver=kind, lumped=ops.lumped)
+            backend = f"{kind}/{backend}"
         lam, V = _rayleigh_ritz(C, A, V)
         if low_modes:
             k_keep = lam.size
@@ -556,7 +646,8 @@ def compute_eigenbasis(
         worst = int(np.argmax(res))
         raise ConvergenceError(
             f"eigenpair {worst} (lambda = {lam[worst]:.6g}) has backward error {res[worst]:.2e}, above "
-            f"{RESIDUAL_TOL:g}: the {backend} solver did not converge; try dense=True or another factorization"
+            f"{RESIDUAL_TOL:g}: the {backend} solver did not converge; try dense=True, solver='lanczos' "
+            "or another factorization"
         )
     inertia = None
     if backend != "dense" and verify and not low_modes and lam_next is not None:
@@ -591,6 +682,15 @@ def compute_eigenbasis(
                        residuals=res, complete=np.array(basis.complete)):
             logger.info("eigenbasis written to the cache %s", path)
     return basis
+
+
+def cached_basis_exists(domain: Domain, n_eigs=None, *, bc="neumann", lumped=None, sigma=None, tol=1e-6,
+                        cache_dir=None) -> bool:
+    """Whether :func:`compute_eigenbasis` with ``cache=True`` and these arguments would find a cache entry."""
+    ops = domain.operators(check_bc(bc), lumped=check_lumped(lumped))
+    C, A = ops.reduced
+    path, _ = _basis_cache_entry(ops, C, A, n_eigs, sigma, tol, cache_dir, False)
+    return path.exists()
 
 
 def _check_inertia(C, A, lam, lam_next, k_keep, timings):
