@@ -19,7 +19,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 from hksmooth.cohort import MANIFEST_NAME, read_input_list, smooth_cohort
 
@@ -29,7 +28,7 @@ from .main import (
     UsageError,
     add_basis_cache_arguments,
     add_method_arguments,
-    lumped_from_args,
+    smoothing_options,
     positive_float,
     positive_int,
     register_subcommand,
@@ -167,19 +166,10 @@ def run(args) -> int:
         summary = smooth_cohort(
             inputs,
             out_dir,
-            sigma=args.sigma,
-            fwhm=args.fwhm,
             mask=mask,
-            mask_threshold=args.mask_threshold,
             surface=args.surface,
             laplacian=args.laplacian,
-            bc=args.bc,
-            method=args.method,
-            n_eigs=args.n_eigs,
-            tol=args.tol,
-            lumped=lumped_from_args(args),
-            connectivity=args.connectivity,
-            dtype=np.float32 if args.precision == "float32" else np.float64,
+            **smoothing_options(args),
             domain=args.domain,
             edge_length=args.edge_length,
             basis_cache=args.cache_basis,

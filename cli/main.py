@@ -50,6 +50,7 @@ __all__ = [
     "add_report_argument",
     "check_report_argument",
     "lumped_from_args",
+    "smoothing_options",
 ]
 
 #: name -> (build_parser(subparser), run(args) -> int)
@@ -158,6 +159,22 @@ def add_method_arguments(p):
         choices=("consistent", "lumped"),
         help="mass matrix of every method (default: the domain's, consistent for meshes, the voxel "
         "volume for voxel graphs, which have no other)",
+    )
+
+
+def smoothing_options(args) -> dict:
+    """The smoothing keywords of ``smooth_image`` / ``smooth_cohort`` from the shared volume flags."""
+    return dict(
+        sigma=args.sigma,
+        fwhm=args.fwhm,
+        mask_threshold=args.mask_threshold,
+        bc=args.bc,
+        n_eigs=args.n_eigs,
+        tol=args.tol,
+        connectivity=args.connectivity,
+        method=args.method,
+        lumped=lumped_from_args(args),
+        dtype=np.float32 if args.precision == "float32" else np.float64,
     )
 
 
@@ -359,17 +376,8 @@ def _run_smooth(args) -> int:
     try:
         result = hksmooth.smooth_image(
             img,
-            sigma=args.sigma,
-            fwhm=args.fwhm,
             mask=mask,
-            mask_threshold=args.mask_threshold,
-            bc=args.bc,
-            n_eigs=args.n_eigs,
-            tol=args.tol,
-            connectivity=args.connectivity,
-            method=args.method,
-            lumped=lumped_from_args(args),
-            dtype=np.float32 if args.precision == "float32" else np.float64,
+            **smoothing_options(args),
             progress=_progress_printer(args.verbose > 0 or sys.stderr.isatty()),
             **tet_options,
         )

@@ -289,7 +289,7 @@ def run(args) -> int:
     groups = _check_groups(args)
     na, nb = len(groups["A"]), len(groups["B"])
     # the size of the permutation test (and its memory) is known before anything is read
-    plan = plan_permutations(args.n_perm, n_subjects=na + nb, group_sizes=(na, nb))
+    plan_permutations(args.n_perm, n_subjects=na + nb, group_sizes=(na, nb))
     sigma = resolve_sigma(args.sigma, args.fwhm)
     outputs = _output_paths(args.output, args.suffix, Path(args.mask) if args.mask else None)
 
