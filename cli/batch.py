@@ -13,6 +13,7 @@ the end); ``--resume`` skips what an earlier run of the same batch did.
 
 from __future__ import annotations
 
+import logging
 import math
 import signal
 import sys
@@ -28,6 +29,8 @@ from .main import (
     UsageError,
     add_basis_cache_arguments,
     add_method_arguments,
+    add_report_argument,
+    check_report_argument,
     smoothing_options,
     positive_float,
     positive_int,
@@ -85,6 +88,7 @@ def build(p):
     p.add_argument("--laplacian", choices=("cotan", "robust"), default="cotan",
                    help="surface operators (--surface; default cotan)")
     add_basis_cache_arguments(p)
+    add_report_argument(p)
     p.add_argument("--force", action="store_true", help="overwrite existing outputs and start a new manifest")
     p.add_argument("-v", "--verbose", action="count", default=0, help="show stage timings (-vv: debug)")
 
@@ -157,6 +161,7 @@ def run(args) -> int:
         raise UsageError("hksmooth batch: --workers sizes the local cluster; a --scheduler has its own workers")
     inputs, mask = _inputs(args)
     out_dir = Path(args.output)
+    report_out = check_report_argument(args)
     previous = signal.getsignal(signal.SIGTERM)
     try:
         signal.signal(signal.SIGTERM, _terminate)
@@ -189,6 +194,9 @@ def run(args) -> int:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
     print(f"hksmooth batch: {summary.describe()}")
+    if report_out is not None:
+        _write_report(summary, report_out, args, surface=bool(args.surface))
+        print(str(report_out))
     failed = summary.failed
     if failed:
         first = failed[0]
@@ -200,6 +208,33 @@ def run(args) -> int:
         )
         return EXIT_USAGE
     return EXIT_OK
+
+
+def _write_report(summary, path, args, *, surface: bool):
+    """The batch's quality-control page: one row per input (failures first), thumbnails of volumes."""
+    import nibabel as nib
+
+    from hksmooth.qc import batch_report, make_provenance
+    from hksmooth.qc.batch import BatchRecord, volume_thumbnail
+
+    records = []
+    for row in summary:
+        thumbnail = None
+        if row.status in ("done", "skipped") and not surface:
+            try:
+                thumbnail = volume_thumbnail(nib.load(row.output))
+            except Exception as exc:  # a thumbnail is decoration: the row says why it is missing
+                logging.getLogger("hksmooth").warning("no thumbnail for %s (%s)", row.output, exc)
+        figures = {"method": row.method, "mass": row.mass, "error bound": f"{row.error_bound:.2g}",
+                   "seconds": f"{row.seconds:.2f}"}
+        # done, or done by an earlier run (--resume): "ok"; failed, pending or cancelled: listed first
+        status = "ok" if row.status in ("done", "skipped") else row.status
+        message = row.message or ("done by an earlier run (--resume)" if row.status == "skipped" else "")
+        records.append(BatchRecord(subject=Path(row.input).name, status=status, figures=figures,
+                                   thumbnail=thumbnail, message=message, link=row.output or None))
+    prov = make_provenance(command=args.command_line)
+    batch_report(records, title="hksmooth batch", lead=summary.describe(), provenance=prov).write(
+        path, force=args.force)
 
 
 register_subcommand("batch", build, run)

@@ -178,9 +178,20 @@ def test_bad_subjects_fail_alone(cohort, capsys):
     nan_in = write_nifti(d / "sub-93.nii.gz", nan, AFFINE)
     missing = d / "sub-94.nii.gz"
     bad = [corrupt, shape, affine, nan_in, missing]
+    report = d / "batch.html"
     code, out, err = run_cli(["batch", *subjects, *bad, "--mask", mask, "--fwhm", FWHM, "-o", d / "out",
-                              "--workers", 2], capsys)
+                              "--workers", 2, "--report", report], capsys)
     assert code == 2
+    # the batch report (issue 13): one row per input, the failures first, a thumbnail per smoothed subject
+    from hksmooth.qc import read_provenance
+
+    page = report.read_text(encoding="utf-8")
+    assert str(report) in out.split()
+    names = [s.name for s in [*subjects, *bad]]
+    first = {name: page.index(f">{name}<") for name in names}
+    assert max(first[b.name] for b in bad) < min(first[s.name] for s in subjects)
+    assert page.count("data:image/png;base64,") >= len(subjects)
+    assert read_provenance(page)["command"].startswith("hksmooth batch")
     lines = [ln for ln in err.splitlines() if ln.startswith("hksmooth batch:") and "failed;" in ln]
     assert len(lines) == 1 and lines[0].startswith("hksmooth batch: 5 of 11 inputs failed; first: image ")
     rows = {Path(r.input).name: r for r in read_manifest(d / "out" / MANIFEST_NAME)}
