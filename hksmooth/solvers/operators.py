@@ -280,6 +280,15 @@ def _rows_matvecs(A, r0, r1, Bm, Xc, out, data=None):
 
 
 
+def _put_free(out, view, free, n_points):
+    """``out`` (n_points, m) gets ``view`` at the free unknowns and 0 at eliminated points."""
+    if len(free) == n_points:
+        out[...] = view
+    else:
+        out[...] = 0
+        out[free] = view
+
+
 class CsrHeatOperator:
     """``2 S~ = (4 / lambda) M^-1/2 C M^-1/2 - 2 I`` on the free unknowns as a CSR matrix."""
 
@@ -358,11 +367,7 @@ class CsrHeatOperator:
         view = state.reshape(self.n_free, m)
         if not self.uniform:
             view = view / self.sqrt_mass[:, None].astype(self.dtype)
-        if len(self.free) == self.n_points:
-            out[...] = view
-        else:
-            out[...] = 0
-            out[self.free] = view
+        _put_free(out, view, self.free, self.n_points)
 
     def make_chunks(self, m):
         rows = max(1, _CHUNK_SCALARS // (2 * m))
@@ -554,11 +559,7 @@ class ConsistentMassHeatOperator:
 
     def gather(self, state, m, out):
         view = state.reshape(self.n_free, m)
-        if len(self.free) == self.n_points:
-            out[...] = view
-        else:
-            out[...] = 0
-            out[self.free] = view
+        _put_free(out, view, self.free, self.n_points)
 
     def make_chunks(self, m):
         return [(0, self.n_free)]
