@@ -10,7 +10,7 @@ when the row started.
     OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 python benchmarks/bench_issue15.py [--rows a,b,...] [--out FILE]
 
 Rows: surface_163k, surface_10k, mni2_100_modes, components_1mm, smooth_image_ellipsoid,
-cli_1mm, auto_2mm.  The 163k row takes minutes (LaPy alone about 150 s).
+smooth_image_ellipsoid_float32 (not by default: the opt-in float32 arithmetic), cli_1mm, auto_2mm.  The 163k row takes minutes (LaPy alone about 150 s).
 """
 
 from __future__ import annotations
@@ -146,7 +146,7 @@ def row_components(tmp):
                 load=load)
 
 
-def row_smooth_image():
+def row_smooth_image(name="smooth_image_ellipsoid_1.86M", **options):
     import nibabel as nib
     from scipy.ndimage import gaussian_filter
 
@@ -160,15 +160,19 @@ def row_smooth_image():
     img = nib.Nifti1Image(data, np.eye(4))
     sd = 6.0 / (2 * np.sqrt(2 * np.log(2)))
     times, gtimes = [], []
-    for _ in range(3):
-        t, peak, out = _measure(lambda: hk.smooth_image(img, fwhm=6.0))
+    for _ in range(5):
+        t, peak, out = _measure(lambda: hk.smooth_image(img, fwhm=6.0, **options))
         tg, peak_g, _ = _measure(lambda: gaussian_filter(data, sd))
         times.append(t)
         gtimes.append(tg)
     t, tg = min(times), min(gtimes)
     rep = out.hksmooth_report
-    return _row("smooth_image_ellipsoid_1.86M", "<= 1.5 x scipy.ndimage.gaussian_filter", t, baseline=tg,
+    from hksmooth.solvers.operators import cstencil
+
+    return _row(name, "<= 1.5 x scipy.ndimage.gaussian_filter", t, baseline=tg,
                 ratio=t / tg, holds=bool(t / tg <= 1.5), n_voxels=int(mask.sum()), method=rep.method,
+                options={k: str(v) for k, v in options.items()}, degree=rep.degree,
+                step="compiled" if cstencil is not None else "numpy",
                 timings={k: round(v, 3) for k, v in rep.timings.items()}, tracemalloc_peak_gb=round(peak, 3),
                 gaussian_tracemalloc_peak_gb=round(peak_g, 3), all_times=[round(x, 3) for x in times], load=load)
 
@@ -246,6 +250,9 @@ def main():
                 result["rows"].append(row_components(tmp))
             elif name == "smooth_image_ellipsoid":
                 result["rows"].append(row_smooth_image())
+            elif name == "smooth_image_ellipsoid_float32":  # opt-in: float32 arithmetic, tol 1e-4
+                result["rows"].append(row_smooth_image("smooth_image_ellipsoid_1.86M_float32", dtype=np.float32,
+                                                       tol=1e-4))
             elif name == "cli_1mm":
                 result["rows"].append(row_cli_1mm(tmp))
             elif name == "auto_2mm":

@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -34,7 +34,6 @@ class SmoothingReport:
     bc: str
     method: str
     n_voxels: int
-    n_components: int
     n_volumes: int
     n_eigs: int | None
     error_estimate: float
@@ -45,6 +44,13 @@ class SmoothingReport:
     lumped: bool = True
     reason: str = ""
     tol: float | None = None
+    #: the domain smoothed in (its pieces are counted when first asked for)
+    smoothed_domain: object = field(default=None, repr=False, compare=False)
+
+    @property
+    def n_components(self) -> int:
+        """Connected pieces of the domain (each conserves its integral under Neumann)."""
+        return int(self.smoothed_domain.n_components)
 
     @property
     def mass(self) -> str:
@@ -99,6 +105,11 @@ def _spatial_shape(shape) -> tuple:
 
 def image_domain_mask(data4: np.ndarray) -> np.ndarray:
     """Default domain: voxels finite in every volume and nonzero in at least one."""
+    if data4.shape[-1] == 1:  # one volume: no reductions over the last axis
+        v = data4[..., 0]
+        m = v != 0
+        m &= np.isfinite(v)
+        return m
     finite = np.all(np.isfinite(data4), axis=-1)
     nonzero = np.any(data4 != 0, axis=-1)
     return finite & nonzero
@@ -396,10 +407,11 @@ class ImageSmoother:
             raise InputDataError(str(exc)) from None
         timings["assembly"] = time.perf_counter() - t0
         self.domain = dom
-        logger.info(
-            "%s domain from %s: %d points, %d mask voxels in %d connected pieces",
-            dom.description, source, dom.n_points, int(self.mask.sum()), dom.n_components,
-        )
+        if logger.isEnabledFor(logging.INFO):  # counting the pieces is a graph search
+            logger.info(
+                "%s domain from %s: %d points, %d mask voxels in %d connected pieces",
+                dom.description, source, dom.n_points, int(self.mask.sum()), dom.n_components,
+            )
         self.smoother = HeatSmoother(
             dom, self.sigma, method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs, dtype=dtype,
             memory_budget=memory_budget, cache=basis_cache, cache_dir=cache_dir,
@@ -483,7 +495,9 @@ class ImageSmoother:
             infos.append(info)
             if point_values is not None:
                 point_values[:, start:stop] = smoothed
-            out[m, start:stop] = dom.to_mask_values(smoothed)
+            inside = dom.to_mask_values(smoothed)
+            for j in range(start, stop):  # volume by volume (a boolean index of the spatial axes is fast)
+                out[..., j][m] = inside[:, j - start]
             if progress is not None:
                 progress(stop, n_vol)
         timings["smoothing"] = time.perf_counter() - t0
@@ -501,7 +515,6 @@ class ImageSmoother:
             bc=smoother.bc,
             method=ran,
             n_voxels=int(m.sum()),
-            n_components=dom.n_components,
             n_volumes=n_vol,
             n_eigs=n_eigs_used,
             degree=degree,
@@ -512,6 +525,7 @@ class ImageSmoother:
             lumped=smoother.lumped,
             reason=smoother.reason,
             tol=self.tol,
+            smoothed_domain=dom,
         )
         logger.info(
             "smoothed %d volume(s): method %s, %s mass, %s, error <= %.2e; %s",

@@ -139,21 +139,24 @@ def estimate_method_costs(domain, sigma, *, tol: float = 1e-6, bc: str = "neuman
     Returns
     -------
     dict
-        ``spectral_s``, ``exact_s``, ``n_modes``, ``degree`` (-1: low modes), ``cached``.
+        ``spectral_s``, ``exact_s``, ``n_modes``, ``degree`` (-1: low modes), ``cached``, and
+        ``n_modes_at_least``: ``True`` when ``n_modes`` and ``spectral_s`` are lower bounds
+        (the count for a domain of one piece, enough to rule spectral out).
     """
     sigmas, _ = check_sigmas(sigma)
     n = domain.n_points
     s_min, s_max = float(sigmas.min()), float(sigmas.max())
-    k = estimate_n_modes(domain, s_min, tol)
     cached = bool(cache) and cached_basis_exists(domain, None, bc=bc, lumped=lumped, sigma=s_min, tol=tol,
                                                  cache_dir=cache_dir)
-    dense = eigen_solve_is_dense(n, k)
-    spectral, nbytes = estimate_eigen_cost(n, k, dense=dense, dim=domain.dim)
-    if cached:
-        spectral = 0.0
-    elif (n > DENSE_MAX_POINTS and k > SPECTRAL_MAX_FRACTION * n) or nbytes > default_memory_budget():
-        spectral = math.inf
-    spectral += 4e-9 * n * k  # the projection and expansion
+
+    def spectral_cost(k):
+        seconds, nbytes = estimate_eigen_cost(n, k, dense=eigen_solve_is_dense(n, k), dim=domain.dim)
+        if cached:
+            seconds = 0.0
+        elif (n > DENSE_MAX_POINTS and k > SPECTRAL_MAX_FRACTION * n) or nbytes > default_memory_budget():
+            seconds = math.inf
+        return seconds + 4e-9 * n * k  # the projection and expansion
+
     lam_max = domain.spectral_upper_bound(domain.effective_bc(bc), lumped=lumped)
     degrees, _ = chebyshev_degree(np.array([s_max]), lam_max, tol, max_degree=MAX_DEGREE)
     degree = int(degrees[0])
@@ -162,7 +165,16 @@ def estimate_method_costs(domain, sigma, *, tol: float = 1e-6, bc: str = "neuman
         exact = estimate_eigen_cost(n, k_low, dense=eigen_solve_is_dense(n, k_low), dim=domain.dim)[0]
     else:
         exact = degree * n * domain.exact_step_seconds(lumped)
-    return {"spectral_s": spectral, "exact_s": exact, "n_modes": k, "degree": degree, "cached": cached}
+    # the cost grows with the mode count: when the count for a single piece already
+    # costs more than the exact method, the domain's pieces need not be searched
+    k = estimate_n_modes(domain, s_min, tol, pieces=1)
+    spectral = spectral_cost(k)
+    at_least = spectral > exact
+    if not at_least:
+        k = estimate_n_modes(domain, s_min, tol)
+        spectral = spectral_cost(k)
+    return {"spectral_s": spectral, "exact_s": exact, "n_modes": k, "degree": degree, "cached": cached,
+            "n_modes_at_least": at_least}
 
 
 def choose_method(domain, sigma, *, tol: float = 1e-6, n_eigs=None, method: str = "auto", bc: str = "neumann",
@@ -191,7 +203,8 @@ def choose_method(domain, sigma, *, tol: float = 1e-6, n_eigs=None, method: str 
     def said(seconds):
         return "not feasible" if not math.isfinite(seconds) else f"~{seconds:.2g} s"
 
-    spectral = f"spectral {said(cost['spectral_s'])} ({cost['n_modes']} modes{', cached basis' if cost['cached'] else ''})"
+    modes = f"{'>= ' if cost['n_modes_at_least'] else ''}{cost['n_modes']} modes"
+    spectral = f"spectral {said(cost['spectral_s'])} ({modes}{', cached basis' if cost['cached'] else ''})"
     exact = (f"exact {said(cost['exact_s'])} (" +
              (f"Chebyshev degree {cost['degree']})" if cost["degree"] >= 0 else "low modes)"))
     if cost["spectral_s"] <= cost["exact_s"]:

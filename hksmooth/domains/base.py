@@ -179,7 +179,9 @@ class Domain:
 
     # ------------------------------------------------------------ state
     def __init__(self, *, boundary, point_masses, dim, consistent_mass=None):
-        self._boundary = readonly(np.asarray(boundary, dtype=bool))
+        # boundary: an array, or a function computing it on first use (what a method
+        # that never asks for it, like Neumann smoothing of a voxel domain, never pays)
+        self._boundary = boundary if callable(boundary) else readonly(np.asarray(boundary, dtype=bool))
         self._point_masses = readonly(np.asarray(point_masses, dtype=float))
         self._dim = dim
         self._consistent_mass = consistent_mass
@@ -197,6 +199,8 @@ class Domain:
 
     @property
     def boundary(self) -> np.ndarray:
+        if callable(self._boundary):
+            self._boundary = readonly(np.asarray(self._boundary(), dtype=bool))
         return self._boundary
 
     @property
@@ -216,7 +220,7 @@ class Domain:
 
     @property
     def has_boundary(self) -> bool:
-        return bool(self._boundary.any())
+        return bool(self.boundary.any())
 
     @property
     def has_consistent_mass(self) -> bool:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, partial
 
 import numpy as np
 import scipy.sparse as sp
@@ -101,6 +101,13 @@ def _grid_spacing(affine, spacing, ndim):
     return affine, spacing
 
 
+def _mask_boundary(mask, stencil) -> np.ndarray:
+    """Mask voxels with a neighbour outside: an erosion with the stencil's structure
+    (every stencil weight is positive, so this is the graph's neighbourhood)."""
+    structure = stencil_structure(stencil)
+    return (mask & ~ndimage.binary_erosion(mask, structure=structure, border_value=0))[mask]
+
+
 class VoxelDomain(Domain):
     """The voxel graph of a 2D or 3D binary mask.
 
@@ -118,7 +125,8 @@ class VoxelDomain(Domain):
 
     def __init__(self, grid: VoxelGrid, stencil, boundary):
         volume = float(np.prod(grid.spacing))
-        super().__init__(boundary=boundary, point_masses=np.full(int(boundary.size), volume), dim=grid.mask.ndim)
+        n = int(np.count_nonzero(grid.mask))
+        super().__init__(boundary=boundary, point_masses=np.full(n, volume), dim=grid.mask.ndim)
         self.grid = grid
         self.stencil = stencil
         self.voxel_volume = volume
@@ -152,17 +160,13 @@ class VoxelDomain(Domain):
         ndim = m.ndim
         affine, spacing = _grid_spacing(affine, spacing, ndim)
         stencil = voxel_stencil(spacing, connectivity)
-        structure = stencil_structure(stencil)
-        # the boundary comes from an erosion with the stencil's structure (every
-        # stencil weight is positive, so this is the graph's neighbourhood)
-        boundary = (m & ~ndimage.binary_erosion(m, structure=structure, border_value=0))[m]
         grid = VoxelGrid(
             mask=readonly(m.copy()),
             spacing=tuple(float(s) for s in spacing),
             affine=None if affine is None else readonly(affine.copy()),
             connectivity=2 * len(stencil.offsets),
         )
-        dom = cls(grid, stencil, boundary)
+        dom = cls(grid, stencil, partial(_mask_boundary, grid.mask, stencil))
         logger.info(
             "voxel domain: %d voxels, spacing %s, connectivity %d, built in %.3f s",
             dom.n_points, tuple(round(float(s), 6) for s in spacing), grid.connectivity, time.perf_counter() - t0,
@@ -307,7 +311,16 @@ class VoxelDomain(Domain):
             vol = vol.reshape(shape + vol.shape[3:])
         if vol.shape[: len(shape)] != shape:
             raise InputDataError(f"volume shape {vol.shape} does not match the domain grid {shape}")
-        return vol[self.grid.mask]
+        if vol.ndim == len(shape):
+            return vol[self.grid.mask]
+        # volume by volume: NumPy's boolean index of the spatial axes alone is several
+        # times faster than one over spatial axes with a trailing axis
+        extra = vol.shape[len(shape):]
+        flat = vol.reshape(shape + (-1,))
+        out = np.empty((self.n_points, flat.shape[-1]), dtype=vol.dtype)
+        for j in range(flat.shape[-1]):
+            out[:, j] = flat[..., j][self.grid.mask]
+        return out.reshape((self.n_points,) + extra)
 
     @property
     def connectivity(self) -> int:

@@ -221,10 +221,17 @@ def chebyshev_apply(op, F, coefs, out, idx):
             T = op.new_state(mb)
             op.step(X, None, mb, accs, coefs[1], k=1, out=T, bufs=bufs, chunks=chunks)
             prev, cur = X, T
-            for k in range(2, d + 1):
+            pairs = getattr(op, "pairs", False) and mb == 1
+            k = 2
+            while k <= d:
+                if pairs and k < d and (owned or k > 2):  # two steps per sweep, in place
+                    op.step_pair(prev, cur, mb, accs, coefs[k], coefs[k + 1])
+                    k += 2
+                    continue
                 dst = prev if (owned or k > 2) else op.new_state(mb)  # never write the input
                 op.step(cur, prev, mb, accs, coefs[k], k=k, out=dst, bufs=bufs, chunks=chunks)
                 prev, cur = cur, dst
+                k += 1
         if not direct:
             for i, acc in zip(idx, accs):
                 op.gather(acc, mb, out[:, j0:j1, i])

@@ -253,19 +253,22 @@ def weyl_count(measure: float, dim: int, eigenvalue: float) -> float:
     return math.exp(log_n) if log_n < 700 else math.inf
 
 
-def estimate_n_modes(domain: Domain, sigma: float, tol: float = 1e-6) -> int:
+def estimate_n_modes(domain: Domain, sigma: float, tol: float = 1e-6, *, pieces=None) -> int:
     """Modes needed so that the truncation weight ``exp(-sigma lambda_k) < tol``.
 
     Weyl's law for the cut-off ``lambda* = ln(1/tol) / sigma``, plus one mode per
     connected component and a 20% margin, capped at the number of points.
-    Graph domains (no dimension) return the number of points.
+    Graph domains (no dimension) return the number of points.  ``pieces``
+    replaces the domain's component count (``1`` gives a lower bound without
+    searching the domain's components).
     """
     sigma = check_sigma(sigma)
     tol = check_tol(tol)
     if domain.dim is None:
         return domain.n_points
     cutoff = math.log(1.0 / tol) / sigma
-    k = 1.2 * weyl_count(domain.measure, domain.dim, cutoff) + domain.n_components + 4
+    pieces = domain.n_components if pieces is None else int(pieces)
+    k = 1.2 * weyl_count(domain.measure, domain.dim, cutoff) + pieces + 4
     if not k < domain.n_points:
         return domain.n_points
     return int(math.ceil(k))

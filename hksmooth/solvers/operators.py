@@ -11,7 +11,13 @@ accumulates the weighted sums; the domain chooses which one it hands out
   are whole rows, applied for all ``B`` voxels at once by a tiny
   block-adjacency matrix.  Measured on the 1 mm MNI152 brain mask (1.9
   million voxels, FWHM 6 mm, float32): 0.13 s per smoothing against 0.31 s
-  with a float32 CSR product (``benchmarks/bench_volume.py``).
+  with a float32 CSR product (``benchmarks/bench_volume.py``).  Where the
+  C extension :mod:`hksmooth.solvers.cstencil` is built (``setup.py``, any C
+  compiler; optional), a step is one fused pass over the memory instead of
+  about ten NumPy passes, and two steps share one sweep (``step_pair``: the
+  second step runs a fixed number of block rows behind the first, in place);
+  on a 1.86M-voxel ellipsoid, float64, 7.5 ms per step against 16 ms.  The
+  NumPy step is the fallback and the reference (``tests/test_cstencil.py``).
 * :class:`CsrHeatOperator`: CSR products with ``M^-1/2 C M^-1/2`` for a
   diagonal (lumped) mass ``M``.
 * :class:`ConsistentMassHeatOperator`: CSR products with ``C`` and an inner
@@ -38,6 +44,11 @@ try:  # private, but stable for a decade; accumulate y += A x without a temporar
     _csr_matvecs = _spt.csr_matvecs
 except (ImportError, AttributeError):  # pragma: no cover - depends on scipy internals
     _csr_matvec = _csr_matvecs = None
+
+try:  # the fused step in C (setup.py builds it when a compiler is there); NumPy otherwise
+    from . import cstencil
+except ImportError:  # pragma: no cover - depends on the build
+    cstencil = None
 
 
 __all__ = [
@@ -69,9 +80,11 @@ class VoxelStencilHeatOperator:
     #: no faster per column than one column at a time (it is supported, though)
     max_batch_columns = 1
 
-    def __init__(self, mask, stencil, bc: str, dtype, *, extra=None):
+    def __init__(self, mask, stencil, bc: str, dtype, *, extra=None, use_compiled: bool = True):
         """``extra``: a graph Laplacian on the mask voxels (weights in 1 / length^2) added to
-        the stencil's Neumann operator: the reflected ghost edges of off-axis stencils."""
+        the stencil's Neumann operator: the reflected ghost edges of off-axis stencils.
+        ``use_compiled``: the fused C step where it is built (``False``: the NumPy step,
+        the reference it is tested against)."""
         self.dtype = np.dtype(dtype)
         self.bc = bc
         lay: VoxelBlockLayout = voxel_block_layout(mask, stencil)
@@ -120,19 +133,37 @@ class VoxelStencilHeatOperator:
             Wd = W.astype(self.dtype)
             Wd.data *= self.dtype.type(-al)  # neighbours enter 2 S~ with the sign of -C_pq
             self._extra = (Wd, rpos, cpos)
-        t = np.multiply(diag, 0.5 * al)
-        t -= 1.0
-        np.abs(t, out=t)
-        t += (0.5 * al) * (degree if bc == "dirichlet" else off)
-        t *= inside
-        # row sums of |S~| (rounding bound); <= 1 since the weights are non-negative
-        self.rho = float(t.max(initial=0.0))
-        np.multiply(diag, al, out=t)
-        t -= 2.0
-        t *= inside
-        self.dd = t.astype(dt)
-        self.mw = inside.astype(dt)
-        self.mw *= dt.type(-al * self.ref)
+        # row sums of |S~| (rounding bound), <= 1 since the weights are non-negative:
+        # |h d - 1| + h o with h = al / 2, d the row's diagonal and o its off-diagonal
+        # sum, both affine in the row's value v (Neumann: d = o = v, the degree with
+        # the reflected edges; Dirichlet: d = 2 total - v, o = v for the degree v), so
+        # the sum is convex in v and its maximum over the rows is at the extreme v
+        h = 0.5 * al
+        v = degree if bc == "dirichlet" else diag
+        v_lo = float(np.min(v, where=inside, initial=np.inf))
+        v_hi = float(np.max(v, where=inside, initial=-np.inf))
+        if v_lo <= v_hi:
+            row = (lambda v: abs(h * (2.0 * total - v) - 1.0) + h * v) if bc == "dirichlet" else (
+                lambda v: abs(h * v - 1.0) + h * v)
+            self.rho = max(row(v_lo), row(v_hi))
+        else:
+            self.rho = 0.0
+        # the diagonal of 2 S~: al d - 2 inside the mask, 0 in the padding slots
+        dd = diag
+        dd *= al
+        dd -= 2.0
+        dd *= inside
+        self.dd = dd if dd.dtype == dt else dd.astype(dt)
+        self.mw = np.multiply(inside, dt.type(-al * self.ref), dtype=dt)
+        self.compiled = _compiled_groups(self.groups, self.B) if use_compiled else None
+        # two steps per sweep over the memory (the compiled step, no reflected-edge correction,
+        # which is applied after a whole step): the second front runs `lag` rows behind
+        self.lag = _row_lag(self.groups) if self.compiled is not None and self._extra is None else None
+
+    @property
+    def implementation(self) -> str:
+        """``'compiled'`` (the fused C step) or ``'numpy'``."""
+        return "numpy" if self.compiled is None else "compiled"
 
     @staticmethod
     def _in_mask_degree(lay):
@@ -191,6 +222,11 @@ class VoxelStencilHeatOperator:
         B, R = self.B, self.R
         Bm = B * m
         dt = self.dtype
+        if self.compiled is not None and m == 1:
+            cstencil.step(X, T, out, tuple(accs), tuple(float(c) for c in coefs), self.compiled, self.wz > 0,
+                        self.dd, self.mw, half, B, R, dt == np.float32)
+            self._reflected_step(X, m, accs, coefs, half, out)
+            return
         if bufs is None:
             bufs = self.make_buffers(m)
         z_all, z2_all, p_all = bufs
@@ -238,6 +274,29 @@ class VoxelStencilHeatOperator:
                 np.multiply(Tk, dt.type(c), out=z2)
                 ak = acc[a:b]
                 np.add(ak, z2, out=ak)
+        self._reflected_step(X, m, accs, coefs, half, out)
+
+    @property
+    def pairs(self) -> bool:
+        """Whether :meth:`step_pair` is available."""
+        return self.lag is not None and self.compiled is not None
+
+    def step_pair(self, P, C, m, accs, coefs1, coefs2):
+        """Chebyshev vectors ``k`` and ``k + 1`` (``k >= 2``) in one sweep, in place.
+
+        On entry ``P`` and ``C`` hold vectors ``k - 2`` and ``k - 1``; on return
+        vectors ``k`` and ``k + 1``, and ``acc_i += coefs1_i T_k + coefs2_i T_{k+1}``.
+        The same arithmetic as two :meth:`step` calls, row by row.
+        """
+        if not self.pairs or m != 1:
+            raise ValueError("step_pair needs the compiled step, one column and no reflected edges")
+        cstencil.pair(P, C, tuple(accs), tuple(float(c) for c in coefs1), tuple(float(c) for c in coefs2),
+                    self.compiled, self.wz > 0, self.dd, self.mw, self.B, self.R, self.lag,
+                    self.dtype == np.float32)
+
+    def _reflected_step(self, X, m, accs, coefs, half, out):
+        dt, B, R = self.dtype, self.B, self.R
+        Bm = B * m
         if self._extra is not None:
             # reflected ghost edges: - al W x on the rows they touch (W >= 0, stored as -al W)
             W, rpos, cpos = self._extra
@@ -255,6 +314,31 @@ class VoxelStencilHeatOperator:
         rows = max(1, _CHUNK_SCALARS // (self.B * m))
         L = rows * self.B * m
         return (np.empty(L, self.dtype), np.empty(L, self.dtype), np.empty(L + self.B * m, self.dtype))
+
+
+def _compiled_groups(groups, B):
+    """The block-row adjacencies as the C step takes them, or ``None`` where it cannot
+    (not built, indices beyond int32, blocks over 512 voxels)."""
+    if cstencil is None or B > 512 or len(groups) > 3:
+        return None
+    out = []
+    for dz, A in sorted(groups.items()):
+        if A.indptr[-1] >= 2**31 - 1 or A.shape[0] >= 2**31 - 1:
+            return None
+        out.append((int(dz), np.ascontiguousarray(A.indptr, dtype=np.int32),
+                    np.ascontiguousarray(A.indices, dtype=np.int32), np.ascontiguousarray(A.data)))
+    return tuple(out)
+
+
+def _row_lag(groups) -> int:
+    """The largest distance in block rows between a row and one it reads (at least 1: the
+    pure last-axis neighbours of a row's end voxels are in the next and previous rows)."""
+    lag = 1
+    for dz, A in groups.items():
+        if A.nnz:
+            rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
+            lag = max(lag, int(np.abs(A.indices.astype(np.int64) - rows).max()) + (dz != 0))
+    return lag
 
 
 def _rows_matvecs(A, r0, r1, Bm, Xc, out, data=None):

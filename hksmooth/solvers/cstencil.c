@@ -1,0 +1,325 @@
+/*
+ * One fused Chebyshev step of the voxel-stencil heat operator
+ * (hksmooth.solvers.operators.VoxelStencilHeatOperator.step, one column).
+ *
+ * The NumPy implementation makes about ten passes over each cache-sized chunk
+ * (a shift, the block-row products, the diagonal, the recurrence, one pass per
+ * accumulator); this makes one.  It computes exactly the same sums in the same
+ * order per voxel up to the association of additions, so the two agree to
+ * rounding (tests/test_cstencil.py).
+ *
+ * Layout (hksmooth.fem.stencil.VoxelBlockLayout): R stored blocks of B voxels,
+ * a state vector holds (R + 2) * B values with one zero block of padding on
+ * each side.  For voxel j (0 <= j < R * B, padded index jp = j + B):
+ *
+ *   z  = wz (X[jp - 1] + X[jp + 1])                        (pure last-axis pairs)
+ *      + sum over groups g:  P_g[j + dz_g]                 (other offsets)
+ *        with P_g[q] = sum_{e in row q / B of A_g} a_e X[B + col_e B + q % B]
+ *        and P_g[q] = 0 outside 0 <= q < R B
+ *   Tk = mw[j] z + dd[j] X[jp]            then  Tk /= 2 (k = 1)  or  Tk -= T[jp]
+ *   out[jp] = Tk,  acc_i[jp] += c_i Tk
+ *
+ * out may be T (read and written at jp only); it is never X.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#define MAX_GROUPS 3
+#define MAX_ACCS 64
+
+typedef struct {
+    long dz;
+    const int *indptr;
+    const int *indices;
+    const void *data;
+} group_t;
+
+#define DEFINE_STEP(SUFFIX, REAL)                                                        \
+/* one block row r of the step */                                                        \
+static inline void row_##SUFFIX(const REAL *X, const REAL *T, REAL *out, REAL **accs,     \
+                                const REAL *c, int n_accs, const group_t *groups,         \
+                                int n_groups, int use_z, const REAL *dd, const REAL *mw,  \
+                                int half, long B, long R, long r)                         \
+{                                                                                        \
+    REAL z[512];                                                                         \
+    const long j0 = r * B;                                                               \
+    const REAL *Xr = X + B + j0;                                                         \
+    if (use_z) {                                                                         \
+        for (long i = 0; i < B; i++) z[i] = Xr[i - 1] + Xr[i + 1];                       \
+    } else {                                                                             \
+        for (long i = 0; i < B; i++) z[i] = 0;                                           \
+    }                                                                                    \
+    for (int g = 0; g < n_groups; g++) {                                                 \
+        const long dz = groups[g].dz;                                                    \
+        const int *ip = groups[g].indptr;                                                \
+        const int *ix = groups[g].indices;                                               \
+        const REAL *a = (const REAL *)groups[g].data;                                    \
+        if (dz == 0) {                                                                   \
+            for (int e = ip[r]; e < ip[r + 1]; e++) {                                    \
+                const REAL w = a[e];                                                     \
+                const REAL *Xc = X + B + (long)ix[e] * B;                                \
+                for (long i = 0; i < B; i++) z[i] += w * Xc[i];                          \
+            }                                                                            \
+            continue;                                                                    \
+        }                                                                                \
+        /* P on row r, shifted by dz: voxel i reads P[j0 + i + dz] */                    \
+        const long lo = dz > 0 ? 0 : 1; /* the voxels whose source lies in row r */      \
+        const long hi = dz > 0 ? B - 1 : B;                                              \
+        for (int e = ip[r]; e < ip[r + 1]; e++) {                                        \
+            const REAL w = a[e];                                                         \
+            const REAL *Xc = X + B + (long)ix[e] * B + dz;                               \
+            for (long i = lo; i < hi; i++) z[i] += w * Xc[i];                            \
+        }                                                                                \
+        /* the voxel whose source is the neighbouring row */                            \
+        const long rr = dz > 0 ? r + 1 : r - 1;                                          \
+        if (rr >= 0 && rr < R) {                                                         \
+            const long i = dz > 0 ? B - 1 : 0;                                           \
+            const long q = dz > 0 ? 0 : B - 1; /* position inside row rr */              \
+            REAL s = 0;                                                                  \
+            for (int e = ip[rr]; e < ip[rr + 1]; e++) s += a[e] * X[B + (long)ix[e] * B + q]; \
+            z[i] += s;                                                                   \
+        }                                                                                \
+    }                                                                                    \
+    const REAL *ddr = dd + j0, *mwr = mw + j0;                                           \
+    REAL *outr = out + B + j0;                                                           \
+    if (half) {                                                                          \
+        for (long i = 0; i < B; i++) outr[i] = (REAL)0.5 * (mwr[i] * z[i] + ddr[i] * Xr[i]); \
+    } else {                                                                             \
+        const REAL *Tr = T + B + j0;                                                     \
+        for (long i = 0; i < B; i++) outr[i] = mwr[i] * z[i] + ddr[i] * Xr[i] - Tr[i];   \
+    }                                                                                    \
+    for (int k = 0; k < n_accs; k++) {                                                   \
+        REAL *ar = accs[k] + B + j0;                                                     \
+        const REAL ck = c[k];                                                            \
+        for (long i = 0; i < B; i++) ar[i] += ck * outr[i];                              \
+    }                                                                                    \
+}                                                                                        \
+                                                                                         \
+static void step_##SUFFIX(const REAL *X, const REAL *T, REAL *out, REAL **accs,           \
+                          const double *coefs, int n_accs, const group_t *groups,         \
+                          int n_groups, int use_z, const REAL *dd, const REAL *mw,        \
+                          int half, long B, long R)                                       \
+{                                                                                        \
+    REAL c[MAX_ACCS];                                                                    \
+    for (int i = 0; i < n_accs; i++) c[i] = (REAL)coefs[i];                              \
+    for (long r = 0; r < R; r++)                                                         \
+        row_##SUFFIX(X, T, out, accs, c, n_accs, groups, n_groups, use_z, dd, mw, half, B, R, r); \
+}                                                                                        \
+                                                                                         \
+/* Two steps in one sweep (k >= 2): on entry P = T_{k-2}, C = T_{k-1}; on return         \
+   P = T_k and C = T_{k+1}.  Row r of T_k needs C on rows r - W .. r + W, row r of       \
+   T_{k+1} needs T_k on rows r - W .. r + W, so the second front runs W rows behind      \
+   the first and each array is overwritten only where neither front reads it again. */   \
+static void pair_##SUFFIX(REAL *P, REAL *C, REAL **accs, const double *coefs1,            \
+                          const double *coefs2, int n_accs, const group_t *groups,        \
+                          int n_groups, int use_z, const REAL *dd, const REAL *mw,        \
+                          long B, long R, long W)                                         \
+{                                                                                        \
+    REAL c1[MAX_ACCS], c2[MAX_ACCS];                                                     \
+    for (int i = 0; i < n_accs; i++) { c1[i] = (REAL)coefs1[i]; c2[i] = (REAL)coefs2[i]; } \
+    for (long r = 0; r < R + W; r++) {                                                   \
+        if (r < R)                                                                       \
+            row_##SUFFIX(C, P, P, accs, c1, n_accs, groups, n_groups, use_z, dd, mw, 0, B, R, r); \
+        if (r >= W)                                                                      \
+            row_##SUFFIX(P, C, C, accs, c2, n_accs, groups, n_groups, use_z, dd, mw, 0, B, R, r - W); \
+    }                                                                                    \
+}
+
+DEFINE_STEP(f64, double)
+DEFINE_STEP(f32, float)
+
+/* a contiguous buffer of the expected item size and at least n items */
+static int get_buffer(PyObject *obj, Py_buffer *view, Py_ssize_t itemsize, Py_ssize_t n,
+                      int writable, const char *name)
+{
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, view, flags) < 0) return -1;
+    if (view->itemsize != itemsize || view->len < n * itemsize) {
+        PyErr_Format(PyExc_ValueError, "%s: expected at least %zd items of %zd bytes", name, n, itemsize);
+        PyBuffer_Release(view);
+        return -1;
+    }
+    return 0;
+}
+
+/* the buffers of one call */
+typedef struct {
+    Py_buffer b[8 + MAX_ACCS + 3 * MAX_GROUPS];
+    int n;
+} held_t;
+
+static void release_all(held_t *h)
+{
+    for (int i = 0; i < h->n; i++) PyBuffer_Release(&h->b[i]);
+    h->n = 0;
+}
+
+static void *hold(held_t *h, PyObject *obj, Py_ssize_t itemsize, Py_ssize_t n, int writable, const char *name)
+{
+    if (get_buffer(obj, &h->b[h->n], itemsize, n, writable, name) < 0) return NULL;
+    return h->b[h->n++].buf;
+}
+
+/* accs (tuple of state vectors), coefficient tuples (one per acc) and groups */
+static int parse_common(held_t *h, PyObject *oaccs, PyObject **ocoefs, int n_coef_sets, double coefs[][MAX_ACCS],
+                        PyObject *ogroups, void **acc_ptrs, int *n_accs, group_t *groups, int *n_groups,
+                        Py_ssize_t isz, Py_ssize_t S, Py_ssize_t R)
+{
+    if (!PyTuple_Check(oaccs) || !PyTuple_Check(ogroups)) {
+        PyErr_SetString(PyExc_TypeError, "accs and groups must be tuples");
+        return -1;
+    }
+    *n_accs = (int)PyTuple_GET_SIZE(oaccs);
+    if (*n_accs > MAX_ACCS || PyTuple_GET_SIZE(ogroups) > MAX_GROUPS) {
+        PyErr_SetString(PyExc_ValueError, "too many accumulators or groups");
+        return -1;
+    }
+    for (int t = 0; t < n_coef_sets; t++) {
+        if (!PyTuple_Check(ocoefs[t]) || PyTuple_GET_SIZE(ocoefs[t]) != *n_accs) {
+            PyErr_SetString(PyExc_ValueError, "coefs must be a tuple with one value per accumulator");
+            return -1;
+        }
+        for (int i = 0; i < *n_accs; i++) {
+            coefs[t][i] = PyFloat_AsDouble(PyTuple_GET_ITEM(ocoefs[t], i));
+            if (PyErr_Occurred()) return -1;
+        }
+    }
+    for (int i = 0; i < *n_accs; i++)
+        if (!(acc_ptrs[i] = hold(h, PyTuple_GET_ITEM(oaccs, i), isz, S, 1, "acc"))) return -1;
+    *n_groups = (int)PyTuple_GET_SIZE(ogroups);
+    for (int g = 0; g < *n_groups; g++) {
+        long dz;
+        PyObject *oip, *oix, *oa;
+        if (!PyArg_ParseTuple(PyTuple_GET_ITEM(ogroups, g), "lOOO", &dz, &oip, &oix, &oa)) return -1;
+        if (dz < -1 || dz > 1) {
+            PyErr_SetString(PyExc_ValueError, "dz must be -1, 0 or 1");
+            return -1;
+        }
+        const int *ip = hold(h, oip, 4, R + 1, 0, "indptr");
+        if (!ip) return -1;
+        const Py_ssize_t nnz = ip[R];
+        const int *ix = hold(h, oix, 4, nnz, 0, "indices");
+        if (!ix) return -1;
+        for (Py_ssize_t e = 0; e < nnz; e++)
+            if (ix[e] < 0 || ix[e] >= R) {
+                PyErr_SetString(PyExc_ValueError, "block index out of range");
+                return -1;
+            }
+        const void *a = hold(h, oa, isz, nnz, 0, "data");
+        if (!a) return -1;
+        groups[g].dz = dz;
+        groups[g].indptr = ip;
+        groups[g].indices = ix;
+        groups[g].data = a;
+    }
+    return 0;
+}
+
+static PyObject *py_step(PyObject *self, PyObject *args)
+{
+    PyObject *oX, *oT, *oout, *oaccs, *ocoefs, *ogroups, *odd, *omw;
+    int use_z, half, is32;
+    Py_ssize_t B, R;
+    if (!PyArg_ParseTuple(args, "OOOOOOpOOpnnp", &oX, &oT, &oout, &oaccs, &ocoefs, &ogroups, &use_z,
+                          &odd, &omw, &half, &B, &R, &is32))
+        return NULL;
+    if (B <= 0 || B > 512 || R < 0) {
+        PyErr_SetString(PyExc_ValueError, "block must be in 1..512");
+        return NULL;
+    }
+    const Py_ssize_t isz = is32 ? 4 : 8, S = (R + 2) * B, E = R * B;
+    held_t h = {.n = 0};
+    group_t groups[MAX_GROUPS];
+    void *acc_ptrs[MAX_ACCS];
+    double coefs[1][MAX_ACCS];
+    int n_accs, n_groups;
+    const void *X, *T = NULL, *dd, *mw;
+    void *out;
+    if (!(X = hold(&h, oX, isz, S, 0, "X")) || !(out = hold(&h, oout, isz, S, 1, "out"))) goto fail;
+    if (out == X) {
+        PyErr_SetString(PyExc_ValueError, "out must not be X");
+        goto fail;
+    }
+    if (oT != Py_None) {
+        if (!(T = hold(&h, oT, isz, S, 0, "T"))) goto fail;
+    } else if (!half) {
+        PyErr_SetString(PyExc_ValueError, "T is needed after the first step");
+        goto fail;
+    }
+    if (!(dd = hold(&h, odd, isz, E, 0, "dd")) || !(mw = hold(&h, omw, isz, E, 0, "mw"))) goto fail;
+    if (parse_common(&h, oaccs, &ocoefs, 1, coefs, ogroups, acc_ptrs, &n_accs, groups, &n_groups, isz, S, R) < 0)
+        goto fail;
+    Py_BEGIN_ALLOW_THREADS
+    if (is32)
+        step_f32(X, T, out, (float **)acc_ptrs, coefs[0], n_accs, groups, n_groups, use_z, dd, mw, half, B, R);
+    else
+        step_f64(X, T, out, (double **)acc_ptrs, coefs[0], n_accs, groups, n_groups, use_z, dd, mw, half, B, R);
+    Py_END_ALLOW_THREADS
+    release_all(&h);
+    Py_RETURN_NONE;
+fail:
+    release_all(&h);
+    return NULL;
+}
+
+static PyObject *py_pair(PyObject *self, PyObject *args)
+{
+    PyObject *oP, *oC, *oaccs, *oc[2], *ogroups, *odd, *omw;
+    int use_z, is32;
+    Py_ssize_t B, R, W;
+    if (!PyArg_ParseTuple(args, "OOOOOOpOOnnnp", &oP, &oC, &oaccs, &oc[0], &oc[1], &ogroups, &use_z,
+                          &odd, &omw, &B, &R, &W, &is32))
+        return NULL;
+    if (B <= 0 || B > 512 || R < 0 || W < 1) {
+        PyErr_SetString(PyExc_ValueError, "block must be in 1..512 and the lag at least 1");
+        return NULL;
+    }
+    const Py_ssize_t isz = is32 ? 4 : 8, S = (R + 2) * B, E = R * B;
+    held_t h = {.n = 0};
+    group_t groups[MAX_GROUPS];
+    void *acc_ptrs[MAX_ACCS];
+    double coefs[2][MAX_ACCS];
+    int n_accs, n_groups;
+    void *P, *C;
+    const void *dd, *mw;
+    if (!(P = hold(&h, oP, isz, S, 1, "P")) || !(C = hold(&h, oC, isz, S, 1, "C"))) goto fail;
+    if (P == C) {
+        PyErr_SetString(PyExc_ValueError, "P and C must differ");
+        goto fail;
+    }
+    if (!(dd = hold(&h, odd, isz, E, 0, "dd")) || !(mw = hold(&h, omw, isz, E, 0, "mw"))) goto fail;
+    if (parse_common(&h, oaccs, oc, 2, coefs, ogroups, acc_ptrs, &n_accs, groups, &n_groups, isz, S, R) < 0)
+        goto fail;
+    for (long g = 0; g < n_groups; g++) /* the lag must cover every neighbour row */
+        for (long r = 0; r < R; r++)
+            for (int e = groups[g].indptr[r]; e < groups[g].indptr[r + 1]; e++) {
+                long d = labs((long)groups[g].indices[e] - r) + (groups[g].dz != 0);
+                if (d > W) {
+                    PyErr_SetString(PyExc_ValueError, "the lag is smaller than a neighbour distance");
+                    goto fail;
+                }
+            }
+    Py_BEGIN_ALLOW_THREADS
+    if (is32)
+        pair_f32(P, C, (float **)acc_ptrs, coefs[0], coefs[1], n_accs, groups, n_groups, use_z, dd, mw, B, R, W);
+    else
+        pair_f64(P, C, (double **)acc_ptrs, coefs[0], coefs[1], n_accs, groups, n_groups, use_z, dd, mw, B, R, W);
+    Py_END_ALLOW_THREADS
+    release_all(&h);
+    Py_RETURN_NONE;
+fail:
+    release_all(&h);
+    return NULL;
+}
+
+static PyMethodDef methods[] = {
+    {"step", py_step, METH_VARARGS,
+     "step(X, T, out, accs, coefs, groups, use_z, dd, mw, half, B, R, is32): one fused Chebyshev step."},
+    {"pair", py_pair, METH_VARARGS,
+     "pair(P, C, accs, coefs1, coefs2, groups, use_z, dd, mw, B, R, W, is32): two steps in one sweep."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "cstencil", "Fused voxel-stencil Chebyshev step.", -1, methods};
+
+PyMODINIT_FUNC PyInit_cstencil(void) { return PyModule_Create(&module); }

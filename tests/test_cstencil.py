@@ -1,0 +1,129 @@
+"""The compiled voxel-stencil step (``hksmooth.solvers.cstencil``) against the NumPy step.
+
+The C step fuses the passes of :meth:`VoxelStencilHeatOperator.step` and
+``step_pair`` runs two steps per sweep over the memory; both must compute the
+same Chebyshev vectors as the NumPy step, to rounding (the only difference is
+the association of a few additions per voxel).  The NumPy step itself is
+checked against dense ``expm`` in ``test_one_heat_equation.py``.
+
+Without a C compiler the package falls back to the NumPy step and these tests
+skip, except on CI (``CI=true``), where a missing build is a failure.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+import hksmooth as hk
+from hksmooth.solvers.operators import cstencil
+from hksmooth.solvers.exact import heat_apply
+from hksmooth.solvers.chebyshev import chebyshev_apply, coefficient_tails
+from hksmooth.solvers.operators import VoxelStencilHeatOperator
+
+ON_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
+
+if cstencil is None:
+    if ON_CI:
+        raise RuntimeError("the compiled step hksmooth.solvers.cstencil is not built (setup.py); CI must build it")
+    pytest.skip("the compiled step is not built (no C compiler at install)", allow_module_level=True)
+
+
+def _mask(shape, seed):
+    rng = np.random.default_rng(seed)
+    return ndimage.binary_opening(rng.random(shape) < 0.8)
+
+
+def _operators(dom, bc, dtype):
+    """The compiled and the NumPy operator of one domain."""
+    extra = None
+    if bc == "neumann" and dom._reflects:  # noqa: SLF001 - same construction as heat_operator
+        extra = dom._reflected / dom.voxel_volume  # noqa: SLF001
+    ops = [VoxelStencilHeatOperator(dom.grid.mask, dom.stencil, bc, dtype, extra=extra, use_compiled=flag)
+           for flag in (True, False)]
+    assert ops[0].implementation == "compiled" and ops[1].implementation == "numpy"
+    return ops
+
+
+CASES = [((23, 26, 21), c) for c in (6, 18, 26)] + [((37, 41), c) for c in (4, 8)]
+
+
+@pytest.mark.parametrize("shape,connectivity", CASES)
+@pytest.mark.parametrize("bc", ["neumann", "dirichlet"])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_compiled_chebyshev_equals_numpy(shape, connectivity, bc, dtype):
+    """A whole Chebyshev run (degree 30, two sigmas) agrees to rounding: relative
+    1e-12 in float64, 1e-5 in float32 (the bound of 30 steps of rounding)."""
+    spacing = (1.0, 1.3, 0.9)[: len(shape)]
+    dom = hk.Domain.from_mask(_mask(shape, 3), spacing=spacing, connectivity=connectivity)
+    fast, ref = _operators(dom, bc, dtype)
+    f = np.random.default_rng(4).standard_normal((dom.n_points, 1)).astype(dtype)
+    coefs, _ = coefficient_tails(np.array([0.7, 2.0]), ref.lambda_max, 31)
+    outs = []
+    for op in (fast, ref):
+        out = np.zeros((dom.n_points, 1, 2), dtype=dtype)
+        chebyshev_apply(op, f, coefs, out, [0, 1])
+        outs.append(out.astype(np.float64))
+    tol = 1e-12 if dtype == np.float64 else 1e-5
+    scale = np.abs(outs[1]).max()
+    assert scale > 0.1  # the signal survived: the comparison is not of zeros
+    assert np.abs(outs[0] - outs[1]).max() <= tol * scale
+    # and the smoothing did something: far from the input
+    assert np.abs(outs[1][:, 0, 1] - f[:, 0]).max() > 0.5
+
+
+@pytest.mark.parametrize("connectivity", [6, 26])
+def test_pair_equals_two_steps(connectivity):
+    """``step_pair`` gives exactly the vectors and sums of two ``step`` calls (same
+    arithmetic per row, another order of rows)."""
+    dom = hk.Domain.from_mask(_mask((19, 24, 37), 5), connectivity=connectivity)
+    op = VoxelStencilHeatOperator(dom.grid.mask, dom.stencil, "dirichlet", np.float64)
+    assert op.pairs and op.lag >= 1
+    rng = np.random.default_rng(6)
+    P, C = op.new_state(1), op.new_state(1)
+    B = op.B
+    P[B:-B] = rng.standard_normal(op.E) * np.repeat(op.layout.inside, 1)
+    C[B:-B] = rng.standard_normal(op.E) * op.layout.inside
+    acc1, acc2 = op.new_state(1), op.new_state(1)
+    P1, C1 = P.copy(), C.copy()
+    op.step(C1, P1, 1, [acc1], [0.3], k=2, out=P1)
+    op.step(P1, C1, 1, [acc1], [-0.2], k=3, out=C1)
+    op.step_pair(P, C, 1, [acc2], [0.3], [-0.2])
+    np.testing.assert_array_equal(P, P1)
+    np.testing.assert_array_equal(C, C1)
+    np.testing.assert_array_equal(acc2, acc1)
+
+
+def test_pair_refuses_a_short_lag():
+    """The C code checks that the lag covers every neighbour row (a wrong lag would
+    read vectors already overwritten)."""
+    dom = hk.Domain.from_mask(_mask((15, 16, 17), 7))
+    op = VoxelStencilHeatOperator(dom.grid.mask, dom.stencil, "neumann", np.float64)
+    P, C, acc = op.new_state(1), op.new_state(1), op.new_state(1)
+    with pytest.raises(ValueError, match="lag"):
+        cstencil.pair(P, C, (acc,), (0.1,), (0.2,), op.compiled, True, op.dd, op.mw, op.B, op.R,
+                              op.lag - 1, False)
+
+
+def test_smooth_image_uses_the_compiled_step():
+    """The default path of an image smoothing runs the compiled step, and its result
+    is the CSR operator's (another implementation of the same matrix) to the bound."""
+    import nibabel as nib
+
+    mask = _mask((30, 28, 26), 8)
+    data = np.where(mask, np.random.default_rng(9).standard_normal(mask.shape), 0).astype(np.float32)
+    img = nib.Nifti1Image(data, np.eye(4))
+    out = hk.smooth_image(img, fwhm=4.0, method="exact")
+    dom = out.hksmooth_domain
+    assert dom.heat_operator("neumann").implementation == "compiled"
+    ref, _ = heat_apply(dom, dom.from_volume(data).astype(float), hk.fwhm_to_sigma(4.0), operator="csr")
+    got = dom.from_volume(np.asarray(out.dataobj))
+    f = dom.from_volume(data).astype(float)
+    # the exact method's bound (tol 1e-6 of the input, mass norm; unit voxels), the
+    # reference's (1e-8) and the float32 rounding of the output
+    err = np.linalg.norm(got - ref)
+    assert err <= 1e-6 * np.linalg.norm(f) + 1e-8 * np.linalg.norm(f) + 1.2e-7 * np.linalg.norm(ref)
+    assert np.linalg.norm(ref - f) > 0.5 * np.linalg.norm(f)  # it smoothed
