@@ -55,7 +55,9 @@ from .analysis.variance import (
     Filtration,
     Smoothness,
     effective_smoothness,
+    estimate_smoothness,
     smoothed_noise_variance,
+    smoothness_residuals,
     variance_filtration,
     variance_reduction_ratio,
 )
@@ -70,7 +72,7 @@ from .errors import (
     MemoryBudgetError,
 )
 from .heat import fwhm_to_sigma, heat_kernel, heat_kernel_diagonal, heat_trace, sigma_to_fwhm
-from .image import ImageSmoother, smooth_image
+from .image import ImageSmoother, estimate_fwhm, smooth_image
 from .qc import report
 from .smoothing import HeatSmoother, heat_kernel_smooth
 from .solvers.eigen import Eigenbasis, compute_eigenbasis, estimate_n_modes, weyl_count
@@ -86,6 +88,9 @@ __all__ = [
     "smoothed_noise_variance",
     "variance_reduction_ratio",
     "effective_smoothness",
+    "estimate_smoothness",
+    "smoothness_residuals",
+    "estimate_fwhm",
     "Smoothness",
     "two_sample_t",
     "glm_contrast",

@@ -11,14 +11,34 @@ import numpy as np
 
 from ._version import __version__
 from .domains import Domain
-from .errors import DomainError, InputDataError, MaskError
-from .heat import fwhm_to_sigma
+from .errors import ConvergenceError, DomainError, InputDataError, MaskError
+from .heat import fwhm_to_sigma, sigma_to_fwhm
+from .analysis.variance import estimate_smoothness
 from .smoothing import HeatSmoother
 from .validation import check_bc, check_lumped, check_method, check_sigma, check_sigmas, check_tol
 
-__all__ = ["smooth_image", "ImageSmoother", "resolve_sigma", "image_domain_mask", "image_like", "SmoothingReport"]
+__all__ = [
+    "smooth_image",
+    "ImageSmoother",
+    "resolve_sigma",
+    "resolve_fwhm_xyz",
+    "estimate_fwhm",
+    "image_domain_mask",
+    "image_like",
+    "SmoothingReport",
+    "TO_FWHM_RTOL",
+    "TO_FWHM_DAMPING",
+    "TO_FWHM_MAX_STEPS",
+]
 
 logger = logging.getLogger(__name__)
+
+#: ``to_fwhm``: stop when the estimated FWHM is within this fraction of the target
+TO_FWHM_RTOL = 0.05
+#: ``to_fwhm``: fraction of the flat-space step ``(F^2 - F_cur^2) / (16 ln 2)`` taken (< 1: no overshoot)
+TO_FWHM_DAMPING = 0.9
+#: ``to_fwhm``: most smoothing steps before giving up
+TO_FWHM_MAX_STEPS = 10
 
 
 @dataclass(frozen=True)
@@ -45,6 +65,10 @@ class SmoothingReport:
     lumped: bool = True
     reason: str = ""
     tol: float | None = None
+    fwhm_xyz: tuple | None = None
+    to_fwhm: float | None = None
+    to_fwhm_steps: int | None = None
+    fwhm_estimate: float | None = None
 
     @property
     def mass(self) -> str:
@@ -53,7 +77,12 @@ class SmoothingReport:
 
     def describe(self) -> str:
         """Short text for the NIfTI ``descrip`` field (at most 80 bytes)."""
-        text = f"hksmooth {__version__} sigma={self.sigma:.6g} bc={self.bc} method={self.method} mass={self.mass}"
+        text = f"hksmooth {__version__} sigma={self.sigma:.6g}"
+        if self.fwhm_xyz is not None:
+            text = f"hksmooth {__version__} fwhm_xyz={'x'.join(f'{f:.4g}' for f in self.fwhm_xyz)}"
+        if self.to_fwhm is not None:
+            text += f" to_fwhm={self.to_fwhm:.4g} est={self.fwhm_estimate:.4g} steps={self.to_fwhm_steps}"
+        text += f" bc={self.bc} method={self.method} mass={self.mass}"
         if self.domain != "voxel":
             text += f" domain={self.domain}"
         return text[:79]
@@ -69,6 +98,57 @@ def resolve_sigma(sigma=None, fwhm=None) -> float:
         check_sigmas(fwhm)  # same validity rules
         return float(fwhm_to_sigma(float(fwhm)))
     return check_sigma(sigma, what="smooth_image")
+
+
+def resolve_fwhm_xyz(fwhm_xyz, ndim: int):
+    """Diffusion time and diagonal conductivity of an anisotropic FWHM per image axis.
+
+    The heat equation ``du/dt = div(D grad u)`` with ``D = diag(k_1, ..., k_d)``
+    has, in flat space, a Gaussian kernel of per-axis variance ``2 k_a sigma``,
+    so an FWHM ``f_a`` along image axis ``a`` is the per-axis diffusion time
+    ``sigma_a = f_a^2 / (16 ln 2)``.  The parametrisation: ``sigma`` is the
+    geometric mean of the ``sigma_a`` (so ``sigma_to_fwhm(sigma)`` is the
+    geometric mean of the FWHMs, AFNI's single number) and ``k_a = sigma_a /
+    sigma`` (product 1); an isotropic ``f`` gives ``k_a = 1`` and the
+    ``sigma`` of ``fwhm=f``.
+
+    Parameters
+    ----------
+    fwhm_xyz : sequence of float, length ``ndim``
+        FWHM along each image (voxel) axis ``i, j, k``, affine units (mm).
+    ndim : int
+        Spatial dimensions of the image (2 or 3).
+
+    Returns
+    -------
+    sigma : float
+        Diffusion time, length^2.
+    conductivity : tuple of float
+        ``(k_1, ..., k_d)``, dimensionless.
+    """
+    try:
+        f = np.asarray(fwhm_xyz, dtype=float).ravel()
+    except (TypeError, ValueError):
+        raise InputDataError(f"fwhm_xyz must be {ndim} positive numbers, got {fwhm_xyz!r}") from None
+    if f.size != ndim:
+        raise InputDataError(
+            f"fwhm_xyz has {f.size} values but the image is {ndim}D; give one FWHM per image axis ({ndim} values)"
+        )
+    if not np.all(np.isfinite(f)) or np.any(f <= 0):
+        raise InputDataError(f"fwhm_xyz must be positive finite numbers, got {f.tolist()}")
+    per_axis = np.asarray(fwhm_to_sigma(f), dtype=float)
+    sigma = float(np.exp(np.mean(np.log(per_axis))))
+    return sigma, tuple(float(v) for v in per_axis / sigma)
+
+
+def _check_bandwidth(sigma, fwhm, fwhm_xyz, to_fwhm):
+    """Exactly one of ``sigma``, ``fwhm``, ``fwhm_xyz``, ``to_fwhm``."""
+    given = [name for name, v in (("sigma", sigma), ("fwhm", fwhm), ("fwhm_xyz", fwhm_xyz), ("to_fwhm", to_fwhm))
+             if v is not None]
+    if not given:
+        raise InputDataError("give the bandwidth as sigma, fwhm, fwhm_xyz or to_fwhm")
+    if len(given) > 1:
+        raise InputDataError(f"give one bandwidth, not {' and '.join(given)}")
 
 
 def _spatial_view(data: np.ndarray):
@@ -176,6 +256,8 @@ def smooth_image(
     *,
     sigma=None,
     fwhm=None,
+    fwhm_xyz=None,
+    to_fwhm=None,
     mask=None,
     mask_threshold=None,
     bc: str = "neumann",
@@ -204,6 +286,28 @@ def smooth_image(
         Diffusion time in the affine's units squared (mm^2).
     fwhm : float, optional
         Full width at half maximum instead of ``sigma`` (affine units).
+    fwhm_xyz : sequence of float, optional
+        Anisotropic smoothing instead of ``sigma``: the FWHM along each image
+        axis (2 or 3 values, affine units), like nilearn's ``smooth_img``
+        with a vector.  The voxel graph gets the diagonal conductivity of
+        :func:`resolve_fwhm_xyz` (``du/dt = div(D grad u)``); voxel domains
+        only.
+    to_fwhm : float, optional
+        Instead of a bandwidth, smooth until the data's estimated smoothness
+        (geometric mean FWHM of :func:`estimate_fwhm`) reaches ``to_fwhm``
+        (affine units), like AFNI ``3dBlurToFWHM``: estimate, smooth the
+        current result by ``sigma = TO_FWHM_DAMPING (F^2 - F_cur^2) / g``
+        with ``g = 16 ln 2`` (the flat-space growth of FWHM^2 per unit
+        sigma) for the first step and the growth measured in the previous
+        step afterwards, re-estimate, and stop once the estimate is within
+        ``TO_FWHM_RTOL / 2`` below the target (never more than
+        ``TO_FWHM_RTOL`` = 5 % away), at most ``TO_FWHM_MAX_STEPS`` steps
+        (exact method, one operator; by the semigroup the result is the
+        smoothing at the total ``sigma``).  Data already as smooth as ``F``
+        (within 5 %) are refused; an estimate that jumps more than 5 % past
+        ``F`` or never reaches it raises
+        :class:`~hksmooth.errors.ConvergenceError`.  The report holds the
+        steps, the total ``sigma`` and the final estimate.
     mask : array_like or nibabel image, optional
         The domain (0/1 or boolean, the image's spatial grid and affine).
         Default: voxels finite in every volume and nonzero in at least one.
@@ -265,7 +369,17 @@ def smooth_image(
         vertices, shape ``(n_vertices, T)``.
     """
     img = _check_image(img)
-    sigma = resolve_sigma(sigma, fwhm)
+    _check_bandwidth(sigma, fwhm, fwhm_xyz, to_fwhm)
+    if to_fwhm is not None:
+        target = float(check_sigma(to_fwhm, what="smooth_image (to_fwhm)"))
+        if method == "spectral" or n_eigs is not None:
+            raise InputDataError("to_fwhm smooths by steps with the exact method; leave method='auto' or 'exact'")
+        if domain != "voxel":
+            raise InputDataError("to_fwhm estimates the smoothness per voxel axis; it needs domain='voxel'")
+    elif fwhm_xyz is None:
+        sigma = resolve_sigma(sigma, fwhm)
+    elif domain != "voxel":
+        raise InputDataError("fwhm_xyz (anisotropic smoothing) needs domain='voxel'")
     check_bc(bc), check_tol(tol), check_lumped(lumped)  # every option is checked before the data are read
     _check_options(method, n_eigs, domain)
     data = np.asanyarray(img.dataobj)
@@ -279,12 +393,18 @@ def smooth_image(
         m = _mask_array(mask, spatial, img.affine, threshold=mask_threshold)
         source = "the mask"
         _check_inside(data4, m)
+    first = None
+    if to_fwhm is not None:
+        first = _first_step(data4, m, img.affine, target)
+        sigma, method = first[0], "exact"
     smoother = ImageSmoother(
-        m, affine=img.affine, sigma=sigma, bc=bc, n_eigs=n_eigs, tol=tol, connectivity=connectivity,
-        memory_budget=memory_budget, method=method, lumped=lumped, dtype=dtype, domain=domain,
-        edge_length=edge_length, mesh_cache=mesh_cache, basis_cache=basis_cache, cache_dir=cache_dir,
+        m, affine=img.affine, sigma=sigma, fwhm_xyz=fwhm_xyz, bc=bc, n_eigs=n_eigs, tol=tol,
+        connectivity=connectivity, memory_budget=memory_budget, method=method, lumped=lumped, dtype=dtype,
+        domain=domain, edge_length=edge_length, mesh_cache=mesh_cache, basis_cache=basis_cache, cache_dir=cache_dir,
         source=source,
     )
+    if first is not None:
+        return smoother._smooth_to_fwhm(img, data, data4, target, first[1], progress)
     return smoother._smooth_data(img, data, data4, progress)
 
 
@@ -340,8 +460,8 @@ class ImageSmoother:
     affine : array_like, shape (4, 4), optional
         Voxel-to-world transform of an array mask (default: that of the mask
         image; the identity for an array).
-    sigma, fwhm, mask_threshold, bc, n_eigs, tol, connectivity, memory_budget, method, lumped, dtype, domain,
-    edge_length, mesh_cache, basis_cache, cache_dir
+    sigma, fwhm, fwhm_xyz, mask_threshold, bc, n_eigs, tol, connectivity, memory_budget, method, lumped, dtype,
+    domain, edge_length, mesh_cache, basis_cache, cache_dir
         As in :func:`smooth_image`.
     source : str
         What the mask is, for the log.
@@ -358,10 +478,15 @@ class ImageSmoother:
     def __init__(self, mask, *, affine=None, sigma=None, fwhm=None, mask_threshold=None, bc: str = "neumann",
                  n_eigs=None, tol: float = 1e-6, connectivity: int = 6, memory_budget=None, method: str = "auto",
                  lumped=None, dtype=np.float64, domain: str = "voxel", edge_length=None, mesh_cache: bool = True,
-                 basis_cache: bool = False, cache_dir=None, source: str = "the mask"):
+                 basis_cache: bool = False, cache_dir=None, source: str = "the mask", fwhm_xyz=None):
         import nibabel as nib
 
-        self.sigma = resolve_sigma(sigma, fwhm)
+        if fwhm_xyz is None:
+            self.sigma = resolve_sigma(sigma, fwhm)
+        else:
+            _check_bandwidth(sigma, fwhm, fwhm_xyz, None)
+            if domain != "voxel":
+                raise InputDataError("fwhm_xyz (anisotropic smoothing) needs domain='voxel'")
         bc = check_bc(bc)
         tol = check_tol(tol)
         lumped = check_lumped(lumped)
@@ -377,6 +502,10 @@ class ImageSmoother:
             affine = np.eye(4) if affine is None else np.asarray(affine, dtype=float)
         self.affine = affine
         self.mask = _mask_array(mask, spatial, affine, threshold=mask_threshold)
+        self.fwhm_xyz = conductivity = None
+        if fwhm_xyz is not None:
+            self.sigma, conductivity = resolve_fwhm_xyz(fwhm_xyz, self.mask.ndim)
+            self.fwhm_xyz = tuple(float(f) for f in np.ravel(fwhm_xyz))
         self.tol = tol
         self.domain_kind = domain
         timings = {}
@@ -391,7 +520,7 @@ class ImageSmoother:
                     self.mask, affine=affine, edge_length=edge_length, cache=mesh_cache, cache_dir=cache_dir
                 )
             else:
-                dom = Domain.from_mask(self.mask, affine=affine, connectivity=connectivity)
+                dom = Domain.from_mask(self.mask, affine=affine, connectivity=connectivity, conductivity=conductivity)
         except DomainError as exc:
             raise InputDataError(str(exc)) from None
         timings["assembly"] = time.perf_counter() - t0
@@ -512,6 +641,7 @@ class ImageSmoother:
             lumped=smoother.lumped,
             reason=smoother.reason,
             tol=self.tol,
+            fwhm_xyz=self.fwhm_xyz,
         )
         logger.info(
             "smoothed %d volume(s): method %s, %s mass, %s, error <= %.2e; %s",
@@ -527,6 +657,139 @@ class ImageSmoother:
         if point_values is not None:
             result.hksmooth_vertex_values = point_values
         return result
+
+
+    def _smooth_to_fwhm(self, img, data, data4, target, start_fwhm, progress):
+        """Smooth by exact steps until the estimated FWHM is within ``TO_FWHM_RTOL`` of ``target``."""
+        dom, m = self.domain, self.mask
+        exact = self.smoother.exact
+        timings = dict(self.timings)
+        values = dom.from_volume(data4).reshape(dom.n_points, -1).astype(np.float64)
+        n_vol = values.shape[1]
+        chunk = max(1, min(n_vol, 32))
+        current, total, err, degree = start_fwhm, 0.0, 0.0, 0
+        step_sigma, steps, history = self.sigma, 0, [start_fwhm]
+        t0 = time.perf_counter()
+        while True:
+            steps += 1
+            step_err = 0.0
+            for start in range(0, n_vol, chunk):
+                stop = min(n_vol, start + chunk)
+                out, xinfo = exact.apply(values[:, start:stop], step_sigma, tol=self.tol)
+                values[:, start:stop] = out
+                step_err = max(step_err, float(np.max(xinfo.error_estimate)))
+                degree = max(degree, int(xinfo.degree))
+            total += step_sigma
+            err += step_err  # the heat operator is a contraction: the step errors add up at most
+            previous, current = current, float(estimate_smoothness(dom, values).fwhm_mean)
+            history.append(current)
+            logger.info("to_fwhm step %d: sigma %.4g (total %.4g), estimated FWHM %.4g (target %.4g)",
+                        steps, step_sigma, total, current, target)
+            if current > (1.0 + TO_FWHM_RTOL) * target:
+                raise ConvergenceError(
+                    f"to_fwhm {target:g}: the estimated FWHM jumped past the target to {current:.4g} after "
+                    f"{steps} step(s) (total sigma {total:.4g}); smooth with an explicit sigma or fwhm instead"
+                )
+            # aim at the inner half of the band: stop once within RTOL / 2 below (or above) the target
+            if current >= (1.0 - 0.5 * TO_FWHM_RTOL) * target:
+                break
+            if steps == TO_FWHM_MAX_STEPS:
+                if current >= (1.0 - TO_FWHM_RTOL) * target:
+                    break
+                raise ConvergenceError(
+                    f"to_fwhm {target:g}: the estimated FWHM reached only {current:.4g} after {steps} steps "
+                    f"(total sigma {total:.4g}; estimates {', '.join(f'{h:.4g}' for h in history)})"
+                )
+            # the growth of FWHM^2 per unit sigma seen in the last step (16 ln 2 in flat space)
+            rate = (current**2 - previous**2) / step_sigma
+            if not rate > 0:
+                rate = 16.0 * math.log(2.0)
+            step_sigma = TO_FWHM_DAMPING * (target**2 - current**2) / rate
+        timings["smoothing"] = time.perf_counter() - t0
+        if progress is not None:
+            progress(n_vol, n_vol)
+        out = np.array(data4, dtype=np.float32)
+        out[m] = dom.to_mask_values(values)
+        report = SmoothingReport(
+            sigma=total, bc=self.smoother.bc, method="exact", n_voxels=int(m.sum()), n_components=dom.n_components,
+            n_volumes=n_vol, n_eigs=None, degree=degree, error_estimate=err, timings=timings,
+            domain=self.domain_kind, n_points=dom.n_points, lumped=self.smoother.lumped,
+            reason=f"to_fwhm {target:g}: {steps} exact step(s) of one operator", tol=self.tol,
+            to_fwhm=target, to_fwhm_steps=steps, fwhm_estimate=current,
+        )
+        logger.info(
+            "smoothed to FWHM %.4g (target %.4g, from %.4g) in %d step(s): total sigma %.6g (FWHM %.4g in flat "
+            "space), error <= %.2e",
+            current, target, start_fwhm, steps, total, float(sigma_to_fwhm(total)), err,
+        )
+        result = _output_image(img, out.reshape(data.shape), report)
+        result.hksmooth_domain = dom
+        return result
+
+
+def _first_step(data4, mask, affine, target):
+    """``(sigma, fwhm)``: the first ``to_fwhm`` step and the data's estimated FWHM; refuses smooth data."""
+    dom = Domain.from_mask(mask, affine=affine)
+    start = float(estimate_smoothness(dom, data4[mask].reshape(dom.n_points, -1)).fwhm_mean)
+    if start > target:
+        raise InputDataError(
+            f"the data are already smoother than to_fwhm {target:g}: their estimated FWHM is {start:.4g}; "
+            "smoothing can only increase it"
+        )
+    if start >= (1.0 - TO_FWHM_RTOL) * target:
+        raise InputDataError(
+            f"the data's estimated FWHM {start:.4g} is already within {100 * TO_FWHM_RTOL:g}% of to_fwhm {target:g}; "
+            "there is nothing to smooth"
+        )
+    logger.info("to_fwhm %g: the data's estimated FWHM is %.4g", target, start)
+    return TO_FWHM_DAMPING * (target**2 - start**2) / (16.0 * math.log(2.0)), start
+
+
+def estimate_fwhm(img, *, mask=None, mask_threshold=None, detrend: str = "mean"):
+    """Smoothness of an image inside a domain, per voxel axis, like AFNI ``3dFWHMx``.
+
+    The FWHM along each image axis comes from the correlation of face
+    neighbours of the residuals (:func:`hksmooth.estimate_smoothness`,
+    :func:`hksmooth.effective_smoothness` with ``residuals=``, Gaussian
+    autocorrelation assumed): for a 4D series each voxel's mean (or linear
+    trend) over time is removed and the volumes are pooled; for a 3D image
+    the mean inside the mask is removed.
+
+    Parameters
+    ----------
+    img : nibabel.Nifti1Image or Nifti2Image
+        2D, 3D or 4D.
+    mask : array_like or nibabel image, optional
+        The domain (0/1, the image's grid); default the finite nonzero voxels.
+    mask_threshold : float, optional
+        Take ``mask > mask_threshold``.
+    detrend : {'mean', 'linear'}
+        For a series: remove each voxel's mean, or its least-squares line in
+        time (``3dFWHMx -detrend``; at least 3 volumes).
+
+    Returns
+    -------
+    Smoothness
+        ``fwhm`` per image axis ``i, j(, k)`` in affine units (mm),
+        ``fwhm_mean`` their geometric mean, ``resels``, ``n_edges``; the
+        voxel count is ``resels * prod(fwhm) / voxel volume``, or
+        ``int(mask.sum())``.
+    """
+    img = _check_image(img)
+    data = np.asanyarray(img.dataobj)
+    data4, spatial = _spatial_view(data)
+    if mask is None:
+        m = image_domain_mask(data4)
+        if not m.any():
+            raise InputDataError("the image has no finite nonzero voxel to define a domain; give a mask")
+    else:
+        m = _mask_array(mask, spatial, img.affine, threshold=mask_threshold)
+        _check_inside(data4, m)
+    try:
+        dom = Domain.from_mask(m, affine=img.affine)
+    except DomainError as exc:
+        raise InputDataError(str(exc)) from None
+    return estimate_smoothness(dom, data4[m].reshape(dom.n_points, -1), detrend=detrend)
 
 
 def image_like(template, data, *, dtype=np.float32, descrip: str = ""):

@@ -46,6 +46,8 @@ __all__ = [
     "smoothed_noise_variance",
     "variance_reduction_ratio",
     "effective_smoothness",
+    "estimate_smoothness",
+    "smoothness_residuals",
     "Smoothness",
     "variance_filtration",
     "Filtration",
@@ -313,8 +315,10 @@ def effective_smoothness(basis, sigma, *, noise: str = "white", where=None, resi
         Use only pairs of points that are both in ``where`` (for example the
         interior, away from boundary effects).
     residuals : array_like, shape (n_points, m), optional
-        ``m >= 2`` noise fields at the domain's points (data units; their
-        scale does not matter), mean zero at every point by assumption.
+        ``m >= 1`` noise fields at the domain's points (data units; their
+        scale does not matter), mean zero by assumption (see
+        :func:`smoothness_residuals` for data that are not:
+        :func:`estimate_smoothness`).
 
     Returns
     -------
@@ -342,8 +346,8 @@ def effective_smoothness(basis, sigma, *, noise: str = "white", where=None, resi
     dist2 = np.sum((domain.points[p] - domain.points[q]) ** 2, axis=1)
     if residuals is not None:
         R = check_values(residuals, domain.n_points)
-        if R.ndim != 2 or R.shape[1] < 2:
-            raise InputDataError(f"residuals must have shape ({domain.n_points}, m) with m >= 2 fields, got {R.shape}")
+        if R.ndim != 2 or R.shape[1] < 1:
+            raise InputDataError(f"residuals must have shape ({domain.n_points}, m) with m >= 1 fields, got {R.shape}")
         roughness = _pooled_roughness(R, p, q, ax, n_axes, dist2)
         source = f"{R.shape[1]} residual fields"
     else:
@@ -410,6 +414,89 @@ def _pooled_roughness(R, p, q, ax, n_axes, dist2):
         rho = min(max(float(cross[on].sum()) / denom, 1e-300), 1.0)
         out[a] = -2.0 * math.log(rho) / float(dist2[on].mean())
     return out
+
+
+DETREND_MODES = ("mean", "linear")
+
+
+def smoothness_residuals(values, *, point_masses=None, detrend: str = "mean") -> np.ndarray:
+    """Noise fields of data for a smoothness estimate (as AFNI ``3dFWHMx`` forms them).
+
+    Parameters
+    ----------
+    values : array_like, shape (n_points,) or (n_points, m)
+        Data at the points of a domain: one field, or ``m`` fields (the
+        volumes of a series, subjects, ...).
+    point_masses : array_like, shape (n_points,), optional
+        The domain's point masses (voxel volumes, vertex areas), used for the
+        spatial mean of a single field (default: equal masses).
+    detrend : {'mean', 'linear'}
+        With ``m >= 2`` fields: remove each point's mean over the fields
+        (``'mean'``), or its least-squares line in the field index
+        (``'linear'``, like ``3dFWHMx -detrend 1``; needs ``m >= 3``).  With
+        one field the mass-weighted mean over the domain is removed
+        (``detrend`` must be ``'mean'``).
+
+    Returns
+    -------
+    ndarray, shape (n_points, m)
+        Float64 residuals.
+    """
+    if detrend not in DETREND_MODES:
+        raise InputDataError(f"detrend must be one of {DETREND_MODES}, got {detrend!r}")
+    v = np.asarray(values, dtype=float)
+    if v.ndim == 1:
+        v = v[:, None]
+    if v.ndim != 2 or v.shape[0] == 0 or v.shape[1] == 0:
+        raise InputDataError(f"values must have shape (n_points,) or (n_points, m), got {np.shape(values)}")
+    if not np.all(np.isfinite(v)):
+        raise InputDataError("values hold NaN or Inf; smoothness can be estimated from finite data only")
+    m = v.shape[1]
+    if m == 1:
+        if detrend != "mean":
+            raise InputDataError("a linear trend needs a series of at least 3 fields; one field has only its mean")
+        w = np.ones(v.shape[0]) if point_masses is None else np.asarray(point_masses, dtype=float)
+        return v - float(w @ v[:, 0]) / float(w.sum())
+    if detrend == "mean":
+        return v - v.mean(axis=1, keepdims=True)
+    if m < 3:
+        raise InputDataError(f"a linear trend needs at least 3 fields, got {m}")
+    t = np.arange(m, dtype=float)
+    X = np.column_stack([np.ones(m), t - t.mean()])
+    coef, *_ = np.linalg.lstsq(X, v.T, rcond=None)
+    return v - (X @ coef).T
+
+
+def estimate_smoothness(domain, values, *, detrend: str = "mean", where=None) -> Smoothness:
+    """Smoothness (FWHM) of data on a domain, from their spatial autocorrelation.
+
+    The residuals of :func:`smoothness_residuals` (each point's mean or
+    linear trend over the fields removed; for one field, the domain's mean)
+    go to :func:`effective_smoothness` with ``residuals=``: per-axis FWHM on
+    voxel domains, one isotropic FWHM on surfaces and meshes.
+
+    Parameters
+    ----------
+    domain : Domain
+        Where the values live (voxel graph, surface, tet mesh, graph with points).
+    values : array_like, shape (n_points,) or (n_points, m)
+        One field or ``m`` fields (data units).
+    detrend : {'mean', 'linear'}
+        See :func:`smoothness_residuals`.
+    where : array_like of bool, shape (n_points,), optional
+        Use only neighbour pairs inside ``where``.
+
+    Returns
+    -------
+    Smoothness
+        ``nominal_fwhm`` is NaN (no bandwidth is assumed).
+    """
+    if not isinstance(domain, Domain):
+        raise InputDataError(f"domain must be a hksmooth.Domain, got {type(domain).__name__}")
+    R = smoothness_residuals(
+        check_values(values, domain.n_points), point_masses=domain.point_masses, detrend=detrend
+    )
+    return effective_smoothness(domain, None, residuals=R, where=where)
 
 
 # ------------------------------------------------------------- filtration

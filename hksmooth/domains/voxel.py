@@ -116,15 +116,17 @@ class VoxelDomain(Domain):
     default_lumped = True
     heat_operator_kinds = ("stencil", "csr")
 
-    def __init__(self, grid: VoxelGrid, stencil, boundary):
+    def __init__(self, grid: VoxelGrid, stencil, boundary, conductivity=None):
         volume = float(np.prod(grid.spacing))
         super().__init__(boundary=boundary, point_masses=np.full(int(boundary.size), volume), dim=grid.mask.ndim)
         self.grid = grid
         self.stencil = stencil
         self.voxel_volume = volume
+        #: diagonal conductivity ``(k_1, ..., k_d)`` of the stencil, or None (the Laplacian)
+        self.conductivity = conductivity
 
     @classmethod
-    def from_mask(cls, mask, *, spacing=None, affine=None, connectivity=6) -> "VoxelDomain":
+    def from_mask(cls, mask, *, spacing=None, affine=None, connectivity=6, conductivity=None) -> "VoxelDomain":
         """Voxel-graph domain of a 2D or 3D binary mask.
 
         Parameters
@@ -142,6 +144,14 @@ class VoxelDomain(Domain):
             axes).
         connectivity : int
             3D: 6, 18 or 26; 2D: 4 or 8 (6 means 4).
+        conductivity : sequence of float, optional
+            Diagonal conductivity ``D = diag(k_1, ..., k_d)`` per image axis
+            (dimensionless, positive; default 1 on every axis): the stiffness
+            discretises ``-div(D grad u)`` instead of ``-Laplace u``, so the
+            heat equation ``du/dt = div(D grad u)`` has, in flat space, a
+            Gaussian kernel of per-axis variance ``2 k_a sigma`` (FWHM
+            ``4 sqrt(k_a sigma ln 2)`` along axis ``a``).  The mass is
+            unchanged.  See :func:`hksmooth.fem.stencil.voxel_stencil`.
 
         Returns
         -------
@@ -151,7 +161,9 @@ class VoxelDomain(Domain):
         m = _binary_mask(mask)
         ndim = m.ndim
         affine, spacing = _grid_spacing(affine, spacing, ndim)
-        stencil = voxel_stencil(spacing, connectivity)
+        if conductivity is not None:
+            conductivity = tuple(float(k) for k in np.asarray(conductivity, dtype=float).ravel())
+        stencil = voxel_stencil(spacing, connectivity, conductivity=conductivity)
         structure = stencil_structure(stencil)
         # the boundary comes from an erosion with the stencil's structure (every
         # stencil weight is positive, so this is the graph's neighbourhood)
@@ -162,10 +174,12 @@ class VoxelDomain(Domain):
             affine=None if affine is None else readonly(affine.copy()),
             connectivity=2 * len(stencil.offsets),
         )
-        dom = cls(grid, stencil, boundary)
+        dom = cls(grid, stencil, boundary, conductivity)
         logger.info(
-            "voxel domain: %d voxels, spacing %s, connectivity %d, built in %.3f s",
-            dom.n_points, tuple(round(float(s), 6) for s in spacing), grid.connectivity, time.perf_counter() - t0,
+            "voxel domain: %d voxels, spacing %s, connectivity %d%s, built in %.3f s",
+            dom.n_points, tuple(round(float(s), 6) for s in spacing), grid.connectivity,
+            "" if conductivity is None else f", conductivity {tuple(round(k, 6) for k in conductivity)}",
+            time.perf_counter() - t0,
         )
         return dom
 

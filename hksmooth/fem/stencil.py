@@ -106,7 +106,7 @@ def _normalise_connectivity(ndim: int, connectivity: int) -> int:
     return connectivity
 
 
-def voxel_stencil(spacing, connectivity: int) -> VoxelStencil:
+def voxel_stencil(spacing, connectivity: int, *, conductivity=None) -> VoxelStencil:
     """Consistent Laplacian stencil weights for a voxel grid.
 
     Parameters
@@ -115,13 +115,35 @@ def voxel_stencil(spacing, connectivity: int) -> VoxelStencil:
         Voxel size along each axis (physical units).
     connectivity : int
         2D: 4 or 8; 3D: 6, 18 or 26 (6 in 2D means 4).
+    conductivity : sequence of float, optional
+        Diagonal conductivity ``D = diag(k_1, ..., k_d)`` (dimensionless,
+        positive): the stencil approximates ``div(D grad u) = sum_a k_a
+        d^2u/dx_a^2`` instead of the Laplacian (default: all ``k_a = 1``).
 
     Returns
     -------
     VoxelStencil
+
+    Notes
+    -----
+    With ``y_a = x_a / sqrt(k_a)`` the operator ``sum_a k_a d^2/dx_a^2`` is
+    the Laplacian in ``y``, and the grid is a grid of spacing
+    ``h_a / sqrt(k_a)`` in ``y``.  The stencil with conductivity is
+    therefore the isotropic-medium stencil of that spacing, offset by
+    offset: it satisfies the consistency condition
+    ``sum_o w_o o_a o_b h_a h_b = 2 k_a delta_ab`` (full stencil), so it is a
+    second-order approximation of ``div(D grad u)`` for connectivity 6, 18
+    and 26 alike, and its weights stay positive.  On the infinite lattice
+    the heat kernel of ``du/dt = div(D grad u)`` has per-axis variance
+    ``2 k_a t`` exactly (the second moment of any consistent stencil).
     """
     h = np.asarray(spacing, dtype=float)
     ndim = h.size
+    if conductivity is not None:
+        k = np.asarray(conductivity, dtype=float).ravel()
+        if k.size != ndim or not np.all(np.isfinite(k)) or np.any(k <= 0):
+            raise DomainError(f"conductivity must be {ndim} positive finite numbers, got {k.tolist()}")
+        h = h / np.sqrt(k)
     connectivity = _normalise_connectivity(ndim, connectivity)
     h2 = h**2
     # half-stencil offsets: those whose first non-zero entry is positive
