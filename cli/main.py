@@ -57,7 +57,7 @@ __all__ = [
 SUBCOMMANDS: dict = {}
 
 #: modules of ``hksmooth_cli`` that register subcommands when imported
-SUBCOMMAND_MODULES = ("components", "surface", "hks", "ttest", "retrieval", "batch")
+SUBCOMMAND_MODULES = ("components", "surface", "hks", "ttest", "retrieval", "batch", "fwhm")
 
 EXIT_OK, EXIT_INTERNAL, EXIT_USAGE = 0, 1, 2
 
@@ -250,6 +250,21 @@ def _smooth_parser() -> argparse.ArgumentParser:
     bw = p.add_mutually_exclusive_group(required=True)
     bw.add_argument("--sigma", type=positive_float, help="bandwidth as diffusion time (units^2)")
     bw.add_argument("--fwhm", type=positive_float, help="bandwidth as full width at half maximum (units)")
+    bw.add_argument(
+        "--fwhm-xyz",
+        type=positive_float,
+        nargs="+",
+        metavar="F",
+        help="anisotropic bandwidth: one FWHM per image axis i j k (units; 2 values for a 2D image), a "
+        "diffusion-tensor heat kernel (voxel domain)",
+    )
+    bw.add_argument(
+        "--to-fwhm",
+        type=positive_float,
+        metavar="F",
+        help="smooth until the data's estimated smoothness (geometric-mean FWHM, as hksmooth fwhm reports "
+        "it) is F, by exact steps (like AFNI 3dBlurToFWHM; -v shows the steps)",
+    )
     p.add_argument("--mask", help="domain mask (0/1 NIfTI on the image grid); default: finite nonzero voxels")
     p.add_argument(
         "--mask-threshold",
@@ -348,7 +363,12 @@ def _run_smooth(args) -> int:
     mask = None
     if args.mask:
         mask, _ = load_nifti(args.mask, what="mask")
-    tag = f"sigma{args.sigma:g}" if args.sigma is not None else f"fwhm{args.fwhm:g}"
+    if args.fwhm_xyz is not None:
+        tag = "fwhm" + "x".join(f"{f:g}" for f in args.fwhm_xyz)
+    elif args.to_fwhm is not None:
+        tag = f"tofwhm{args.to_fwhm:g}"
+    else:
+        tag = f"sigma{args.sigma:g}" if args.sigma is not None else f"fwhm{args.fwhm:g}"
     out = Path(args.output) if args.output else nifti_output_name(image, tag)
     if not nifti_suffix(out):
         raise UsageError(f"hksmooth: output {out}: name must end in .nii or .nii.gz")
@@ -371,6 +391,13 @@ def _run_smooth(args) -> int:
         check_tet_mesh_path(mesh_out, force=args.force, inputs=inputs)
     report_out = check_report_argument(args, inputs=inputs, outputs=[out, mesh_out])
     tet_options = dict(basis_cache=args.cache_basis, cache_dir=args.cache_dir)
+    for flag, value, keyword in (("--fwhm-xyz", args.fwhm_xyz, "fwhm_xyz"), ("--to-fwhm", args.to_fwhm, "to_fwhm")):
+        if value is not None:
+            if args.domain != "voxel":
+                raise UsageError(f"hksmooth: {flag} needs --domain voxel")
+            tet_options[keyword] = value
+    if args.to_fwhm is not None and (args.method == "spectral" or args.n_eigs is not None):
+        raise UsageError("hksmooth: --to-fwhm smooths by exact steps; drop --method spectral / --n-eigs")
     if args.domain == "tet":
         tet_options.update(domain="tet", edge_length=args.edge_length, mesh_cache=not args.no_cache)
     try:

@@ -36,7 +36,7 @@ logger = logging.getLogger(__name__)
 #: ``to_fwhm``: stop when the estimated FWHM is within this fraction of the target
 TO_FWHM_RTOL = 0.05
 #: ``to_fwhm``: fraction of the flat-space step ``(F^2 - F_cur^2) / (16 ln 2)`` taken (< 1: no overshoot)
-TO_FWHM_DAMPING = 0.9
+TO_FWHM_DAMPING = 0.8
 #: ``to_fwhm``: most smoothing steps before giving up
 TO_FWHM_MAX_STEPS = 10
 
@@ -771,9 +771,8 @@ def estimate_fwhm(img, *, mask=None, mask_threshold=None, detrend: str = "mean")
     -------
     Smoothness
         ``fwhm`` per image axis ``i, j(, k)`` in affine units (mm),
-        ``fwhm_mean`` their geometric mean, ``resels``, ``n_edges``; the
-        voxel count is ``resels * prod(fwhm) / voxel volume``, or
-        ``int(mask.sum())``.
+        ``fwhm_mean`` their geometric mean, ``resels``, ``n_edges`` (face
+        pairs) and ``n_points`` (voxels of the domain).
     """
     img = _check_image(img)
     data = np.asanyarray(img.dataobj)

@@ -255,6 +255,9 @@ class Smoothness:
         The kernel's flat-space FWHM ``4 sqrt(sigma ln 2)`` for comparison.
     n_edges : int
         Number of neighbour pairs used.
+    n_points : int or None
+        Number of points the pairs were drawn from (the domain's, or those
+        in ``where``).
     """
 
     fwhm: np.ndarray
@@ -263,6 +266,7 @@ class Smoothness:
     roughness: np.ndarray
     nominal_fwhm: float
     n_edges: int
+    n_points: int | None = None
 
 
 def _domain_edges(domain, where):
@@ -374,6 +378,7 @@ def effective_smoothness(basis, sigma, *, noise: str = "white", where=None, resi
         roughness=roughness,
         nominal_fwhm=nominal,
         n_edges=int(p.size),
+        n_points=int(domain.n_points if where is None else np.count_nonzero(where)),
     )
 
 
