@@ -54,8 +54,11 @@ def test_heat_kernel_second_moments_are_2_k_sigma(connectivity):
     This is exact on the infinite lattice for a stencil that satisfies the
     consistency condition ``sum_o w_o o_a o_b h_a h_b = 2 k_a delta_ab``; in
     a 41^3 box the kernel (sd <= 5.2 voxels) leaks nothing measurable to
-    the faces, and the Chebyshev error is 1e-10.  An off-axis weight taken
-    proportional to ``sum_a k_a o_a^2`` (a tempting guess) breaks it.
+    the faces, and the Chebyshev error is 1e-10.  Scaling each weight of the
+    isotropic stencil by ``sum_a k_a o_a^2 / |o|^2`` (a tempting guess,
+    exact for 6 neighbours) breaks it for 18 and 26: an edge offset along
+    axes ``a, b`` then carries ``(k_a + k_b) / 2`` into the second moment of
+    axis ``a``.
     """
     n, spacing, k, sigma = 41, (1.0, 1.5, 2.0), (0.6, 1.0, 1.8), 3.0
     d = hksmooth.Domain.from_mask(np.ones((n,) * 3, bool), spacing=spacing, connectivity=connectivity,
