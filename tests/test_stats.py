@@ -214,7 +214,7 @@ def test_effective_fwhm_from_residuals_matches_the_lattice_kernel():
     # the scale of the residuals does not matter; a basis gives its domain
     scaled = effective_smoothness(d, sigma, residuals=1e3 * fields[:, :, 0], where=interior)
     np.testing.assert_allclose(scaled.fwhm, sm.fwhm, rtol=1e-12)
-    with pytest.raises(InputDataError, match="m >= 2"):
+    with pytest.raises(InputDataError, match=r"shape \(\d+, m\)"):
         effective_smoothness(d, sigma, residuals=fields[:, 0, 0])
     with pytest.raises(InputDataError, match="Eigenbasis"):
         effective_smoothness(d, sigma)
