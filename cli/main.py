@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 import hksmooth
-from hksmooth.errors import HKSmoothError, MaskError
+from hksmooth.errors import ConvergenceError, HKSmoothError, MaskError
 from hksmooth.io import (
     check_output_path,
     load_nifti,
@@ -412,6 +412,10 @@ def _run_smooth(args) -> int:
         raise HKSmoothError(mask_message(args.mask, exc, {"mask_threshold": "--mask-threshold T"})) from None
     except HKSmoothError as exc:
         raise HKSmoothError(f"image {image}: {exc}") from None
+    except ConvergenceError as exc:
+        if args.to_fwhm is None:
+            raise
+        raise HKSmoothError(f"image {image}: {exc}") from None  # the data's, not an internal failure
     report = result.hksmooth_report
     qc = None
     if report_out is not None:

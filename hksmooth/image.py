@@ -658,7 +658,6 @@ class ImageSmoother:
             result.hksmooth_vertex_values = point_values
         return result
 
-
     def _smooth_to_fwhm(self, img, data, data4, target, start_fwhm, progress):
         """Smooth by exact steps until the estimated FWHM is within ``TO_FWHM_RTOL`` of ``target``."""
         dom, m = self.domain, self.mask
@@ -729,7 +728,10 @@ class ImageSmoother:
 
 def _first_step(data4, mask, affine, target):
     """``(sigma, fwhm)``: the first ``to_fwhm`` step and the data's estimated FWHM; refuses smooth data."""
-    dom = Domain.from_mask(mask, affine=affine)
+    try:
+        dom = Domain.from_mask(mask, affine=affine)
+    except DomainError as exc:
+        raise InputDataError(str(exc)) from None
     start = float(estimate_smoothness(dom, data4[mask].reshape(dom.n_points, -1)).fwhm_mean)
     if start > target:
         raise InputDataError(

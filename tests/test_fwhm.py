@@ -183,6 +183,24 @@ def test_to_fwhm_refuses_smooth_data_and_bad_combinations():
         hksmooth.smooth_image(img, mask=mask, to_fwhm=12.0, domain="tet")
 
 
+def test_to_fwhm_overshoot_and_too_few_steps_are_errors(monkeypatch):
+    """A step that jumps more than 5 % past the target, and a target not reached within the step
+    limit, raise ConvergenceError (forced here with a damping above 1 and a one-step limit)."""
+    import hksmooth.image as image_module
+    from hksmooth.errors import ConvergenceError
+
+    spacing, shape = (2.0, 2.0, 2.0), (24, 24, 24)
+    img = nifti(gaussian_noise(shape, (4.0, 4.0, 4.0), spacing), spacing)
+    mask = box_mask(shape, 2)
+    monkeypatch.setattr(image_module, "TO_FWHM_DAMPING", 2.0)
+    with pytest.raises(ConvergenceError, match="jumped past the target"):
+        hksmooth.smooth_image(img, mask=mask, to_fwhm=8.0)
+    monkeypatch.setattr(image_module, "TO_FWHM_DAMPING", 0.3)
+    monkeypatch.setattr(image_module, "TO_FWHM_MAX_STEPS", 1)
+    with pytest.raises(ConvergenceError, match="reached only"):
+        hksmooth.smooth_image(img, mask=mask, to_fwhm=8.0)
+
+
 # ------------------------------------------------------------------ CLI
 @pytest.fixture
 def noisy_image(tmp_path):
@@ -244,7 +262,7 @@ def test_cli_fwhm_on_a_surface(tmp_path, capsys):
     assert code == 0 and f"isotropic): {lib.fwhm_mean:.4g}" in out
 
 
-def test_cli_to_fwhm(noisy_image, capsys):
+def test_cli_to_fwhm(noisy_image, capsys, monkeypatch):
     path, mpath, img, mask = noisy_image
     start = hksmooth.estimate_fwhm(img, mask=mask).fwhm_mean
     target = round(1.6 * start, 1)
@@ -258,3 +276,8 @@ def test_cli_to_fwhm(noisy_image, capsys):
     assert code == 2 and "already smoother" in err
     code, _, err = run_cli([path, "--mask", mpath, "--to-fwhm", 20, "--sigma", 1], capsys)
     assert code == 2 and "not allowed with" in err
+    import hksmooth.image as image_module
+
+    monkeypatch.setattr(image_module, "TO_FWHM_DAMPING", 2.0)  # an overshoot is the data's problem: exit 2
+    code, _, err = run_cli([path, "--mask", mpath, "--to-fwhm", 20, "-o", "over.nii.gz"], capsys)
+    assert code == 2 and "jumped past the target" in err and not (path.parent / "over.nii.gz").exists()
