@@ -36,6 +36,11 @@ Boundary conditions:
   second-order accurate (the simpler "ghost = 0" rule moves the boundary half
   a voxel outwards and is first-order).
 
+A diagonal conductivity ``D = diag(k)`` (``div(D grad u)`` instead of the
+Laplacian, for anisotropic smoothing) is the isotropic stencil of the
+spacing ``h_a / sqrt(k_a)`` (see :func:`voxel_stencil`); the boundary rules
+above apply to its weights unchanged.
+
 Everything is vectorised: the CSR matrix is written row by row directly from
 shifted views of a padded index volume, without sorting.
 """
@@ -189,7 +194,7 @@ def voxel_stencil(spacing, connectivity: int, *, conductivity=None) -> VoxelSten
         weights[order > 1] *= scale
         off_axis *= scale
         logger.info(
-            "anisotropic spacing %s: off-axis stencil weights scaled by %.3f to keep "
+            "anisotropic spacing %s (h / sqrt(conductivity)): off-axis stencil weights scaled by %.3f to keep "
             "face weights non-negative",
             tuple(h),
             scale,
