@@ -1,7 +1,11 @@
 """``hksmooth surface MESH --data DATA (--sigma S | --fwhm F)``: smooth per-vertex data on a surface.
 
 ``--data coords`` smooths the vertex coordinates themselves and writes the
-smoothed mesh (Chung and Wang's hippocampus figure).  Everything is read and
+smoothed mesh (Chung and Wang's hippocampus figure).  ``--roi`` restricts the
+domain to a set of vertices (the cortex without the medial wall) and
+``--nan exclude`` leaves non-finite vertices out of it (one code path:
+:func:`hksmooth.smooth_surface`); the vertices outside keep their values.
+Everything is read and
 checked (mesh validity, data length, NaN, output path) before any work; the
 output is written atomically and an existing file is kept unless ``--force``.
 """
@@ -20,7 +24,8 @@ from hksmooth.domains import Domain
 from hksmooth.domains.surface import LAPLACIANS
 from hksmooth.errors import HKSmoothError, InputDataError
 from hksmooth.image import resolve_sigma
-from hksmooth.io.surfaces import check_output_columns
+from hksmooth.io.surfaces import check_output_columns, load_roi
+from hksmooth.surface import NAN_POLICIES, roi_vertex_mask, smooth_surface
 from hksmooth.io import (
     SURFACE_OUTPUT_SUFFIXES,
     VERTEX_OUTPUT_SUFFIXES,
@@ -79,6 +84,22 @@ def build(p):
         "named after the input file; the path written is printed",
     )
     p.add_argument("--bc", choices=("neumann", "dirichlet"), default="neumann", help="boundary condition on open surfaces (default neumann)")
+    p.add_argument(
+        "--roi",
+        metavar="ROI|nonzero",
+        help="smooth only inside a region of interest and leave every other vertex at its input value: a "
+        "FreeSurfer .label, a GIfTI .label.gii (nonzero keys), .shape.gii/.func.gii (nonzero values), a .npy "
+        "mask or vertex indices, or 'nonzero' (the vertices where the data are nonzero in at least one column: "
+        "FreeSurfer's medial wall is zero). The ROI's border is a boundary of the domain: Neumann insulates it "
+        "(no values cross it, the integral over the ROI is kept), Dirichlet holds it at 0",
+    )
+    p.add_argument(
+        "--nan",
+        choices=NAN_POLICIES,
+        default="error",
+        help="vertices with NaN or Inf (in any column): error (default) refuses them; exclude leaves them out "
+        "of the domain (like an ROI of the finite vertices) and keeps them NaN in the output",
+    )
     add_method_arguments(p)
     p.add_argument(
         "--laplacian",
@@ -146,25 +167,28 @@ def build_domain(vertices, faces, path: Path, *, repair: bool, laplacian: str):
 
 
 def smooth_values(domain, values, sigma, *, method, bc, lumped=None, n_eigs=None, tol=1e-6, cache=False,
-                  cache_dir=None, return_info=False):
+                  cache_dir=None, roi=None, nan="error", return_info=False):
     """Smooth with the chosen method; returns ``(result, meta)`` (meta: method, n_eigs, error bound).
 
-    The choice of method (``'auto'``) is the library's
+    The work is :func:`hksmooth.smooth_surface` (``roi``, ``nan``: there);
+    the choice of method (``'auto'``) is the library's
     (:func:`hksmooth.smoothing.choose_method`).  With ``return_info`` also
-    the :class:`~hksmooth.smoothing.SmoothingInfo`: ``(result, meta, info)``.
+    the :class:`~hksmooth.surface.SurfaceSmoothingInfo`: ``(result, meta, info)``.
     """
-    from hksmooth.smoothing import heat_kernel_smooth
-
-    result, info = heat_kernel_smooth(
-        values, domain, sigma, method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs, return_info=True,
-        cache=cache, cache_dir=cache_dir,
+    result, sinfo = smooth_surface(
+        values, domain, sigma, roi=roi, nan=nan, method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs,
+        return_info=True, cache=cache, cache_dir=cache_dir,
     )
+    info = sinfo.smoothing
     meta = {"method": info.method, "bc": info.bc, "mass": info.mass, "error_bound": float(np.max(info.error_estimate))}
+    if sinfo.n_unsmoothed:
+        meta.update(smoothed_vertices=sinfo.n_smoothed, roi_vertices=sinfo.n_roi,
+                    nonfinite_excluded=sinfo.n_nonfinite, roi_vertices_on_no_face=sinfo.n_dropped)
     if info.method == "spectral":
         meta["n_eigs"] = info.n_eigs
     else:
         meta["chebyshev_degree"] = int(info.degree)
-    return (result, meta, info) if return_info else (result, meta)
+    return (result, meta, sinfo) if return_info else (result, meta)
 
 
 def hemisphere_of(path: Path):
@@ -193,13 +217,38 @@ def run(args) -> int:
     v_all, f_all = load_surface(mesh_path)
     inputs = [mesh_path]
     if coords:
+        if args.roi == "nonzero" or args.nan != "error":
+            flag = "--roi nonzero" if args.roi == "nonzero" else "--nan exclude"
+            raise UsageError(f"hksmooth surface: {flag} applies to per-vertex data, not to --data coords")
         names = ("x", "y", "z")
         data = None
     else:
         data_path = Path(args.data)
         inputs.append(data_path)
-        vd = load_vertex_data(data_path, n_vertices=len(v_all), mesh_name=str(mesh_path))
+        vd = load_vertex_data(data_path, n_vertices=len(v_all), mesh_name=str(mesh_path),
+                              allow_nonfinite=args.roi is not None or args.nan == "exclude")
         data, names = vd.values, vd.names
+    roi = None
+    if args.roi is not None:
+        if args.roi == "nonzero":
+            roi = roi_vertex_mask("nonzero", len(v_all), values=data)
+        else:
+            roi_path = Path(args.roi)
+            inputs.append(roi_path)
+            try:
+                roi = roi_vertex_mask(load_roi(roi_path), len(v_all))
+            except InputDataError as exc:
+                raise InputDataError(f"roi {roi_path}: {exc} (mesh {mesh_path})") from None
+    if data is not None and args.nan == "error":
+        bad = ~np.isfinite(data.reshape(len(data), -1)).all(axis=1)
+        if roi is not None:
+            bad &= roi
+        if bad.any():
+            raise InputDataError(
+                f"data {args.data}: {int(bad.sum())} vertices {'inside the ROI ' if roi is not None else ''}have "
+                f"NaN or Inf values (first: vertex {int(np.flatnonzero(bad)[0])}); fill them, or leave them out "
+                "of the domain with --nan exclude"
+            )
     source = mesh_path if coords else Path(args.data)
     out = Path(args.output) if args.output else vertex_output_name(source, tag, surface=coords)
     check_output_kind(out, surface=coords)
@@ -213,12 +262,14 @@ def run(args) -> int:
         values = np.asarray(domain.points, dtype=float)
     else:
         values = fix.remap(data) if fix is not None else data
+    if roi is not None and fix is not None:
+        roi = fix.remap(roi)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # also logged, and shown once by the CLI handler
-            result, meta, info = smooth_values(
+            result, meta, sinfo = smooth_values(
                 domain, values, sigma, method=args.method, bc=args.bc, lumped=lumped_from_args(args),
-                n_eigs=args.n_eigs, tol=args.tol,
+                n_eigs=args.n_eigs, tol=args.tol, roi=roi, nan=args.nan,
                 cache=args.cache_basis, cache_dir=args.cache_dir, return_info=True,
             )
     except (HKSmoothError, InputDataError) as exc:
@@ -229,8 +280,9 @@ def run(args) -> int:
 
         prov = make_provenance(command=args.command_line,
                                inputs=[("mesh", mesh_path)] + ([] if coords else [("data", Path(args.data))]))
+        # the report shows the domain that was smoothed (the ROI's sub-surface with --roi / --nan exclude)
         qc = surface_report(
-            domain, values, result, info, sigma=sigma, data_name="coordinates" if coords else Path(args.data).name,
+            sinfo.domain, values[sinfo.index], result[sinfo.index], sinfo.smoothing, sigma=sigma, data_name="coordinates" if coords else Path(args.data).name,
             mesh_name=mesh_path.name, coordinates=coords, hemisphere=args.hemisphere or hemisphere_of(mesh_path),
             units="mm", provenance=prov,
         )

@@ -73,6 +73,7 @@ from .heat import fwhm_to_sigma, heat_kernel, heat_kernel_diagonal, heat_trace, 
 from .image import ImageSmoother, smooth_image
 from .qc import report
 from .smoothing import HeatSmoother, heat_kernel_smooth
+from .surface import SurfaceSmoothingInfo, smooth_surface
 from .solvers.eigen import Eigenbasis, compute_eigenbasis, estimate_n_modes, weyl_count
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
@@ -113,6 +114,8 @@ __all__ = [
     "weyl_count",
     "heat_kernel_smooth",
     "HeatSmoother",
+    "smooth_surface",
+    "SurfaceSmoothingInfo",
     "smooth_image",
     "report",
     "ImageSmoother",

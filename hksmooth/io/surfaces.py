@@ -25,6 +25,7 @@ __all__ = [
     "VertexData",
     "load_surface",
     "load_vertex_data",
+    "load_roi",
     "save_vertex_data",
     "save_surface",
     "PYVISTA_SUFFIXES",
@@ -360,7 +361,7 @@ def _data_from_pyvista(p: Path):
     return np.hstack(columns), names
 
 
-def load_vertex_data(path, *, n_vertices: int | None = None, mesh_name=None) -> VertexData:
+def load_vertex_data(path, *, n_vertices: int | None = None, mesh_name=None, allow_nonfinite: bool = False) -> VertexData:
     """Read per-vertex values and check them against the mesh.
 
     Parameters
@@ -378,6 +379,9 @@ def load_vertex_data(path, *, n_vertices: int | None = None, mesh_name=None) -> 
         an error.
     mesh_name : str, optional
         The mesh file, for messages.
+    allow_nonfinite : bool
+        Accept NaN and Inf values (for smoothing in an ROI that leaves them
+        out, see :func:`hksmooth.smooth_surface`); by default they are an error.
 
     Returns
     -------
@@ -388,7 +392,7 @@ def load_vertex_data(path, *, n_vertices: int | None = None, mesh_name=None) -> 
     ------
     InputFileError
         Unreadable file, wrong GIfTI intent, a length different from
-        ``n_vertices``, NaN or Inf values.
+        ``n_vertices``, NaN or Inf values (unless ``allow_nonfinite``).
     """
     import nibabel as nib
 
@@ -459,13 +463,85 @@ def load_vertex_data(path, *, n_vertices: int | None = None, mesh_name=None) -> 
             "the data must belong to the same surface (same subject and hemisphere, same resolution)"
         )
     finite = np.isfinite(a.reshape(len(a), -1)).all(axis=1)
-    if not finite.all():
+    if not finite.all() and not allow_nonfinite:
         raise InputFileError(
             f"data {p}: {int((~finite).sum())} vertices have NaN or Inf values (first: vertex "
             f"{int(np.flatnonzero(~finite)[0])}); fill or remove them before smoothing"
         )
     logger.info("read data %s: %s", p, a.shape)
     return VertexData(a, tuple(str(n) for n in names))
+
+
+def load_roi(path) -> np.ndarray:
+    """Read a surface region of interest: a vertex mask or vertex indices.
+
+    Parameters
+    ----------
+    path : str or Path
+        * FreeSurfer ``.label`` (``lh.cortex.label``): the label's vertex
+          indices (:func:`nibabel.freesurfer.read_label`).
+        * GIfTI label array (``.label.gii``, intent NIFTI_INTENT_LABEL): the
+          vertices with a nonzero key (key 0 is "unknown" / the medial wall).
+        * GIfTI shape / func array (``.shape.gii``, ``.func.gii``): the
+          vertices where the (one) array is nonzero.
+        * ``.npy``: a boolean mask, a 0/1 mask of every vertex, or integer
+          vertex indices.
+
+    Returns
+    -------
+    ndarray
+        A boolean mask (GIfTI, boolean or 0/1 ``.npy``) or integer vertex
+        indices (``.label``, integer ``.npy``), to be checked against the
+        surface with :func:`hksmooth.surface.roi_vertex_mask` (length,
+        index range, emptiness).
+
+    Raises
+    ------
+    InputFileError
+        Missing or unreadable file, an unknown format, a GIfTI file with more
+        than one data array or a surface in it.
+    """
+    import nibabel as nib
+
+    p = Path(path)
+    check_input_path(p, "roi")
+    low = p.name.lower()
+    if low.endswith(".label"):
+        try:
+            idx = nib.freesurfer.read_label(str(p))
+        except Exception as exc:
+            raise InputFileError(f"roi {p}: not a readable FreeSurfer label file ({type(exc).__name__}: {exc})") from None
+        return np.asarray(idx, dtype=np.int64)
+    suffix = has_suffix(p, (".gii", ".gii.gz", ".npy"))
+    if suffix in (".gii", ".gii.gz"):
+        img = _load_gifti(p, "roi")
+        if len(img.darrays) != 1:
+            raise InputFileError(f"roi {p}: {len(img.darrays)} data arrays; an ROI file holds one (a mask or labels)")
+        (d,) = img.darrays
+        if int(d.intent) in (_GIFTI_POINTSET, _GIFTI_TRIANGLE):
+            raise InputFileError(f"roi {p}: is {_GIFTI_SURFACE_NOTE}; give a mask or label file with --roi")
+        a = np.asarray(d.data)
+        if a.dtype.kind not in "biuf":
+            raise InputFileError(f"roi {p}: array of type {a.dtype}, not numeric")
+        if a.ndim == 2 and a.shape[1] == 1:
+            a = a[:, 0]
+        if a.ndim != 1:
+            raise InputFileError(f"roi {p}: array of shape {a.shape}; an ROI has one value per vertex")
+        if not np.isfinite(a.astype(float)).all():
+            raise InputFileError(f"roi {p}: NaN or Inf values; an ROI is a 0/1 mask or labels")
+        return a != 0  # label arrays: a nonzero key; shape / func arrays: a nonzero value
+    if suffix == ".npy":
+        try:
+            a = np.load(p, allow_pickle=False)
+        except (OSError, ValueError, EOFError) as exc:
+            raise InputFileError(f"roi {p}: not a readable .npy array ({exc})") from None
+        if a.dtype.kind not in "biuf":
+            raise InputFileError(f"roi {p}: array of type {a.dtype}; expected a boolean mask or vertex indices")
+        return a
+    raise InputFileError(
+        f"roi {p}: unknown ROI format; use a FreeSurfer .label, a GIfTI .label.gii / .shape.gii / .func.gii, "
+        "a .npy mask or vertex indices, or 'nonzero'"
+    )
 
 
 def _columns(values, names):
