@@ -74,6 +74,7 @@ from .image import ImageSmoother, smooth_image
 from .qc import report
 from .smoothing import HeatSmoother, heat_kernel_smooth
 from .surface import SurfaceSmoothingInfo, smooth_surface
+from .cifti import StructureSmoothing, smooth_cifti
 from .solvers.eigen import Eigenbasis, compute_eigenbasis, estimate_n_modes, weyl_count
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
@@ -116,6 +117,8 @@ __all__ = [
     "HeatSmoother",
     "smooth_surface",
     "SurfaceSmoothingInfo",
+    "smooth_cifti",
+    "StructureSmoothing",
     "smooth_image",
     "report",
     "ImageSmoother",

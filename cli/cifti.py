@@ -1,0 +1,121 @@
+"""``hksmooth cifti IN.dscalar.nii|IN.dtseries.nii (--sigma S | --fwhm F) --left LH --right RH``.
+
+Smooths a dense CIFTI-2 file structure by structure (:func:`hksmooth.smooth_cifti`):
+the cortical surfaces on their meshes, restricted to the vertices the file
+has (the medial wall is outside), the subcortical structures each in its own
+voxel mask.  Everything is read and checked before any work; the output
+keeps the input's header and axes, float32, written atomically.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import warnings
+from pathlib import Path
+
+from hksmooth.cifti import smooth_cifti
+from hksmooth.domains.surface import LAPLACIANS
+from hksmooth.errors import HKSmoothError
+from hksmooth.image import resolve_sigma
+from hksmooth.io import check_output_path, load_surface
+from hksmooth.cifti import cifti_structure_name
+from hksmooth.io.cifti import cifti_output_name, cifti_suffix, load_cifti, save_cifti
+
+from .main import EXIT_OK, UsageError, add_method_arguments, lumped_from_args, positive_float, register_subcommand
+from .surface import build_domain
+
+__all__ = ["build", "run"]
+
+logger = logging.getLogger("hksmooth")
+
+
+def build(p):
+    p.description = (
+        "Heat-kernel smoothing of a dense CIFTI-2 file (.dscalar.nii, .dtseries.nii): each cortical surface on "
+        "its mesh, restricted to the vertices the file has (the medial wall is outside the domain, its border "
+        "insulated under Neumann conditions), each subcortical structure in its own voxel mask. Nothing crosses "
+        "between structures. sigma is diffusion time in mm^2; FWHM = 4 sqrt(sigma ln 2)."
+    )
+    p.epilog = (
+        "Example: hksmooth cifti sub.dscalar.nii --fwhm 4 --left L.midthickness.32k_fs_LR.surf.gii "
+        "--right R.midthickness.32k_fs_LR.surf.gii -o sub_fwhm4.dscalar.nii"
+    )
+    p.add_argument("cifti", help="dense CIFTI-2 input: .dscalar.nii or .dtseries.nii")
+    bw = p.add_mutually_exclusive_group(required=True)
+    bw.add_argument("--sigma", type=positive_float, help="bandwidth as diffusion time (mm^2)")
+    bw.add_argument("--fwhm", type=positive_float, help="bandwidth as full width at half maximum (mm)")
+    p.add_argument("--left", metavar="MESH", help="surface of CORTEX_LEFT (e.g. L.midthickness.32k_fs_LR.surf.gii)")
+    p.add_argument("--right", metavar="MESH", help="surface of CORTEX_RIGHT (e.g. R.midthickness.32k_fs_LR.surf.gii)")
+    p.add_argument(
+        "--unsmoothed",
+        metavar="STRUCTURE",
+        action="append",
+        default=[],
+        help="copy this structure unchanged (repeatable; e.g. CORTEX_RIGHT when its mesh is not at hand, or "
+        "CEREBELLUM_LEFT); a surface structure with neither a mesh nor this option is an error",
+    )
+    p.add_argument(
+        "-o",
+        "--output",
+        help="output file (.dscalar.nii or .dtseries.nii; default: IN_hksmooth-sigma<S>.<same suffix> in the "
+        "current directory; the path written is printed)",
+    )
+    p.add_argument("--bc", choices=("neumann", "dirichlet"), default="neumann",
+                   help="boundary condition on the border of every structure (default neumann)")
+    add_method_arguments(p)
+    p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help="surface operators (default cotan)")
+    p.add_argument("--connectivity", type=int, choices=(6, 18, 26), default=6,
+                   help="voxel neighbours of the volume structures (default 6)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="show stage timings (-vv: debug)")
+
+
+def run(args) -> int:
+    t_start = time.perf_counter()
+    src = Path(args.cifti)
+    sigma = resolve_sigma(args.sigma, args.fwhm)
+    tag = f"sigma{args.sigma:g}" if args.sigma is not None else f"fwhm{args.fwhm:g}"
+    out = Path(args.output) if args.output else cifti_output_name(src, tag)
+    if not cifti_suffix(out):
+        raise UsageError(f"hksmooth cifti: output {out}: name must end in .dscalar.nii or .dtseries.nii")
+    # read and check everything before any work
+    img = load_cifti(src)
+    inputs = [src]
+    meshes = {cifti_structure_name(side): Path(mesh) for side, mesh in (("left", args.left), ("right", args.right))
+              if mesh}
+    flags = {name: f"--{side} {meshes[name]}" for side, name in (("left", cifti_structure_name("left")),
+                                                                 ("right", cifti_structure_name("right")))
+             if name in meshes}
+    inputs += list(meshes.values())
+    check_output_path(out, force=args.force, inputs=inputs)
+    surfaces = {}
+    for name, mesh in meshes.items():  # validated, errors name the file
+        surfaces[name], _ = build_domain(*load_surface(mesh), mesh, repair=False, laplacian=args.laplacian)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # also logged, and shown once by the CLI handler
+            result, infos = smooth_cifti(
+                img, surfaces, sigma, unsmoothed=args.unsmoothed, method=args.method, bc=args.bc,
+                lumped=lumped_from_args(args), tol=args.tol, n_eigs=args.n_eigs, laplacian=args.laplacian,
+                connectivity=args.connectivity, return_info=True,
+            )
+    except HKSmoothError as exc:
+        msg = str(exc)
+        if "no mesh for the surface structure" in msg:
+            msg += " (--left MESH / --right MESH, or --unsmoothed STRUCTURE)"
+        for name, flag in flags.items():
+            if msg.startswith(f"{name}: the mesh has"):
+                msg += f" ({flag})"
+        raise type(exc)(f"cifti {src}: {msg}") from None
+    save_cifti(result, out, force=args.force)
+    logger.info(
+        "done in %.2f s: %s (sigma %g, bc %s; %s)", time.perf_counter() - t_start, out, sigma, args.bc,
+        ", ".join(f"{s.name.replace('CIFTI_STRUCTURE_', '')} {s.info.method if s.info else 'unsmoothed'}"
+                  for s in infos),
+    )
+    print(str(out))
+    return EXIT_OK
+
+
+register_subcommand("cifti", build, run)

@@ -1,0 +1,235 @@
+"""``hksmooth cifti`` and ``hksmooth.smooth_cifti`` on a small synthetic CIFTI-2 file.
+
+The file (built with nibabel's cifti2 axes): CORTEX_LEFT and CORTEX_RIGHT on
+a radius-20 mm icosphere (642 vertices) with a cap of vertices left out of
+the file (a "medial wall"), and two voxel structures (THALAMUS_LEFT and
+THALAMUS_RIGHT, 2 mm voxels) that share a face.  References: each part is
+smoothed alone by the existing functions, the surfaces by ``submesh`` +
+``heat_kernel_smooth`` and the volume structures by ``smooth_image`` on the
+whole grid with the structure as its mask.  The exact method runs with
+``tol=1e-9``; the output is float32, so parts agree to float32 rounding of
+values of order 3 (``2e-6``).
+"""
+
+from __future__ import annotations
+
+import nibabel as nib
+import numpy as np
+import pytest
+from nibabel import cifti2
+
+import hksmooth
+from hksmooth.io import save_surface
+from hksmooth.io.cifti import load_cifti
+from clihelpers import in_tmp_cwd  # noqa: F401 (autouse: outputs stay in tmp_path)
+from clihelpers import list_files as _files
+from clihelpers import run_cli as _run
+
+SEED = 20261215
+FWHM = 4.0
+SIGMA = hksmooth.fwhm_to_sigma(FWHM)
+ATOL = 2e-6
+GRID = (10, 8, 7)
+AFFINE = np.array([[2.0, 0, 0, -10.0], [0, 2.0, 0, 4.0], [0, 0, 2.0, -6.0], [0, 0, 0, 1.0]])
+
+
+def _structure_masks():
+    left = np.zeros(GRID, dtype=bool)
+    left[1:5, 1:6, 1:5] = True
+    right = np.zeros(GRID, dtype=bool)
+    right[5:9, 2:7, 1:6] = True  # shares the face x = 4 | 5 with the left one
+    return {"CIFTI_STRUCTURE_THALAMUS_LEFT": left, "CIFTI_STRUCTURE_THALAMUS_RIGHT": right}
+
+
+@pytest.fixture
+def cifti(tmp_path, icosphere):
+    v, f = icosphere(20.0, 3)
+    present = {"CortexLeft": v[:, 0] < 14.0, "CortexRight": v[:, 1] > -15.0}  # caps left out: medial walls
+    axis = None
+    for name, mask in present.items():
+        bm = cifti2.BrainModelAxis.from_mask(mask, name=name)
+        axis = bm if axis is None else axis + bm
+    for name, mask in _structure_masks().items():
+        axis = axis + cifti2.BrainModelAxis.from_mask(mask, name=name, affine=AFFINE)
+    rng = np.random.default_rng(SEED)
+    n = len(axis)
+    coords = np.zeros((n, 3))
+    for name, slc, sub in axis.iter_structures():
+        coords[slc] = v[sub.vertex] if sub.surface_mask.all() else sub.voxel * 2.0
+    data = np.stack([1.0 + np.sin(coords[:, 0] / 5.0) + 0.3 * rng.standard_normal(n),
+                     2.0 + 0.5 * rng.standard_normal(n)])
+    img = cifti2.Cifti2Image(data.astype(np.float32), cifti2.Cifti2Header.from_axes((cifti2.ScalarAxis(["a", "b"]), axis)))
+    img.nifti_header.set_intent("ConnDenseScalar")
+    path = tmp_path / "sub.dscalar.nii"
+    img.to_filename(str(path))
+    lh = save_surface(tmp_path / "L.sphere.surf.gii", v, f)
+    rh = save_surface(tmp_path / "R.sphere.surf.gii", v, f)
+    return path, lh, rh, v, f
+
+
+def _parts(img):
+    """name -> (slice, sub-axis) of a CIFTI image's brain models."""
+    return {name: (slc, sub) for name, slc, sub in img.header.get_axis(1).iter_structures()}
+
+
+def _smooth_parts_alone(img, v, f):
+    """Reference: each structure smoothed alone by the existing surface and volume functions."""
+    data = np.asarray(img.get_fdata())
+    ref = data.copy()
+    dom = hksmooth.Domain.from_mesh(v, f)
+    for name, (slc, sub) in _parts(img).items():
+        if sub.surface_mask.all():
+            mask = np.zeros(len(v), dtype=bool)
+            mask[sub.vertex] = True
+            patch, index = dom.submesh(mask)
+            assert index.size == mask.sum()  # every vertex of the file is on a kept face here
+            sm = hksmooth.heat_kernel_smooth(data[:, slc][:, np.searchsorted(sub.vertex, index)].T, patch, SIGMA,
+                                             method="exact", tol=1e-9)
+            ref[:, slc] = sm[np.searchsorted(index, sub.vertex)].T
+        else:
+            vol = np.zeros(GRID + (2,), dtype=np.float32)
+            vol[tuple(sub.voxel.T)] = data[:, slc].T
+            mask = np.zeros(GRID, dtype=np.uint8)
+            mask[tuple(sub.voxel.T)] = 1
+            out = hksmooth.smooth_image(nib.Nifti1Image(vol, AFFINE), mask=nib.Nifti1Image(mask, AFFINE),
+                                        sigma=SIGMA, method="exact", tol=1e-9)
+            ref[:, slc] = np.asarray(out.dataobj)[tuple(sub.voxel.T)].T
+    return ref
+
+
+# ------------------------------------------------------------------ CLI
+def test_cli_round_trip_and_each_part_equals_smoothing_it_alone(cifti, tmp_path, capsys):
+    path, lh, rh, v, f = cifti
+    out = tmp_path / "out.dscalar.nii"
+    code, stdout, err = _run(["cifti", path, "--fwhm", FWHM, "--left", lh, "--right", rh, "--method", "exact",
+                              "--tol", "1e-9", "-o", out], capsys)
+    assert code == 0, err
+    assert stdout.strip() == str(out)
+    src, res = nib.load(str(path)), nib.load(str(out))
+    assert isinstance(res, cifti2.Cifti2Image) and res.get_data_dtype() == np.float32
+    assert res.header.get_axis(0) == src.header.get_axis(0)
+    assert res.header.get_axis(1) == src.header.get_axis(1)
+    assert res.nifti_header.get_intent()[0] == "ConnDenseScalar"
+    got = np.asarray(res.get_fdata())
+    np.testing.assert_allclose(got, _smooth_parts_alone(src, v, f), rtol=0, atol=ATOL)
+    assert np.max(np.abs(got - src.get_fdata())) > 0.1  # it was smoothed
+
+
+def test_dtseries_default_output_name_and_series_axis_kept(cifti, tmp_path, capsys):
+    path, lh, rh, v, f = cifti
+    src = nib.load(str(path))
+    series = cifti2.SeriesAxis(start=0.0, step=0.72, size=2, unit="SECOND")
+    ts = cifti2.Cifti2Image(np.asarray(src.dataobj), cifti2.Cifti2Header.from_axes((series, src.header.get_axis(1))))
+    ts.nifti_header.set_intent("ConnDenseSeries")
+    ts_path = tmp_path / "data" / "run1.dtseries.nii"
+    ts_path.parent.mkdir()
+    ts.to_filename(str(ts_path))
+    code, stdout, err = _run(["cifti", ts_path, "--sigma", SIGMA, "--left", lh, "--right", rh], capsys)
+    assert code == 0, err
+    expected = tmp_path / f"run1_hksmooth-sigma{SIGMA:g}.dtseries.nii"  # in the current directory
+    assert stdout.strip() == expected.name and expected.exists()
+    res = nib.load(str(expected))
+    assert res.header.get_axis(0) == series and res.nifti_header.get_intent()[0] == "ConnDenseSeries"
+    # the maps are smoothed one by one: the same numbers as the dscalar file
+    ref = hksmooth.smooth_cifti(src, {"left": (v, f), "right": (v, f)}, SIGMA)
+    np.testing.assert_allclose(res.get_fdata(), ref.get_fdata(), rtol=0, atol=ATOL)
+
+
+def test_a_surface_without_a_mesh_is_an_error_or_left_unsmoothed(cifti, tmp_path, capsys):
+    path, lh, rh, v, f = cifti
+    before = _files(tmp_path)
+    code, _, err = _run(["cifti", path, "--fwhm", FWHM, "--left", lh], capsys)
+    assert code == 2 and "no mesh for the surface structure CIFTI_STRUCTURE_CORTEX_RIGHT" in err and "--right" in err
+    assert _files(tmp_path) == before
+    out = tmp_path / "o.dscalar.nii"
+    code, _, err = _run(["cifti", path, "--fwhm", FWHM, "--left", lh, "--unsmoothed", "CORTEX_RIGHT", "-o", out],
+                        capsys)
+    assert code == 0, err
+    src, res = nib.load(str(path)), nib.load(str(out))
+    slc, _ = _parts(src)["CIFTI_STRUCTURE_CORTEX_RIGHT"]
+    np.testing.assert_array_equal(res.get_fdata()[:, slc], src.get_fdata()[:, slc])
+    left, _ = _parts(src)["CIFTI_STRUCTURE_CORTEX_LEFT"]
+    assert np.max(np.abs(res.get_fdata()[:, left] - src.get_fdata()[:, left])) > 0.1
+
+
+def test_bad_inputs_are_refused_before_any_work(cifti, tmp_path, capsys, icosphere):
+    path, lh, rh, v, f = cifti
+    small = save_surface(tmp_path / "small.surf.gii", *icosphere(20.0, 2))
+    code, _, err = _run(["cifti", path, "--fwhm", FWHM, "--left", small, "--right", rh], capsys)
+    assert code == 2 and "the mesh has 162 vertices, the CIFTI file's surface has 642" in err
+    assert f"--left {small}" in err
+    # a label file
+    labels = cifti2.LabelAxis(["parc"], [{0: ("???", (0, 0, 0, 0)), 1: ("A", (1, 0, 0, 1))}])
+    src = nib.load(str(path))
+    dl = cifti2.Cifti2Image(np.zeros((1, src.shape[1]), np.float32),
+                            cifti2.Cifti2Header.from_axes((labels, src.header.get_axis(1))))
+    dl_path = tmp_path / "parc.dlabel.nii"
+    dl.to_filename(str(dl_path))
+    code, _, err = _run(["cifti", dl_path, "--fwhm", FWHM, "--left", lh, "--right", rh, "-o", "x.dscalar.nii"],
+                        capsys)
+    assert code == 2 and "labels cannot be smoothed" in err
+    # an existing output, a wrong suffix, a NIfTI that is not CIFTI
+    (tmp_path / "exists.dscalar.nii").write_bytes(b"x")
+    code, _, err = _run(["cifti", path, "--fwhm", FWHM, "--left", lh, "--right", rh, "-o", "exists.dscalar.nii"],
+                        capsys)
+    assert code == 2 and "already exists" in err
+    code, _, err = _run(["cifti", path, "--fwhm", FWHM, "--left", lh, "--right", rh, "-o", "out.nii"], capsys)
+    assert code == 2 and ".dscalar.nii or .dtseries.nii" in err
+    nii = tmp_path / "plain.nii"
+    nib.Nifti1Image(np.zeros((3, 3, 3), np.float32), np.eye(4)).to_filename(str(nii))
+    code, _, err = _run(["cifti", nii, "--fwhm", FWHM, "-o", "y.dscalar.nii"], capsys)
+    assert code == 2 and "not CIFTI-2" in err
+    assert not (tmp_path / "x.dscalar.nii").exists() and not (tmp_path / "y.dscalar.nii").exists()
+
+
+# ------------------------------------------------------------------ library
+def test_nothing_crosses_between_structures(cifti):
+    path, lh, rh, v, f = cifti
+    src = load_cifti(path)
+    meshes = {"left": (v, f), "right": (v, f)}
+    base = hksmooth.smooth_cifti(src, meshes, SIGMA).get_fdata()
+    parts = _parts(src)
+    for changed in ("CIFTI_STRUCTURE_THALAMUS_RIGHT", "CIFTI_STRUCTURE_CORTEX_RIGHT"):
+        data = np.asarray(src.get_fdata()).copy()
+        slc, _ = parts[changed]
+        data[:, slc] += 50.0  # a large step at the shared face of the thalami
+        other = cifti2.Cifti2Image(data.astype(np.float32), header=src.header, nifti_header=src.nifti_header)
+        res = hksmooth.smooth_cifti(other, meshes, SIGMA).get_fdata()
+        for name, (s, _) in parts.items():
+            if name == changed:
+                assert np.allclose(res[:, s] - base[:, s], 50.0, atol=1e-4)  # a constant stays a constant
+            else:
+                np.testing.assert_array_equal(res[:, s], base[:, s], err_msg=f"{changed} -> {name}")
+
+
+def test_the_mass_weighted_integral_of_each_structure_is_conserved(cifti):
+    path, lh, rh, v, f = cifti
+    src = load_cifti(path)
+    res, infos = hksmooth.smooth_cifti(src, {"left": (v, f), "right": (v, f)}, SIGMA, method="exact", tol=1e-9,
+                                       return_info=True)
+    assert [s.model for s in infos] == ["surface", "surface", "volume", "volume"]
+    data, out = np.asarray(src.get_fdata()), np.asarray(res.get_fdata())
+    dom = hksmooth.Domain.from_mesh(v, f)
+    for name, (slc, sub) in _parts(src).items():
+        if sub.surface_mask.all():
+            patch, index = dom.submesh(sub.vertex)
+            M = patch.operators().mass  # sub.vertex is ascending, as index is
+            before, after = (M @ data[:, slc].T).sum(axis=0), (M @ out[:, slc].T).sum(axis=0)
+        else:  # uniform voxels: the integral is the voxel volume times the sum
+            before, after = data[:, slc].sum(axis=1), out[:, slc].sum(axis=1)
+        np.testing.assert_allclose(after, before, rtol=1e-6, err_msg=name)
+        assert np.std(out[:, slc], axis=1).max() < np.std(data[:, slc], axis=1).max()
+
+
+def test_library_errors(cifti):
+    path, lh, rh, v, f = cifti
+    src = load_cifti(path)
+    with pytest.raises(hksmooth.InputDataError, match="is a volume structure"):
+        hksmooth.smooth_cifti(src, {"left": (v, f), "right": (v, f), "THALAMUS_LEFT": (v, f)}, SIGMA)
+    with pytest.raises(hksmooth.InputDataError, match="not a structure of this CIFTI file"):
+        hksmooth.smooth_cifti(src, {"left": (v, f), "right": (v, f)}, SIGMA, unsmoothed=["CEREBELLUM_LEFT"])
+    data = np.asarray(src.get_fdata()).copy()
+    data[1, -3] = np.nan
+    bad = cifti2.Cifti2Image(data.astype(np.float32), header=src.header, nifti_header=src.nifti_header)
+    with pytest.raises(hksmooth.InputDataError, match="THALAMUS_RIGHT: NaN or Inf"):
+        hksmooth.smooth_cifti(bad, {"left": (v, f), "right": (v, f)}, SIGMA)
