@@ -183,7 +183,7 @@ def smooth_values(domain, values, sigma, *, method, bc, lumped=None, n_eigs=None
     meta = {"method": info.method, "bc": info.bc, "mass": info.mass, "error_bound": float(np.max(info.error_estimate))}
     if sinfo.n_unsmoothed:
         meta.update(smoothed_vertices=sinfo.n_smoothed, roi_vertices=sinfo.n_roi,
-                    nonfinite_excluded=sinfo.n_nonfinite, roi_vertices_on_no_face=sinfo.n_dropped)
+                    nonfinite_excluded=sinfo.n_nonfinite, roi_vertices_not_smoothed=sinfo.n_dropped)
     if info.method == "spectral":
         meta["n_eigs"] = info.n_eigs
     else:

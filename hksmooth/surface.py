@@ -246,6 +246,14 @@ def smooth_surface(values, domain, sigma=None, *, fwhm=None, roi=None, nan: str 
     if not isinstance(domain, Domain):
         raise InputDataError(f"domain must be a hksmooth.Domain, got {type(domain).__name__}")
     n = domain.n_points
+    if roi is None and nan == "error":
+        # the whole surface: heat_kernel_smooth as it is (it refuses NaN / Inf), without copies of the values
+        smoothed, info = heat_kernel_smooth(values, domain, sigma, method=method, bc=bc, lumped=lumped, tol=tol,
+                                            n_eigs=n_eigs, return_info=True, cache=cache, cache_dir=cache_dir)
+        if not return_info:
+            return smoothed
+        return smoothed, SurfaceSmoothingInfo(smoothing=info, domain=domain, index=np.arange(n), n_vertices=n,
+                                              n_roi=n, n_nonfinite=0, n_dropped=0)
     f = np.asarray(values)
     if f.dtype.kind not in "biuf" or f.ndim not in (1, 2):
         raise InputDataError(f"values must be real numbers of shape (n,) or (n, m), got {f.dtype} {f.shape}")

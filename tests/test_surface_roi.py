@@ -371,10 +371,14 @@ def test_fsaverage5_medial_wall_stays_and_pulls_no_zeros_into_the_cortex(tmp_pat
     # result down (measured: ring 1 0.287 mm without the ROI, 0.492 mm with it; ring 2 0.649 vs 0.742)
     assert np.mean(with_roi[ring1]) > np.mean(without[ring1]) + 0.15
     assert np.mean(with_roi[ring2]) > np.mean(without[ring2]) + 0.05
-    # conservation over the ROI's sub-surface (Neumann on its border), to the method's tolerance (1e-6)
+    # conservation over the ROI's sub-surface (Neumann on its border), to the method's error: the exact method's
+    # bound is ||e||_M <= tol ||f||_M (tol 1e-6), so |integral of e| <= ||1||_M tol ||f||_M (Cauchy-Schwarz);
+    # measured: relative change -8.0e-7 against a bound of 1.03e-6
     dom = hksmooth.Domain.from_mesh(v, f)
     sub, index = dom.submesh(~wall)
     M = sub.operators().mass
-    assert np.sum(M @ with_roi[index]) == pytest.approx(np.sum(M @ thick[index]), rel=1e-6)
+    f_in = thick[index]
+    bound = 1e-6 * np.sqrt(np.sum(M @ np.ones_like(f_in)) * (f_in @ (M @ f_in)))
+    assert abs(np.sum(M @ with_roi[index]) - np.sum(M @ f_in)) <= bound
     # without the ROI the cortex loses part of its integral to the wall
     assert np.sum(M @ without[index]) < (1 - 1e-3) * np.sum(M @ thick[index])
