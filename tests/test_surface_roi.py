@@ -250,6 +250,20 @@ def test_bad_rois_are_refused_before_any_work(sphere, tmp_path, capsys, make, me
     assert _files(tmp_path) == before
 
 
+def test_roi_files_that_are_not_rois_are_refused(sphere, tmp_path, capsys):
+    mesh, data, v, f, signal, cap = sphere
+    two = nib.gifti.GiftiImage()
+    for _ in range(2):
+        two.add_gifti_data_array(nib.gifti.GiftiDataArray(cap.astype(np.float32), intent="NIFTI_INTENT_SHAPE"))
+    nib.save(two, str(tmp_path / "two.shape.gii"))
+    (tmp_path / "roi.txt").write_text("1\n2\n")
+    for roi, message in ((mesh, "a surface file (POINTSET / TRIANGLE arrays)"),
+                         (tmp_path / "two.shape.gii", "2 data arrays; an ROI file holds one"),
+                         (tmp_path / "roi.txt", "unknown ROI format")):
+        code, _, err = _run(["surface", mesh, "--data", data, "--roi", roi, "--sigma", SIGMA], capsys)
+        assert code == 2 and f"roi {roi}" in err and message in err, err
+
+
 def test_roi_nonzero_of_all_zero_data_is_an_error(sphere, tmp_path, capsys):
     mesh, _, v, *_ = sphere
     data = tmp_path / "zeros.npy"

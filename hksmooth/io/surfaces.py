@@ -515,11 +515,11 @@ def load_roi(path) -> np.ndarray:
     suffix = has_suffix(p, (".gii", ".gii.gz", ".npy"))
     if suffix in (".gii", ".gii.gz"):
         img = _load_gifti(p, "roi")
+        if any(int(d.intent) in (_GIFTI_POINTSET, _GIFTI_TRIANGLE) for d in img.darrays):
+            raise InputFileError(f"roi {p}: is {_GIFTI_SURFACE_NOTE}; give a mask or label file with --roi")
         if len(img.darrays) != 1:
             raise InputFileError(f"roi {p}: {len(img.darrays)} data arrays; an ROI file holds one (a mask or labels)")
         (d,) = img.darrays
-        if int(d.intent) in (_GIFTI_POINTSET, _GIFTI_TRIANGLE):
-            raise InputFileError(f"roi {p}: is {_GIFTI_SURFACE_NOTE}; give a mask or label file with --roi")
         a = np.asarray(d.data)
         if a.dtype.kind not in "biuf":
             raise InputFileError(f"roi {p}: array of type {a.dtype}, not numeric")
