@@ -197,6 +197,15 @@ static int parse_common(held_t *h, PyObject *oaccs, PyObject **ocoefs, int n_coe
         }
         const int *ip = hold(h, oip, 4, R + 1, 0, "indptr");
         if (!ip) return -1;
+        if (ip[0] != 0) {
+            PyErr_SetString(PyExc_ValueError, "indptr must start at 0");
+            return -1;
+        }
+        for (Py_ssize_t r = 0; r < R; r++)
+            if (ip[r + 1] < ip[r]) {
+                PyErr_SetString(PyExc_ValueError, "indptr must not decrease");
+                return -1;
+            }
         const Py_ssize_t nnz = ip[R];
         const int *ix = hold(h, oix, 4, nnz, 0, "indices");
         if (!ix) return -1;
