@@ -138,6 +138,9 @@ class Domain:
     connectivity: int | None = None
     #: implementations of the exact method's operator this kind offers (``prefer=``)
     heat_operator_kinds: tuple = ("csr",)
+    #: TFCE extent exponent ``E`` of :func:`hksmooth.analysis.tfce.tfce` (FSL's 0.5 for volumes and
+    #: graphs; surfaces use Workbench's 1.0)
+    tfce_extent_exponent: float = 0.5
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -385,6 +388,19 @@ class Domain:
         """Sparse pattern of the neighbour graph (nonzero = connected)."""
         graph = self.stiffness().copy()
         graph.eliminate_zeros()
+        return graph
+
+    def adjacency(self) -> sp.csr_matrix:
+        """The domain's neighbour graph, ``(n, n)`` sparse, symmetric, 1 between neighbours.
+
+        Voxel neighbours of the mask's connectivity, mesh edges, graph edges:
+        the graph :attr:`component_labels` searches (and TFCE's clusters).
+        """
+        pattern = abs(sp.csr_matrix(self._adjacency()))
+        graph = (pattern + pattern.T).tocsr()  # some kinds store each edge once
+        graph.setdiag(0)
+        graph.eliminate_zeros()
+        graph.data[:] = 1.0
         return graph
 
     @property

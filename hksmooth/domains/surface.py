@@ -46,6 +46,7 @@ class SurfaceDomain(Domain):
     description = "surface"
     default_lumped = False
     simplex_dim = 2
+    tfce_extent_exponent = 1.0
 
     def __init__(self, vertices, faces, stiffness, point_masses, consistent_mass, laplacian, h=None):
         super().__init__(
