@@ -24,10 +24,13 @@ from .analysis.inference import (
     PermutationResult,
     fdr_bh,
     glm_contrast,
+    paired_t,
+    paired_test,
     permutation_test,
     two_sample_t,
     two_sample_test,
 )
+from .analysis.tfce import TFCE, tfce
 from .analysis.retrieval import (
     RetrievalCurves,
     adjusted_rand_index,
@@ -89,6 +92,10 @@ __all__ = [
     "Smoothness",
     "two_sample_t",
     "glm_contrast",
+    "paired_t",
+    "paired_test",
+    "TFCE",
+    "tfce",
     "GLMContrast",
     "permutation_test",
     "two_sample_test",

@@ -182,7 +182,7 @@ def small_study(tmp_path):
 def test_ttest_interrupted_after_its_first_map_leaves_no_map(small_study, tmp_path, capsys, monkeypatch):
     """Ctrl-C after group_t is written: none of the four maps may appear, the message
     "no output written" must be true, and a rerun must not be refused."""
-    import hksmooth_cli.ttest as ttest
+    import hksmooth_cli.subjects as ttest  # the maps of ttest (and glm) are written there
 
     real = ttest.save_nifti
     calls = []

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputDataError, MemoryBudgetError
+from .tfce import TFCE
 
 __all__ = [
     "TAILS",
@@ -28,6 +29,8 @@ __all__ = [
     "GLMContrast",
     "permutation_test",
     "two_sample_test",
+    "paired_t",
+    "paired_test",
     "PermutationResult",
     "PermutationPlan",
     "plan_permutations",
@@ -96,6 +99,39 @@ def two_sample_t(a, b):
     se = np.sqrt(ss / df * (1.0 / na + 1.0 / nb))
     t = np.divide(diff, se, out=np.zeros_like(diff), where=se > 0)
     return t, df
+
+
+def _check_pairs(a, b):
+    A = _check_group_data(a, "condition A", min_rows=2)
+    B = _check_group_data(b, "condition B", min_rows=2)
+    if A.shape != B.shape:
+        raise InputDataError(
+            f"paired data need the same subjects and points in both conditions: got shapes {A.shape} and {B.shape}"
+        )
+    return A - B
+
+
+def paired_t(a, b):
+    """Paired t statistic at every point: the one-sample t of the differences ``a - b``.
+
+    Parameters
+    ----------
+    a, b : array_like, shape (N, n)
+        Row ``i`` of both is subject ``i`` (``N >= 2``).
+
+    Returns
+    -------
+    t : ndarray, shape (n,)
+        ``mean(d) / (sd(d) / sqrt(N))`` with ``d = a - b`` (``scipy.stats.ttest_rel``);
+        0 where the differences are constant.
+    df : int
+        ``N - 1``.
+    """
+    D = _check_pairs(a, b)
+    N = D.shape[0]
+    mean = D.mean(axis=0)
+    se = np.sqrt(((D - mean) ** 2).sum(axis=0) / (N - 1) / N)
+    return np.divide(mean, se, out=np.zeros_like(mean), where=se > 0), N - 1
 
 
 @dataclass(frozen=True)
@@ -231,6 +267,16 @@ class PermutationResult:
         statistic for every data set (the observed labelling, and for a
         two-sided test of equal groups its swap: ``2 / C(2 N_a, N_a)``);
         otherwise ``1 / (n_perm + 1)``.
+    tfce : ndarray, shape (n,) or None
+        With ``tfce=``: the TFCE of the t-map for the tail (two-sided: the
+        signed ``TFCE(t+) - TFCE(t-)``).
+    p_fwer_tfce : ndarray, shape (n,) or None
+        FWER p-value of the TFCE score (``|tfce|`` for two-sided) from the
+        permutation distribution of the maximum TFCE score.
+    max_null_tfce : ndarray, shape (n_perm,) or None
+        Maximum TFCE score of each permutation.
+    threshold_tfce : float
+        The TFCE score above which ``p_fwer_tfce <= alpha`` (NaN without TFCE).
     """
 
     t: np.ndarray
@@ -247,6 +293,10 @@ class PermutationResult:
     exact: bool = False
     n_labellings: int | float = 0
     p_min: float = math.nan
+    tfce: np.ndarray | None = None
+    p_fwer_tfce: np.ndarray | None = None
+    max_null_tfce: np.ndarray | None = None
+    threshold_tfce: float = math.nan
 
     @property
     def significant(self) -> np.ndarray:
@@ -308,7 +358,8 @@ class PermutationPlan:
         return 8 * self.n_null
 
 
-def plan_permutations(n_perm: int, *, n_subjects: int, group_sizes=None, memory_budget=None) -> PermutationPlan:
+def plan_permutations(n_perm: int, *, n_subjects: int, group_sizes=None, sign_flips: bool = False,
+                      memory_budget=None) -> PermutationPlan:
     """Decide between the exact and the Monte Carlo permutation test, and check the memory.
 
     Parameters
@@ -321,6 +372,9 @@ def plan_permutations(n_perm: int, *, n_subjects: int, group_sizes=None, memory_
         ``(N_a, N_b)`` of a two-group design, whose distinct labellings are
         the ``C(N, N_a)`` splits into the groups; without it the labellings
         are the ``N!`` orderings of the subjects.
+    sign_flips : bool
+        The labellings are the ``2**N`` sign flips of the subjects (a paired
+        or one-sample test, :func:`paired_test`).
     memory_budget : int, optional
         Bytes allowed for the null distribution (default
         :func:`hksmooth.solvers.eigen.default_memory_budget`:
@@ -343,7 +397,10 @@ def plan_permutations(n_perm: int, *, n_subjects: int, group_sizes=None, memory_
 
     n_perm = int(n_perm)
     N = int(n_subjects)
-    if group_sizes is None:
+    if sign_flips:
+        log_count = N * math.log(2)
+        count = (lambda: 2**N)
+    elif group_sizes is None:
         log_count = math.lgamma(N + 1)
         count = (lambda: math.factorial(N))
     else:
@@ -374,13 +431,22 @@ def _gib(n_bytes: int) -> str:
     return f"{n_bytes / 1024**3:.3g} GiB" if n_bytes >= 1024**3 else f"{n_bytes / 1024**2:.3g} MiB"
 
 
-def _labellings(plan: PermutationPlan, N: int, group_sizes, rng, batch: int):
+def _labellings(plan: PermutationPlan, N: int, group_sizes, rng, batch: int, sign_flips: bool = False):
     """Batches ``(b, N)`` of permutations: row ``k`` holds the subject placed at position ``k``.
 
     Exact: every distinct labelling but the observed (identity) one, in a
     fixed order; for two groups one representative per split (the subjects
     of group A first).  Otherwise ``plan.n_null`` random permutations.
+    With ``sign_flips`` the rows are signs (+1 or -1) of the subjects:
+    every one of the ``2**N`` but all +1, or ``plan.n_null`` random ones.
     """
+    if sign_flips and not plan.exact:
+        done = 0
+        while done < plan.n_null:
+            b = min(batch, plan.n_null - done)
+            yield 1.0 - 2.0 * rng.integers(0, 2, size=(b, N))
+            done += b
+        return
     if not plan.exact:
         done = 0
         while done < plan.n_null:
@@ -388,7 +454,9 @@ def _labellings(plan: PermutationPlan, N: int, group_sizes, rng, batch: int):
             yield rng.permuted(np.tile(np.arange(N), (b, 1)), axis=1)
             done += b
         return
-    if group_sizes is None:
+    if sign_flips:
+        source = itertools.product((1.0, -1.0), repeat=N)
+    elif group_sizes is None:
         source = itertools.permutations(range(N))
     else:
         na = int(group_sizes[0])
@@ -399,7 +467,7 @@ def _labellings(plan: PermutationPlan, N: int, group_sizes, rng, batch: int):
         rows = list(itertools.islice(source, batch))
         if not rows:
             return
-        yield np.asarray(rows, dtype=np.intp)
+        yield np.asarray(rows, dtype=float if sign_flips else np.intp)
 
 
 def _t_pvalue(t, df, tail):
@@ -420,6 +488,7 @@ def permutation_test(
     tail: str = "two-sided",
     alpha: float = 0.05,
     client=None,
+    tfce=None,
 ) -> PermutationResult:
     """GLM contrast t-map with permutation max-statistic FWER and BH FDR.
 
@@ -455,6 +524,12 @@ def permutation_test(
         maxima of one block of permutations.  The permutations are drawn
         here, from ``seed``, in the same blocks as without a client, so the
         result is identical to the single-process run.
+    tfce : TFCE or Domain, optional
+        Also threshold-free cluster enhancement of the t-map (a
+        :class:`~hksmooth.analysis.tfce.TFCE`, or a domain for its defaults,
+        :meth:`TFCE.from_domain <hksmooth.analysis.tfce.TFCE.from_domain>`)
+        with FWER p-values from the permutation distribution of the maximum
+        TFCE score (``tfce`` and ``p_fwer_tfce`` of the result).
 
     Returns
     -------
@@ -472,14 +547,29 @@ def permutation_test(
     Y = _check_group_data(data, "data", min_rows=2)
     X, c, pinv, df = _check_design(design, contrast, Y.shape[0])
     plan = plan_permutations(n_perm, n_subjects=Y.shape[0])
-    return _run_permutations(Y, X, c, pinv, df, plan, seed=seed, tail=tail, alpha=alpha, client=client)
+    return _run_permutations(Y, X, c, pinv, df, plan, seed=seed, tail=tail, alpha=alpha, client=client,
+                             tfce=_resolve_tfce(tfce, Y.shape[1]))
+
+
+def _resolve_tfce(tfce, n_points: int):
+    if tfce is None:
+        return None
+    if not isinstance(tfce, TFCE):
+        try:
+            tfce = TFCE.from_domain(tfce)
+        except AttributeError:
+            raise InputDataError(f"tfce must be a TFCE or a Domain, got {type(tfce).__name__}") from None
+    if tfce.n_points != n_points:
+        raise InputDataError(f"TFCE graph has {tfce.n_points} points, the data have {n_points}")
+    return tfce
 
 
 #: seed of the generic probe data that find the labellings equivalent to the observed one
 _PROBE_SEED = 20240917
 
 
-def _run_permutations(Y, X, c, pinv, df, plan, *, seed, tail, alpha, group_sizes=None, client=None) -> PermutationResult:
+def _run_permutations(Y, X, c, pinv, df, plan, *, seed, tail, alpha, group_sizes=None, client=None,
+                      sign_flips=False, tfce=None) -> PermutationResult:
     N, n = Y.shape
     t0 = time.perf_counter()
     if plan.exact:
@@ -510,46 +600,51 @@ def _run_permutations(Y, X, c, pinv, df, plan, *, seed, tail, alpha, group_sizes
     # col(X), the effect is u P Rz + u Yz and the residual sum of squares is
     # ||(I - Q Q.T) P Rz||^2 = ||Rz||^2 - ||Q.T P Rz||^2: one product of the
     # (r + 1) x N matrix [u; Q.T] P with Rz per permutation, O(r N n).
+    # A sign flip S (diagonal of +-1) takes the place of P.
     W = np.vstack([u[None, :], Q.T])  # (r + 1, N)
     r1 = W.shape[0]
     n_cols = Y.shape[1]
     n_null = plan.n_null
-    model = NullModel(W=W, Rz=Rz, base_effect=base_effect, total=total, df=df, q=q, tail=tail, n_points=n)
+    model = NullModel(W=W, Rz=Rz, base_effect=base_effect, total=total, df=df, q=q, tail=tail, n_points=n,
+                      sign_flips=sign_flips, tfce=tfce)
     rng = np.random.default_rng(seed)
     # the same blocks with or without a client: the result does not depend on where they run
     batch = int(max(1, min(max(n_null, 1), _BLOCK_BYTES // (8 * r1 * n_cols), PERMUTATION_BLOCK)))
-    blocks = _labellings(plan, N, group_sizes, rng, batch)
+    blocks = _labellings(plan, N, group_sizes, rng, batch, sign_flips=sign_flips)
+    probe = stat_probe if plan.exact else None
     if client is None:
-        parts = [null_maxima(perms, model, probe=stat_probe if plan.exact else None) for perms in blocks]
+        parts = [null_maxima(perms, model, probe=probe) for perms in blocks]
     else:
         shared = client.scatter(model, broadcast=True, hash=False)  # the residuals go to each worker once
-        probe = stat_probe if plan.exact else None
         futures = [client.submit(null_maxima, perms, shared, probe=probe, pure=False) for perms in blocks]
         parts = client.gather(futures)
         logger.info("permutations in %d blocks on %d Dask worker(s)", len(futures),
                     len(client.scheduler_info().get("workers", {})))
-    max_null = np.concatenate([m for m, _ in parts]) if parts else np.empty(0)
-    n_equivalent = 1 + sum(e for _, e in parts)  # the observed labelling and those equivalent to it
-    # p_fwer(p) = (1 + #{b : max_b >= stat(p)}) / (n_perm + 1)
-    # ties (a relabelling equivalent to the observed one gives the same
-    # statistic up to rounding) count as exceedances
-    sorted_null = np.sort(max_null)
-    tie = 1e-10 * np.maximum(1.0, np.abs(stat_obs))
-    count = n_null - np.searchsorted(sorted_null, stat_obs - tie, side="left")
-    p_fwer = (1.0 + count) / (n_null + 1.0)
-    # p_fwer <= alpha  <=>  count <= K  <=>  stat > the (K+1)-th largest null maximum
-    K = int(math.floor(alpha * (n_null + 1) + 1e-9)) - 1
-    threshold = float(sorted_null[n_null - K - 1]) if K >= 0 else math.inf
+    max_null = np.concatenate([p[0] for p in parts]) if parts else np.empty(0)
+    n_equivalent = 1 + sum(p[1] for p in parts)  # the observed labelling and those equivalent to it
+    p_fwer, threshold = _max_statistic_p(stat_obs, max_null, alpha)
     p_unc = _t_pvalue(t_obs, df, tail)
     p_fdr = fdr_bh(p_unc)
     p_min = n_equivalent / (n_null + 1.0)
+    extra = {}
+    if tfce is not None:
+        tfce_obs = tfce(t_obs, tail=tail)
+        max_tfce = np.concatenate([p[2] for p in parts]) if parts else np.empty(0)
+        p_tfce, thr_tfce = _max_statistic_p(np.abs(tfce_obs), max_tfce, alpha)
+        extra = dict(tfce=tfce_obs, p_fwer_tfce=p_tfce, max_null_tfce=max_tfce, threshold_tfce=thr_tfce)
+        logger.info("TFCE (E %g, H %g): max score %.4g, FWER threshold %.4g, %d significant points",
+                    tfce.E, tfce.H, float(np.abs(tfce_obs).max()), thr_tfce, int(np.sum(p_tfce <= alpha)))
+    if plan.exact:
+        sampled = f"exact, all {plan.n_labellings} {'sign flips' if sign_flips else 'labellings'}"
+    else:
+        sampled = f"{n_null} random {'sign flips' if sign_flips else 'permutations'} (seed {seed})"
     logger.info(
         "permutation test: %d subjects, %d points, df %d, %s (%s): "
         "max stat %.4g, FWER threshold %.4g at alpha %g, %d significant points, smallest attainable p %.4g, %.3f s",
         N,
         n,
         df,
-        f"exact, all {plan.n_labellings} labellings" if plan.exact else f"{n_null} random permutations (seed {seed})",
+        sampled,
         tail,
         float(stat_obs.max()),
         threshold,
@@ -573,7 +668,23 @@ def _run_permutations(Y, X, c, pinv, df, plan, *, seed, tail, alpha, group_sizes
         exact=plan.exact,
         n_labellings=plan.n_labellings,
         p_min=p_min,
+        **extra,
     )
+
+
+def _max_statistic_p(stat_obs, max_null, alpha):
+    """FWER p-values ``(1 + #{b : max_b >= stat(p)}) / (n_null + 1)`` and the threshold at ``alpha``."""
+    n_null = max_null.size
+    # ties (a relabelling equivalent to the observed one gives the same
+    # statistic up to rounding) count as exceedances
+    sorted_null = np.sort(max_null)
+    tie = 1e-10 * np.maximum(1.0, np.abs(stat_obs))
+    count = n_null - np.searchsorted(sorted_null, stat_obs - tie, side="left")
+    p_fwer = (1.0 + count) / (n_null + 1.0)
+    # p_fwer <= alpha  <=>  count <= K  <=>  stat > the (K+1)-th largest null maximum
+    K = int(math.floor(alpha * (n_null + 1) + 1e-9)) - 1
+    threshold = float(sorted_null[n_null - K - 1]) if K >= 0 else math.inf
+    return p_fwer, threshold
 
 
 @dataclass(frozen=True, eq=False)
@@ -601,6 +712,11 @@ class NullModel:
     n_points : int
         Columns of ``Rz`` that are data; the rest (exact tests) are probe
         columns that find the labellings equivalent to the observed one.
+    sign_flips : bool
+        The rows given to :func:`null_maxima` are signs of the subjects
+        (``P`` is the diagonal sign flip), not permutations.
+    tfce : TFCE or None
+        Also the maximum TFCE score of every permuted t-map.
     """
 
     W: np.ndarray
@@ -611,6 +727,8 @@ class NullModel:
     q: float
     tail: str
     n_points: int = -1
+    sign_flips: bool = False
+    tfce: TFCE | None = None
 
 
 def null_maxima(perms, model: NullModel, *, probe=None):
@@ -618,8 +736,9 @@ def null_maxima(perms, model: NullModel, *, probe=None):
 
     Parameters
     ----------
-    perms : ndarray of int, shape (b, N)
-        One permutation of the subjects per row.
+    perms : ndarray, shape (b, N)
+        One permutation of the subjects per row (integers), or with
+        ``model.sign_flips`` one vector of signs (+1 or -1).
     model : NullModel
     probe : ndarray, optional
         The observed statistics of the probe columns (exact tests).
@@ -630,14 +749,20 @@ def null_maxima(perms, model: NullModel, *, probe=None):
     n_equivalent : int
         Permutations of the block whose probe statistics equal ``probe``
         (labellings equivalent to the observed one); 0 without a probe.
+    tfce_maxima : ndarray, shape (b,) or None
+        Maximum TFCE score (``|TFCE|`` for two-sided) of each permuted t-map
+        when ``model.tfce`` is set.
     """
     b, N = perms.shape
     W = model.W
     n_cols = model.Rz.shape[1]
     n = n_cols if model.n_points < 0 else model.n_points
     r1 = W.shape[0]
-    inv = np.argsort(perms, axis=1)
-    WP = W[:, inv].transpose(1, 0, 2).reshape(b * r1, N)  # rows of W P, permutation by permutation
+    if model.sign_flips:
+        WP = (W[None, :, :] * np.asarray(perms, dtype=float)[:, None, :]).reshape(b * r1, N)
+    else:
+        inv = np.argsort(perms, axis=1)
+        WP = W[:, inv].transpose(1, 0, 2).reshape(b * r1, N)  # rows of W P, permutation by permutation
     prod = (WP @ model.Rz).reshape(b, r1, n_cols)
     eff = prod[:, 0] + model.base_effect  # (b, n_cols)
     fitted = prod[:, 1:]
@@ -648,11 +773,14 @@ def null_maxima(perms, model: NullModel, *, probe=None):
     if probe is not None:
         same = np.abs(s_b[:, n:] - probe) <= 1e-9 * np.maximum(1.0, np.abs(probe))
         n_equivalent = int(np.sum(same.all(axis=1)))
-    return s_b[:, :n].max(axis=1), n_equivalent
+    tfce_max = None
+    if model.tfce is not None:
+        tfce_max = np.abs(model.tfce(t_b[:, :n], tail=model.tail)).max(axis=1)
+    return s_b[:, :n].max(axis=1), n_equivalent, tfce_max
 
 
 def two_sample_test(a, b, *, n_perm: int = 1000, seed: int = 0, tail: str = "two-sided", alpha: float = 0.05,
-                    client=None):
+                    client=None, tfce=None):
     """Two-sample t-map (A minus B) with permutation FWER and BH FDR p-values.
 
     The design is the two group indicators with contrast ``(1, -1)``; the t
@@ -667,7 +795,7 @@ def two_sample_test(a, b, *, n_perm: int = 1000, seed: int = 0, tail: str = "two
     ----------
     a : array_like, shape (N_a, n), ``N_a >= 2``
     b : array_like, shape (N_b, n), ``N_b >= 2``
-    n_perm, seed, tail, alpha, client
+    n_perm, seed, tail, alpha, client, tfce
         As in :func:`permutation_test`.
 
     Returns
@@ -687,7 +815,43 @@ def two_sample_test(a, b, *, n_perm: int = 1000, seed: int = 0, tail: str = "two
     X, c, pinv, df = _check_design(X, [1.0, -1.0], na + nb)
     plan = plan_permutations(n_perm, n_subjects=na + nb, group_sizes=(na, nb))
     return _run_permutations(Y, X, c, pinv, df, plan, seed=seed, tail=tail, alpha=alpha, group_sizes=(na, nb),
-                             client=client)
+                             client=client, tfce=_resolve_tfce(tfce, Y.shape[1]))
+
+
+def paired_test(a, b, *, n_perm: int = 1000, seed: int = 0, tail: str = "two-sided", alpha: float = 0.05,
+                client=None, tfce=None) -> PermutationResult:
+    """Paired t-map (A minus B) with sign-flip permutation FWER and BH FDR p-values.
+
+    The statistic is the one-sample t of the differences ``d = a - b``
+    (:func:`paired_t`, ``scipy.stats.ttest_rel``), ``df = N - 1``.  Under the
+    null hypothesis the differences are symmetric about 0, so the
+    permutations flip the sign of each subject's difference.  When
+    ``2**N <= n_perm + 1`` every one of the ``2**N`` sign flips is
+    enumerated once (the exact test; p-values are multiples of ``2**-N``,
+    at least ``2 / 2**N`` two-sided since flipping every sign keeps ``|t|``);
+    otherwise ``n_perm`` random flips drawn from ``seed``.  The FWER comes
+    from the distribution of the maximum statistic over the domain, as for
+    :func:`two_sample_test`.
+
+    Parameters
+    ----------
+    a, b : array_like, shape (N, n)
+        Row ``i`` of both is subject ``i`` in conditions A and B (``N >= 2``).
+    n_perm, seed, tail, alpha, client, tfce
+        As in :func:`permutation_test`.
+
+    Returns
+    -------
+    PermutationResult
+        ``n_labellings`` is ``2**N``.
+    """
+    n_perm, seed, alpha = _check_perm_args(n_perm, seed, tail, alpha)
+    D = _check_pairs(a, b)
+    N = D.shape[0]
+    X, c, pinv, df = _check_design(np.ones((N, 1)), [1.0], N)
+    plan = plan_permutations(n_perm, n_subjects=N, sign_flips=True)
+    return _run_permutations(D, X, c, pinv, df, plan, seed=seed, tail=tail, alpha=alpha, client=client,
+                             sign_flips=True, tfce=_resolve_tfce(tfce, D.shape[1]))
 
 
 def fdr_bh(p_values) -> np.ndarray:
