@@ -57,7 +57,7 @@ __all__ = [
 SUBCOMMANDS: dict = {}
 
 #: modules of ``hksmooth_cli`` that register subcommands when imported
-SUBCOMMAND_MODULES = ("components", "surface", "hks", "ttest", "retrieval", "batch")
+SUBCOMMAND_MODULES = ("components", "surface", "hks", "ttest", "glm", "retrieval", "batch")
 
 EXIT_OK, EXIT_INTERNAL, EXIT_USAGE = 0, 1, 2
 

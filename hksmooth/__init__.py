@@ -30,6 +30,7 @@ from .analysis.inference import (
     two_sample_t,
     two_sample_test,
 )
+from .analysis.design import Design, design_from_columns, load_design, parse_contrast
 from .analysis.tfce import TFCE, tfce
 from .analysis.retrieval import (
     RetrievalCurves,
@@ -96,6 +97,10 @@ __all__ = [
     "paired_test",
     "TFCE",
     "tfce",
+    "Design",
+    "design_from_columns",
+    "load_design",
+    "parse_contrast",
     "GLMContrast",
     "permutation_test",
     "two_sample_test",

@@ -26,6 +26,7 @@ __all__ = [
     "TAILS",
     "two_sample_t",
     "glm_contrast",
+    "check_design",
     "GLMContrast",
     "permutation_test",
     "two_sample_test",
@@ -184,6 +185,29 @@ def _check_design(design, contrast, n_subjects: int):
     if np.linalg.norm(c - (X.T @ (pinv.T @ c))) > 1e-8 * np.linalg.norm(c):
         raise InputDataError("the contrast is not estimable with this design (it is not in the row space of X)")
     return X, c, pinv, df
+
+
+def check_design(design, contrast, *, n_subjects: int) -> int:
+    """Check a design and contrast before any data are read; return the residual degrees of freedom.
+
+    Parameters
+    ----------
+    design : array_like, shape (n_subjects, p)
+    contrast : array_like, shape (p,)
+    n_subjects : int
+
+    Returns
+    -------
+    int
+        ``N - rank(X)``.
+
+    Raises
+    ------
+    InputDataError
+        A wrong shape, NaN, no residual degrees of freedom, a zero or
+        non-estimable contrast.
+    """
+    return _check_design(design, contrast, int(n_subjects))[3]
 
 
 def _t_from(effect, rss, df, q):
