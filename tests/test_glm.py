@@ -239,3 +239,31 @@ def test_ttest_paired_cli(cohort, capsys):
     code, _, err = _run(["ttest", "--paired", "--a", *paths[:4], "--b", *paths[4:7], "--mask",
                          tmp_path / "mask.nii.gz", "--sigma", "1", "-o", tmp_path / "out" / "x"], capsys)
     assert code == 2 and "same subjects in --a and --b" in err and "4 and 3" in err
+
+
+def test_ttest_tfce_on_a_surface_uses_area_and_e_one(tmp_path, capsys, icosphere):
+    """--surface --tfce: E = 1 (Workbench), extent = vertex area, on the mesh edges; --tfce-E overrides."""
+    import pyvista
+
+    v, f = icosphere(10.0, 2)
+    pyvista.PolyData(v, np.column_stack([np.full(len(f), 3), f]).ravel()).save(str(tmp_path / "sphere.vtk"))
+    rng = np.random.default_rng(SEED + 2)
+    files = {"A": [], "B": []}
+    for g in ("A", "B"):
+        for i in range(4):
+            np.save(tmp_path / f"{g}{i}.npy", rng.standard_normal(len(v)) + (2.0 * (v[:, 2] > 6) if g == "A" else 0))
+            files[g].append(tmp_path / f"{g}{i}.npy")
+    argv = ["ttest", "--surface", tmp_path / "sphere.vtk", "--a", *files["A"], "--b", *files["B"], "--fwhm", "3",
+            "--n-perm", "69", "--tfce", "--suffix", ".npy", "-o", tmp_path / "res"]
+    code, out, err = _run(argv, capsys)
+    assert code == 0, err
+    t, tf = np.load(tmp_path / "res_t.npy"), np.load(tmp_path / "res_tfce.npy")
+    domain = hksmooth.Domain.from_mesh(v, f)
+    np.testing.assert_allclose(tf, hksmooth.tfce(t, domain, E=1.0, tail="two-sided"), rtol=1e-4,
+                               atol=1e-4 * np.abs(tf).max())
+    code, out, err = _run(argv + ["--tfce-E", "0.5", "--force"], capsys)
+    assert code == 0, err
+    tf05 = np.load(tmp_path / "res_tfce.npy")
+    np.testing.assert_allclose(tf05, hksmooth.tfce(t, domain, E=0.5, tail="two-sided"), rtol=1e-4,
+                               atol=1e-4 * np.abs(tf05).max())
+    assert not np.allclose(tf05, tf)
