@@ -225,26 +225,31 @@ class TFCE:
         total = int(L.sum())
         if total == 0:
             return np.zeros((b, n))
-        offset = np.concatenate([[0], np.cumsum(L)[:-1]])  # first node of each (map, point)
-        owner = np.repeat(np.arange(b * n), L)  # (map, point) of each node
-        level = np.arange(total) - np.repeat(offset, L) + 1  # k of each node
+        idx = np.int32 if total < 2**31 - 1 else np.int64
+        offset = np.concatenate([[0], np.cumsum(L)[:-1]]).astype(idx)  # first node of each (map, point)
+        owner = np.repeat(np.arange(b * n, dtype=idx), L)  # (map, point) of each node
         # an edge (i, j) of map r joins the nodes of level k of i and j for k <= min(L_ri, L_rj)
-        rows = (np.arange(b) * n)[:, None]
+        rows = (np.arange(b, dtype=np.int64) * n)[:, None]
         ei = (rows + self.p[None, :]).ravel()
         ej = (rows + self.q[None, :]).ravel()
         Le = np.minimum(L[ei], L[ej])
-        k = np.arange(int(Le.sum())) - np.repeat(np.concatenate([[0], np.cumsum(Le)[:-1]]), Le)
+        keep = Le > 0
+        ei, ej, Le = ei[keep], ej[keep], Le[keep]
+        k = np.arange(int(Le.sum()), dtype=idx) - np.repeat(np.concatenate([[0], np.cumsum(Le)[:-1]]).astype(idx), Le)
         src = np.repeat(offset[ei], Le) + k
         dst = np.repeat(offset[ej], Le) + k
-        graph = sp.coo_matrix((np.ones(src.size, dtype=np.int8), (src, dst)), shape=(total, total)).tocsr()
-        _, labels = connected_components(graph, directed=False)
-        w = np.tile(self.weights, b)[owner]
-        extent = np.bincount(labels, weights=w)
-        map_of_node = owner // n
-        step = dh[map_of_node]
-        contrib = extent[labels] ** self.E * (level * step) ** self.H * step
-        return np.bincount(owner, weights=contrib, minlength=b * n).reshape(b, n)
-
+        graph = sp.csr_matrix((np.ones(src.size, dtype=np.int8), (src, dst)), shape=(total, total))
+        # weak components of the one-way edges = components of the undirected graph (no symmetric copy)
+        n_comp, labels = connected_components(graph, directed=True, connection="weak")
+        extent = np.bincount(labels, weights=np.repeat(np.tile(self.weights, b), L), minlength=n_comp)
+        # every node of a cluster has the cluster's threshold: one power per cluster, not per node
+        first = np.empty(n_comp, dtype=np.int64)
+        first[labels] = np.arange(total)
+        cluster_owner = owner[first]
+        step = dh[cluster_owner // n]
+        height = (first - offset[cluster_owner] + 1) * step  # h_k = k dh of the cluster
+        value = extent**self.E * height**self.H * step
+        return np.bincount(owner, weights=value[labels], minlength=b * n).reshape(b, n)
 
 def tfce(stat, domain, *, E=None, H=2.0, dh=None, n_steps=100, extent="mass", tail="greater") -> np.ndarray:
     """Threshold-free cluster enhancement of a statistic map on a domain.
