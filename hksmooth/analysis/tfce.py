@@ -169,7 +169,7 @@ class TFCE:
         Returns
         -------
         ndarray, shape of ``stats``
-            Non-negative; 0 where the statistic is ``<= 0``.
+            Non-negative; 0 where the statistic is below the first threshold ``dh``.
         """
         S, one = self._check(stats)
         out = np.zeros_like(S)
