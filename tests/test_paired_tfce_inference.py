@@ -181,3 +181,18 @@ def test_tfce_graph_must_match_the_data():
         paired_test(np.ones((4, 8)), np.zeros((4, 8)), tfce=dom)
     with pytest.raises(InputDataError, match="TFCE or a Domain"):
         paired_test(np.ones((4, 9)), np.zeros((4, 9)), tfce="yes")
+
+
+def test_sign_flips_and_tfce_over_dask_workers_are_the_single_process_result():
+    """The blocks of sign flips (and their TFCE maxima) are drawn here: a client changes nothing."""
+    import distributed  # a dependency of hksmooth (pyproject)
+
+    rng = np.random.default_rng(SEED + 8)
+    dom = hksmooth.Domain.from_mask(np.ones((6, 6), bool))
+    a, b = rng.standard_normal((10, 36)), rng.standard_normal((10, 36))
+    alone = paired_test(a, b, n_perm=300, seed=2, tfce=dom)
+    with distributed.Client(processes=False, n_workers=2, threads_per_worker=1, dashboard_address=None) as client:
+        spread = paired_test(a, b, n_perm=300, seed=2, tfce=dom, client=client)
+    np.testing.assert_array_equal(spread.max_null, alone.max_null)
+    np.testing.assert_array_equal(spread.max_null_tfce, alone.max_null_tfce)
+    np.testing.assert_array_equal(spread.p_fwer_tfce, alone.p_fwer_tfce)
