@@ -24,10 +24,14 @@ from .analysis.inference import (
     PermutationResult,
     fdr_bh,
     glm_contrast,
+    paired_t,
+    paired_test,
     permutation_test,
     two_sample_t,
     two_sample_test,
 )
+from .analysis.design import Design, design_from_columns, load_design, parse_contrast
+from .analysis.tfce import TFCE, tfce
 from .analysis.retrieval import (
     RetrievalCurves,
     adjusted_rand_index,
@@ -96,6 +100,14 @@ __all__ = [
     "Smoothness",
     "two_sample_t",
     "glm_contrast",
+    "paired_t",
+    "paired_test",
+    "TFCE",
+    "tfce",
+    "Design",
+    "design_from_columns",
+    "load_design",
+    "parse_contrast",
     "GLMContrast",
     "permutation_test",
     "two_sample_test",
