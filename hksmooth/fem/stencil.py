@@ -440,7 +440,14 @@ def voxel_block_layout(mask: np.ndarray, stencil: VoxelStencil, *, block: int = 
     padded = np.zeros(lines + (nbz * B,), dtype=bool)
     padded[..., 1 : nz + 1] = mask
     blk = padded.reshape(lines + (nbz, B))
-    has = blk.any(axis=-1)
+    if B % 8 == 0:  # a block is B / 8 words: OR them (NumPy's any over a short last axis is ~15x slower)
+        words = padded.view(np.uint64).reshape(lines + (nbz, B // 8))
+        acc = words[..., 0].copy()
+        for w in range(1, B // 8):
+            acc |= words[..., w]
+        has = acc != 0
+    else:
+        has = blk.any(axis=-1)
     # closure: a block whose end voxel is in the mask keeps its z-neighbour block
     has[..., 1:] |= blk[..., :-1, B - 1]
     has[..., :-1] |= blk[..., 1:, 0]

@@ -197,8 +197,11 @@ class VoxelStencilHeatOperator:
 
     def gather(self, state, m, out):
         """Write the mask voxels of a state vector into ``out`` (n, m)."""
-        view = state[self.B * m : (self.B + self.R * self.B) * m].reshape(self.E, m)
-        out[...] = view[self.layout.positions]
+        flat = state[self.B * m : (self.B + self.R * self.B) * m]
+        if m == 1 and out.flags.c_contiguous and out.dtype == flat.dtype:
+            np.take(flat, self.layout.positions, out=out.reshape(-1))  # no temporary
+            return
+        out[...] = flat.reshape(self.E, m)[self.layout.positions]
 
     def make_chunks(self, m):
         rows = max(1, _CHUNK_SCALARS // (self.B * m))
