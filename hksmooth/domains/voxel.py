@@ -41,12 +41,21 @@ class VoxelGrid:
     affine : ndarray (4, 4) or None
         Voxel-to-world transform, if known.
     connectivity : int
+    labels : ndarray of int64 or None
+        Per-label domains: the label of every voxel (0 outside ``mask``);
+        voxels of different labels are not neighbours.
     """
 
     mask: np.ndarray
     spacing: tuple
     affine: np.ndarray | None
     connectivity: int
+    labels: np.ndarray | None = None
+
+    @property
+    def n_labels(self) -> int | None:
+        """Number of distinct nonzero labels (None without labels)."""
+        return None if self.labels is None else int(np.unique(self.labels[self.mask]).size)
 
     @property
     def shape(self) -> tuple:
@@ -72,6 +81,28 @@ def _binary_mask(mask) -> np.ndarray:
     if not m.any():
         raise DomainError("the mask is empty: no voxel is inside the domain")
     return m
+
+
+def _label_array(labels, shape) -> np.ndarray:
+    """Integer labels of a voxel grid (any nonzero integer is a label), checked."""
+    lab = np.asarray(labels)
+    if lab.ndim == 3 and lab.shape[2] == 1 and len(shape) == 2:
+        lab = lab[:, :, 0]
+    if lab.shape != tuple(shape):
+        raise DomainError(f"labels have shape {lab.shape}, the mask {tuple(shape)}; give labels on the mask's grid")
+    if lab.dtype == bool or lab.dtype.kind not in "iuf":
+        raise DomainError(f"labels must be integers (a label volume such as an atlas), got dtype {lab.dtype}")
+    if lab.dtype.kind == "f":
+        bad = ~np.isfinite(lab) | (lab != np.round(lab))
+        if bad.any():
+            example = lab[bad][:3].tolist()
+            raise DomainError(
+                f"labels must be integer-valued: {int(bad.sum())} voxels are not (e.g. {example}); "
+                "a label volume holds whole numbers (a probability map is not a label volume)"
+            )
+        if lab.size and np.abs(lab).max() >= 2**53:
+            raise DomainError("labels are too large to be exact integers")
+    return lab.astype(np.int64)
 
 
 def _grid_spacing(affine, spacing, ndim):
@@ -101,6 +132,19 @@ def _grid_spacing(affine, spacing, ndim):
     return affine, spacing
 
 
+def _label_boundary(lab: np.ndarray, structure: np.ndarray) -> np.ndarray:
+    """Voxels with a stencil neighbour outside their own label (the volume's edge is outside)."""
+    pad = np.pad(lab, 1)
+    centre = pad[(slice(1, -1),) * lab.ndim]
+    boundary = np.zeros(lab.shape, dtype=bool)
+    for o in np.argwhere(structure) - 1:
+        if not o.any():
+            continue
+        view = pad[tuple(slice(1 + int(d), 1 + int(d) + n) for d, n in zip(o, lab.shape))]
+        boundary |= view != centre
+    return boundary & (lab != 0)
+
+
 class VoxelDomain(Domain):
     """The voxel graph of a 2D or 3D binary mask.
 
@@ -122,10 +166,13 @@ class VoxelDomain(Domain):
         self.grid = grid
         self.stencil = stencil
         self.voxel_volume = volume
+        if grid.labels is not None:
+            # the matrix-free stencil knows the mask, not the cuts between labels (see heat_operator)
+            self.heat_operator_kinds = ("csr",)
 
     @classmethod
-    def from_mask(cls, mask, *, spacing=None, affine=None, connectivity=6) -> "VoxelDomain":
-        """Voxel-graph domain of a 2D or 3D binary mask.
+    def from_mask(cls, mask, *, spacing=None, affine=None, connectivity=6, labels=None) -> "VoxelDomain":
+        """Voxel-graph domain of a 2D or 3D binary mask, optionally cut into labels.
 
         Parameters
         ----------
@@ -142,6 +189,16 @@ class VoxelDomain(Domain):
             axes).
         connectivity : int
             3D: 6, 18 or 26; 2D: 4 or 8 (6 means 4).
+        labels : array_like of int, shape of ``mask``, optional
+            Per-label domains (like AFNI ``3dBlurInMask -Mmask``): the domain
+            is the mask's voxels with a nonzero label, and voxels of
+            different labels are not neighbours.  A face (or edge, corner)
+            between two labels is a boundary of both, exactly like an outer
+            face of the mask (Neumann: no flux, reflected ghost edges;
+            Dirichlet: the mirror ghost), so every label is its own domain
+            and the operators are block diagonal: one solve smooths all
+            labels.  Integer values (float arrays holding whole numbers are
+            accepted); ``0`` is background.
 
         Returns
         -------
@@ -150,24 +207,46 @@ class VoxelDomain(Domain):
         t0 = time.perf_counter()
         m = _binary_mask(mask)
         ndim = m.ndim
+        lab = None
+        if labels is not None:
+            lab = _label_array(labels, m.shape)
+            m = m & (lab != 0)
+            if not m.any():
+                raise DomainError("no voxel of the mask has a nonzero label: the labelled domain is empty")
+            lab = np.where(m, lab, 0)
         affine, spacing = _grid_spacing(affine, spacing, ndim)
         stencil = voxel_stencil(spacing, connectivity)
         structure = stencil_structure(stencil)
-        # the boundary comes from an erosion with the stencil's structure (every
-        # stencil weight is positive, so this is the graph's neighbourhood)
-        boundary = (m & ~ndimage.binary_erosion(m, structure=structure, border_value=0))[m]
+        if lab is None:
+            # the boundary comes from an erosion with the stencil's structure (every
+            # stencil weight is positive, so this is the graph's neighbourhood)
+            boundary = (m & ~ndimage.binary_erosion(m, structure=structure, border_value=0))[m]
+        else:
+            boundary = _label_boundary(lab, structure)[m]
         grid = VoxelGrid(
             mask=readonly(m.copy()),
             spacing=tuple(float(s) for s in spacing),
             affine=None if affine is None else readonly(affine.copy()),
             connectivity=2 * len(stencil.offsets),
+            labels=None if lab is None else readonly(lab),
         )
         dom = cls(grid, stencil, boundary)
         logger.info(
-            "voxel domain: %d voxels, spacing %s, connectivity %d, built in %.3f s",
-            dom.n_points, tuple(round(float(s), 6) for s in spacing), grid.connectivity, time.perf_counter() - t0,
+            "voxel domain: %d voxels%s, spacing %s, connectivity %d, built in %.3f s",
+            dom.n_points, "" if lab is None else f" in {grid.n_labels} labels",
+            tuple(round(float(s), 6) for s in spacing), grid.connectivity, time.perf_counter() - t0,
         )
         return dom
+
+    @property
+    def labels(self) -> np.ndarray | None:
+        """The label of every point, ``(n,)`` int64, or None (a domain without labels)."""
+        return None if self.grid.labels is None else self.grid.labels[self.grid.mask]
+
+    @property
+    def n_labels(self) -> int | None:
+        """Number of labels (None without labels)."""
+        return self.grid.n_labels
 
     # ------------------------------------------------------------ geometry
     @cached_property
@@ -186,13 +265,15 @@ class VoxelDomain(Domain):
     @cached_property
     def _reflected(self) -> sp.csr_matrix:
         """The reflected Neumann ghost edges (a graph Laplacian, ``V w`` units)."""
-        return reflected_neumann_edges(self.grid.mask, self.stencil, cell_volume=self.voxel_volume)
+        return reflected_neumann_edges(self.grid.mask, self.stencil, cell_volume=self.voxel_volume,
+                                       labels=self.grid.labels)
 
     @cached_property
     def _assembled(self):
         """Neumann (reflected ghost edges) and mirror-ghost Dirichlet CSR stiffness, built once."""
         t0 = time.perf_counter()
-        C_in, exterior = assemble_voxel_stiffness(self.grid.mask, self.stencil, cell_volume=self.voxel_volume)
+        C_in, exterior = assemble_voxel_stiffness(self.grid.mask, self.stencil, cell_volume=self.voxel_volume,
+                                                  labels=self.grid.labels)
         reflected = self._reflected
         C_neu = (C_in + reflected).tocsr() if reflected.nnz else C_in
         C_neu.sort_indices()
@@ -232,20 +313,27 @@ class VoxelDomain(Domain):
         return bound * (1.0 + 1e-9)
 
     def exact_step_seconds(self, lumped=None) -> float:
-        """The matrix-free stencil: about 3e-9 s per voxel and step (1 mm MNI152 brain, float64)."""
-        return 3e-9
+        """The matrix-free stencil: about 3e-9 s per voxel and step (1 mm MNI152 brain, float64);
+        a labelled domain uses the CSR operator."""
+        return 3e-9 if self.grid.labels is None else self.exact_step_seconds_csr
 
     def heat_operator(self, bc: str, *, lumped=None, dtype=np.float64, n_columns: int = 1, prefer: str = "auto"):
         """The matrix-free stencil for few signals, CSR for many (or when asked).
 
         The stencil implements the in-mask edges and the mirror ghosts; the
         reflected Neumann ghost edges of off-axis stencils (boundary voxels
-        only) are added to it as a small sparse correction.
+        only) are added to it as a small sparse correction.  A labelled
+        domain always uses CSR, whose matrix has the cuts between labels
+        (the stencil would join neighbouring labels).
         """
+        from ..errors import InputDataError
         from ..solvers.operators import STENCIL_MAX_COLUMNS, CsrHeatOperator, VoxelStencilHeatOperator
 
         bc = self.effective_bc(bc)
-        use_stencil = prefer == "stencil" or (prefer == "auto" and n_columns < STENCIL_MAX_COLUMNS)
+        if prefer not in ("auto",) + self.heat_operator_kinds:
+            raise InputDataError(f"the {prefer} operator is not available on a labelled voxel domain")
+        use_stencil = self.grid.labels is None and (
+            prefer == "stencil" or (prefer == "auto" and n_columns < STENCIL_MAX_COLUMNS))
         if use_stencil:
             extra = None
             if bc == "neumann" and self._reflects:
@@ -254,10 +342,15 @@ class VoxelDomain(Domain):
         return CsrHeatOperator(self.operators(bc), self.spectral_upper_bound(bc), dtype)
 
     # ------------------------------------------------------------ pieces
-    component_method = "scipy.ndimage.label"
+    @property
+    def component_method(self) -> str:
+        """The graph search behind :attr:`component_labels`."""
+        return "scipy.ndimage.label" if self.grid.labels is None else "scipy.sparse.csgraph (labelled)"
 
     @cached_property
     def component_labels(self) -> np.ndarray:
+        if self.grid.labels is not None:  # pieces of every label: the cut graph's components
+            return Domain.component_labels.func(self)
         labels, _ = ndimage.label(self.grid.mask, structure=stencil_structure(self.stencil))
         return readonly(canonical_labels(labels[self.grid.mask]))
 
@@ -275,6 +368,8 @@ class VoxelDomain(Domain):
             a = index[tuple(lo)]
             b = index[tuple(hi)]
             ok = (a >= 0) & (b >= 0)
+            if self.grid.labels is not None:
+                ok &= self.grid.labels[tuple(lo)] == self.grid.labels[tuple(hi)]
             ps.append(a[ok])
             qs.append(b[ok])
             axes.append(np.full(int(ok.sum()), axis))

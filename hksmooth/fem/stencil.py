@@ -194,7 +194,7 @@ def stencil_structure(stencil: VoxelStencil) -> np.ndarray:
     return structure
 
 
-def assemble_voxel_stiffness(mask: np.ndarray, stencil: VoxelStencil, *, cell_volume: float = 1.0):
+def assemble_voxel_stiffness(mask: np.ndarray, stencil: VoxelStencil, *, cell_volume: float = 1.0, labels=None):
     """Stiffness matrix of the voxel graph of ``mask``.
 
     Parameters
@@ -208,6 +208,10 @@ def assemble_voxel_stiffness(mask: np.ndarray, stencil: VoxelStencil, *, cell_vo
         Laplacian (edge weight ``V w_o``; for connectivity 6 that is face area
         over centre distance), so that with the mass ``A = V I`` the operator
         ``A^-1 C`` is the finite-difference ``-Laplace`` in physical units.
+    labels : ndarray of int, shape of ``mask``, optional
+        A label per voxel: only voxels of the same label are joined, so an
+        edge between two labels counts as an edge that leaves the mask (in
+        ``exterior`` too): every label is a domain of its own.
 
     Returns
     -------
@@ -228,6 +232,8 @@ def assemble_voxel_stiffness(mask: np.ndarray, stencil: VoxelStencil, *, cell_vo
     where = np.flatnonzero(pad)  # flat positions of the domain's voxels (C order)
     index[where] = np.arange(n, dtype=itype)
     strides = np.array([int(np.prod(pad.shape[i + 1 :])) for i in range(mask.ndim)])
+    lab = None if labels is None else np.pad(np.asarray(labels), 1).ravel()
+    own = None if lab is None else lab[where]
 
     # full stencil (both signs) plus the centre, sorted by flat offset so that
     # column indices come out sorted within every row
@@ -246,6 +252,8 @@ def assemble_voxel_stiffness(mask: np.ndarray, stencil: VoxelStencil, *, cell_vo
         if j == n_left:
             slot += 1  # diagonal slot
         nb = index[where + flat[j]]
+        if lab is not None:  # another label's voxel is outside this voxel's domain
+            nb[lab[where + flat[j]] != own] = -1
         columns[:, slot] = nb
         inside = nb >= 0
         weights[:, slot] = np.multiply(inside, -full_w[j])
@@ -270,7 +278,7 @@ def assemble_voxel_stiffness(mask: np.ndarray, stencil: VoxelStencil, *, cell_vo
     return C, exterior
 
 
-def reflected_neumann_edges(mask: np.ndarray, stencil: VoxelStencil, *, cell_volume: float = 1.0):
+def reflected_neumann_edges(mask: np.ndarray, stencil: VoxelStencil, *, cell_volume: float = 1.0, labels=None):
     """Neumann ghost edges of the off-axis stencil neighbours, reflected into the mask.
 
     For every voxel ``p`` and off-axis offset ``o`` (edge or corner
@@ -286,6 +294,9 @@ def reflected_neumann_edges(mask: np.ndarray, stencil: VoxelStencil, *, cell_vol
     mask : ndarray of bool, 2D or 3D
     stencil : VoxelStencil
     cell_volume : float
+    labels : ndarray of int, shape of ``mask``, optional
+        A label per voxel: a voxel of another label is outside (walls
+        between labels reflect like the mask's outer walls).
 
     Returns
     -------
@@ -300,6 +311,9 @@ def reflected_neumann_edges(mask: np.ndarray, stencil: VoxelStencil, *, cell_vol
     index[pad] = np.arange(n)
     where = np.nonzero(pad)
     coords = np.column_stack(where)
+    # a voxel's own label (1 without labels; 0 outside the mask): any other label is outside
+    lab = pad.astype(np.int8) if labels is None else np.where(pad, np.pad(np.asarray(labels), 1), 0)
+    own = lab[where]
     rows, cols, vals = [], [], []
     for o, w in zip(stencil.offsets, stencil.weights):
         if np.count_nonzero(o) < 2 or w == 0:
@@ -307,19 +321,20 @@ def reflected_neumann_edges(mask: np.ndarray, stencil: VoxelStencil, *, cell_vol
         for sign in (1, -1):
             oo = sign * np.asarray(o)
             q = coords + oo
-            out = ~pad[tuple(q.T)]
+            out = lab[tuple(q.T)] != own
             if not out.any():
                 continue
             p = coords[out]
+            p_own = own[out]
             red = np.broadcast_to(oo, p.shape).copy()
             for axis in np.flatnonzero(oo):
                 face = p.copy()
                 face[:, axis] += oo[axis]
-                wall = ~pad[tuple(face.T)]
+                wall = lab[tuple(face.T)] != p_own
                 red[wall, axis] = 0
             r = p + red
             target = index[tuple(r.T)]
-            ok = (target >= 0) & np.any(red != 0, axis=1)
+            ok = (lab[tuple(r.T)] == p_own) & np.any(red != 0, axis=1)
             src = index[tuple(p[ok].T)]
             rows.append(src)
             cols.append(target[ok])
