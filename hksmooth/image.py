@@ -13,10 +13,16 @@ from ._version import __version__
 from .domains import Domain
 from .errors import DomainError, InputDataError, MaskError
 from .heat import fwhm_to_sigma
-from .smoothing import HeatSmoother
-from .validation import check_bc, check_lumped, check_method, check_sigma, check_sigmas, check_tol
+from .smoothing import HeatSmoother, choose_method
+from .validation import check_bc, check_lumped, check_method, check_sigma, check_sigmas, check_tol, check_values
 
-__all__ = ["smooth_image", "ImageSmoother", "resolve_sigma", "image_domain_mask", "image_like", "SmoothingReport"]
+__all__ = [
+    "smooth_image", "ImageSmoother", "resolve_sigma", "resolve_bandwidths", "image_domain_mask", "image_like",
+    "SmoothingReport", "NAN_POLICIES",
+]
+
+#: what :func:`smooth_image` does with NaN or Inf voxels inside the domain
+NAN_POLICIES = ("error", "exclude")
 
 logger = logging.getLogger(__name__)
 
@@ -45,6 +51,8 @@ class SmoothingReport:
     lumped: bool = True
     reason: str = ""
     tol: float | None = None
+    n_labels: int | None = None
+    n_nonfinite_excluded: int = 0
 
     @property
     def mass(self) -> str:
@@ -53,7 +61,12 @@ class SmoothingReport:
 
     def describe(self) -> str:
         """Short text for the NIfTI ``descrip`` field (at most 80 bytes)."""
-        text = f"hksmooth {__version__} sigma={self.sigma:.6g} bc={self.bc} method={self.method} mass={self.mass}"
+        text = f"hksmooth {__version__} sigma={self.sigma:.6g} bc={self.bc}"
+        if self.n_labels is not None:
+            text += f" labels={self.n_labels}"
+        if self.n_nonfinite_excluded:
+            text += f" nan-excluded={self.n_nonfinite_excluded}"
+        text += f" method={self.method} mass={self.mass}"
         if self.domain != "voxel":
             text += f" domain={self.domain}"
         return text[:79]
@@ -69,6 +82,87 @@ def resolve_sigma(sigma=None, fwhm=None) -> float:
         check_sigmas(fwhm)  # same validity rules
         return float(fwhm_to_sigma(float(fwhm)))
     return check_sigma(sigma, what="smooth_image")
+
+
+def resolve_bandwidths(sigma=None, fwhm=None):
+    """The diffusion times from exactly one of ``sigma`` or ``fwhm``, one or several.
+
+    Parameters
+    ----------
+    sigma, fwhm : float or sequence of float
+        Diffusion times (length^2) or full widths at half maximum (length),
+        positive, finite and distinct.
+
+    Returns
+    -------
+    sigmas : tuple of float
+        In the order given.
+    scalar : bool
+        Whether one number (not a sequence) was given.
+    """
+    if sigma is None and fwhm is None:
+        raise InputDataError("give the bandwidth as sigma or fwhm")
+    if sigma is not None and fwhm is not None:
+        raise InputDataError("give sigma or fwhm, not both")
+    name = "sigma" if sigma is not None else "fwhm"
+    values, scalar = check_sigmas(sigma if sigma is not None else fwhm, name=name)
+    unique, counts = np.unique(values, return_counts=True)
+    if np.any(counts > 1):
+        raise InputDataError(f"{name} {unique[counts > 1][0]:g} is given more than once; give distinct bandwidths")
+    sigmas = values if sigma is not None else np.asarray(fwhm_to_sigma(values), dtype=float)
+    return tuple(float(v) for v in sigmas), scalar
+
+
+def _check_nan(nan) -> str:
+    if nan not in NAN_POLICIES:
+        raise InputDataError(f"nan must be 'error' or 'exclude', got {nan!r}")
+    return nan
+
+
+def _label_volume(labels, spatial_shape, affine) -> np.ndarray:
+    """Label values (any dtype, not yet checked for integers) on the image grid: shape and affine checked."""
+    import nibabel as nib
+
+    spatial_shape = tuple(int(n) for n in spatial_shape)
+    regrid = "resample the labels onto the image grid (nearest neighbour)"
+    if isinstance(labels, nib.spatialimages.SpatialImage):
+        lab = np.asanyarray(labels.dataobj)
+        if not np.allclose(labels.affine, affine, atol=1e-4, rtol=1e-6):
+            raise InputDataError(f"labels have a different affine (voxel-to-world transform) than the image; {regrid}")
+    else:
+        lab = np.asarray(labels)
+    if lab.ndim == 3 and lab.shape[2] == 1 and len(spatial_shape) == 2:
+        lab = lab[:, :, 0]
+    if lab.shape != spatial_shape:
+        raise InputDataError(
+            f"labels have shape {_shape_text(lab.shape)}, the image's spatial shape is {_shape_text(spatial_shape)}; "
+            f"{regrid}"
+        )
+    if lab.dtype == bool or lab.dtype.kind not in "iuf":
+        raise InputDataError(f"labels must be integers (a label volume such as an atlas), got dtype {lab.dtype}")
+    return lab
+
+
+def _exclude_nonfinite(data4, m, nan, what="the mask"):
+    """The domain ``m`` without the voxels that are NaN or Inf in any volume (``nan='exclude'``), and how many.
+
+    ``nan='error'`` raises instead when there is any.
+    """
+    bad = m & ~np.all(np.isfinite(data4), axis=-1)
+    n_bad = int(bad.sum())
+    if not n_bad:
+        return m, 0
+    if nan == "error":
+        raise InputDataError(
+            f"{n_bad} voxels inside {what} are NaN or Inf (in at least one volume); fix the data, leave them out "
+            "of the mask, or smooth around them with nan='exclude' (command line: --nan exclude): they become "
+            "holes in the domain, with no-flux (or Dirichlet) boundaries"
+        )
+    m = m & ~bad
+    if not m.any():
+        raise InputDataError(f"every voxel inside {what} is NaN or Inf: nothing is left to smooth")
+    logger.info("nan='exclude': %d NaN/Inf voxels left out of the domain (their output stays as input)", n_bad)
+    return m, n_bad
 
 
 def _spatial_view(data: np.ndarray):
@@ -192,6 +286,8 @@ def smooth_image(
     basis_cache: bool = False,
     cache_dir=None,
     progress=None,
+    labels=None,
+    nan: str = "error",
 ):
     """Heat-kernel smoothing of a NIfTI image inside a domain.
 
@@ -200,13 +296,17 @@ def smooth_image(
     img : nibabel.Nifti1Image or Nifti2Image
         2D, 3D (``X x Y x 1`` counts as 2D) or 4D (a series smoothed volume by
         volume with one eigenbasis).
-    sigma : float, optional
-        Diffusion time in the affine's units squared (mm^2).
-    fwhm : float, optional
+    sigma : float or sequence of float, optional
+        Diffusion time in the affine's units squared (mm^2).  A sequence of
+        distinct values smooths at every bandwidth with one domain and one
+        plan (the eigenbasis of the smallest sigma, or one Chebyshev
+        recurrence whose degree the largest sigma sets) and returns a list.
+    fwhm : float or sequence of float, optional
         Full width at half maximum instead of ``sigma`` (affine units).
     mask : array_like or nibabel image, optional
         The domain (0/1 or boolean, the image's spatial grid and affine).
-        Default: voxels finite in every volume and nonzero in at least one.
+        Default: voxels finite in every volume and nonzero in at least one
+        (with ``labels``: the labelled voxels).
     mask_threshold : float, optional
         Take ``mask > mask_threshold`` (for a probability or label map);
         without it the mask must be binary.
@@ -253,10 +353,25 @@ def smooth_image(
         ``~/.cache/hksmooth``).
     progress : callable, optional
         ``progress(done, total)`` called as volumes are smoothed.
+    labels : array_like or nibabel image of int, optional
+        Per-label smoothing (like AFNI ``3dBlurInMask -Mmask``): an integer
+        label volume on the image grid (same spatial shape and affine);
+        every nonzero label is smoothed as a domain of its own (nothing
+        flows between labels; with Neumann each label's integral is
+        conserved), all labels in one solve (see
+        :meth:`hksmooth.Domain.from_mask`).  With ``mask`` the domain is
+        the labelled voxels inside the mask.  Voxel domains only.
+    nan : {'error', 'exclude'}
+        NaN or Inf inside the mask (in any volume of a series): ``'error'``
+        raises; ``'exclude'`` leaves those voxels out of the domain, so they
+        become holes with the boundary condition on their faces (not zeros
+        pulled into their neighbours); their output keeps the input (NaN
+        stays NaN).  How many is recorded (``n_nonfinite_excluded``).  The
+        default domain (no mask) never holds non-finite voxels.
 
     Returns
     -------
-    nibabel image
+    nibabel image, or list of them (one per bandwidth, in the order given) when ``sigma`` or ``fwhm`` is a sequence
         Same class, affine and header (qform/sform codes kept), float32 data.
         Outside the domain the data equal the input (NaN stays NaN).  The
         attribute ``hksmooth_report`` holds a :class:`SmoothingReport`,
@@ -265,27 +380,42 @@ def smooth_image(
         vertices, shape ``(n_vertices, T)``.
     """
     img = _check_image(img)
-    sigma = resolve_sigma(sigma, fwhm)
+    sigmas, scalar = resolve_bandwidths(sigma, fwhm)
     check_bc(bc), check_tol(tol), check_lumped(lumped)  # every option is checked before the data are read
     _check_options(method, n_eigs, domain)
+    _check_nan(nan)
+    if labels is not None and domain != "voxel":
+        raise InputDataError("labels need the voxel domain (domain='voxel')")
     data = np.asanyarray(img.dataobj)
     data4, spatial = _spatial_view(data)
-    if mask is None:
+    lab = None if labels is None else _label_volume(labels, spatial, img.affine)
+    if mask is None and lab is None:
         m = image_domain_mask(data4)
         if not m.any():
             raise InputDataError("the image has no finite nonzero voxel to define a domain; give a mask")
+        n_excluded = int(np.sum(~np.all(np.isfinite(data4), axis=-1)))
         source = "finite nonzero voxels of the image"
     else:
-        m = _mask_array(mask, spatial, img.affine, threshold=mask_threshold)
-        source = "the mask"
-        _check_inside(data4, m)
+        if mask is None:
+            m, source = lab != 0, "the labelled voxels"
+            if not m.any():
+                raise InputDataError("labels: no voxel has a nonzero label")
+        else:
+            m = _mask_array(mask, spatial, img.affine, threshold=mask_threshold)
+            source = "the mask"
+            if lab is not None:
+                m = m & (lab != 0)
+                source = "the labelled voxels of the mask"
+                if not m.any():
+                    raise InputDataError("labels: no voxel of the mask has a nonzero label")
+        m, n_excluded = _exclude_nonfinite(data4, m, nan, what=source)
     smoother = ImageSmoother(
-        m, affine=img.affine, sigma=sigma, bc=bc, n_eigs=n_eigs, tol=tol, connectivity=connectivity,
-        memory_budget=memory_budget, method=method, lumped=lumped, dtype=dtype, domain=domain,
-        edge_length=edge_length, mesh_cache=mesh_cache, basis_cache=basis_cache, cache_dir=cache_dir,
-        source=source,
+        m, affine=img.affine, sigma=sigmas if not scalar else sigmas[0], bc=bc, n_eigs=n_eigs, tol=tol,
+        connectivity=connectivity, memory_budget=memory_budget, method=method, lumped=lumped, dtype=dtype,
+        domain=domain, edge_length=edge_length, mesh_cache=mesh_cache, basis_cache=basis_cache, cache_dir=cache_dir,
+        source=source, labels=lab,
     )
-    return smoother._smooth_data(img, data, data4, progress)
+    return smoother._smooth_data(img, data, data4, progress, n_excluded=n_excluded)
 
 
 def _check_image(img):
@@ -309,7 +439,7 @@ def _check_inside(data4, m):
     if not np.all(np.isfinite(inside)):
         raise InputDataError(
             f"{int(np.sum(~np.isfinite(inside).all(axis=-1)))} voxels inside the mask are NaN or Inf; "
-            "fix the data or exclude them from the mask"
+            "fix the data or exclude them from the mask (smooth_image(nan='exclude') does this per image)"
         )
 
 
@@ -342,14 +472,21 @@ class ImageSmoother:
         image; the identity for an array).
     sigma, fwhm, mask_threshold, bc, n_eigs, tol, connectivity, memory_budget, method, lumped, dtype, domain,
     edge_length, mesh_cache, basis_cache, cache_dir
-        As in :func:`smooth_image`.
+        As in :func:`smooth_image`; with several bandwidths :meth:`smooth`
+        returns a list of images.
     source : str
         What the mask is, for the log.
+    labels : array_like or nibabel image of int, optional
+        Per-label domains, as in :func:`smooth_image` (the domain is the
+        labelled voxels of the mask).
 
     Attributes
     ----------
     mask : ndarray of bool
         The domain's voxels, the spatial shape of the images.
+    sigma : float or tuple of float
+        The bandwidth (a tuple when several were given); ``sigmas`` is
+        always a tuple.
     affine : ndarray, shape (4, 4)
     domain : Domain
     smoother : HeatSmoother
@@ -358,10 +495,11 @@ class ImageSmoother:
     def __init__(self, mask, *, affine=None, sigma=None, fwhm=None, mask_threshold=None, bc: str = "neumann",
                  n_eigs=None, tol: float = 1e-6, connectivity: int = 6, memory_budget=None, method: str = "auto",
                  lumped=None, dtype=np.float64, domain: str = "voxel", edge_length=None, mesh_cache: bool = True,
-                 basis_cache: bool = False, cache_dir=None, source: str = "the mask"):
+                 basis_cache: bool = False, cache_dir=None, source: str = "the mask", labels=None):
         import nibabel as nib
 
-        self.sigma = resolve_sigma(sigma, fwhm)
+        self.sigmas, scalar = resolve_bandwidths(sigma, fwhm)
+        self.sigma = self.sigmas[0] if scalar else self.sigmas
         bc = check_bc(bc)
         tol = check_tol(tol)
         lumped = check_lumped(lumped)
@@ -377,6 +515,12 @@ class ImageSmoother:
             affine = np.eye(4) if affine is None else np.asarray(affine, dtype=float)
         self.affine = affine
         self.mask = _mask_array(mask, spatial, affine, threshold=mask_threshold)
+        lab = None
+        if labels is not None:
+            if domain != "voxel":
+                raise InputDataError("labels need the voxel domain (domain='voxel')")
+            lab = _label_volume(labels, spatial, affine)
+            self.mask = self.mask & (lab != 0)  # an empty result is refused by Domain.from_mask
         self.tol = tol
         self.domain_kind = domain
         timings = {}
@@ -390,8 +534,10 @@ class ImageSmoother:
                 dom = Domain.from_mask_tetra(
                     self.mask, affine=affine, edge_length=edge_length, cache=mesh_cache, cache_dir=cache_dir
                 )
-            else:
+            elif lab is None:
                 dom = Domain.from_mask(self.mask, affine=affine, connectivity=connectivity)
+            else:
+                dom = Domain.from_mask(self.mask, affine=affine, connectivity=connectivity, labels=lab)
         except DomainError as exc:
             raise InputDataError(str(exc)) from None
         timings["assembly"] = time.perf_counter() - t0
@@ -400,11 +546,21 @@ class ImageSmoother:
             "%s domain from %s: %d points, %d mask voxels in %d connected pieces",
             dom.description, source, dom.n_points, int(self.mask.sum()), dom.n_components,
         )
+        self.n_labels = getattr(dom, "n_labels", None)
+        reason = None
+        if len(self.sigmas) > 1:
+            # one plan for every bandwidth: the method chosen for all of them, the
+            # eigenbasis of the smallest sigma (enough for the larger ones)
+            method, reason = choose_method(
+                dom, self.sigmas, tol=tol, n_eigs=n_eigs, method=method, bc=dom.effective_bc(bc),
+                lumped=dom.resolve_lumped(lumped), cache=basis_cache, cache_dir=cache_dir,
+            )
         self.smoother = HeatSmoother(
-            dom, self.sigma, method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs, dtype=dtype,
+            dom, min(self.sigmas), method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs, dtype=dtype,
             memory_budget=memory_budget, cache=basis_cache, cache_dir=cache_dir,
         )
-        logger.info("method %s (%s)", self.smoother.method, self.smoother.reason)
+        self.reason = reason or self.smoother.reason
+        logger.info("method %s (%s)", self.smoother.method, self.reason)
         timings.update(self.smoother.timings)
         self.timings = timings
 
@@ -442,7 +598,8 @@ class ImageSmoother:
         ----------
         img : nibabel.Nifti1Image or Nifti2Image
             2D, 3D or 4D; its spatial shape and affine must be the mask's,
-            and its data finite inside the mask.
+            and its data finite inside the mask (the domain is fixed; for a
+            NaN policy per image use :func:`smooth_image` with ``nan``).
         data : ndarray, optional
             ``img``'s data when already read (as :func:`hksmooth.io.load_nifti`
             returns them), so that they are not read again.
@@ -451,7 +608,7 @@ class ImageSmoother:
 
         Returns
         -------
-        nibabel image
+        nibabel image, or a list of them (several bandwidths)
             As :func:`smooth_image` returns.
         """
         img = _check_image(img)
@@ -463,70 +620,90 @@ class ImageSmoother:
         _check_inside(data4, self.mask)
         return self._smooth_data(img, data, data4, progress)
 
-    def _smooth_data(self, img, data, data4, progress):
+    def _smooth_values(self, values):
+        """Smooth ``(n_points, m)`` values at every bandwidth: ``(n_points, m, s)``, and what ran."""
+        smoother, sigmas = self.smoother, np.asarray(self.sigmas)
+        if smoother.basis is not None:
+            f = check_values(values, self.domain.n_points, min_columns=1)
+            out = smoother.basis.smooth(f, sigmas)
+            return out, "spectral", None, smoother.basis.n_eigs, np.asarray(smoother.basis.truncation_error(sigmas))
+        out, xinfo = smoother.exact.apply(values, sigmas, tol=self.tol)
+        return out, xinfo.method, int(xinfo.degree), xinfo.n_modes, np.asarray(xinfo.error_estimate, dtype=float)
+
+    def _smooth_data(self, img, data, data4, progress, n_excluded=0):
         """:meth:`smooth` on data already read and checked."""
         dom, m, smoother = self.domain, self.mask, self.smoother
         timings = dict(self.timings)
         n_vol = data4.shape[-1]
+        n_sig = len(self.sigmas)
         values = dom.from_volume(data4).reshape(dom.n_points, -1)  # (n_points, T)
-        point_values = np.empty(values.shape) if self.domain_kind == "tet" else None
-        out = np.array(data4, dtype=np.float32)
+        point_values = [np.empty(values.shape) for _ in range(n_sig)] if self.domain_kind == "tet" else None
+        outs = [np.array(data4, dtype=np.float32) for _ in range(n_sig)]
         if smoother.method == "spectral":
-            chunk = max(1, min(n_vol, int(2**27 // max(1, dom.n_points))))
+            chunk = max(1, min(n_vol, int(2**27 // max(1, dom.n_points * n_sig))))
         else:
             chunk = max(1, min(n_vol, 32))
-        infos = []
+        methods, degrees, errors = set(), [], []
+        n_eigs_used = None
         t0 = time.perf_counter()
         for start in range(0, n_vol, chunk):
             stop = min(n_vol, start + chunk)
-            smoothed, info = smoother.smooth(values[:, start:stop])
-            infos.append(info)
-            if point_values is not None:
-                point_values[:, start:stop] = smoothed
-            out[m, start:stop] = dom.to_mask_values(smoothed)
+            smoothed, ran, degree, n_eigs_used, err = self._smooth_values(values[:, start:stop])
+            methods.add(ran)
+            degrees.append(degree)
+            errors.append(err)
+            for k in range(n_sig):
+                if point_values is not None:
+                    point_values[k][:, start:stop] = smoothed[:, :, k]
+                outs[k][m, start:stop] = dom.to_mask_values(smoothed[:, :, k])
             if progress is not None:
                 progress(stop, n_vol)
         timings["smoothing"] = time.perf_counter() - t0
+        err = np.max(np.array(errors), axis=0)  # per bandwidth, over the chunks
         if smoother.method == "spectral":
-            ran, degree, n_eigs_used = "spectral", None, smoother.basis.n_eigs
-            err = float(infos[0].error_estimate[0])
+            ran, degree = "spectral", None
         else:
-            ran = infos[0].method if len({i.method for i in infos}) == 1 else "exact-mixed"
-            degree = max(int(i.degree) for i in infos)
-            n_eigs_used = infos[0].n_eigs
-            err = float(max(np.max(i.error_estimate) for i in infos))
+            ran = methods.pop() if len(methods) == 1 else "exact-mixed"
+            degree = max(degrees)
             timings["assembly_exact"] = smoother.exact.assembly_seconds
-        report = SmoothingReport(
-            sigma=self.sigma,
-            bc=smoother.bc,
-            method=ran,
-            n_voxels=int(m.sum()),
-            n_components=dom.n_components,
-            n_volumes=n_vol,
-            n_eigs=n_eigs_used,
-            degree=degree,
-            error_estimate=err,
-            timings=timings,
-            domain=self.domain_kind,
-            n_points=dom.n_points,
-            lumped=smoother.lumped,
-            reason=smoother.reason,
-            tol=self.tol,
-        )
+        results = []
+        for k, sigma in enumerate(self.sigmas):
+            report = SmoothingReport(
+                sigma=sigma,
+                bc=smoother.bc,
+                method=ran,
+                n_voxels=int(m.sum()),
+                n_components=dom.n_components,
+                n_volumes=n_vol,
+                n_eigs=n_eigs_used,
+                degree=degree,
+                error_estimate=float(err[k]),
+                timings=timings,
+                domain=self.domain_kind,
+                n_points=dom.n_points,
+                lumped=smoother.lumped,
+                reason=self.reason,
+                tol=self.tol,
+                n_labels=self.n_labels,
+                n_nonfinite_excluded=int(n_excluded),
+            )
+            result = _output_image(img, outs[k].reshape(data.shape), report)
+            result.hksmooth_domain = dom
+            if point_values is not None:
+                result.hksmooth_vertex_values = point_values[k]
+            results.append(result)
         logger.info(
-            "smoothed %d volume(s): method %s, %s mass, %s, error <= %.2e; %s",
+            "smoothed %d volume(s) at %d bandwidth(s): method %s, %s mass, %s, error <= %.2e; %s%s",
             n_vol,
+            n_sig,
             ran,
-            report.mass,
+            results[0].hksmooth_report.mass,
             f"{n_eigs_used} modes" if ran == "spectral" else f"Chebyshev degree {degree}",
-            err,
+            float(err.max()),
             ", ".join(f"{k} {v:.3f} s" for k, v in timings.items()),
+            f"; {self.n_labels} labels" if self.n_labels is not None else "",
         )
-        result = _output_image(img, out.reshape(data.shape), report)
-        result.hksmooth_domain = dom
-        if point_values is not None:
-            result.hksmooth_vertex_values = point_values
-        return result
+        return results[0] if isinstance(self.sigma, float) else results
 
 
 def image_like(template, data, *, dtype=np.float32, descrip: str = ""):
