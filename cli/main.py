@@ -248,9 +248,37 @@ def _smooth_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("image", help="input NIfTI image (.nii or .nii.gz), 2D, 3D or 4D")
     bw = p.add_mutually_exclusive_group(required=True)
-    bw.add_argument("--sigma", type=positive_float, help="bandwidth as diffusion time (units^2)")
-    bw.add_argument("--fwhm", type=positive_float, help="bandwidth as full width at half maximum (units)")
+    bw.add_argument(
+        "--sigma", type=positive_float, nargs="+", metavar="S",
+        help="bandwidth as diffusion time (units^2); several distinct values write one output each (or one "
+        "4D image with --stack), from one domain and one solve",
+    )
+    bw.add_argument(
+        "--fwhm", type=positive_float, nargs="+", metavar="F",
+        help="bandwidth as full width at half maximum (units); several values as for --sigma",
+    )
     p.add_argument("--mask", help="domain mask (0/1 NIfTI on the image grid); default: finite nonzero voxels")
+    p.add_argument(
+        "--labels",
+        metavar="LABELS",
+        help="integer label volume on the image grid (e.g. an atlas, aparc+aseg): smooth inside every nonzero "
+        "label separately, nothing crosses between labels and each label's integral is kept (Neumann), like "
+        "AFNI 3dBlurInMask -Mmask; with --mask, the labelled voxels inside the mask",
+    )
+    p.add_argument(
+        "--nan",
+        choices=("error", "exclude"),
+        default="error",
+        help="NaN/Inf voxels inside the mask or labels (in any volume): error, or exclude them from the domain "
+        "(holes with the boundary condition, not zeros; they stay NaN in the output; the count is in the "
+        "NIfTI descrip) (default error)",
+    )
+    p.add_argument(
+        "--stack",
+        action="store_true",
+        help="with several bandwidths: write one 4D image whose 4th axis is the bandwidth (3D input only), "
+        "in the order given, with a JSON sidecar (same name, .json) listing sigma and fwhm per volume",
+    )
     p.add_argument(
         "--mask-threshold",
         type=float,
@@ -260,7 +288,9 @@ def _smooth_parser() -> argparse.ArgumentParser:
         "-o",
         "--output",
         help="output file (default: IMAGE_hksmooth-sigma<S>.nii[.gz] in the current directory, named after the "
-        "input file; the path written is printed)",
+        "input file; the path written is printed). With several bandwidths (and no --stack): a name containing "
+        "{sigma} or {fwhm} (replaced by each value, e.g. out_fwhm{fwhm}.nii.gz), or an existing directory "
+        "for the default names",
     )
     p.add_argument("--bc", choices=("neumann", "dirichlet"), default="neumann", help="boundary condition (default neumann)")
     add_method_arguments(p)
@@ -341,19 +371,123 @@ def _progress_printer(enabled: bool):
     return show
 
 
+def _bandwidths(args):
+    """``(flag name, values, sigmas, fwhms)`` of ``--sigma`` / ``--fwhm``; repeated values are refused."""
+    from hksmooth import fwhm_to_sigma, sigma_to_fwhm
+
+    name = "sigma" if args.sigma is not None else "fwhm"
+    values = [float(v) for v in (args.sigma if args.sigma is not None else args.fwhm)]
+    for i, v in enumerate(values):
+        if v in values[:i]:
+            raise UsageError(f"hksmooth: --{name} {v:g} is given more than once; give distinct bandwidths")
+    if name == "sigma":
+        sigmas, fwhms = values, [float(sigma_to_fwhm(v)) for v in values]
+    else:
+        sigmas, fwhms = [float(fwhm_to_sigma(v)) for v in values], values
+    return name, values, sigmas, fwhms
+
+
+def _bandwidth_outputs(args, image, name, values, sigmas, fwhms) -> list:
+    """The NIfTI output paths: one per bandwidth, or one with ``--stack``.
+
+    Several bandwidths without ``--stack``: the default names
+    (``IMAGE_hksmooth-sigma<S>``) in the current directory, or ``-o`` with
+    ``{sigma}`` / ``{fwhm}`` replaced by each value, or ``-o DIR`` (an
+    existing directory) for the default names there.
+    """
+    if args.stack or len(values) == 1:
+        tag = name + "_".join(f"{v:g}" for v in values)
+        return [Path(args.output) if args.output else nifti_output_name(image, tag)]
+    if args.output and ("{sigma}" in args.output or "{fwhm}" in args.output):
+        outs = [Path(args.output.replace("{sigma}", f"{s:g}").replace("{fwhm}", f"{f:g}"))
+                for s, f in zip(sigmas, fwhms)]
+    elif args.output and Path(args.output).is_dir():
+        outs = [Path(args.output) / nifti_output_name(image, f"{name}{v:g}") for v in values]
+    elif args.output:
+        raise UsageError(
+            f"hksmooth: -o {args.output}: with {len(values)} bandwidths -o must contain {{sigma}} or {{fwhm}} "
+            "(e.g. -o 'out_fwhm{fwhm}.nii.gz'), or name an existing directory; or write one 4D image with --stack"
+        )
+    else:
+        outs = [nifti_output_name(image, f"{name}{v:g}") for v in values]
+    resolved = [o.resolve() for o in outs]
+    if len(set(resolved)) < len(outs):
+        raise UsageError(f"hksmooth: two bandwidths give the same output name ({outs[0]}); give values that differ "
+                         "in their first 6 digits, or an -o pattern that tells them apart")
+    return outs
+
+
+def _stack_sidecar(out: Path) -> Path:
+    """``OUT.json`` beside a ``--stack`` output ``OUT.nii[.gz]``."""
+    suffix = nifti_suffix(out)
+    return out.with_name(out.name[: len(out.name) - len(suffix)] + ".json")
+
+
+def _stacked(img, results, sigmas, fwhms):
+    """One 4D image whose 4th axis is the bandwidth, and its sidecar's content."""
+    from hksmooth.image import image_like
+
+    spatial = img.shape[:3] if len(img.shape) >= 3 else tuple(img.shape) + (1,)
+    data = np.stack([np.asarray(r.dataobj, dtype=np.float32).reshape(spatial) for r in results], axis=3)
+    rep = results[0].hksmooth_report
+    listed = ",".join(f"{s:.4g}" for s in sigmas)
+    text = f"hksmooth {hksmooth.__version__} stack sigma={listed} bc={rep.bc}"
+    if rep.n_labels is not None:
+        text += f" labels={rep.n_labels}"
+    if rep.n_nonfinite_excluded:
+        text += f" nan-excluded={rep.n_nonfinite_excluded}"
+    text += f" method={rep.method}"
+    stacked = image_like(img, data, descrip=text)
+    sidecar = {
+        "hksmooth_version": hksmooth.__version__,
+        "axis": 3,
+        "sigma": [float(s) for s in sigmas],
+        "fwhm": [float(f) for f in fwhms],
+        "units": "sigma: diffusion time in the affine's units squared (mm^2); fwhm: units (mm)",
+        "bc": rep.bc,
+        "method": rep.method,
+        "mass": rep.mass,
+        "error_estimate": [float(r.hksmooth_report.error_estimate) for r in results],
+        "n_labels": rep.n_labels,
+        "n_nonfinite_excluded": int(rep.n_nonfinite_excluded),
+    }
+    return stacked, sidecar
+
+
 def _run_smooth(args) -> int:
     t_start = time.perf_counter()
     image = Path(args.image)
+    name, values, sigmas, fwhms = _bandwidths(args)
+    several = len(values) > 1
+    for flag, given in (("--report", bool(args.report)), ("--save-mesh", bool(args.save_mesh))):
+        if several and given:
+            raise UsageError(f"hksmooth: {flag} takes one bandwidth; run once per bandwidth for {flag}")
+    if args.labels and args.domain == "tet":
+        raise UsageError("hksmooth: --labels needs the voxel domain (drop --domain tet)")
     img, _ = load_nifti(image, what="image")
+    if args.stack and len(img.shape) == 4 and img.shape[3] > 1:
+        raise UsageError(
+            f"hksmooth: --stack needs a 3D image; {image} is 4D with {img.shape[3]} volumes (the stack's 4th axis "
+            "is the bandwidth): drop --stack to write one 4D output per bandwidth"
+        )
     mask = None
     if args.mask:
         mask, _ = load_nifti(args.mask, what="mask")
-    tag = f"sigma{args.sigma:g}" if args.sigma is not None else f"fwhm{args.fwhm:g}"
-    out = Path(args.output) if args.output else nifti_output_name(image, tag)
-    if not nifti_suffix(out):
-        raise UsageError(f"hksmooth: output {out}: name must end in .nii or .nii.gz")
-    inputs = [image] + ([Path(args.mask)] if args.mask else [])
-    check_output_path(out, force=args.force, inputs=inputs)
+    labels = None
+    if args.labels:
+        labels, _ = load_nifti(args.labels, what="labels")
+    outs = _bandwidth_outputs(args, image, name, values, sigmas, fwhms)
+    for out in outs:
+        if not nifti_suffix(out):
+            raise UsageError(f"hksmooth: output {out}: name must end in .nii or .nii.gz")
+    inputs = [image] + ([Path(args.mask)] if args.mask else []) + ([Path(args.labels)] if args.labels else [])
+    for out in outs:
+        check_output_path(out, force=args.force, inputs=inputs)
+    sidecar_out = None
+    if args.stack:
+        sidecar_out = _stack_sidecar(outs[0])
+        check_output_path(sidecar_out, force=args.force, inputs=inputs)
+    out = outs[0]
     if args.domain != "tet":
         for flag, given in (("--edge-length", args.edge_length is not None), ("--save-mesh", bool(args.save_mesh)),
                             ("--cache-dir", bool(args.cache_dir) and not args.cache_basis),
@@ -373,26 +507,34 @@ def _run_smooth(args) -> int:
     tet_options = dict(basis_cache=args.cache_basis, cache_dir=args.cache_dir)
     if args.domain == "tet":
         tet_options.update(domain="tet", edge_length=args.edge_length, mesh_cache=not args.no_cache)
+    options = smoothing_options(args)
+    options.update(sigma=None, fwhm=None)
+    options[name] = values if several or args.stack else values[0]
     try:
         result = hksmooth.smooth_image(
             img,
             mask=mask,
-            **smoothing_options(args),
+            labels=labels,
+            nan=args.nan,
+            **options,
             progress=_progress_printer(args.verbose > 0 or sys.stderr.isatty()),
             **tet_options,
         )
     except MaskError as exc:
         raise HKSmoothError(mask_message(args.mask, exc, {"mask_threshold": "--mask-threshold T"})) from None
     except HKSmoothError as exc:
+        if args.labels and str(exc).startswith("labels"):
+            raise HKSmoothError(f"labels {args.labels}: {exc}") from None
         raise HKSmoothError(f"image {image}: {exc}") from None
-    report = result.hksmooth_report
+    results = result if isinstance(result, list) else [result]
+    report = results[0].hksmooth_report
     qc = None
     if report_out is not None:
         from hksmooth.qc import make_provenance, volume_report
 
         prov = make_provenance(command=args.command_line, inputs=[("image", image), ("mask", args.mask)])
         qc = volume_report(result, img, provenance=prov)
-    with write_all_or_none():  # the NIfTI, the mesh and the report: all or none
+    with write_all_or_none():  # the NIfTI(s), the sidecar, the mesh and the report: all or none
         if mesh_out is not None:
             from hksmooth.io import save_tet_mesh
 
@@ -408,18 +550,32 @@ def _run_smooth(args) -> int:
                       "source": str(image)},
                 force=args.force,
             )
-        save_nifti(result, out, force=args.force)
+        if args.stack:
+            import json
+
+            from hksmooth.io import atomic_write
+
+            stacked, sidecar = _stacked(img, results, sigmas, fwhms)
+            save_nifti(stacked, out, force=args.force)
+            text = json.dumps(sidecar, indent=2) + "\n"
+            atomic_write(sidecar_out, lambda tmp: Path(tmp).write_text(text), suffix=".json", force=args.force)
+        else:
+            for res, path in zip(results, outs):
+                save_nifti(res, path, force=args.force)
         if qc is not None:
             qc.write(report_out, force=args.force)
     logging.getLogger("hksmooth").info(
-        "done in %.2f s: %s (method %s, sigma %g, bc %s)",
+        "done in %.2f s: %s (method %s, sigma %s, bc %s)",
         time.perf_counter() - t_start,
-        out,
+        ", ".join(str(o) for o in outs),
         report.method,
-        report.sigma,
+        ", ".join(f"{s:g}" for s in sigmas),
         report.bc,
     )
-    print(str(out))
+    for path in outs:
+        print(str(path))
+    if sidecar_out is not None:
+        print(str(sidecar_out))
     if report_out is not None:
         print(str(report_out))
     return EXIT_OK
