@@ -238,3 +238,28 @@ def test_image_smoother_with_labels_and_a_mask():
 
 def test_exported():
     assert hksmooth.smooth_image is smooth_image
+
+
+# ------------------------------------------------------------------ command line
+def test_cli_labels(tmp_path, capsys, monkeypatch):
+    from clihelpers import list_files, run_cli, write_nifti
+
+    monkeypatch.chdir(tmp_path)
+    lab = _labels3d()
+    data = _data(lab.shape)
+    image = write_nifti(tmp_path / "img.nii.gz", data, AFFINE)
+    labels = write_nifti(tmp_path / "aparc.nii.gz", lab, AFFINE)
+    code, out, err = run_cli([image, "--fwhm", "3", "--labels", labels, "--method", "exact", "--tol", "1e-8"], capsys)
+    assert code == 0, err
+    result = nib.load(out.strip())
+    assert b"labels=4" in result.header["descrip"].tobytes()
+    ref = smooth_image(_img(data), fwhm=3.0, labels=lab, method="exact", tol=1e-8)
+    np.testing.assert_array_equal(np.asanyarray(result.dataobj), np.asanyarray(ref.dataobj))
+    before = list_files(tmp_path)
+    bad = write_nifti(tmp_path / "prob.nii.gz", (lab * 0.3).astype(np.float32), AFFINE)
+    code, out, err = run_cli([image, "--fwhm", "3", "--labels", bad, "-o", "x.nii.gz"], capsys)
+    assert code == 2 and "prob.nii.gz" in err and "integer" in err
+    small = write_nifti(tmp_path / "small.nii.gz", lab[:-1], AFFINE)
+    code, out, err = run_cli([image, "--fwhm", "3", "--labels", small, "-o", "x.nii.gz"], capsys)
+    assert code == 2 and "small.nii.gz" in err and "shape" in err
+    assert list_files(tmp_path) == sorted(before + ["prob.nii.gz", "small.nii.gz"])
