@@ -22,6 +22,8 @@ import pytest
 import hksmooth
 from hksmooth import Domain, ImageSmoother, smooth_image
 from hksmooth.errors import HKSmoothError, InputDataError
+from hksmooth.fem.stencil import assemble_voxel_stiffness, label_cut_edges
+from hksmooth.solvers.exact import ExactHeatSmoother
 
 SEED = 20261215
 AFFINE = np.diag([1.5, 1.0, 2.0, 1.0])
@@ -79,9 +81,32 @@ def test_labelled_operators_are_the_blocks_of_each_label_alone(connectivity):
     # the cut is real: without labels the same mask joins the labels
     plain = Domain.from_mask(lab > 0, connectivity=connectivity, affine=AFFINE)
     assert plain.n_components == 1
-    assert dom.heat_operator_kinds == ("csr",)
-    with pytest.raises(InputDataError, match="labelled"):
-        dom.heat_operator("neumann", prefer="stencil")
+    # the cut edges are exactly what the labels remove from the union's stiffness
+    cut = label_cut_edges(dom.grid.labels, dom.stencil, cell_volume=dom.voxel_volume)
+    union_in, _ = assemble_voxel_stiffness(lab > 0, dom.stencil, cell_volume=dom.voxel_volume)
+    labelled_in, _ = assemble_voxel_stiffness(lab > 0, dom.stencil, cell_volume=dom.voxel_volume, labels=lab)
+    assert abs(union_in - labelled_in - cut).max() < 1e-12 and cut.nnz > 0
+
+
+@pytest.mark.parametrize("bc", ["neumann", "dirichlet"])
+@pytest.mark.parametrize("connectivity", [6, 26])
+def test_stencil_with_cut_correction_equals_the_labelled_csr_operator(bc, connectivity):
+    """The exact method's matrix-free stencil runs on the union of the labels plus a sparse
+    correction for the cuts; it must smooth like the CSR product with the labelled matrix."""
+    lab = _labels3d()
+    dom = Domain.from_mask(lab > 0, labels=lab, connectivity=connectivity, affine=AFFINE)
+    f = dom.from_volume(_data(lab.shape)).astype(float)
+    tol = 1e-10
+    runs = {}
+    for kind in ("stencil", "csr"):
+        smoother = ExactHeatSmoother(dom, bc=bc, operator=kind)
+        out, info = smoother.apply(f, [0.5, 3.0], tol=tol)
+        assert info.operator == ("voxel-stencil" if kind == "stencil" else "csr")
+        runs[kind] = out
+    bound = 2 * tol * np.sqrt(np.sum(f**2))
+    np.testing.assert_allclose(runs["stencil"], runs["csr"], rtol=0, atol=bound)
+    # the default for one signal is the stencil
+    assert ExactHeatSmoother(dom, bc=bc).apply(f, 1.0)[1].operator == "voxel-stencil"
 
 
 def test_labels_validation():
@@ -178,13 +203,13 @@ def test_changing_one_label_leaves_the_others_unchanged(method, sigma):
     a = np.asanyarray(smooth_image(_img(data), **opts).dataobj)
     b = np.asanyarray(smooth_image(_img(changed), **opts).dataobj)
     others = (lab > 0) & (lab != 3)
-    if method == "exact":
-        # a block-diagonal CSR product never reads another block: bit for bit
-        np.testing.assert_array_equal(a[others], b[others])
-    else:
-        # eigenvectors of eigenvalues shared by two labels may mix them; the
-        # projection cancels that to rounding
-        np.testing.assert_allclose(a[others], b[others], rtol=0, atol=1e-9 * np.abs(changed).max())
+    # nothing crosses, up to rounding: the exact method's stencil computes the
+    # cut edges' terms and its correction subtracts them again (the CSR product
+    # never reads another block); eigenvectors of eigenvalues shared by two
+    # labels may mix them, and the projection cancels that to rounding.  A
+    # leak would be of the order of the change (> 1, as without the cut below)
+    rounding = 1e-12 * np.abs(changed).max() + 2 * F32 * np.abs(a).max()
+    np.testing.assert_allclose(a[others], b[others], rtol=0, atol=rounding)
     assert np.abs(a[lab == 3] - b[lab == 3]).max() > 1.0
     # without the cut, label 3's change reaches its neighbours
     opts.pop("labels")

@@ -17,7 +17,13 @@ import scipy.sparse as sp
 from scipy import ndimage
 
 from ..errors import DomainError, InputDataError
-from ..fem.stencil import assemble_voxel_stiffness, reflected_neumann_edges, stencil_structure, voxel_stencil
+from ..fem.stencil import (
+    assemble_voxel_stiffness,
+    label_cut_edges,
+    reflected_neumann_edges,
+    stencil_structure,
+    voxel_stencil,
+)
 from .base import Domain, Operators, canonical_labels, readonly
 
 __all__ = ["VoxelDomain", "VoxelGrid", "ORTHOGONALITY_TOL"]
@@ -166,9 +172,6 @@ class VoxelDomain(Domain):
         self.grid = grid
         self.stencil = stencil
         self.voxel_volume = volume
-        if grid.labels is not None:
-            # the matrix-free stencil knows the mask, not the cuts between labels (see heat_operator)
-            self.heat_operator_kinds = ("csr",)
 
     @classmethod
     def from_mask(cls, mask, *, spacing=None, affine=None, connectivity=6, labels=None) -> "VoxelDomain":
@@ -313,31 +316,47 @@ class VoxelDomain(Domain):
         return bound * (1.0 + 1e-9)
 
     def exact_step_seconds(self, lumped=None) -> float:
-        """The matrix-free stencil: about 3e-9 s per voxel and step (1 mm MNI152 brain, float64);
-        a labelled domain uses the CSR operator."""
-        return 3e-9 if self.grid.labels is None else self.exact_step_seconds_csr
+        """The matrix-free stencil: about 3e-9 s per voxel and step (1 mm MNI152 brain, float64)."""
+        return 3e-9
+
+    def _stencil_correction(self, bc: str):
+        """What the stencil of the mask must add to be this domain's operator, ``(n, n)`` in 1 / length^2, or None.
+
+        Neumann: the reflected ghost edges (off-axis stencils), and for a
+        labelled domain minus the Laplacian of the cut edges.  Dirichlet (labels
+        only): a cut edge of weight ``w`` leaves the off-diagonal and puts the
+        mirror ghost ``+2 w`` on both diagonals, ``D_cut + W_cut``.
+        """
+        parts = []
+        if bc == "neumann" and self._reflects:
+            parts.append(self._reflected)
+        if self.grid.labels is not None:
+            cut = label_cut_edges(self.grid.labels, self.stencil, cell_volume=self.voxel_volume)
+            parts.append(-cut if bc == "neumann" else 2.0 * sp.diags(cut.diagonal()) - cut)
+        if not parts:
+            return None
+        total = parts[0]
+        for p in parts[1:]:
+            total = total + p
+        total = total.tocsr()
+        total.eliminate_zeros()
+        return total / self.voxel_volume
 
     def heat_operator(self, bc: str, *, lumped=None, dtype=np.float64, n_columns: int = 1, prefer: str = "auto"):
         """The matrix-free stencil for few signals, CSR for many (or when asked).
 
         The stencil implements the in-mask edges and the mirror ghosts; the
         reflected Neumann ghost edges of off-axis stencils (boundary voxels
-        only) are added to it as a small sparse correction.  A labelled
-        domain always uses CSR, whose matrix has the cuts between labels
-        (the stencil would join neighbouring labels).
+        only) are added to it as a small sparse correction; so are the cuts
+        of a labelled domain (the stencil runs on the union of the labels, the
+        correction removes the edges between labels and adds their walls).
         """
-        from ..errors import InputDataError
         from ..solvers.operators import STENCIL_MAX_COLUMNS, CsrHeatOperator, VoxelStencilHeatOperator
 
         bc = self.effective_bc(bc)
-        if prefer not in ("auto",) + self.heat_operator_kinds:
-            raise InputDataError(f"the {prefer} operator is not available on a labelled voxel domain")
-        use_stencil = self.grid.labels is None and (
-            prefer == "stencil" or (prefer == "auto" and n_columns < STENCIL_MAX_COLUMNS))
+        use_stencil = prefer == "stencil" or (prefer == "auto" and n_columns < STENCIL_MAX_COLUMNS)
         if use_stencil:
-            extra = None
-            if bc == "neumann" and self._reflects:
-                extra = self._reflected / self.voxel_volume
+            extra = self._stencil_correction(bc)
             return VoxelStencilHeatOperator(self.grid.mask, self.stencil, bc, dtype, extra=extra)
         return CsrHeatOperator(self.operators(bc), self.spectral_upper_bound(bc), dtype)
 

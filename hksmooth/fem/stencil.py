@@ -57,6 +57,7 @@ __all__ = [
     "voxel_stencil",
     "assemble_voxel_stiffness",
     "reflected_neumann_edges",
+    "label_cut_edges",
     "stencil_structure",
     "VoxelBlockLayout",
     "voxel_block_layout",
@@ -346,6 +347,51 @@ def reflected_neumann_edges(mask: np.ndarray, stencil: VoxelStencil, *, cell_vol
     # a one-sided ghost edge adds 1/4 w (u_p - u_r)^2 to the energy 1/2 u'Cu, an
     # undirected edge of weight w/2; where r reflects back to p as well, the two
     # halves add up to the row-form weight w
+    W = (W + W.T).tocsr()
+    degree = np.asarray(W.sum(axis=1)).ravel()
+    return (sp.diags(degree) - W).tocsr()
+
+
+def label_cut_edges(labels: np.ndarray, stencil: VoxelStencil, *, cell_volume: float = 1.0):
+    """Graph Laplacian of the stencil edges between voxels of two different nonzero labels.
+
+    These are the edges a labelled domain cuts (see
+    :func:`assemble_voxel_stiffness` with ``labels``): the stiffness of the
+    labelled domain is that of the union of the labels minus this Laplacian
+    (plus the mirror ghosts or reflected edges of the new walls).
+
+    Parameters
+    ----------
+    labels : ndarray of int, 2D or 3D
+        0 outside the domain; the unknowns are the nonzero voxels in C order.
+    stencil : VoxelStencil
+    cell_volume : float
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix, shape (n, n)
+        Symmetric, zero row sums, weights ``V w_o`` on the cut edges.
+    """
+    lab = np.asarray(labels)
+    mask = lab != 0
+    n = int(np.count_nonzero(mask))
+    index = np.full(lab.shape, -1, dtype=np.int64)
+    index[mask] = np.arange(n)
+    lab_p, index_p = np.pad(lab, 1), np.pad(index, 1, constant_values=-1)
+    centre = (slice(1, -1),) * lab.ndim
+    a_lab, a_idx = lab_p[centre], index_p[centre]
+    rows, cols, vals = [], [], []
+    for o, w in zip(stencil.offsets, stencil.weights):
+        if w == 0:
+            continue
+        shifted = tuple(slice(1 + int(d), 1 + int(d) + size) for d, size in zip(o, lab.shape))
+        b_lab = lab_p[shifted]
+        cut = (a_lab != 0) & (b_lab != 0) & (a_lab != b_lab)
+        rows.append(a_idx[cut])
+        cols.append(index_p[shifted][cut])
+        vals.append(np.full(int(cut.sum()), cell_volume * float(w)))
+    r_, c_, v_ = (np.concatenate(x) if x else np.zeros(0) for x in (rows, cols, vals))
+    W = sp.coo_matrix((v_, (r_.astype(np.int64), c_.astype(np.int64))), shape=(n, n)).tocsr()
     W = (W + W.T).tocsr()
     degree = np.asarray(W.sum(axis=1)).ravel()
     return (sp.diags(degree) - W).tocsr()

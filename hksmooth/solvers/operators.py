@@ -70,8 +70,11 @@ class VoxelStencilHeatOperator:
     max_batch_columns = 1
 
     def __init__(self, mask, stencil, bc: str, dtype, *, extra=None):
-        """``extra``: a graph Laplacian on the mask voxels (weights in 1 / length^2) added to
-        the stencil's Neumann operator: the reflected ghost edges of off-axis stencils."""
+        """``extra``: a symmetric sparse matrix on the mask voxels (1 / length^2) added to the
+        stencil's operator: the reflected ghost edges of off-axis stencils (Neumann), and the
+        cuts between the labels of a labelled domain (both bcs).  The sum must keep the
+        Gershgorin bounds used here: a graph Laplacian with non-negative weights (Neumann),
+        diagonal plus in-domain weights equal to the full stencil's weight (Dirichlet)."""
         self.dtype = np.dtype(dtype)
         self.bc = bc
         lay: VoxelBlockLayout = voxel_block_layout(mask, stencil)
@@ -96,23 +99,28 @@ class VoxelStencilHeatOperator:
         if bc == "dirichlet":  # mirror ghost: + 2 w per exterior edge, diag = 2 total - degree
             diag = np.subtract(2.0 * total, degree)
             diag *= inside
-            lam = 2.0 * total  # Gershgorin: diag + degree on every row
         else:
             diag = degree
-            off = degree  # row sum of the off-diagonal weights
-            if extra is not None and extra.nnz:
-                extra = sp.csr_matrix(extra, dtype=np.float64)
-                rdiag = np.zeros(self.E)
-                rdiag[lay.positions] = extra.diagonal()
-                diag = degree + rdiag
-                off = diag
-                W = -(extra - sp.diags(extra.diagonal())).tocsr()
-                W.eliminate_zeros()
-                # only the voxels the reflected edges touch take part in the correction
-                rows = np.flatnonzero(np.diff(W.indptr) > 0)
-                cols = np.unique(W.indices)
-                self._extra = (W[rows][:, cols].tocsr(), lay.positions[rows], lay.positions[cols])
-            lam = 2.0 * float(diag.max(initial=0.0))
+        off = degree  # row sum of the |off-diagonal| terms the stencil computes
+        if extra is not None and extra.nnz:
+            extra = sp.csr_matrix(extra, dtype=np.float64)
+            rdiag = np.zeros(self.E)
+            rdiag[lay.positions] = extra.diagonal()
+            diag = diag + rdiag
+            W = -(extra - sp.diags(extra.diagonal())).tocsr()
+            W.eliminate_zeros()
+            wsum = np.zeros(self.E)
+            wsum[lay.positions] = np.asarray(abs(W).sum(axis=1)).ravel()
+            off = off + wsum  # the correction's terms are computed too (rounding)
+            # only the voxels the correction touches take part in it
+            rows = np.flatnonzero(np.diff(W.indptr) > 0)
+            cols = np.unique(W.indices)
+            self._extra = (W[rows][:, cols].tocsr(), lay.positions[rows], lay.positions[cols])
+            self.terms += int(np.diff(W.indptr).max(initial=0))
+        if bc == "dirichlet":
+            lam = 2.0 * total  # Gershgorin: diag + in-domain degree = 2 total on every row (extra keeps that)
+        else:
+            lam = 2.0 * float(diag.max(initial=0.0))  # Gershgorin: a graph Laplacian's off-diagonal sum is diag
         self.lambda_max = lam * (1.0 + 1e-9) if lam > 0 else 1.0
         al = 4.0 / self.lambda_max
         if self._extra is not None:
@@ -123,7 +131,7 @@ class VoxelStencilHeatOperator:
         t = np.multiply(diag, 0.5 * al)
         t -= 1.0
         np.abs(t, out=t)
-        t += (0.5 * al) * (degree if bc == "dirichlet" else off)
+        t += (0.5 * al) * off
         t *= inside
         # row sums of |S~| (rounding bound); <= 1 since the weights are non-negative
         self.rho = float(t.max(initial=0.0))
