@@ -51,7 +51,9 @@ class SmoothingReport:
     lumped: bool = True
     reason: str = ""
     tol: float | None = None
+    #: labels of a per-label smoothing (``labels=``), None without labels
     n_labels: int | None = None
+    #: voxels of the mask (or labels) left out of the domain by ``nan='exclude'``
     n_nonfinite_excluded: int = 0
 
     @property
@@ -393,7 +395,7 @@ def smooth_image(
         m = image_domain_mask(data4)
         if not m.any():
             raise InputDataError("the image has no finite nonzero voxel to define a domain; give a mask")
-        n_excluded = int(np.sum(~np.all(np.isfinite(data4), axis=-1)))
+        n_excluded = 0  # non-finite voxels are outside the default domain by definition, not excluded from it
         source = "finite nonzero voxels of the image"
     else:
         if mask is None:
