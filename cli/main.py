@@ -395,10 +395,11 @@ def _bandwidth_outputs(args, image, name, values, sigmas, fwhms) -> list:
     ``{sigma}`` / ``{fwhm}`` replaced by each value, or ``-o DIR`` (an
     existing directory) for the default names there.
     """
-    if args.stack or len(values) == 1:
+    pattern = bool(args.output) and ("{sigma}" in args.output or "{fwhm}" in args.output)
+    if args.stack or (len(values) == 1 and not pattern):
         tag = name + "_".join(f"{v:g}" for v in values)
         return [Path(args.output) if args.output else nifti_output_name(image, tag)]
-    if args.output and ("{sigma}" in args.output or "{fwhm}" in args.output):
+    if pattern:
         outs = [Path(args.output.replace("{sigma}", f"{s:g}").replace("{fwhm}", f"{f:g}"))
                 for s, f in zip(sigmas, fwhms)]
     elif args.output and Path(args.output).is_dir():
