@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 import hksmooth
-from hksmooth.errors import HKSmoothError, MaskError
+from hksmooth.errors import ConvergenceError, HKSmoothError, MaskError
 from hksmooth.io import (
     check_output_path,
     load_nifti,
@@ -57,7 +57,7 @@ __all__ = [
 SUBCOMMANDS: dict = {}
 
 #: modules of ``hksmooth_cli`` that register subcommands when imported
-SUBCOMMAND_MODULES = ("components", "surface", "hks", "ttest", "retrieval", "batch")
+SUBCOMMAND_MODULES = ("components", "surface", "hks", "ttest", "retrieval", "batch", "fwhm", "cifti")
 
 EXIT_OK, EXIT_INTERNAL, EXIT_USAGE = 0, 1, 2
 
@@ -257,6 +257,21 @@ def _smooth_parser() -> argparse.ArgumentParser:
         "--fwhm", type=positive_float, nargs="+", metavar="F",
         help="bandwidth as full width at half maximum (units); several values as for --sigma",
     )
+    bw.add_argument(
+        "--fwhm-xyz",
+        type=positive_float,
+        nargs="+",
+        metavar="F",
+        help="anisotropic bandwidth: one FWHM per image axis i j k (units; 2 values for a 2D image), a "
+        "diffusion-tensor heat kernel (voxel domain)",
+    )
+    bw.add_argument(
+        "--to-fwhm",
+        type=positive_float,
+        metavar="F",
+        help="smooth until the data's estimated smoothness (geometric-mean FWHM, as hksmooth fwhm reports "
+        "it) is F, by exact steps (like AFNI 3dBlurToFWHM; -v shows the steps)",
+    )
     p.add_argument("--mask", help="domain mask (0/1 NIfTI on the image grid); default: finite nonzero voxels")
     p.add_argument(
         "--labels",
@@ -372,9 +387,14 @@ def _progress_printer(enabled: bool):
 
 
 def _bandwidths(args):
-    """``(flag name, values, sigmas, fwhms)`` of ``--sigma`` / ``--fwhm``; repeated values are refused."""
+    """``(flag name, values, sigmas, fwhms)`` of ``--sigma`` / ``--fwhm``; repeated values are refused.
+
+    ``(None, [], [], [])`` for the other bandwidth forms (``--fwhm-xyz``, ``--to-fwhm``).
+    """
     from hksmooth import fwhm_to_sigma, sigma_to_fwhm
 
+    if args.sigma is None and args.fwhm is None:
+        return None, [], [], []
     name = "sigma" if args.sigma is not None else "fwhm"
     values = [float(v) for v in (args.sigma if args.sigma is not None else args.fwhm)]
     for i, v in enumerate(values):
@@ -463,8 +483,12 @@ def _run_smooth(args) -> int:
     for flag, given in (("--report", bool(args.report)), ("--save-mesh", bool(args.save_mesh))):
         if several and given:
             raise UsageError(f"hksmooth: {flag} takes one bandwidth; run once per bandwidth for {flag}")
+    if args.stack and name is None:
+        raise UsageError("hksmooth: --stack stacks the bandwidths of --sigma or --fwhm")
     if args.labels and args.domain == "tet":
         raise UsageError("hksmooth: --labels needs the voxel domain (drop --domain tet)")
+    if args.labels and args.to_fwhm is not None:
+        raise UsageError("hksmooth: --to-fwhm estimates the smoothness of one domain; it does not take --labels")
     img, _ = load_nifti(image, what="image")
     if args.stack and len(img.shape) == 4 and img.shape[3] > 1:
         raise UsageError(
@@ -477,7 +501,12 @@ def _run_smooth(args) -> int:
     labels = None
     if args.labels:
         labels, _ = load_nifti(args.labels, what="labels")
-    outs = _bandwidth_outputs(args, image, name, values, sigmas, fwhms)
+    if name is None:
+        tag = ("fwhm" + "x".join(f"{f:g}" for f in args.fwhm_xyz) if args.fwhm_xyz is not None
+               else f"tofwhm{args.to_fwhm:g}")
+        outs = [Path(args.output) if args.output else nifti_output_name(image, tag)]
+    else:
+        outs = _bandwidth_outputs(args, image, name, values, sigmas, fwhms)
     for out in outs:
         if not nifti_suffix(out):
             raise UsageError(f"hksmooth: output {out}: name must end in .nii or .nii.gz")
@@ -506,11 +535,19 @@ def _run_smooth(args) -> int:
         check_tet_mesh_path(mesh_out, force=args.force, inputs=inputs)
     report_out = check_report_argument(args, inputs=inputs, outputs=[out, mesh_out])
     tet_options = dict(basis_cache=args.cache_basis, cache_dir=args.cache_dir)
+    for flag, value, keyword in (("--fwhm-xyz", args.fwhm_xyz, "fwhm_xyz"), ("--to-fwhm", args.to_fwhm, "to_fwhm")):
+        if value is not None:
+            if args.domain != "voxel":
+                raise UsageError(f"hksmooth: {flag} needs --domain voxel")
+            tet_options[keyword] = value
+    if args.to_fwhm is not None and (args.method == "spectral" or args.n_eigs is not None):
+        raise UsageError("hksmooth: --to-fwhm smooths by exact steps; drop --method spectral / --n-eigs")
     if args.domain == "tet":
         tet_options.update(domain="tet", edge_length=args.edge_length, mesh_cache=not args.no_cache)
     options = smoothing_options(args)
-    options.update(sigma=None, fwhm=None)
-    options[name] = values if several or args.stack else values[0]
+    if name is not None:
+        options.update(sigma=None, fwhm=None)
+        options[name] = values if several or args.stack else values[0]
     try:
         result = hksmooth.smooth_image(
             img,
@@ -527,6 +564,10 @@ def _run_smooth(args) -> int:
         if args.labels and str(exc).startswith("labels"):
             raise HKSmoothError(f"labels {args.labels}: {exc}") from None
         raise HKSmoothError(f"image {image}: {exc}") from None
+    except ConvergenceError as exc:
+        if args.to_fwhm is None:
+            raise
+        raise HKSmoothError(f"image {image}: {exc}") from None  # the data's, not an internal failure
     results = result if isinstance(result, list) else [result]
     report = results[0].hksmooth_report
     qc = None
@@ -570,7 +611,7 @@ def _run_smooth(args) -> int:
         time.perf_counter() - t_start,
         ", ".join(str(o) for o in outs),
         report.method,
-        ", ".join(f"{s:g}" for s in sigmas),
+        ", ".join(f"{s:g}" for s in (sigmas or [report.sigma])),
         report.bc,
     )
     for path in outs:

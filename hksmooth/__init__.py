@@ -55,7 +55,9 @@ from .analysis.variance import (
     Filtration,
     Smoothness,
     effective_smoothness,
+    estimate_smoothness,
     smoothed_noise_variance,
+    smoothness_residuals,
     variance_filtration,
     variance_reduction_ratio,
 )
@@ -70,9 +72,11 @@ from .errors import (
     MemoryBudgetError,
 )
 from .heat import fwhm_to_sigma, heat_kernel, heat_kernel_diagonal, heat_trace, sigma_to_fwhm
-from .image import ImageSmoother, smooth_image
+from .image import ImageSmoother, estimate_fwhm, smooth_image
 from .qc import report
 from .smoothing import HeatSmoother, heat_kernel_smooth
+from .surface import SurfaceSmoothingInfo, smooth_surface
+from .cifti import StructureSmoothing, smooth_cifti
 from .solvers.eigen import Eigenbasis, compute_eigenbasis, estimate_n_modes, weyl_count
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
@@ -86,6 +90,9 @@ __all__ = [
     "smoothed_noise_variance",
     "variance_reduction_ratio",
     "effective_smoothness",
+    "estimate_smoothness",
+    "smoothness_residuals",
+    "estimate_fwhm",
     "Smoothness",
     "two_sample_t",
     "glm_contrast",
@@ -113,6 +120,10 @@ __all__ = [
     "weyl_count",
     "heat_kernel_smooth",
     "HeatSmoother",
+    "smooth_surface",
+    "SurfaceSmoothingInfo",
+    "smooth_cifti",
+    "StructureSmoothing",
     "smooth_image",
     "report",
     "ImageSmoother",

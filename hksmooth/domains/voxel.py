@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, partial
 
 import numpy as np
 import scipy.sparse as sp
@@ -138,6 +138,16 @@ def _grid_spacing(affine, spacing, ndim):
     return affine, spacing
 
 
+def _mask_boundary(mask, stencil, labels=None) -> np.ndarray:
+    """Mask voxels with a neighbour outside: an erosion with the stencil's structure
+    (every stencil weight is positive, so this is the graph's neighbourhood).  With
+    ``labels``, a neighbour of another label is outside too."""
+    structure = stencil_structure(stencil)
+    if labels is None:
+        return (mask & ~ndimage.binary_erosion(mask, structure=structure, border_value=0))[mask]
+    return _label_boundary(labels, structure)[mask]
+
+
 def _label_boundary(lab: np.ndarray, structure: np.ndarray) -> np.ndarray:
     """Voxels with a stencil neighbour outside their own label (the volume's edge is outside)."""
     pad = np.pad(lab, 1)
@@ -166,15 +176,19 @@ class VoxelDomain(Domain):
     default_lumped = True
     heat_operator_kinds = ("stencil", "csr")
 
-    def __init__(self, grid: VoxelGrid, stencil, boundary):
+    def __init__(self, grid: VoxelGrid, stencil, boundary, conductivity=None):
         volume = float(np.prod(grid.spacing))
-        super().__init__(boundary=boundary, point_masses=np.full(int(boundary.size), volume), dim=grid.mask.ndim)
+        n = int(np.count_nonzero(grid.mask))
+        super().__init__(boundary=boundary, point_masses=np.full(n, volume), dim=grid.mask.ndim)
         self.grid = grid
         self.stencil = stencil
         self.voxel_volume = volume
+        #: diagonal conductivity ``(k_1, ..., k_d)`` of the stencil, or None (the Laplacian)
+        self.conductivity = conductivity
 
     @classmethod
-    def from_mask(cls, mask, *, spacing=None, affine=None, connectivity=6, labels=None) -> "VoxelDomain":
+    def from_mask(cls, mask, *, spacing=None, affine=None, connectivity=6, conductivity=None,
+                  labels=None) -> "VoxelDomain":
         """Voxel-graph domain of a 2D or 3D binary mask, optionally cut into labels.
 
         Parameters
@@ -192,6 +206,14 @@ class VoxelDomain(Domain):
             axes).
         connectivity : int
             3D: 6, 18 or 26; 2D: 4 or 8 (6 means 4).
+        conductivity : sequence of float, optional
+            Diagonal conductivity ``D = diag(k_1, ..., k_d)`` per image axis
+            (dimensionless, positive; default 1 on every axis): the stiffness
+            discretises ``-div(D grad u)`` instead of ``-Laplace u``, so the
+            heat equation ``du/dt = div(D grad u)`` has, in flat space, a
+            Gaussian kernel of per-axis variance ``2 k_a sigma`` (FWHM
+            ``4 sqrt(k_a sigma ln 2)`` along axis ``a``).  The mass is
+            unchanged.  See :func:`hksmooth.fem.stencil.voxel_stencil`.
         labels : array_like of int, shape of ``mask``, optional
             Per-label domains (like AFNI ``3dBlurInMask -Mmask``): the domain
             is the mask's voxels with a nonzero label, and voxels of
@@ -218,14 +240,9 @@ class VoxelDomain(Domain):
                 raise DomainError("no voxel of the mask has a nonzero label: the labelled domain is empty")
             lab = np.where(m, lab, 0)
         affine, spacing = _grid_spacing(affine, spacing, ndim)
-        stencil = voxel_stencil(spacing, connectivity)
-        structure = stencil_structure(stencil)
-        if lab is None:
-            # the boundary comes from an erosion with the stencil's structure (every
-            # stencil weight is positive, so this is the graph's neighbourhood)
-            boundary = (m & ~ndimage.binary_erosion(m, structure=structure, border_value=0))[m]
-        else:
-            boundary = _label_boundary(lab, structure)[m]
+        if conductivity is not None:
+            conductivity = tuple(float(k) for k in np.asarray(conductivity, dtype=float).ravel())
+        stencil = voxel_stencil(spacing, connectivity, conductivity=conductivity)
         grid = VoxelGrid(
             mask=readonly(m.copy()),
             spacing=tuple(float(s) for s in spacing),
@@ -233,11 +250,13 @@ class VoxelDomain(Domain):
             connectivity=2 * len(stencil.offsets),
             labels=None if lab is None else readonly(lab),
         )
-        dom = cls(grid, stencil, boundary)
+        dom = cls(grid, stencil, partial(_mask_boundary, grid.mask, stencil, grid.labels), conductivity)
         logger.info(
-            "voxel domain: %d voxels%s, spacing %s, connectivity %d, built in %.3f s",
+            "voxel domain: %d voxels%s, spacing %s, connectivity %d%s, built in %.3f s",
             dom.n_points, "" if lab is None else f" in {grid.n_labels} labels",
-            tuple(round(float(s), 6) for s in spacing), grid.connectivity, time.perf_counter() - t0,
+            tuple(round(float(s), 6) for s in spacing), grid.connectivity,
+            "" if conductivity is None else f", conductivity {tuple(round(k, 6) for k in conductivity)}",
+            time.perf_counter() - t0,
         )
         return dom
 
@@ -421,7 +440,16 @@ class VoxelDomain(Domain):
             vol = vol.reshape(shape + vol.shape[3:])
         if vol.shape[: len(shape)] != shape:
             raise InputDataError(f"volume shape {vol.shape} does not match the domain grid {shape}")
-        return vol[self.grid.mask]
+        if vol.ndim == len(shape):
+            return vol[self.grid.mask]
+        # volume by volume: NumPy's boolean index of the spatial axes alone is several
+        # times faster than one over spatial axes with a trailing axis
+        extra = vol.shape[len(shape):]
+        flat = vol.reshape(shape + (-1,))
+        out = np.empty((self.n_points, flat.shape[-1]), dtype=vol.dtype)
+        for j in range(flat.shape[-1]):
+            out[:, j] = flat[..., j][self.grid.mask]
+        return out.reshape((self.n_points,) + extra)
 
     @property
     def connectivity(self) -> int:
