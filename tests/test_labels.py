@@ -288,3 +288,19 @@ def test_cli_labels(tmp_path, capsys, monkeypatch):
     code, out, err = run_cli([image, "--fwhm", "3", "--labels", small, "-o", "x.nii.gz"], capsys)
     assert code == 2 and "small.nii.gz" in err and "shape" in err
     assert list_files(tmp_path) == sorted(before + ["prob.nii.gz", "small.nii.gz"])
+
+
+def test_labels_with_anisotropic_fwhm_xyz():
+    """The cuts hold for the diffusion-tensor stencil of fwhm_xyz too: each label alone is the reference."""
+    lab = _labels3d()
+    data = _data(lab.shape, seed=SEED + 5)
+    opts = dict(fwhm_xyz=(3.0, 2.0, 5.0), method="exact", tol=1e-8, connectivity=26)
+    joint = smooth_image(_img(data), labels=lab, **opts)
+    assert joint.hksmooth_report.n_labels == 4
+    out = np.asanyarray(joint.dataobj)
+    for k in (1, 2, 3, 7):
+        sel = lab == k
+        alone = np.asanyarray(smooth_image(_img(data), mask=sel, **opts).dataobj)
+        np.testing.assert_allclose(out[sel], alone[sel], rtol=0, atol=_bound(data[sel], 1e-8))
+    with pytest.raises(InputDataError, match="labels"):
+        smooth_image(_img(data), to_fwhm=8.0, labels=lab)
