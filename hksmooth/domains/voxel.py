@@ -17,7 +17,13 @@ import scipy.sparse as sp
 from scipy import ndimage
 
 from ..errors import DomainError, InputDataError
-from ..fem.stencil import assemble_voxel_stiffness, reflected_neumann_edges, stencil_structure, voxel_stencil
+from ..fem.stencil import (
+    assemble_voxel_stiffness,
+    label_cut_edges,
+    reflected_neumann_edges,
+    stencil_structure,
+    voxel_stencil,
+)
 from .base import Domain, Operators, canonical_labels, readonly
 
 __all__ = ["VoxelDomain", "VoxelGrid", "ORTHOGONALITY_TOL"]
@@ -41,12 +47,21 @@ class VoxelGrid:
     affine : ndarray (4, 4) or None
         Voxel-to-world transform, if known.
     connectivity : int
+    labels : ndarray of int64 or None
+        Per-label domains: the label of every voxel (0 outside ``mask``);
+        voxels of different labels are not neighbours.
     """
 
     mask: np.ndarray
     spacing: tuple
     affine: np.ndarray | None
     connectivity: int
+    labels: np.ndarray | None = None
+
+    @property
+    def n_labels(self) -> int | None:
+        """Number of distinct nonzero labels (None without labels)."""
+        return None if self.labels is None else int(np.unique(self.labels[self.mask]).size)
 
     @property
     def shape(self) -> tuple:
@@ -72,6 +87,28 @@ def _binary_mask(mask) -> np.ndarray:
     if not m.any():
         raise DomainError("the mask is empty: no voxel is inside the domain")
     return m
+
+
+def _label_array(labels, shape) -> np.ndarray:
+    """Integer labels of a voxel grid (any nonzero integer is a label), checked."""
+    lab = np.asarray(labels)
+    if lab.ndim == 3 and lab.shape[2] == 1 and len(shape) == 2:
+        lab = lab[:, :, 0]
+    if lab.shape != tuple(shape):
+        raise DomainError(f"labels have shape {lab.shape}, the mask {tuple(shape)}; give labels on the mask's grid")
+    if lab.dtype == bool or lab.dtype.kind not in "iuf":
+        raise DomainError(f"labels must be integers (a label volume such as an atlas), got dtype {lab.dtype}")
+    if lab.dtype.kind == "f":
+        bad = ~np.isfinite(lab) | (lab != np.round(lab))
+        if bad.any():
+            example = lab[bad][:3].tolist()
+            raise DomainError(
+                f"labels must be integer-valued: {int(bad.sum())} voxels are not (e.g. {example}); "
+                "a label volume holds whole numbers (a probability map is not a label volume)"
+            )
+        if lab.size and np.abs(lab).max() >= 2**53:
+            raise DomainError("labels are too large to be exact integers")
+    return lab.astype(np.int64)
 
 
 def _grid_spacing(affine, spacing, ndim):
@@ -101,11 +138,27 @@ def _grid_spacing(affine, spacing, ndim):
     return affine, spacing
 
 
-def _mask_boundary(mask, stencil) -> np.ndarray:
+def _mask_boundary(mask, stencil, labels=None) -> np.ndarray:
     """Mask voxels with a neighbour outside: an erosion with the stencil's structure
-    (every stencil weight is positive, so this is the graph's neighbourhood)."""
+    (every stencil weight is positive, so this is the graph's neighbourhood).  With
+    ``labels``, a neighbour of another label is outside too."""
     structure = stencil_structure(stencil)
-    return (mask & ~ndimage.binary_erosion(mask, structure=structure, border_value=0))[mask]
+    if labels is None:
+        return (mask & ~ndimage.binary_erosion(mask, structure=structure, border_value=0))[mask]
+    return _label_boundary(labels, structure)[mask]
+
+
+def _label_boundary(lab: np.ndarray, structure: np.ndarray) -> np.ndarray:
+    """Voxels with a stencil neighbour outside their own label (the volume's edge is outside)."""
+    pad = np.pad(lab, 1)
+    centre = pad[(slice(1, -1),) * lab.ndim]
+    boundary = np.zeros(lab.shape, dtype=bool)
+    for o in np.argwhere(structure) - 1:
+        if not o.any():
+            continue
+        view = pad[tuple(slice(1 + int(d), 1 + int(d) + n) for d, n in zip(o, lab.shape))]
+        boundary |= view != centre
+    return boundary & (lab != 0)
 
 
 class VoxelDomain(Domain):
@@ -134,8 +187,9 @@ class VoxelDomain(Domain):
         self.conductivity = conductivity
 
     @classmethod
-    def from_mask(cls, mask, *, spacing=None, affine=None, connectivity=6, conductivity=None) -> "VoxelDomain":
-        """Voxel-graph domain of a 2D or 3D binary mask.
+    def from_mask(cls, mask, *, spacing=None, affine=None, connectivity=6, conductivity=None,
+                  labels=None) -> "VoxelDomain":
+        """Voxel-graph domain of a 2D or 3D binary mask, optionally cut into labels.
 
         Parameters
         ----------
@@ -160,6 +214,16 @@ class VoxelDomain(Domain):
             Gaussian kernel of per-axis variance ``2 k_a sigma`` (FWHM
             ``4 sqrt(k_a sigma ln 2)`` along axis ``a``).  The mass is
             unchanged.  See :func:`hksmooth.fem.stencil.voxel_stencil`.
+        labels : array_like of int, shape of ``mask``, optional
+            Per-label domains (like AFNI ``3dBlurInMask -Mmask``): the domain
+            is the mask's voxels with a nonzero label, and voxels of
+            different labels are not neighbours.  A face (or edge, corner)
+            between two labels is a boundary of both, exactly like an outer
+            face of the mask (Neumann: no flux, reflected ghost edges;
+            Dirichlet: the mirror ghost), so every label is its own domain
+            and the operators are block diagonal: one solve smooths all
+            labels.  Integer values (float arrays holding whole numbers are
+            accepted); ``0`` is background.
 
         Returns
         -------
@@ -168,6 +232,13 @@ class VoxelDomain(Domain):
         t0 = time.perf_counter()
         m = _binary_mask(mask)
         ndim = m.ndim
+        lab = None
+        if labels is not None:
+            lab = _label_array(labels, m.shape)
+            m = m & (lab != 0)
+            if not m.any():
+                raise DomainError("no voxel of the mask has a nonzero label: the labelled domain is empty")
+            lab = np.where(m, lab, 0)
         affine, spacing = _grid_spacing(affine, spacing, ndim)
         if conductivity is not None:
             conductivity = tuple(float(k) for k in np.asarray(conductivity, dtype=float).ravel())
@@ -177,15 +248,27 @@ class VoxelDomain(Domain):
             spacing=tuple(float(s) for s in spacing),
             affine=None if affine is None else readonly(affine.copy()),
             connectivity=2 * len(stencil.offsets),
+            labels=None if lab is None else readonly(lab),
         )
-        dom = cls(grid, stencil, partial(_mask_boundary, grid.mask, stencil), conductivity)
+        dom = cls(grid, stencil, partial(_mask_boundary, grid.mask, stencil, grid.labels), conductivity)
         logger.info(
-            "voxel domain: %d voxels, spacing %s, connectivity %d%s, built in %.3f s",
-            dom.n_points, tuple(round(float(s), 6) for s in spacing), grid.connectivity,
+            "voxel domain: %d voxels%s, spacing %s, connectivity %d%s, built in %.3f s",
+            dom.n_points, "" if lab is None else f" in {grid.n_labels} labels",
+            tuple(round(float(s), 6) for s in spacing), grid.connectivity,
             "" if conductivity is None else f", conductivity {tuple(round(k, 6) for k in conductivity)}",
             time.perf_counter() - t0,
         )
         return dom
+
+    @property
+    def labels(self) -> np.ndarray | None:
+        """The label of every point, ``(n,)`` int64, or None (a domain without labels)."""
+        return None if self.grid.labels is None else self.grid.labels[self.grid.mask]
+
+    @property
+    def n_labels(self) -> int | None:
+        """Number of labels (None without labels)."""
+        return self.grid.n_labels
 
     # ------------------------------------------------------------ geometry
     @cached_property
@@ -204,13 +287,15 @@ class VoxelDomain(Domain):
     @cached_property
     def _reflected(self) -> sp.csr_matrix:
         """The reflected Neumann ghost edges (a graph Laplacian, ``V w`` units)."""
-        return reflected_neumann_edges(self.grid.mask, self.stencil, cell_volume=self.voxel_volume)
+        return reflected_neumann_edges(self.grid.mask, self.stencil, cell_volume=self.voxel_volume,
+                                       labels=self.grid.labels)
 
     @cached_property
     def _assembled(self):
         """Neumann (reflected ghost edges) and mirror-ghost Dirichlet CSR stiffness, built once."""
         t0 = time.perf_counter()
-        C_in, exterior = assemble_voxel_stiffness(self.grid.mask, self.stencil, cell_volume=self.voxel_volume)
+        C_in, exterior = assemble_voxel_stiffness(self.grid.mask, self.stencil, cell_volume=self.voxel_volume,
+                                                  labels=self.grid.labels)
         reflected = self._reflected
         C_neu = (C_in + reflected).tocsr() if reflected.nnz else C_in
         C_neu.sort_indices()
@@ -253,29 +338,57 @@ class VoxelDomain(Domain):
         """The matrix-free stencil: about 3e-9 s per voxel and step (1 mm MNI152 brain, float64)."""
         return 3e-9
 
+    def _stencil_correction(self, bc: str):
+        """What the stencil of the mask must add to be this domain's operator, ``(n, n)`` in 1 / length^2, or None.
+
+        Neumann: the reflected ghost edges (off-axis stencils), and for a
+        labelled domain minus the Laplacian of the cut edges.  Dirichlet (labels
+        only): a cut edge of weight ``w`` leaves the off-diagonal and puts the
+        mirror ghost ``+2 w`` on both diagonals, ``D_cut + W_cut``.
+        """
+        parts = []
+        if bc == "neumann" and self._reflects:
+            parts.append(self._reflected)
+        if self.grid.labels is not None:
+            cut = label_cut_edges(self.grid.labels, self.stencil, cell_volume=self.voxel_volume)
+            parts.append(-cut if bc == "neumann" else 2.0 * sp.diags(cut.diagonal()) - cut)
+        if not parts:
+            return None
+        total = parts[0]
+        for p in parts[1:]:
+            total = total + p
+        total = total.tocsr()
+        total.eliminate_zeros()
+        return total / self.voxel_volume
+
     def heat_operator(self, bc: str, *, lumped=None, dtype=np.float64, n_columns: int = 1, prefer: str = "auto"):
         """The matrix-free stencil for few signals, CSR for many (or when asked).
 
         The stencil implements the in-mask edges and the mirror ghosts; the
         reflected Neumann ghost edges of off-axis stencils (boundary voxels
-        only) are added to it as a small sparse correction.
+        only) are added to it as a small sparse correction; so are the cuts
+        of a labelled domain (the stencil runs on the union of the labels, the
+        correction removes the edges between labels and adds their walls).
         """
         from ..solvers.operators import STENCIL_MAX_COLUMNS, CsrHeatOperator, VoxelStencilHeatOperator
 
         bc = self.effective_bc(bc)
         use_stencil = prefer == "stencil" or (prefer == "auto" and n_columns < STENCIL_MAX_COLUMNS)
         if use_stencil:
-            extra = None
-            if bc == "neumann" and self._reflects:
-                extra = self._reflected / self.voxel_volume
+            extra = self._stencil_correction(bc)
             return VoxelStencilHeatOperator(self.grid.mask, self.stencil, bc, dtype, extra=extra)
         return CsrHeatOperator(self.operators(bc), self.spectral_upper_bound(bc), dtype)
 
     # ------------------------------------------------------------ pieces
-    component_method = "scipy.ndimage.label"
+    @property
+    def component_method(self) -> str:
+        """The graph search behind :attr:`component_labels`."""
+        return "scipy.ndimage.label" if self.grid.labels is None else "scipy.sparse.csgraph (labelled)"
 
     @cached_property
     def component_labels(self) -> np.ndarray:
+        if self.grid.labels is not None:  # pieces of every label: the cut graph's components
+            return Domain.component_labels.func(self)
         labels, _ = ndimage.label(self.grid.mask, structure=stencil_structure(self.stencil))
         return readonly(canonical_labels(labels[self.grid.mask]))
 
@@ -293,6 +406,8 @@ class VoxelDomain(Domain):
             a = index[tuple(lo)]
             b = index[tuple(hi)]
             ok = (a >= 0) & (b >= 0)
+            if self.grid.labels is not None:
+                ok &= self.grid.labels[tuple(lo)] == self.grid.labels[tuple(hi)]
             ps.append(a[ok])
             qs.append(b[ok])
             axes.append(np.full(int(ok.sum()), axis))

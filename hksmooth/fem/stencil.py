@@ -62,6 +62,7 @@ __all__ = [
     "voxel_stencil",
     "assemble_voxel_stiffness",
     "reflected_neumann_edges",
+    "label_cut_edges",
     "stencil_structure",
     "VoxelBlockLayout",
     "voxel_block_layout",
@@ -221,7 +222,7 @@ def stencil_structure(stencil: VoxelStencil) -> np.ndarray:
     return structure
 
 
-def assemble_voxel_stiffness(mask: np.ndarray, stencil: VoxelStencil, *, cell_volume: float = 1.0):
+def assemble_voxel_stiffness(mask: np.ndarray, stencil: VoxelStencil, *, cell_volume: float = 1.0, labels=None):
     """Stiffness matrix of the voxel graph of ``mask``.
 
     Parameters
@@ -235,6 +236,10 @@ def assemble_voxel_stiffness(mask: np.ndarray, stencil: VoxelStencil, *, cell_vo
         Laplacian (edge weight ``V w_o``; for connectivity 6 that is face area
         over centre distance), so that with the mass ``A = V I`` the operator
         ``A^-1 C`` is the finite-difference ``-Laplace`` in physical units.
+    labels : ndarray of int, shape of ``mask``, optional
+        A label per voxel: only voxels of the same label are joined, so an
+        edge between two labels counts as an edge that leaves the mask (in
+        ``exterior`` too): every label is a domain of its own.
 
     Returns
     -------
@@ -255,6 +260,8 @@ def assemble_voxel_stiffness(mask: np.ndarray, stencil: VoxelStencil, *, cell_vo
     where = np.flatnonzero(pad)  # flat positions of the domain's voxels (C order)
     index[where] = np.arange(n, dtype=itype)
     strides = np.array([int(np.prod(pad.shape[i + 1 :])) for i in range(mask.ndim)])
+    lab = None if labels is None else np.pad(np.asarray(labels), 1).ravel()
+    own = None if lab is None else lab[where]
 
     # full stencil (both signs) plus the centre, sorted by flat offset so that
     # column indices come out sorted within every row
@@ -273,6 +280,8 @@ def assemble_voxel_stiffness(mask: np.ndarray, stencil: VoxelStencil, *, cell_vo
         if j == n_left:
             slot += 1  # diagonal slot
         nb = index[where + flat[j]]
+        if lab is not None:  # another label's voxel is outside this voxel's domain
+            nb[lab[where + flat[j]] != own] = -1
         columns[:, slot] = nb
         inside = nb >= 0
         weights[:, slot] = np.multiply(inside, -full_w[j])
@@ -297,7 +306,7 @@ def assemble_voxel_stiffness(mask: np.ndarray, stencil: VoxelStencil, *, cell_vo
     return C, exterior
 
 
-def reflected_neumann_edges(mask: np.ndarray, stencil: VoxelStencil, *, cell_volume: float = 1.0):
+def reflected_neumann_edges(mask: np.ndarray, stencil: VoxelStencil, *, cell_volume: float = 1.0, labels=None):
     """Neumann ghost edges of the off-axis stencil neighbours, reflected into the mask.
 
     For every voxel ``p`` and off-axis offset ``o`` (edge or corner
@@ -313,6 +322,9 @@ def reflected_neumann_edges(mask: np.ndarray, stencil: VoxelStencil, *, cell_vol
     mask : ndarray of bool, 2D or 3D
     stencil : VoxelStencil
     cell_volume : float
+    labels : ndarray of int, shape of ``mask``, optional
+        A label per voxel: a voxel of another label is outside (walls
+        between labels reflect like the mask's outer walls).
 
     Returns
     -------
@@ -327,6 +339,9 @@ def reflected_neumann_edges(mask: np.ndarray, stencil: VoxelStencil, *, cell_vol
     index[pad] = np.arange(n)
     where = np.nonzero(pad)
     coords = np.column_stack(where)
+    # a voxel's own label (1 without labels; 0 outside the mask): any other label is outside
+    lab = pad.astype(np.int8) if labels is None else np.where(pad, np.pad(np.asarray(labels), 1), 0)
+    own = lab[where]
     rows, cols, vals = [], [], []
     for o, w in zip(stencil.offsets, stencil.weights):
         if np.count_nonzero(o) < 2 or w == 0:
@@ -334,19 +349,20 @@ def reflected_neumann_edges(mask: np.ndarray, stencil: VoxelStencil, *, cell_vol
         for sign in (1, -1):
             oo = sign * np.asarray(o)
             q = coords + oo
-            out = ~pad[tuple(q.T)]
+            out = lab[tuple(q.T)] != own
             if not out.any():
                 continue
             p = coords[out]
+            p_own = own[out]
             red = np.broadcast_to(oo, p.shape).copy()
             for axis in np.flatnonzero(oo):
                 face = p.copy()
                 face[:, axis] += oo[axis]
-                wall = ~pad[tuple(face.T)]
+                wall = lab[tuple(face.T)] != p_own
                 red[wall, axis] = 0
             r = p + red
             target = index[tuple(r.T)]
-            ok = (target >= 0) & np.any(red != 0, axis=1)
+            ok = (lab[tuple(r.T)] == p_own) & np.any(red != 0, axis=1)
             src = index[tuple(p[ok].T)]
             rows.append(src)
             cols.append(target[ok])
@@ -358,6 +374,51 @@ def reflected_neumann_edges(mask: np.ndarray, stencil: VoxelStencil, *, cell_vol
     # a one-sided ghost edge adds 1/4 w (u_p - u_r)^2 to the energy 1/2 u'Cu, an
     # undirected edge of weight w/2; where r reflects back to p as well, the two
     # halves add up to the row-form weight w
+    W = (W + W.T).tocsr()
+    degree = np.asarray(W.sum(axis=1)).ravel()
+    return (sp.diags(degree) - W).tocsr()
+
+
+def label_cut_edges(labels: np.ndarray, stencil: VoxelStencil, *, cell_volume: float = 1.0):
+    """Graph Laplacian of the stencil edges between voxels of two different nonzero labels.
+
+    These are the edges a labelled domain cuts (see
+    :func:`assemble_voxel_stiffness` with ``labels``): the stiffness of the
+    labelled domain is that of the union of the labels minus this Laplacian
+    (plus the mirror ghosts or reflected edges of the new walls).
+
+    Parameters
+    ----------
+    labels : ndarray of int, 2D or 3D
+        0 outside the domain; the unknowns are the nonzero voxels in C order.
+    stencil : VoxelStencil
+    cell_volume : float
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix, shape (n, n)
+        Symmetric, zero row sums, weights ``V w_o`` on the cut edges.
+    """
+    lab = np.asarray(labels)
+    mask = lab != 0
+    n = int(np.count_nonzero(mask))
+    index = np.full(lab.shape, -1, dtype=np.int64)
+    index[mask] = np.arange(n)
+    lab_p, index_p = np.pad(lab, 1), np.pad(index, 1, constant_values=-1)
+    centre = (slice(1, -1),) * lab.ndim
+    a_lab, a_idx = lab_p[centre], index_p[centre]
+    rows, cols, vals = [], [], []
+    for o, w in zip(stencil.offsets, stencil.weights):
+        if w == 0:
+            continue
+        shifted = tuple(slice(1 + int(d), 1 + int(d) + size) for d, size in zip(o, lab.shape))
+        b_lab = lab_p[shifted]
+        cut = (a_lab != 0) & (b_lab != 0) & (a_lab != b_lab)
+        rows.append(a_idx[cut])
+        cols.append(index_p[shifted][cut])
+        vals.append(np.full(int(cut.sum()), cell_volume * float(w)))
+    r_, c_, v_ = (np.concatenate(x) if x else np.zeros(0) for x in (rows, cols, vals))
+    W = sp.coo_matrix((v_, (r_.astype(np.int64), c_.astype(np.int64))), shape=(n, n)).tocsr()
     W = (W + W.T).tocsr()
     degree = np.asarray(W.sum(axis=1)).ravel()
     return (sp.diags(degree) - W).tocsr()

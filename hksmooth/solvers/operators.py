@@ -81,8 +81,11 @@ class VoxelStencilHeatOperator:
     max_batch_columns = 1
 
     def __init__(self, mask, stencil, bc: str, dtype, *, extra=None, use_compiled: bool = True):
-        """``extra``: a graph Laplacian on the mask voxels (weights in 1 / length^2) added to
-        the stencil's Neumann operator: the reflected ghost edges of off-axis stencils.
+        """``extra``: a symmetric sparse matrix on the mask voxels (1 / length^2) added to the
+        stencil's operator: the reflected ghost edges of off-axis stencils (Neumann), and the
+        cuts between the labels of a labelled domain (both bcs).  The sum must keep the
+        Gershgorin bounds used here: a graph Laplacian with non-negative weights (Neumann),
+        diagonal plus in-domain weights equal to the full stencil's weight (Dirichlet).
         ``use_compiled``: the fused C step where it is built (``False``: the NumPy step,
         the reference it is tested against)."""
         self.dtype = np.dtype(dtype)
@@ -109,23 +112,28 @@ class VoxelStencilHeatOperator:
         if bc == "dirichlet":  # mirror ghost: + 2 w per exterior edge, diag = 2 total - degree
             diag = np.subtract(2.0 * total, degree)
             diag *= inside
-            lam = 2.0 * total  # Gershgorin: diag + degree on every row
         else:
             diag = degree
-            off = degree  # row sum of the off-diagonal weights
-            if extra is not None and extra.nnz:
-                extra = sp.csr_matrix(extra, dtype=np.float64)
-                rdiag = np.zeros(self.E)
-                rdiag[lay.positions] = extra.diagonal()
-                diag = degree + rdiag
-                off = diag
-                W = -(extra - sp.diags(extra.diagonal())).tocsr()
-                W.eliminate_zeros()
-                # only the voxels the reflected edges touch take part in the correction
-                rows = np.flatnonzero(np.diff(W.indptr) > 0)
-                cols = np.unique(W.indices)
-                self._extra = (W[rows][:, cols].tocsr(), lay.positions[rows], lay.positions[cols])
-            lam = 2.0 * float(diag.max(initial=0.0))
+        off = None  # row sums of the |off-diagonal| terms computed, with a correction
+        if extra is not None and extra.nnz:
+            extra = sp.csr_matrix(extra, dtype=np.float64)
+            rdiag = np.zeros(self.E)
+            rdiag[lay.positions] = extra.diagonal()
+            diag = diag + rdiag
+            W = -(extra - sp.diags(extra.diagonal())).tocsr()
+            W.eliminate_zeros()
+            wsum = np.zeros(self.E)
+            wsum[lay.positions] = np.asarray(abs(W).sum(axis=1)).ravel()
+            off = degree + wsum  # the stencil's terms and the correction's (rounding)
+            # only the voxels the correction touches take part in it
+            rows = np.flatnonzero(np.diff(W.indptr) > 0)
+            cols = np.unique(W.indices)
+            self._extra = (W[rows][:, cols].tocsr(), lay.positions[rows], lay.positions[cols])
+            self.terms += int(np.diff(W.indptr).max(initial=0))
+        if bc == "dirichlet":
+            lam = 2.0 * total  # Gershgorin: diag + in-domain degree = 2 total on every row (extra keeps that)
+        else:
+            lam = 2.0 * float(diag.max(initial=0.0))  # Gershgorin: a graph Laplacian's off-diagonal sum is diag
         self.lambda_max = lam * (1.0 + 1e-9) if lam > 0 else 1.0
         al = 4.0 / self.lambda_max
         if self._extra is not None:
@@ -142,7 +150,12 @@ class VoxelStencilHeatOperator:
         v = degree if bc == "dirichlet" else diag
         v_lo = float(np.min(v, where=inside, initial=np.inf))
         v_hi = float(np.max(v, where=inside, initial=-np.inf))
-        if v_lo <= v_hi:
+        if off is not None:  # a correction: row by row (for reflected edges alone off = diag, as below)
+            t = np.abs(h * diag - 1.0)
+            t += h * off
+            self.rho = float(np.max(t, where=inside, initial=0.0))
+            del t
+        elif v_lo <= v_hi:
             row = (lambda v: abs(h * (2.0 * total - v) - 1.0) + h * v) if bc == "dirichlet" else (
                 lambda v: abs(h * v - 1.0) + h * v)
             self.rho = max(row(v_lo), row(v_hi))
