@@ -110,6 +110,38 @@ def _voxel_box(ijk, affine):
     return mask, local, np.asarray(affine, dtype=float) @ shift
 
 
+def _smooth_volume_structures(volume_structures, data, affine, sigma, *, connectivity, **options):
+    """Every volume structure in one voxel domain cut into labels (one label per structure:
+    a block-diagonal operator, one solve, nothing crosses between touching structures).
+
+    Returns ``{name: (values (grayordinates, maps), SmoothingInfo)}``.
+    """
+    if not volume_structures:
+        return {}
+    ijk = [np.asarray(sub.voxel, dtype=np.int64) for _, _, sub in volume_structures]
+    mask, local, box_affine = _voxel_box(np.concatenate(ijk), affine)
+    labels = np.zeros(mask.shape, dtype=np.int32)
+    volume = np.zeros(mask.shape + (data.shape[0],))
+    start = 0
+    for k, ((_, slc, _), vox) in enumerate(zip(volume_structures, ijk), start=1):
+        where = tuple(local[start : start + len(vox)].T)
+        if np.any(labels[where]):
+            raise InputDataError("two volume structures of the CIFTI file share a voxel")
+        labels[where] = k
+        volume[where] = data[:, slc].T
+        start += len(vox)
+    domain = Domain.from_mask(mask, affine=box_affine, connectivity=connectivity, labels=labels)
+    smoothed, info = heat_kernel_smooth(domain.from_volume(volume), domain, sigma, return_info=True, **options)
+    volume[mask] = domain.to_mask_values(smoothed)
+    out, start = {}, 0
+    for (name, _, _), vox in zip(volume_structures, ijk):
+        out[name] = (volume[tuple(local[start : start + len(vox)].T)], info)
+        start += len(vox)
+    logger.info("%d volume structures smoothed in one voxel domain of %d labels (%d voxels)",
+                len(volume_structures), len(volume_structures), domain.n_points)
+    return out
+
+
 def smooth_cifti(img, surfaces=None, sigma=None, *, fwhm=None, unsmoothed=(), method: str = "auto",
                  bc: str = "neumann", lumped=None, tol: float = 1e-6, n_eigs=None, laplacian: str = "cotan",
                  connectivity: int = 6, return_info: bool = False):
@@ -157,9 +189,10 @@ def smooth_cifti(img, surfaces=None, sigma=None, *, fwhm=None, unsmoothed=(), me
 
     Notes
     -----
-    Each volume structure is its own voxel graph (one Neumann or Dirichlet
-    boundary around it), so values never pass from one structure into a
-    touching one.  Voxel structures are smoothed one at a time.
+    Each volume structure is its own piece of one voxel graph cut into labels
+    (:meth:`hksmooth.Domain.from_mask` with ``labels``: a Neumann or Dirichlet
+    boundary around each structure), so values never pass from one structure
+    into a touching one; all of them are smoothed by one solve.
     """
     from nibabel import cifti2
 
@@ -197,6 +230,11 @@ def smooth_cifti(img, surfaces=None, sigma=None, *, fwhm=None, unsmoothed=(), me
             bad = int(np.flatnonzero(~np.isfinite(data[:, slc]).all(axis=0))[0])
             raise InputDataError(f"{name}: NaN or Inf values (first: grayordinate {bad} of the structure)")
     out = data.copy()
+    volume_smoothed = _smooth_volume_structures(
+        [(name, slc, sub) for name, slc, sub in structures if name not in skip and name not in surface_names],
+        data, models.affine, sigma, method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs,
+        connectivity=connectivity,
+    )
     infos = []
     for name, slc, sub in structures:
         n_cols = slc.stop - slc.start if slc.stop is not None else len(models) - slc.start
@@ -215,15 +253,8 @@ def smooth_cifti(img, surfaces=None, sigma=None, *, fwhm=None, unsmoothed=(), me
             out[:, slc] = result[vertex].T
             infos.append(StructureSmoothing(name, "surface", n_cols, sinfo.n_smoothed, sinfo.smoothing))
         else:
-            # TODO(labels): one Domain.from_mask(..., labels=...) of every volume structure (a block-diagonal solve)
-            mask, local, box_affine = _voxel_box(np.asarray(sub.voxel, dtype=np.int64), models.affine)
-            domain = Domain.from_mask(mask, affine=box_affine, connectivity=connectivity)
-            volume = np.zeros(mask.shape + (values.shape[1],))
-            volume[tuple(local.T)] = values
-            smoothed, info = heat_kernel_smooth(domain.from_volume(volume), domain, sigma, method=method, bc=bc,
-                                                lumped=lumped, tol=tol, n_eigs=n_eigs, return_info=True)
-            volume[mask] = domain.to_mask_values(smoothed)
-            out[:, slc] = volume[tuple(local.T)].T
+            smoothed, info = volume_smoothed[name]
+            out[:, slc] = smoothed.T
             infos.append(StructureSmoothing(name, "volume", n_cols, n_cols, info))
         logger.info("%s: %d grayordinates smoothed (%s)", name, infos[-1].n_smoothed, infos[-1].info.method)
     result = cifti_like(img, out)
