@@ -17,7 +17,7 @@ from pathlib import Path
 from hksmooth.cifti import smooth_cifti
 from hksmooth.domains.surface import LAPLACIANS
 from hksmooth.errors import HKSmoothError
-from hksmooth.image import resolve_sigma
+from hksmooth.bandwidth import resolve_sigma
 from hksmooth.io import check_output_path, load_surface
 from hksmooth.cifti import cifti_structure_name
 from hksmooth.io.cifti import cifti_output_name, cifti_suffix, load_cifti, save_cifti

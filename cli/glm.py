@@ -19,7 +19,7 @@ from pathlib import Path
 
 from hksmooth.analysis.design import load_design
 from hksmooth.analysis.inference import check_design, permutation_test, plan_permutations
-from hksmooth.image import resolve_sigma
+from hksmooth.bandwidth import resolve_sigma
 from hksmooth.io import write_all_or_none
 
 from .main import EXIT_OK, UsageError, register_subcommand

@@ -23,7 +23,7 @@ import hksmooth
 from hksmooth.domains import Domain
 from hksmooth.domains.surface import LAPLACIANS
 from hksmooth.errors import HKSmoothError, InputDataError
-from hksmooth.image import resolve_sigma
+from hksmooth.bandwidth import resolve_sigma
 from hksmooth.io.surfaces import check_output_columns, load_roi
 from hksmooth.surface import NAN_POLICIES, roi_vertex_mask, smooth_surface
 from hksmooth.io import (

@@ -35,7 +35,7 @@ import time
 from pathlib import Path
 
 from hksmooth.analysis.inference import paired_test, plan_permutations, two_sample_test
-from hksmooth.image import resolve_sigma
+from hksmooth.bandwidth import resolve_sigma
 from hksmooth.io import write_all_or_none
 
 from .main import EXIT_OK, UsageError, register_subcommand

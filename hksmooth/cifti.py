@@ -24,7 +24,7 @@ import numpy as np
 
 from .domains import Domain
 from .errors import InputDataError
-from .image import resolve_sigma
+from .bandwidth import resolve_sigma
 from .io.cifti import cifti_like
 from .smoothing import SmoothingInfo, heat_kernel_smooth
 from .surface import smooth_surface

@@ -12,10 +12,11 @@ import numpy as np
 from ._version import __version__
 from .domains import Domain
 from .errors import ConvergenceError, DomainError, InputDataError, MaskError
-from .heat import fwhm_to_sigma, sigma_to_fwhm
+from .bandwidth import check_bandwidth, resolve_bandwidths, resolve_fwhm_xyz, resolve_sigma
+from .heat import sigma_to_fwhm
 from .analysis.variance import estimate_smoothness
 from .smoothing import HeatSmoother, choose_method
-from .validation import check_bc, check_lumped, check_method, check_sigma, check_sigmas, check_tol, check_values
+from .validation import check_bc, check_lumped, check_method, check_sigma, check_tol, check_values
 
 __all__ = [
     "smooth_image",
@@ -104,98 +105,6 @@ class SmoothingReport:
         if self.domain != "voxel":
             text += f" domain={self.domain}"
         return text[:79]
-
-
-def resolve_sigma(sigma=None, fwhm=None) -> float:
-    """The diffusion time from exactly one of ``sigma`` or ``fwhm``."""
-    if sigma is None and fwhm is None:
-        raise InputDataError("give the bandwidth as sigma or fwhm")
-    if sigma is not None and fwhm is not None:
-        raise InputDataError("give sigma or fwhm, not both")
-    if fwhm is not None:
-        check_sigmas(fwhm)  # same validity rules
-        return float(fwhm_to_sigma(float(fwhm)))
-    return check_sigma(sigma, what="smooth_image")
-
-
-def resolve_fwhm_xyz(fwhm_xyz, ndim: int):
-    """Diffusion time and diagonal conductivity of an anisotropic FWHM per image axis.
-
-    The heat equation ``du/dt = div(D grad u)`` with ``D = diag(k_1, ..., k_d)``
-    has, in flat space, a Gaussian kernel of per-axis variance ``2 k_a sigma``,
-    so an FWHM ``f_a`` along image axis ``a`` is the per-axis diffusion time
-    ``sigma_a = f_a^2 / (16 ln 2)``.  The parametrisation: ``sigma`` is the
-    geometric mean of the ``sigma_a`` (so ``sigma_to_fwhm(sigma)`` is the
-    geometric mean of the FWHMs, AFNI's single number) and ``k_a = sigma_a /
-    sigma`` (product 1); an isotropic ``f`` gives ``k_a = 1`` and the
-    ``sigma`` of ``fwhm=f``.
-
-    Parameters
-    ----------
-    fwhm_xyz : sequence of float, length ``ndim``
-        FWHM along each image (voxel) axis ``i, j, k``, affine units (mm).
-    ndim : int
-        Spatial dimensions of the image (2 or 3).
-
-    Returns
-    -------
-    sigma : float
-        Diffusion time, length^2.
-    conductivity : tuple of float
-        ``(k_1, ..., k_d)``, dimensionless.
-    """
-    try:
-        f = np.asarray(fwhm_xyz, dtype=float).ravel()
-    except (TypeError, ValueError):
-        raise InputDataError(f"fwhm_xyz must be {ndim} positive numbers, got {fwhm_xyz!r}") from None
-    if f.size != ndim:
-        raise InputDataError(
-            f"fwhm_xyz has {f.size} values but the image is {ndim}D; give one FWHM per image axis ({ndim} values)"
-        )
-    if not np.all(np.isfinite(f)) or np.any(f <= 0):
-        raise InputDataError(f"fwhm_xyz must be positive finite numbers, got {f.tolist()}")
-    per_axis = np.asarray(fwhm_to_sigma(f), dtype=float)
-    sigma = float(np.exp(np.mean(np.log(per_axis))))
-    return sigma, tuple(float(v) for v in per_axis / sigma)
-
-
-def _check_bandwidth(sigma, fwhm, fwhm_xyz, to_fwhm):
-    """Exactly one of ``sigma``, ``fwhm``, ``fwhm_xyz``, ``to_fwhm``."""
-    given = [name for name, v in (("sigma", sigma), ("fwhm", fwhm), ("fwhm_xyz", fwhm_xyz), ("to_fwhm", to_fwhm))
-             if v is not None]
-    if not given:
-        raise InputDataError("give the bandwidth as sigma, fwhm, fwhm_xyz or to_fwhm")
-    if len(given) > 1:
-        raise InputDataError(f"give one bandwidth, not {' and '.join(given)}")
-
-
-def resolve_bandwidths(sigma=None, fwhm=None):
-    """The diffusion times from exactly one of ``sigma`` or ``fwhm``, one or several.
-
-    Parameters
-    ----------
-    sigma, fwhm : float or sequence of float
-        Diffusion times (length^2) or full widths at half maximum (length),
-        positive, finite and distinct.
-
-    Returns
-    -------
-    sigmas : tuple of float
-        In the order given.
-    scalar : bool
-        Whether one number (not a sequence) was given.
-    """
-    if sigma is None and fwhm is None:
-        raise InputDataError("give the bandwidth as sigma or fwhm")
-    if sigma is not None and fwhm is not None:
-        raise InputDataError("give sigma or fwhm, not both")
-    name = "sigma" if sigma is not None else "fwhm"
-    values, scalar = check_sigmas(sigma if sigma is not None else fwhm, name=name)
-    unique, counts = np.unique(values, return_counts=True)
-    if np.any(counts > 1):
-        raise InputDataError(f"{name} {unique[counts > 1][0]:g} is given more than once; give distinct bandwidths")
-    sigmas = values if sigma is not None else np.asarray(fwhm_to_sigma(values), dtype=float)
-    return tuple(float(v) for v in sigmas), scalar
 
 
 def _check_nan(nan) -> str:
@@ -494,7 +403,7 @@ def smooth_image(
         vertices, shape ``(n_vertices, T)``.
     """
     img = _check_image(img)
-    _check_bandwidth(sigma, fwhm, fwhm_xyz, to_fwhm)
+    check_bandwidth(sigma, fwhm, fwhm_xyz, to_fwhm)
     if to_fwhm is not None:
         target = float(check_sigma(to_fwhm, what="smooth_image (to_fwhm)"))
         if method == "spectral" or n_eigs is not None:
@@ -635,7 +544,7 @@ class ImageSmoother:
             self.sigmas, scalar = resolve_bandwidths(sigma, fwhm)
             self.sigma = self.sigmas[0] if scalar else self.sigmas
         else:
-            _check_bandwidth(sigma, fwhm, fwhm_xyz, None)
+            check_bandwidth(sigma, fwhm, fwhm_xyz, None)
             if domain != "voxel":
                 raise InputDataError("fwhm_xyz (anisotropic smoothing) needs domain='voxel'")
         bc = check_bc(bc)

@@ -24,7 +24,7 @@ import numpy as np
 
 from .domains import Domain
 from .errors import InputDataError
-from .image import resolve_sigma
+from .bandwidth import resolve_sigma
 from .smoothing import SmoothingInfo, heat_kernel_smooth
 
 __all__ = ["smooth_surface", "SurfaceSmoothingInfo", "roi_vertex_mask", "NAN_POLICIES"]

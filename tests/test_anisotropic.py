@@ -20,7 +20,7 @@ from scipy import ndimage, special
 
 import hksmooth
 from hksmooth.errors import DomainError, InputDataError
-from hksmooth.image import resolve_fwhm_xyz
+from hksmooth.bandwidth import resolve_fwhm_xyz
 from hksmooth.io import load_nifti
 from clihelpers import in_tmp_cwd  # noqa: F401 (autouse: outputs stay in tmp_path)
 from clihelpers import run_cli

@@ -36,7 +36,8 @@ from .._version import __version__
 from ..domains import Domain
 from ..errors import HKSmoothError, InputDataError
 from ..heat import sigma_to_fwhm
-from ..image import ImageSmoother, resolve_sigma, smooth_image
+from ..bandwidth import resolve_sigma
+from ..image import ImageSmoother, smooth_image
 from ..io import (
     InputFileError,
     OutputFileError,
