@@ -22,6 +22,8 @@ from hksmooth.io import check_output_path, load_surface
 from hksmooth.cifti import cifti_structure_name
 from hksmooth.io.cifti import cifti_output_name, cifti_suffix, load_cifti, save_cifti
 
+from hksmooth.validation import NAN_POLICIES
+
 from .main import EXIT_OK, UsageError, add_method_arguments, lumped_from_args, positive_float, register_subcommand
 from .surface import build_domain
 
@@ -67,6 +69,9 @@ def build(p):
     p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help="surface operators (default cotan)")
     p.add_argument("--connectivity", type=int, choices=(6, 18, 26), default=6,
                    help="voxel neighbours of the volume structures (default 6)")
+    p.add_argument("--nan", choices=NAN_POLICIES, default="error",
+                   help="NaN/Inf in a smoothed structure: an error (default), or 'exclude': those grayordinates "
+                   "are left out of the domain (holes with the boundary condition) and stay NaN")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     p.add_argument("-v", "--verbose", action="count", default=0, help="show stage timings (-vv: debug)")
 
@@ -98,7 +103,7 @@ def run(args) -> int:
             result, infos = smooth_cifti(
                 img, surfaces, sigma, unsmoothed=args.unsmoothed, method=args.method, bc=args.bc,
                 lumped=lumped_from_args(args), tol=args.tol, n_eigs=args.n_eigs, laplacian=args.laplacian,
-                connectivity=args.connectivity, return_info=True,
+                connectivity=args.connectivity, nan=args.nan, return_info=True,
             )
     except HKSmoothError as exc:
         msg = str(exc)

@@ -28,6 +28,7 @@ from .bandwidth import resolve_sigma
 from .io.cifti import cifti_like
 from .smoothing import SmoothingInfo, heat_kernel_smooth
 from .surface import smooth_surface
+from .validation import check_nan
 
 __all__ = ["smooth_cifti", "StructureSmoothing", "cifti_structure_name"]
 
@@ -127,9 +128,14 @@ def _smooth_volume_structures(volume_structures, data, affine, sigma, *, connect
         where = tuple(local[start : start + len(vox)].T)
         if np.any(labels[where]):
             raise InputDataError("two volume structures of the CIFTI file share a voxel")
-        labels[where] = k
+        # non-finite grayordinates (nan='exclude'; 'error' refused them already) are not in the domain
+        labels[where] = np.where(np.isfinite(data[:, slc]).all(axis=0), k, 0)
         volume[where] = data[:, slc].T
         start += len(vox)
+    n_bad = int(np.count_nonzero(mask & (labels == 0)))
+    if n_bad:
+        logger.warning("nan='exclude': %d NaN/Inf voxels of the volume structures left out of the domain", n_bad)
+    mask = labels > 0
     domain = Domain.from_mask(mask, affine=box_affine, connectivity=connectivity, labels=labels)
     smoothed, info = heat_kernel_smooth(domain.from_volume(volume), domain, sigma, return_info=True, **options)
     volume[mask] = domain.to_mask_values(smoothed)
@@ -144,7 +150,7 @@ def _smooth_volume_structures(volume_structures, data, affine, sigma, *, connect
 
 def smooth_cifti(img, surfaces=None, sigma=None, *, fwhm=None, unsmoothed=(), method: str = "auto",
                  bc: str = "neumann", lumped=None, tol: float = 1e-6, n_eigs=None, laplacian: str = "cotan",
-                 connectivity: int = 6, return_info: bool = False):
+                 connectivity: int = 6, nan: str = "error", return_info: bool = False):
     """Heat-kernel smoothing of a dense CIFTI-2 image, each brain structure on its own domain.
 
     Parameters
@@ -176,6 +182,12 @@ def smooth_cifti(img, surfaces=None, sigma=None, *, fwhm=None, unsmoothed=(), me
         Operators of the surfaces given as ``(vertices, faces)``.
     connectivity : {6, 18, 26}
         Voxel neighbours of the volume structures.
+    nan : {'error', 'exclude'}
+        NaN or Inf in a smoothed structure: an error, or (``'exclude'``) the
+        grayordinates non-finite in any map are left out of their structure's
+        domain (holes with the boundary condition, as
+        ``smooth_image(nan='exclude')`` and ``smooth_surface(nan='exclude')``)
+        and stay as they are in the output.
     return_info : bool
         Also return one :class:`StructureSmoothing` per structure.
 
@@ -225,10 +237,14 @@ def smooth_cifti(img, surfaces=None, sigma=None, *, fwhm=None, unsmoothed=(), me
     data = np.asarray(img.get_fdata(dtype=np.float64))  # (maps, grayordinates)
     # every check before any work: domains, then finiteness of what is smoothed
     domains = {name: _surface_domain(name, given[name], int(models.nvertices[name]), laplacian) for name in given}
+    check_nan(nan)
     for name, slc, _ in structures:
-        if name not in skip and not np.isfinite(data[:, slc]).all():
+        if nan == "error" and name not in skip and not np.isfinite(data[:, slc]).all():
             bad = int(np.flatnonzero(~np.isfinite(data[:, slc]).all(axis=0))[0])
-            raise InputDataError(f"{name}: NaN or Inf values (first: grayordinate {bad} of the structure)")
+            raise InputDataError(
+                f"{name}: NaN or Inf values (first: grayordinate {bad} of the structure); leave them out of the "
+                "domain with nan='exclude' (command line: --nan exclude)"
+            )
     out = data.copy()
     volume_smoothed = _smooth_volume_structures(
         [(name, slc, sub) for name, slc, sub in structures if name not in skip and name not in surface_names],
@@ -248,14 +264,15 @@ def smooth_cifti(img, surfaces=None, sigma=None, *, fwhm=None, unsmoothed=(), me
             domain = domains[name]
             full = np.zeros((domain.n_points, values.shape[1]))
             full[vertex] = values
-            result, sinfo = smooth_surface(full, domain, sigma, roi=vertex, method=method, bc=bc, lumped=lumped,
-                                           tol=tol, n_eigs=n_eigs, return_info=True)
+            result, sinfo = smooth_surface(full, domain, sigma, roi=vertex, nan=nan, method=method, bc=bc,
+                                           lumped=lumped, tol=tol, n_eigs=n_eigs, return_info=True)
             out[:, slc] = result[vertex].T
             infos.append(StructureSmoothing(name, "surface", n_cols, sinfo.n_smoothed, sinfo.smoothing))
         else:
             smoothed, info = volume_smoothed[name]
             out[:, slc] = smoothed.T
-            infos.append(StructureSmoothing(name, "volume", n_cols, n_cols, info))
+            n_ok = int(np.count_nonzero(np.isfinite(values).all(axis=1)))  # nan='exclude' left the rest out
+            infos.append(StructureSmoothing(name, "volume", n_cols, n_ok, info))
         logger.info("%s: %d grayordinates smoothed (%s)", name, infos[-1].n_smoothed, infos[-1].info.method)
     result = cifti_like(img, out)
     return (result, tuple(infos)) if return_info else result

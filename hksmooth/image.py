@@ -16,7 +16,7 @@ from .bandwidth import check_bandwidth, resolve_bandwidths, resolve_fwhm_xyz, re
 from .heat import sigma_to_fwhm
 from .analysis.variance import estimate_smoothness
 from .smoothing import HeatSmoother, choose_method
-from .validation import check_bc, check_lumped, check_method, check_sigma, check_tol, check_values
+from .validation import NAN_POLICIES, check_bc, check_lumped, check_method, check_nan, check_sigma, check_tol, check_values
 
 __all__ = [
     "smooth_image",
@@ -42,8 +42,6 @@ TO_FWHM_RTOL = 0.05
 TO_FWHM_DAMPING = 0.8
 #: ``to_fwhm``: most smoothing steps before giving up
 TO_FWHM_MAX_STEPS = 10
-#: what :func:`smooth_image` does with NaN or Inf voxels inside the domain
-NAN_POLICIES = ("error", "exclude")
 
 
 @dataclass(frozen=True)
@@ -105,12 +103,6 @@ class SmoothingReport:
         if self.domain != "voxel":
             text += f" domain={self.domain}"
         return text[:79]
-
-
-def _check_nan(nan) -> str:
-    if nan not in NAN_POLICIES:
-        raise InputDataError(f"nan must be 'error' or 'exclude', got {nan!r}")
-    return nan
 
 
 def _label_volume(labels, spatial_shape, affine) -> np.ndarray:
@@ -419,7 +411,7 @@ def smooth_image(
         raise InputDataError("fwhm_xyz (anisotropic smoothing) needs domain='voxel'")
     check_bc(bc), check_tol(tol), check_lumped(lumped)  # every option is checked before the data are read
     _check_options(method, n_eigs, domain)
-    _check_nan(nan)
+    check_nan(nan)
     if labels is not None and domain != "voxel":
         raise InputDataError("labels need the voxel domain (domain='voxel')")
     data = np.asanyarray(img.dataobj)

@@ -26,13 +26,12 @@ from .domains import Domain
 from .errors import InputDataError
 from .bandwidth import resolve_sigma
 from .smoothing import SmoothingInfo, heat_kernel_smooth
+from .validation import NAN_POLICIES, check_nan
 
 __all__ = ["smooth_surface", "SurfaceSmoothingInfo", "roi_vertex_mask", "NAN_POLICIES"]
 
 logger = logging.getLogger(__name__)
 
-#: what ``smooth_surface`` does with NaN / Inf values
-NAN_POLICIES = ("error", "exclude")
 
 
 @dataclass(frozen=True)
@@ -241,8 +240,7 @@ def smooth_surface(values, domain, sigma=None, *, fwhm=None, roi=None, nan: str 
         An ROI whose sub-surface has no triangle, or is not a manifold.
     """
     sigma = resolve_sigma(sigma, fwhm)
-    if nan not in NAN_POLICIES:
-        raise InputDataError(f"nan must be one of {', '.join(map(repr, NAN_POLICIES))}, got {nan!r}")
+    check_nan(nan)
     if not isinstance(domain, Domain):
         raise InputDataError(f"domain must be a hksmooth.Domain, got {type(domain).__name__}")
     n = domain.n_points

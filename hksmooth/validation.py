@@ -84,6 +84,18 @@ def check_sigma(sigma, *, allow_zero: bool = False, what: str = "this function")
     return float(s[0])
 
 
+#: what smoothing does with NaN / Inf values inside the domain: refuse them, or leave
+#: their points out of the domain (holes with the boundary condition; images, surfaces, CIFTI)
+NAN_POLICIES = ("error", "exclude")
+
+
+def check_nan(nan) -> str:
+    """A NaN policy, one of :data:`NAN_POLICIES`."""
+    if nan not in NAN_POLICIES:
+        raise InputDataError(f"nan must be one of {', '.join(map(repr, NAN_POLICIES))}, got {nan!r}")
+    return nan
+
+
 def check_tol(tol) -> float:
     """A tolerance in the open interval (0, 1)."""
     try:

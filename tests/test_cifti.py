@@ -72,28 +72,31 @@ def _parts(img):
     return {name: (slc, sub) for name, slc, sub in img.header.get_axis(1).iter_structures()}
 
 
-def _smooth_parts_alone(img, v, f):
-    """Reference: each structure smoothed alone by the existing surface and volume functions."""
+def _smooth_parts_alone(img, v, f, bad=None):
+    """Reference: each structure smoothed alone by the existing surface and volume functions
+    (``bad``: grayordinates left out of their structure's domain, kept as they are)."""
     data = np.asarray(img.get_fdata())
     ref = data.copy()
+    bad = np.zeros(data.shape[1], dtype=bool) if bad is None else bad
     dom = hksmooth.Domain.from_mesh(v, f)
     for name, (slc, sub) in _parts(img).items():
+        keep = ~bad[slc]
         if sub.surface_mask.all():
             mask = np.zeros(len(v), dtype=bool)
-            mask[sub.vertex] = True
+            mask[sub.vertex[keep]] = True
             patch, index = dom.submesh(mask)
             assert index.size == mask.sum()  # every vertex of the file is on a kept face here
             sm = hksmooth.heat_kernel_smooth(data[:, slc][:, np.searchsorted(sub.vertex, index)].T, patch, SIGMA,
                                              method="exact", tol=1e-9)
-            ref[:, slc] = sm[np.searchsorted(index, sub.vertex)].T
+            ref[:, slc.start + np.flatnonzero(keep)] = sm[np.searchsorted(index, sub.vertex[keep])].T
         else:
             vol = np.zeros(GRID + (2,), dtype=np.float32)
-            vol[tuple(sub.voxel.T)] = data[:, slc].T
+            vol[tuple(sub.voxel[keep].T)] = data[:, slc][:, keep].T
             mask = np.zeros(GRID, dtype=np.uint8)
-            mask[tuple(sub.voxel.T)] = 1
+            mask[tuple(sub.voxel[keep].T)] = 1
             out = hksmooth.smooth_image(nib.Nifti1Image(vol, AFFINE), mask=nib.Nifti1Image(mask, AFFINE),
                                         sigma=SIGMA, method="exact", tol=1e-9)
-            ref[:, slc] = np.asarray(out.dataobj)[tuple(sub.voxel.T)].T
+            ref[:, slc.start + np.flatnonzero(keep)] = np.asarray(out.dataobj)[tuple(sub.voxel[keep].T)].T
     return ref
 
 
@@ -233,3 +236,43 @@ def test_library_errors(cifti):
     bad = cifti2.Cifti2Image(data.astype(np.float32), header=src.header, nifti_header=src.nifti_header)
     with pytest.raises(hksmooth.InputDataError, match="THALAMUS_RIGHT: NaN or Inf"):
         hksmooth.smooth_cifti(bad, {"left": (v, f), "right": (v, f)}, SIGMA)
+
+
+def test_nan_exclude_leaves_nonfinite_grayordinates_out_of_their_structure(cifti, tmp_path, capsys):
+    """--nan exclude: NaN/Inf grayordinates (two far-apart vertices of each cortex, two voxels
+    of one thalamus) are holes of their structure's domain and stay as they are; every other
+    grayordinate equals each part smoothed alone without them.  The default refuses them and
+    names the option."""
+    path, lh, rh, v, f = cifti
+    src = nib.load(str(path))
+    data = np.asarray(src.get_fdata(), dtype=np.float32)
+    bad = np.zeros(data.shape[1], dtype=bool)
+    for name, (slc, sub) in _parts(src).items():
+        if sub.surface_mask.all():
+            x = v[sub.vertex, 0]
+            bad[slc.start + np.argmin(x)] = bad[slc.start + np.argmax(x)] = True
+        elif name.endswith("THALAMUS_LEFT"):
+            bad[slc.start + 3] = bad[slc.start + 17] = True
+    data[0, bad] = np.nan
+    data[1, np.flatnonzero(bad)[0]] = np.inf  # non-finite in one map is enough
+    holes = cifti2.Cifti2Image(data, src.header)
+    holes.nifti_header.set_intent("ConnDenseScalar")
+    hpath = tmp_path / "holes.dscalar.nii"
+    holes.to_filename(str(hpath))
+    code, _, err = _run(["cifti", hpath, "--fwhm", FWHM, "--left", lh, "--right", rh, "-o", tmp_path / "x.dscalar.nii"],
+                        capsys)
+    assert code == 2 and "--nan exclude" in err
+    out = tmp_path / "out.dscalar.nii"
+    code, _, err = _run(["cifti", hpath, "--fwhm", FWHM, "--left", lh, "--right", rh, "--nan", "exclude",
+                         "--method", "exact", "--tol", "1e-9", "-o", out], capsys)
+    assert code == 0, err
+    got = np.asarray(nib.load(str(out)).get_fdata())
+    np.testing.assert_array_equal(got[:, bad], data[:, bad])  # NaN stays NaN, Inf stays Inf
+    ref = _smooth_parts_alone(nib.load(str(hpath)), v, f, bad=bad)
+    np.testing.assert_allclose(got[:, ~bad], ref[:, ~bad], rtol=0, atol=ATOL)
+    assert np.isfinite(got[:, ~bad]).all()
+    # the holes matter: smoothing with the non-finite values as zeros gives other numbers next to them
+    zeros = np.where(np.isfinite(data), data, 0).astype(np.float32)
+    filled = hksmooth.smooth_cifti(cifti2.Cifti2Image(zeros, src.header), {"left": (v, f), "right": (v, f)}, SIGMA,
+                                   method="exact", tol=1e-9)
+    assert np.max(np.abs(np.asarray(filled.get_fdata())[:, ~bad] - got[:, ~bad])) > 0.05
