@@ -139,7 +139,7 @@ def test_error_is_the_default_and_names_the_option():
         with pytest.raises(InputDataError, match=r"nan='exclude'") as info:
             smooth_image(img, mask=m, sigma=1.0, **kwargs)
         assert f"{int(holes.sum())} voxels" in str(info.value)
-    with pytest.raises(InputDataError, match="'error' or 'exclude'"):
+    with pytest.raises(InputDataError, match="nan must be one of 'error', 'exclude'"):
         smooth_image(img, mask=m, sigma=1.0, nan="ignore")
     with pytest.raises(InputDataError, match="nothing is left"):
         smooth_image(nib.Nifti1Image(np.full(m.shape, np.nan, np.float32), AFFINE), mask=m, sigma=1.0,
