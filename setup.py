@@ -1,9 +1,14 @@
-"""Build of the optional compiled kernel; everything else is in pyproject.toml.
+"""Build of the optional compiled kernels; everything else is in pyproject.toml.
 
 ``hksmooth.solvers.cstencil`` is one fused step of the voxel-stencil heat
 operator (plain C, the CPython API only, no NumPy headers).  It is optional:
 without a C compiler the build goes on and hksmooth uses its NumPy
 implementation of the same step (``hksmooth.solvers.operators``).
+
+``hksmooth.analysis.ctfce`` is the exact incremental (union-find) TFCE
+(plain C, the CPython buffer API only), optional in the same way: without it
+hksmooth uses the scipy ``connected_components`` implementation
+(``hksmooth.analysis.tfce``).
 """
 
 from setuptools import Extension, setup
@@ -15,6 +20,12 @@ setup(
             ["hksmooth/solvers/cstencil.c"],
             extra_compile_args=["-O3"],
             optional=True,
-        )
+        ),
+        Extension(
+            "hksmooth.analysis.ctfce",
+            ["hksmooth/analysis/ctfce.c"],
+            extra_compile_args=["-O3"],
+            optional=True,
+        ),
     ]
 )

@@ -24,18 +24,37 @@ surfaces (``E = 1, H = 2``): ``E`` is the domain's
 randomise); the discretisation error of a point's score is at most about
 ``e^E s(p)^H dh``.  Only positive values are enhanced; a two-sided score is
 ``TFCE(s+) - TFCE(s-)`` with ``s- = max(-s, 0)`` (:meth:`TFCE.signed`).
+
+Two implementations compute the same sums.  Where the C extension
+:mod:`hksmooth.analysis.ctfce` is built (``setup.py``, optional), a map is
+one exact incremental pass: the points enter a union-find over the graph's
+edges level by level from the top, every root's cluster adds
+``e^E h_k^H dh`` at each threshold, and the sums live on the nodes of the
+component tree (so that a point's score is a sum of non-negative terms, no
+differences of running sums); cost ``O(n log n + K * #clusters)``.  Measured
+on the 2 mm MNI152 brain mask (228k voxels, 6-connected, two-sided): about
+60 times faster than the scipy implementation (``benchmarks/bench_tfce_speed.py``).
+The scipy implementation (one ``connected_components`` call on the stacked
+graph of all thresholds) is the fallback and the reference
+(``tests/test_ctfce.py``); :attr:`TFCE.implementation` says which one runs.
 """
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from ..errors import InputDataError
+
+try:  # the exact incremental TFCE in C (setup.py builds it when a compiler is there); scipy otherwise
+    from . import ctfce
+except ImportError:  # pragma: no cover - depends on the build
+    ctfce = None
 
 __all__ = ["TFCE", "tfce", "EXTENTS"]
 
@@ -77,6 +96,9 @@ class TFCE:
         Threshold step; None: ``max(s) / n_steps`` of each map.
     n_steps : int
         Thresholds up to the maximum when ``dh`` is None.
+    use_compiled : bool
+        Use the compiled union-find TFCE where it is built (``False``: the
+        scipy implementation, the reference it is tested against).
     """
 
     p: np.ndarray
@@ -86,9 +108,11 @@ class TFCE:
     H: float = 2.0
     dh: float | None = None
     n_steps: int = 100
+    use_compiled: bool = True
 
     @classmethod
-    def from_domain(cls, domain, *, E=None, H=2.0, dh=None, n_steps=100, extent="mass") -> "TFCE":
+    def from_domain(cls, domain, *, E=None, H=2.0, dh=None, n_steps=100, extent="mass",
+                    use_compiled=True) -> "TFCE":
         """TFCE on a domain's neighbour graph.
 
         Parameters
@@ -107,6 +131,9 @@ class TFCE:
         extent : {'mass', 'count'}
             Extent of a cluster: the sum of its points' (lumped) masses, or
             their number.
+        use_compiled : bool
+            The compiled union-find implementation where it is built (default);
+            ``False``: the scipy implementation (same results to rounding).
 
         Returns
         -------
@@ -117,11 +144,12 @@ class TFCE:
         A = sp.triu(domain.adjacency(), k=1).tocoo()
         weights = np.asarray(domain.point_masses, dtype=float) if extent == "mass" else np.ones(domain.n_points)
         return cls.from_edges(A.row, A.col, weights, E=domain.tfce_extent_exponent if E is None else E, H=H, dh=dh,
-                              n_steps=n_steps)
+                              n_steps=n_steps, use_compiled=use_compiled)
 
     @classmethod
-    def from_edges(cls, p, q, weights, *, E=0.5, H=2.0, dh=None, n_steps=100) -> "TFCE":
-        """TFCE on an explicit graph: edges ``(p[i], q[i])`` and point extents ``weights (n,)``."""
+    def from_edges(cls, p, q, weights, *, E=0.5, H=2.0, dh=None, n_steps=100, use_compiled=True) -> "TFCE":
+        """TFCE on an explicit graph: edges ``(p[i], q[i])`` and point extents ``weights (n,)``
+        (the other options as in :meth:`from_domain`)."""
         w = np.asarray(weights, dtype=float).ravel()
         if w.size == 0 or not np.all(np.isfinite(w)) or np.any(w <= 0):
             raise InputDataError("TFCE point extents must be positive and finite")
@@ -142,11 +170,29 @@ class TFCE:
             H=_positive_number(H, "TFCE H", allow_zero=True),
             dh=None if dh is None else _positive_number(dh, "TFCE dh"),
             n_steps=int(n_steps),
+            use_compiled=bool(use_compiled),
         )
 
     @property
     def n_points(self) -> int:
         return int(self.weights.size)
+
+    @property
+    def implementation(self) -> str:
+        """``'compiled'`` (the union-find TFCE in C) or ``'scipy'`` (``connected_components``)."""
+        usable = ctfce is not None and self.n_points < 2**31 - 1 and 2 * self.p.size < 2**62
+        return "compiled" if self.use_compiled and usable else "scipy"
+
+    @cached_property
+    def neighbours(self) -> tuple[np.ndarray, np.ndarray]:
+        """The graph in CSR form, both directions: ``indptr`` (int64, n + 1) and ``indices`` (int32)."""
+        n = self.n_points
+        src = np.concatenate([self.p, self.q])
+        dst = np.concatenate([self.q, self.p])
+        order = np.argsort(src, kind="stable")
+        indptr = np.zeros(n + 1, dtype=np.int64)
+        np.cumsum(np.bincount(src, minlength=n), out=indptr[1:])
+        return indptr, np.ascontiguousarray(dst[order], dtype=np.int32)
 
     def _check(self, stats):
         S = np.asarray(stats, dtype=float)
@@ -172,9 +218,15 @@ class TFCE:
             Non-negative; 0 where the statistic is below the first threshold ``dh``.
         """
         S, one = self._check(stats)
-        out = np.zeros_like(S)
         dh = self.steps(S)
         L = self._levels(S, dh)
+        if self.implementation == "compiled":
+            out = np.empty(S.shape)
+            indptr, indices = self.neighbours
+            ctfce.positive(np.ascontiguousarray(L), indptr, indices, np.ascontiguousarray(self.weights),
+                           self.E, self.H, np.ascontiguousarray(dh, dtype=float), out, S.shape[0], self.n_points)
+            return out[0] if one else out
+        out = np.zeros_like(S)
         nodes = L.sum(axis=1)
         # chunks of maps whose (point, threshold) nodes fit in one graph search
         start, b = 0, S.shape[0]
