@@ -33,146 +33,178 @@
 #include <stdlib.h>
 #include <string.h>
 
+/* the points of a level are known in advance: fetch their memory ahead (their positions are random) */
+#if defined(__GNUC__) || defined(__clang__)
+#define PREFETCH(addr) __builtin_prefetch(addr)
+#else
+#define PREFETCH(addr) ((void)0)
+#endif
+#define AHEAD 16
+
+/* what a union-find root holds (read together on a union) */
 typedef struct {
-    int64_t *parent;   /* union-find parent (n), -1: not yet added */
-    double *size;      /* extent of a root's cluster (n) */
-    int64_t *node;     /* tree node of a root's cluster (n), -1: none yet */
-    int64_t *stamp;    /* level at which a root's node was made (n) */
-    int64_t *roots;    /* current roots (n) */
-    int64_t *order;    /* points by level, descending (n) */
+    int32_t node;   /* tree node of a root's cluster, -1: none yet */
+    int32_t stamp;  /* level at which a root's node was made */
+    double size;    /* extent of a root's cluster */
+} point_t;
+
+typedef struct {
+    int32_t *parent;   /* union-find parent (n); the hot array of the finds, kept small */
+    int32_t *lev;      /* the map's levels as int32 (n): a point is present at level k when lev >= k */
+    point_t *pt;       /* (n) */
+    int32_t *roots;    /* current roots (n) */
+    int32_t *order;    /* points by level, descending (n) */
     int64_t *start;    /* first position of each level in order (K + 2) */
-    int64_t *tparent;  /* tree node parent (2 n), -1: a root of the tree */
+    int32_t *tparent;  /* tree node parent (2 n), -1: a root of the tree */
     double *tval;      /* tree node value, then cumulative score (2 n) */
     double *tpow;      /* e^E of the tree node (2 n) */
-    int64_t *pnode;    /* tree node of each point (n) */
-    int64_t *path;     /* a path up the tree (2 n) */
+    int32_t *pnode;    /* tree node of each point (n) */
+    int32_t *path;     /* a path up the tree (2 n) */
     char *done;        /* tree node's cumulative sum is final (2 n) */
 } work_t;
 
-static inline int64_t find(int64_t *parent, int64_t x)
+static inline int32_t find(int32_t *parent, int32_t x)
 {
     while (parent[x] != x) {
-        parent[x] = parent[parent[x]];
-        x = parent[x];
+        const int32_t g = parent[parent[x]];
+        parent[x] = g;
+        x = g;
     }
     return x;
 }
 
-/* a new tree node for root r at level k (once per level), child of r's previous node */
-static inline void touch(work_t *w, int64_t r, int64_t k, int64_t *n_nodes)
+/* a new tree node for root r at level k (once per level), parent of r's previous node */
+static inline void touch(work_t *w, int32_t r, int32_t k, int32_t *n_nodes)
 {
-    if (w->stamp[r] == k) return;
-    const int64_t t = (*n_nodes)++;
+    point_t *P = &w->pt[r];
+    if (P->stamp == k) return;
+    const int32_t t = (*n_nodes)++;
     w->tparent[t] = -1;
     w->tval[t] = 0.0;
-    if (w->node[r] >= 0) w->tparent[w->node[r]] = t;
-    w->node[r] = t;
-    w->stamp[r] = k;
+    if (P->node >= 0) w->tparent[P->node] = t;
+    P->node = t;
+    P->stamp = k;
 }
 
-/* one map: levels L (n), out (n); returns -1 on a level beyond kmax */
-static int tfce_map(work_t *w, const int64_t *L, const int64_t *indptr, const int32_t *indices, const double *wt,
-                    int64_t n, double E, double H, double dh, int64_t kmax, double *out)
+/* one map: levels L (n, each in 0 .. kmax), out (n) */
+static void tfce_map(work_t *w, const int64_t *L, const int64_t *indptr, const int32_t *indices, const double *wt,
+                     int32_t n, double E, double H, double dh, double *out)
 {
-    int64_t K = 0;
-    for (int64_t p = 0; p < n; p++) {
-        if (L[p] > kmax || L[p] < 0) return -1;
-        if (L[p] > K) K = L[p];
-    }
+    int32_t K = 0;
+    for (int32_t p = 0; p < n; p++)
+        if (L[p] > K) K = (int32_t)L[p];
     if (K == 0) {
         memset(out, 0, (size_t)n * sizeof(double));
-        return 0;
+        return;
     }
-    /* counting sort of the points with L >= 1 by level, descending: level k occupies start[k] .. start[k - 1] */
+    /* counting sort of the points with L >= 1 by level, descending, in index order within a level:
+       level k occupies order[start[k] .. start[k - 1]) */
     int64_t *start = w->start;
-    for (int64_t k = 0; k <= K + 1; k++) start[k] = 0;
-    for (int64_t p = 0; p < n; p++)
+    for (int32_t k = 0; k <= K + 1; k++) start[k] = 0;
+    for (int32_t p = 0; p < n; p++)
         if (L[p] > 0) start[L[p]]++;
     int64_t pos = 0;
-    for (int64_t k = K; k >= 1; k--) {
+    for (int32_t k = K; k >= 1; k--) {
         const int64_t c = start[k];
         start[k] = pos;
         pos += c;
     }
     start[0] = pos;
-    for (int64_t p = 0; p < n; p++) {
-        w->parent[p] = -1;
-        w->node[p] = -1;
-        w->stamp[p] = 0;
-    }
-    /* place the points: start[k] is advanced while filling, then restored */
-    for (int64_t p = 0; p < n; p++)
+    for (int32_t p = 0; p < n; p++)
         if (L[p] > 0) w->order[start[L[p]]++] = p;
-    /* after filling, start[k] is the end of level k = the start of level k - 1; shift back */
-    for (int64_t k = 1; k <= K; k++) start[k] = (k < K) ? start[k + 1] : 0;
-    /* now level k occupies start[k] .. start[k - 1] (start[K] = 0, start[0] = count) */
+    /* start[k] is now the end of level k = the old start[k - 1]: shift back */
+    for (int32_t k = 1; k <= K; k++) start[k] = k < K ? start[k + 1] : 0;
+    point_t *pt = w->pt;
+    int32_t *parent = w->parent, *lev = w->lev;
+    for (int32_t p = 0; p < n; p++) lev[p] = (int32_t)L[p];
 
-    int64_t n_roots = 0, n_nodes = 0;
-    for (int64_t k = K; k >= 1; k--) {
+    int32_t n_roots = 0, n_nodes = 0;
+    for (int32_t k = K; k >= 1; k--) {
         const int64_t a = start[k], b = start[k - 1];
         /* add the points of level k, join them to present neighbours */
         for (int64_t i = a; i < b; i++) {
-            const int64_t p = w->order[i];
-            w->parent[p] = p;
-            w->size[p] = wt[p];
+            if (i + AHEAD < b) {
+                const int32_t f = w->order[i + AHEAD];
+                PREFETCH(&parent[f]);
+                PREFETCH(&pt[f]);
+                PREFETCH(&wt[f]);
+                PREFETCH(&indptr[f]);
+            }
+            const int32_t p = w->order[i];
+            parent[p] = p;
+            pt[p].node = -1;
+            pt[p].stamp = 0;
+            pt[p].size = wt[p];
             w->roots[n_roots++] = p;
         }
         for (int64_t i = a; i < b; i++) {
-            const int64_t p = w->order[i];
-            for (int64_t e = indptr[p]; e < indptr[p + 1]; e++) {
-                const int64_t q = indices[e];
-                if (w->parent[q] < 0) continue;
-                int64_t rp = find(w->parent, p), rq = find(w->parent, q);
-                if (rp == rq) continue;
-                if (w->size[rp] < w->size[rq] || (w->size[rp] == w->size[rq] && rp > rq)) {
-                    const int64_t t = rp;
-                    rp = rq;
-                    rq = t;
+            if (i + AHEAD < b) PREFETCH(&indices[indptr[w->order[i + AHEAD]]]);
+            if (i + AHEAD / 2 < b) { /* its row is there by now: fetch its neighbours */
+                const int32_t f = w->order[i + AHEAD / 2];
+                for (int64_t e = indptr[f]; e < indptr[f + 1]; e++) {
+                    PREFETCH(&lev[indices[e]]);
+                    PREFETCH(&parent[indices[e]]);
                 }
-                /* rq goes under rp: both clusters end here; rp's cluster gets a node at level k */
-                touch(w, rp, k, &n_nodes);
-                if (w->node[rq] >= 0 && w->node[rq] != w->node[rp]) w->tparent[w->node[rq]] = w->node[rp];
-                w->parent[rq] = rp;
-                w->size[rp] += w->size[rq];
+            }
+            const int32_t p = w->order[i];
+            int32_t rp = find(parent, p);
+            for (int64_t e = indptr[p]; e < indptr[p + 1]; e++) {
+                const int32_t q = indices[e];
+                /* present, and not a point of this level still to come (that one takes the edge) */
+                const int32_t lq = lev[q];
+                if (lq < k || (lq == k && q > p)) continue;
+                int32_t rq = find(parent, q);
+                if (rp == rq) continue;
+                int32_t big = rp, small = rq;
+                if (pt[rp].size < pt[rq].size || (pt[rp].size == pt[rq].size && rp > rq)) {
+                    big = rq;
+                    small = rp;
+                }
+                /* small goes under big: both clusters end here; big's cluster gets a node at level k */
+                touch(w, big, k, &n_nodes);
+                if (pt[small].node >= 0) w->tparent[pt[small].node] = pt[big].node;
+                parent[small] = big;
+                pt[big].size += pt[small].size;
+                rp = big;
             }
         }
-        for (int64_t i = a; i < b; i++) touch(w, find(w->parent, w->order[i]), k, &n_nodes);
+        for (int64_t i = a; i < b; i++) touch(w, find(parent, w->order[i]), k, &n_nodes);
         /* drop the absorbed roots; e^E of every node made at this level */
-        int64_t m = 0;
-        for (int64_t i = 0; i < n_roots; i++) {
-            const int64_t r = w->roots[i];
-            if (w->parent[r] != r) continue;
+        int32_t m = 0;
+        for (int32_t i = 0; i < n_roots; i++) {
+            const int32_t r = w->roots[i];
+            if (parent[r] != r) continue;
             w->roots[m++] = r;
-            if (w->stamp[r] == k) w->tpow[w->node[r]] = pow(w->size[r], E);
+            if (pt[r].stamp == k) w->tpow[pt[r].node] = pow(pt[r].size, E);
         }
         n_roots = m;
+        /* every cluster of {L >= k} adds e^E h_k^H dh, the term of the scipy implementation */
         const double hH = pow((double)k * dh, H);
-        for (int64_t i = 0; i < n_roots; i++) {
-            const int64_t t = w->node[w->roots[i]];
+        for (int32_t i = 0; i < n_roots; i++) {
+            const int32_t t = pt[w->roots[i]].node;
             w->tval[t] += w->tpow[t] * hH * dh;
         }
-        for (int64_t i = a; i < b; i++) w->pnode[w->order[i]] = w->node[find(w->parent, w->order[i])];
+        for (int64_t i = a; i < b; i++) w->pnode[w->order[i]] = pt[find(parent, w->order[i])].node;
     }
     /* cumulative sums from the tree's roots down (a node made at level k may be the parent of one made
        later at the same level: walk up to a finished node, then add down the path) */
     char *done = w->done;
     memset(done, 0, (size_t)n_nodes);
-    for (int64_t t = 0; t < n_nodes; t++) {
-        int64_t depth = 0, x = t;
+    for (int32_t t = 0; t < n_nodes; t++) {
+        int32_t depth = 0, x = t;
         while (x >= 0 && !done[x]) {
             w->path[depth++] = x;
             x = w->tparent[x];
         }
         double base = x >= 0 ? w->tval[x] : 0.0;
         while (depth > 0) {
-            const int64_t y = w->path[--depth];
+            const int32_t y = w->path[--depth];
             w->tval[y] += base;
             done[y] = 1;
             base = w->tval[y];
         }
     }
-    for (int64_t p = 0; p < n; p++) out[p] = L[p] > 0 ? w->tval[w->pnode[p]] : 0.0;
-    return 0;
+    for (int32_t p = 0; p < n; p++) out[p] = L[p] > 0 ? w->tval[w->pnode[p]] : 0.0;
 }
 
 /* a contiguous buffer of the expected item size and at least n items */
@@ -195,8 +227,8 @@ static PyObject *py_positive(PyObject *self, PyObject *args)
     Py_ssize_t b, n;
     double E, H;
     if (!PyArg_ParseTuple(args, "OOOOddOOnn", &oL, &oip, &oix, &ow, &E, &H, &odh, &oout, &b, &n)) return NULL;
-    if (b < 0 || n < 1) {
-        PyErr_SetString(PyExc_ValueError, "need b >= 0 maps of n >= 1 points");
+    if (b < 0 || n < 1 || n >= (1 << 30)) {
+        PyErr_SetString(PyExc_ValueError, "need b >= 0 maps of 1 <= n < 2^30 points");
         return NULL;
     }
     Py_buffer vb[6];
@@ -232,43 +264,44 @@ static PyObject *py_positive(PyObject *self, PyObject *args)
     double *out = vb[held++].buf;
 
     int64_t kmax = 0;
-    for (Py_ssize_t i = 0; i < b * n; i++)
+    for (Py_ssize_t i = 0; i < b * n; i++) {
+        if (L[i] < 0) {
+            PyErr_SetString(PyExc_ValueError, "levels must be non-negative");
+            goto done;
+        }
         if (L[i] > kmax) kmax = L[i];
-    w.parent = malloc((size_t)n * sizeof(int64_t));
-    w.size = malloc((size_t)n * sizeof(double));
-    w.node = malloc((size_t)n * sizeof(int64_t));
-    w.stamp = malloc((size_t)n * sizeof(int64_t));
-    w.roots = malloc((size_t)n * sizeof(int64_t));
-    w.order = malloc((size_t)n * sizeof(int64_t));
+    }
+    if (kmax >= INT32_MAX) {
+        PyErr_SetString(PyExc_ValueError, "too many thresholds (at most 2^31 - 2)");
+        goto done;
+    }
+    w.pt = malloc((size_t)n * sizeof(point_t));
+    w.parent = malloc((size_t)n * sizeof(int32_t));
+    w.lev = malloc((size_t)n * sizeof(int32_t));
+    w.roots = malloc((size_t)n * sizeof(int32_t));
+    w.order = malloc((size_t)n * sizeof(int32_t));
     w.start = malloc((size_t)(kmax + 2) * sizeof(int64_t));
-    w.tparent = malloc((size_t)(2 * n) * sizeof(int64_t));
+    w.tparent = malloc((size_t)(2 * n) * sizeof(int32_t));
     w.tval = malloc((size_t)(2 * n) * sizeof(double));
     w.tpow = malloc((size_t)(2 * n) * sizeof(double));
-    w.pnode = malloc((size_t)n * sizeof(int64_t));
-    w.path = malloc((size_t)(2 * n) * sizeof(int64_t));
+    w.pnode = malloc((size_t)n * sizeof(int32_t));
+    w.path = malloc((size_t)(2 * n) * sizeof(int32_t));
     w.done = malloc((size_t)(2 * n));
-    if (!w.parent || !w.size || !w.node || !w.stamp || !w.roots || !w.order || !w.start || !w.tparent || !w.tval ||
-        !w.tpow || !w.pnode || !w.path || !w.done) {
+    if (!w.pt || !w.parent || !w.lev || !w.roots || !w.order || !w.start || !w.tparent || !w.tval || !w.tpow || !w.pnode || !w.path ||
+        !w.done) {
         PyErr_NoMemory();
         goto done;
     }
-    int bad = 0;
     Py_BEGIN_ALLOW_THREADS
-    for (Py_ssize_t r = 0; r < b && !bad; r++) {
-        if (tfce_map(&w, L + r * n, ip, ix, wt, n, E, H, dh[r], kmax, out + r * n) < 0) bad = 1;
-    }
+    for (Py_ssize_t r = 0; r < b; r++)
+        tfce_map(&w, L + r * n, ip, ix, wt, (int32_t)n, E, H, dh[r], out + r * n);
     Py_END_ALLOW_THREADS
-    if (bad) {
-        PyErr_SetString(PyExc_ValueError, "levels must be non-negative");
-        goto done;
-    }
     result = Py_None;
     Py_INCREF(result);
 done:
+    free(w.pt);
     free(w.parent);
-    free(w.size);
-    free(w.node);
-    free(w.stamp);
+    free(w.lev);
     free(w.roots);
     free(w.order);
     free(w.start);
