@@ -7,61 +7,17 @@ plateau, and invariances of the definition.
 
 from __future__ import annotations
 
-import itertools
-from collections import deque
-
 import numpy as np
 import pytest
+from tfcehelpers import brute_tfce as _brute_tfce
+from tfcehelpers import grid_neighbours as _grid_neighbours
+from tfcehelpers import mesh_neighbours
 
 import hksmooth
 from hksmooth.analysis.tfce import TFCE, tfce
 from hksmooth.errors import InputDataError
 
 SEED = 20261215
-
-
-def _grid_neighbours(mask, connectivity):
-    """Explicit neighbour lists of a mask's voxels for 6/18/26 (3D) or 4/8 (2D) connectivity."""
-    idx = -np.ones(mask.shape, dtype=int)
-    idx[mask] = np.arange(int(mask.sum()))
-    order = {4: 1, 6: 1, 8: 2, 18: 2, 26: 3}[connectivity]  # max number of nonzero offset components
-    offsets = [o for o in itertools.product((-1, 0, 1), repeat=mask.ndim) if 0 < sum(map(abs, o)) <= order]
-    nbrs = [[] for _ in range(int(mask.sum()))]
-    for v in np.argwhere(mask):
-        for o in offsets:
-            w = v + np.array(o)
-            if np.all(w >= 0) and np.all(w < mask.shape) and mask[tuple(w)]:
-                nbrs[idx[tuple(v)]].append(idx[tuple(w)])
-    return nbrs
-
-
-def _brute_tfce(stat, nbrs, weights, E, H, dh):
-    """TFCE by a breadth-first search of {stat >= h} at every threshold h = k dh (k = 1, 2, ...)."""
-    n = len(stat)
-    out = np.zeros(n)
-    k = 1
-    eps = 1e-9 * dh  # the library's convention: s >= h - 1e-9 dh counts as above h
-    while k * dh <= max(stat) + eps:
-        h = k * dh
-        above = [s >= h - eps for s in stat]
-        seen = [False] * n
-        for start in range(n):
-            if not above[start] or seen[start]:
-                continue
-            comp, queue = [], deque([start])
-            seen[start] = True
-            while queue:
-                v = queue.popleft()
-                comp.append(v)
-                for w in nbrs[v]:
-                    if above[w] and not seen[w]:
-                        seen[w] = True
-                        queue.append(w)
-            ext = sum(weights[v] for v in comp)
-            for v in comp:
-                out[v] += ext**E * h**H * dh
-        k += 1
-    return out
 
 
 @pytest.mark.parametrize("connectivity", [6, 26])
@@ -93,12 +49,7 @@ def test_matches_a_brute_force_search_on_a_surface(rectangle_mesh):
     v, f = rectangle_mesh(2.0, 1.0, 12, 7)
     dom = hksmooth.Domain.from_mesh(v, f)
     assert dom.tfce_extent_exponent == 1.0
-    nbrs = [set() for _ in range(len(v))]
-    for a, b in itertools.combinations(range(3), 2):
-        for i, j in zip(f[:, a], f[:, b]):
-            nbrs[i].add(j)
-            nbrs[j].add(i)
-    nbrs = [sorted(s) for s in nbrs]
+    nbrs = mesh_neighbours(len(v), f)
     phase = rng.uniform(0, 2 * np.pi, (3, 1))
     smooth = np.sin(3 * v[:, 0] + phase) * np.cos(2 * v[:, 1]) + 0.3 * rng.standard_normal((3, len(v)))  # (3, n)
     got = tfce(smooth, dom, dh=0.01, H=1.5)

@@ -287,7 +287,7 @@ class TFCE:
         Le = np.minimum(L[ei], L[ej])
         keep = Le > 0
         ei, ej, Le = ei[keep], ej[keep], Le[keep]
-        k = np.arange(int(Le.sum()), dtype=idx) - np.repeat(np.concatenate([[0], np.cumsum(Le)[:-1]]).astype(idx), Le)
+        k = np.arange(int(Le.sum()), dtype=idx) - np.repeat((np.cumsum(Le) - Le).astype(idx), Le)  # (no edge: empty)
         src = np.repeat(offset[ei], Le) + k
         dst = np.repeat(offset[ej], Le) + k
         graph = sp.csr_matrix((np.ones(src.size, dtype=np.int8), (src, dst)), shape=(total, total))
