@@ -32,8 +32,10 @@ edges level by level from the top, every root's cluster adds
 ``e^E h_k^H dh`` at each threshold, and the sums live on the nodes of the
 component tree (so that a point's score is a sum of non-negative terms, no
 differences of running sums); cost ``O(n log n + K * #clusters)``.  Measured
-on the 2 mm MNI152 brain mask (228k voxels, 6-connected, two-sided): about
-60 times faster than the scipy implementation (``benchmarks/bench_tfce_speed.py``).
+on the 2 mm MNI152 brain mask (235k voxels, a smooth random field, two-sided,
+CPU time on a shared 2-core machine): 27 ms a map against 1.1 s with scipy
+(40x) 6-connected, 70 ms against 3.5 s 26-connected
+(``benchmarks/bench_tfce_speed.py``).
 The scipy implementation (one ``connected_components`` call on the stacked
 graph of all thresholds) is the fallback and the reference
 (``tests/test_ctfce.py``); :attr:`TFCE.implementation` says which one runs.
@@ -218,14 +220,18 @@ class TFCE:
             Non-negative; 0 where the statistic is below the first threshold ``dh``.
         """
         S, one = self._check(stats)
-        dh = self.steps(S)
+        out = self._positive(S)
+        return out[0] if one else out
+
+    def _positive(self, S):
+        """:meth:`positive` of checked maps ``S (b, n)``."""
+        dh = self._steps(S)
         L = self._levels(S, dh)
         if self.implementation == "compiled":
             out = np.empty(S.shape)
             indptr, indices = self.neighbours
-            ctfce.positive(np.ascontiguousarray(L), indptr, indices, np.ascontiguousarray(self.weights),
-                           self.E, self.H, np.ascontiguousarray(dh, dtype=float), out, S.shape[0], self.n_points)
-            return out[0] if one else out
+            ctfce.positive(L, indptr, indices, self.weights, self.E, self.H, dh, out, S.shape[0], self.n_points)
+            return out
         out = np.zeros_like(S)
         nodes = L.sum(axis=1)
         # chunks of maps whose (point, threshold) nodes fit in one graph search
@@ -237,12 +243,12 @@ class TFCE:
                 stop += 1
             out[start:stop] = self._positive_block(L[start:stop], dh[start:stop])
             start = stop
-        return out[0] if one else out
+        return out
 
     def signed(self, stats) -> np.ndarray:
         """Two-sided TFCE ``TFCE(s+) - TFCE(s-)``, shape of ``stats`` (the sign of the statistic)."""
         S, one = self._check(stats)
-        both = self.positive(np.vstack([S, -S]))
+        both = self._positive(np.vstack([S, -S]))
         out = both[: S.shape[0]] - both[S.shape[0]:]
         return out[0] if one else out
 
@@ -259,6 +265,9 @@ class TFCE:
     def steps(self, stats) -> np.ndarray:
         """Threshold step ``dh`` of each map, shape (b,) (``inf`` for a map with no positive value)."""
         S, _ = self._check(stats)
+        return self._steps(S)
+
+    def _steps(self, S):
         top = S.max(axis=1)
         if self.dh is not None:
             return np.where(top > 0, self.dh, np.inf)
