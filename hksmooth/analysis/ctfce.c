@@ -169,21 +169,19 @@ static void tfce_map(work_t *w, const int64_t *L, const int64_t *indptr, const i
             }
         }
         for (int64_t i = a; i < b; i++) touch(w, find(parent, w->order[i]), k, &n_nodes);
-        /* drop the absorbed roots; e^E of every node made at this level */
+        /* drop the absorbed roots; e^E of every node made at this level; every cluster of {L >= k}
+           adds e^E h_k^H dh, the term of the scipy implementation */
+        const double hH = pow((double)k * dh, H);
         int32_t m = 0;
         for (int32_t i = 0; i < n_roots; i++) {
             const int32_t r = w->roots[i];
             if (parent[r] != r) continue;
             w->roots[m++] = r;
-            if (pt[r].stamp == k) w->tpow[pt[r].node] = pow(pt[r].size, E);
-        }
-        n_roots = m;
-        /* every cluster of {L >= k} adds e^E h_k^H dh, the term of the scipy implementation */
-        const double hH = pow((double)k * dh, H);
-        for (int32_t i = 0; i < n_roots; i++) {
-            const int32_t t = pt[w->roots[i]].node;
+            const int32_t t = pt[r].node;
+            if (pt[r].stamp == k) w->tpow[t] = pow(pt[r].size, E);
             w->tval[t] += w->tpow[t] * hH * dh;
         }
+        n_roots = m;
         for (int64_t i = a; i < b; i++) w->pnode[w->order[i]] = pt[find(parent, w->order[i])].node;
     }
     /* cumulative sums from the tree's roots down (a node made at level k may be the parent of one made
