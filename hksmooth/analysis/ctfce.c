@@ -6,8 +6,8 @@
  * neighbour graph in CSR form (both directions) and the point extents w[p].
  * TFCE(p) = sum_{k = 1 .. L[p]} e(cluster(p, k))^E (k dh)^H dh.
  *
- * The points enter a union-find (union by size, path halving) level by level
- * from the highest level down: at level k every point with L[p] = k is added
+ * The points enter a union-find (union by extent, path halving) level by
+ * level from the highest level down (a counting sort of the integer levels): at level k every point with L[p] = k is added
  * and joined to its neighbours already present, so that the union-find roots
  * are the clusters of {L >= k}.  Instead of per-root accumulators with
  * "potentials" (differences of running sums, which cancel for a point that
@@ -19,12 +19,12 @@
  * per node: the extent is fixed while the node lives).  A point's score is
  * the sum of the node values from its node (its cluster at level L[p]) to the
  * tree's root: a sum of non-negative terms, accumulated from the root down in
- * one pass over the nodes.  Each
- * term e^E * (k dh)^H * dh is computed exactly as the scipy implementation
- * computes it, so the two differ only by the order of the additions.
+ * one pass over the nodes.  Each term e^E * (k dh)^H * dh is computed exactly
+ * as the scipy implementation computes it, so the two differ only by the
+ * order of the additions.
  *
- * Cost per map: O(n + m alpha(n)) for the union-find, O(K * roots) for the
- * levels, at most 2 n tree nodes.  Plain C and the CPython buffer API only.
+ * Cost per map: O(n + K) for the sort, O(m alpha(n)) for the union-find over
+ * the m edges, O(K * clusters) for the levels; at most 2 n tree nodes.  Plain C and the CPython buffer API only.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>

@@ -31,14 +31,16 @@ one exact incremental pass: the points enter a union-find over the graph's
 edges level by level from the top, every root's cluster adds
 ``e^E h_k^H dh`` at each threshold, and the sums live on the nodes of the
 component tree (so that a point's score is a sum of non-negative terms, no
-differences of running sums); cost ``O(n log n + K * #clusters)``.  Measured
-on the 2 mm MNI152 brain mask (235k voxels, a smooth random field, two-sided,
-CPU time on a shared 2-core machine): 27 ms a map against 1.1 s with scipy
-(40x) 6-connected, 70 ms against 3.5 s 26-connected
-(``benchmarks/bench_tfce_speed.py``).
-The scipy implementation (one ``connected_components`` call on the stacked
-graph of all thresholds) is the fallback and the reference
-(``tests/test_ctfce.py``); :attr:`TFCE.implementation` says which one runs.
+differences of running sums); cost ``O(n + m + K * #clusters)`` for ``m``
+edges and ``K`` thresholds (the levels are integers: a counting sort).
+Measured on the 2 mm MNI152 brain mask (235k voxels, two-sided, CPU time on
+a shared 2-core machine): a smooth random field (FWHM 6 mm) 27 ms a map
+against 1.1 s with scipy (40x) 6-connected, 70 ms against 3.5 s
+26-connected (``benchmarks/bench_tfce_speed.py``); unsmoothed white noise
+(many small clusters, the slow case) 40 ms against 0.55 s.  The scipy
+implementation (one ``connected_components`` call on the stacked graph of
+all thresholds) is the fallback and the reference (``tests/test_ctfce.py``);
+:attr:`TFCE.implementation` says which one runs.
 """
 
 from __future__ import annotations
