@@ -1,11 +1,15 @@
 """Build of the optional compiled kernels; everything else is in pyproject.toml.
 
-``hksmooth.solvers.cstencil`` is one fused step of the voxel-stencil heat
+The kernels are the package ``hksmooth_native`` (folder ``native/``), a
+top-level name of its own so that the installed build is the one imported
+even when the tests run from a source checkout.
+
+``hksmooth_native.cstencil`` is one fused step of the voxel-stencil heat
 operator (plain C, the CPython API only, no NumPy headers).  It is optional:
 without a C compiler the build goes on and hksmooth uses its NumPy
 implementation of the same step (``hksmooth.solvers.operators``).
 
-``hksmooth.analysis.ctfce`` is the exact incremental (union-find) TFCE
+``hksmooth_native.ctfce`` is the exact incremental (union-find) TFCE
 (plain C, the CPython buffer API only), optional in the same way: without it
 hksmooth uses the scipy ``connected_components`` implementation
 (``hksmooth.analysis.tfce``).
@@ -16,14 +20,14 @@ from setuptools import Extension, setup
 setup(
     ext_modules=[
         Extension(
-            "hksmooth.solvers.cstencil",
-            ["hksmooth/solvers/cstencil.c"],
+            "hksmooth_native.cstencil",
+            ["native/cstencil.c"],
             extra_compile_args=["-O3"],
             optional=True,
         ),
         Extension(
-            "hksmooth.analysis.ctfce",
-            ["hksmooth/analysis/ctfce.c"],
+            "hksmooth_native.ctfce",
+            ["native/ctfce.c"],
             extra_compile_args=["-O3"],
             optional=True,
         ),

@@ -5,7 +5,7 @@ One two-sided TFCE map (``TFCE(t+) - TFCE(t-)``, ``E = 0.5, H = 2``,
 brain mask with a smooth random field (white noise smoothed by a Gaussian of
 ``--fwhm`` mm, scaled to unit standard deviation inside the mask, times
 ``--scale``), computed by the compiled implementation
-(:mod:`hksmooth.analysis.ctfce`) and by the scipy ``connected_components``
+(:mod:`hksmooth_native.ctfce`) and by the scipy ``connected_components``
 reference in the same process.  Times are the minimum over ``--repeats`` runs
 of the process CPU time (robust on a shared machine) with the wall time of
 that run; the graph's CSR form is built once, outside the timing (as in a
@@ -69,7 +69,7 @@ def main(argv=None):
     fast = TFCE.from_domain(dom)
     ref = TFCE.from_domain(dom, use_compiled=False)
     if fast.implementation != "compiled":
-        raise SystemExit("hksmooth.analysis.ctfce is not built: python setup.py build_ext --inplace")
+        raise SystemExit("hksmooth_native.ctfce is not built: python setup.py build_ext --inplace")
     fast.neighbours  # noqa: B018 - build the CSR graph once, outside the timing
     a, cpu_c, wall_c = timed(lambda: fast(t, tail="two-sided"), args.repeats)
     b, cpu_s, wall_s = timed(lambda: ref(t, tail="two-sided"), max(1, min(args.repeats, 3)))

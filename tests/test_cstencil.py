@@ -1,4 +1,4 @@
-"""The compiled voxel-stencil step (``hksmooth.solvers.cstencil``) against the NumPy step.
+"""The compiled voxel-stencil step (``hksmooth_native.cstencil``) against the NumPy step.
 
 The C step fuses the passes of :meth:`VoxelStencilHeatOperator.step` and
 ``step_pair`` runs two steps per sweep over the memory; both must compute the
@@ -28,7 +28,7 @@ ON_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
 
 if cstencil is None:
     if ON_CI:
-        raise RuntimeError("the compiled step hksmooth.solvers.cstencil is not built (setup.py); CI must build it")
+        raise RuntimeError("the compiled step hksmooth_native.cstencil is not built (setup.py); CI must build it")
     pytest.skip("the compiled step is not built (no C compiler at install)", allow_module_level=True)
 
 

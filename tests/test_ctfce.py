@@ -1,4 +1,4 @@
-"""The compiled union-find TFCE (``hksmooth.analysis.ctfce``) against the scipy implementation and a brute force.
+"""The compiled union-find TFCE (``hksmooth_native.ctfce``) against the scipy implementation and a brute force.
 
 Both implementations compute the same terms ``e^E h_k^H dh`` per cluster and
 threshold and differ only by the order of the additions (the compiled one
@@ -31,7 +31,7 @@ ON_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
 
 if ctfce is None:
     if ON_CI:
-        raise RuntimeError("the compiled TFCE hksmooth.analysis.ctfce is not built (setup.py); CI must build it")
+        raise RuntimeError("the compiled TFCE hksmooth_native.ctfce is not built (setup.py); CI must build it")
     pytest.skip("the compiled TFCE is not built (no C compiler at install)", allow_module_level=True)
 
 SEED = 20261216

@@ -26,7 +26,7 @@ randomise); the discretisation error of a point's score is at most about
 ``TFCE(s+) - TFCE(s-)`` with ``s- = max(-s, 0)`` (:meth:`TFCE.signed`).
 
 Two implementations compute the same sums.  Where the C extension
-:mod:`hksmooth.analysis.ctfce` is built (``setup.py``, optional), a map is
+:mod:`hksmooth_native.ctfce` is built (``setup.py``, optional), a map is
 one exact incremental pass: the points enter a union-find over the graph's
 edges level by level from the top, every root's cluster adds
 ``e^E h_k^H dh`` at each threshold, and the sums live on the nodes of the
@@ -56,7 +56,7 @@ from scipy.sparse.csgraph import connected_components
 from ..errors import InputDataError
 
 try:  # the exact incremental TFCE in C (setup.py builds it when a compiler is there); scipy otherwise
-    from . import ctfce
+    from hksmooth_native import ctfce
 except ImportError:  # pragma: no cover - depends on the build
     ctfce = None
 

@@ -12,7 +12,7 @@ accumulates the weighted sums; the domain chooses which one it hands out
   block-adjacency matrix.  Measured on the 1 mm MNI152 brain mask (1.9
   million voxels, FWHM 6 mm, float32): 0.13 s per smoothing against 0.31 s
   with a float32 CSR product (``benchmarks/bench_volume.py``).  Where the
-  C extension :mod:`hksmooth.solvers.cstencil` is built (``setup.py``, any C
+  C extension :mod:`hksmooth_native.cstencil` is built (``setup.py``, any C
   compiler; optional), a step is one fused pass over the memory instead of
   about ten NumPy passes, and two steps share one sweep (``step_pair``: the
   second step runs a fixed number of block rows behind the first, in place);
@@ -46,7 +46,7 @@ except (ImportError, AttributeError):  # pragma: no cover - depends on scipy int
     _csr_matvec = _csr_matvecs = None
 
 try:  # the fused step in C (setup.py builds it when a compiler is there); NumPy otherwise
-    from . import cstencil
+    from hksmooth_native import cstencil
 except ImportError:  # pragma: no cover - depends on the build
     cstencil = None
 
