@@ -24,8 +24,18 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
+/* On x86-64 Linux with GCC the two loops are also compiled for x86-64-v3 (AVX2, FMA) and
+   the best version is picked when the module loads (function multi-versioning): a
+   portable build that still uses the wider vectors where the processor has them. */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__) && __GNUC__ >= 11
+#define HK_CLONES __attribute__((target_clones("arch=x86-64-v3", "default")))
+#else
+#define HK_CLONES
+#endif
+
 #define MAX_GROUPS 3
 #define MAX_ACCS 64
+#define MAX_SWEEP 8
 
 typedef struct {
     long dz;
@@ -95,7 +105,7 @@ static inline void row_##SUFFIX(const REAL *X, const REAL *T, REAL *out, REAL **
     }                                                                                    \
 }                                                                                        \
                                                                                          \
-static void step_##SUFFIX(const REAL *X, const REAL *T, REAL *out, REAL **accs,           \
+HK_CLONES static void step_##SUFFIX(const REAL *X, const REAL *T, REAL *out, REAL **accs,           \
                           const double *coefs, int n_accs, const group_t *groups,         \
                           int n_groups, int use_z, const REAL *dd, const REAL *mw,        \
                           int half, long B, long R)                                       \
@@ -106,23 +116,25 @@ static void step_##SUFFIX(const REAL *X, const REAL *T, REAL *out, REAL **accs, 
         row_##SUFFIX(X, T, out, accs, c, n_accs, groups, n_groups, use_z, dd, mw, half, B, R, r); \
 }                                                                                        \
                                                                                          \
-/* Two steps in one sweep (k >= 2): on entry P = T_{k-2}, C = T_{k-1}; on return         \
-   P = T_k and C = T_{k+1}.  Row r of T_k needs C on rows r - W .. r + W, row r of       \
-   T_{k+1} needs T_k on rows r - W .. r + W, so the second front runs W rows behind      \
-   the first and each array is overwritten only where neither front reads it again. */   \
-static void pair_##SUFFIX(REAL *P, REAL *C, REAL **accs, const double *coefs1,            \
-                          const double *coefs2, int n_accs, const group_t *groups,        \
-                          int n_groups, int use_z, const REAL *dd, const REAL *mw,        \
-                          long B, long R, long W)                                         \
+/* q steps in one sweep (k >= 2): on entry P = T_{k-2}, C = T_{k-1}; step i (0 <= i < q)   \
+   writes T_{k+i} over T_{k+i-2}, into P for even i and C for odd i.  Row r of T_{k+i}     \
+   needs T_{k+i-1} on rows r - W .. r + W, so front i runs i W rows behind front 0 and     \
+   each array is overwritten only where no front reads it again. */                       \
+HK_CLONES static void sweep_##SUFFIX(REAL *P, REAL *C, REAL **accs, const double *coefs, int q,      \
+                           int n_accs, const group_t *groups, int n_groups, int use_z,     \
+                           const REAL *dd, const REAL *mw, long B, long R, long W)         \
 {                                                                                        \
-    REAL c1[MAX_ACCS], c2[MAX_ACCS];                                                     \
-    for (int i = 0; i < n_accs; i++) { c1[i] = (REAL)coefs1[i]; c2[i] = (REAL)coefs2[i]; } \
-    for (long r = 0; r < R + W; r++) {                                                   \
-        if (r < R)                                                                       \
-            row_##SUFFIX(C, P, P, accs, c1, n_accs, groups, n_groups, use_z, dd, mw, 0, B, R, r); \
-        if (r >= W)                                                                      \
-            row_##SUFFIX(P, C, C, accs, c2, n_accs, groups, n_groups, use_z, dd, mw, 0, B, R, r - W); \
-    }                                                                                    \
+    REAL c[MAX_SWEEP][MAX_ACCS];                                                         \
+    for (int i = 0; i < q; i++)                                                          \
+        for (int a = 0; a < n_accs; a++) c[i][a] = (REAL)coefs[i * n_accs + a];          \
+    for (long r = 0; r < R + (q - 1) * W; r++)                                           \
+        for (int i = 0; i < q; i++) {                                                    \
+            const long rr = r - i * W;                                                   \
+            if (rr < 0 || rr >= R) continue;                                             \
+            REAL *out = (i % 2 == 0) ? P : C;                                            \
+            const REAL *X = (i % 2 == 0) ? C : P;                                        \
+            row_##SUFFIX(X, out, out, accs, c[i], n_accs, groups, n_groups, use_z, dd, mw, 0, B, R, rr); \
+        }                                                                                \
 }
 
 DEFINE_STEP(f64, double)
@@ -271,33 +283,41 @@ fail:
     return NULL;
 }
 
-static PyObject *py_pair(PyObject *self, PyObject *args)
+static PyObject *py_sweep(PyObject *self, PyObject *args)
 {
-    PyObject *oP, *oC, *oaccs, *oc[2], *ogroups, *odd, *omw;
+    PyObject *oP, *oC, *oaccs, *ocoefs, *ogroups, *odd, *omw;
     int use_z, is32;
     Py_ssize_t B, R, W;
-    if (!PyArg_ParseTuple(args, "OOOOOOpOOnnnp", &oP, &oC, &oaccs, &oc[0], &oc[1], &ogroups, &use_z,
+    if (!PyArg_ParseTuple(args, "OOOOOpOOnnnp", &oP, &oC, &oaccs, &ocoefs, &ogroups, &use_z,
                           &odd, &omw, &B, &R, &W, &is32))
         return NULL;
     if (B <= 0 || B > 512 || R < 0 || W < 1) {
         PyErr_SetString(PyExc_ValueError, "block must be in 1..512 and the lag at least 1");
         return NULL;
     }
+    if (!PyTuple_Check(ocoefs) || PyTuple_GET_SIZE(ocoefs) < 1 || PyTuple_GET_SIZE(ocoefs) > MAX_SWEEP) {
+        PyErr_SetString(PyExc_ValueError, "coefs must be a tuple of 1 to 8 coefficient tuples (one per step)");
+        return NULL;
+    }
+    const int q = (int)PyTuple_GET_SIZE(ocoefs);
     const Py_ssize_t isz = is32 ? 4 : 8, S = (R + 2) * B, E = R * B;
     held_t h = {.n = 0};
     group_t groups[MAX_GROUPS];
     void *acc_ptrs[MAX_ACCS];
-    double coefs[2][MAX_ACCS];
+    double coefs[MAX_SWEEP][MAX_ACCS];
+    double flat[MAX_SWEEP * MAX_ACCS];
+    PyObject *sets[MAX_SWEEP];
     int n_accs, n_groups;
     void *P, *C;
     const void *dd, *mw;
+    for (int i = 0; i < q; i++) sets[i] = PyTuple_GET_ITEM(ocoefs, i);
     if (!(P = hold(&h, oP, isz, S, 1, "P")) || !(C = hold(&h, oC, isz, S, 1, "C"))) goto fail;
     if (P == C) {
         PyErr_SetString(PyExc_ValueError, "P and C must differ");
         goto fail;
     }
     if (!(dd = hold(&h, odd, isz, E, 0, "dd")) || !(mw = hold(&h, omw, isz, E, 0, "mw"))) goto fail;
-    if (parse_common(&h, oaccs, oc, 2, coefs, ogroups, acc_ptrs, &n_accs, groups, &n_groups, isz, S, R) < 0)
+    if (parse_common(&h, oaccs, sets, q, coefs, ogroups, acc_ptrs, &n_accs, groups, &n_groups, isz, S, R) < 0)
         goto fail;
     for (long g = 0; g < n_groups; g++) /* the lag must cover every neighbour row */
         for (long r = 0; r < R; r++)
@@ -308,11 +328,13 @@ static PyObject *py_pair(PyObject *self, PyObject *args)
                     goto fail;
                 }
             }
+    for (int i = 0; i < q; i++)
+        for (int a = 0; a < n_accs; a++) flat[i * n_accs + a] = coefs[i][a];
     Py_BEGIN_ALLOW_THREADS
     if (is32)
-        pair_f32(P, C, (float **)acc_ptrs, coefs[0], coefs[1], n_accs, groups, n_groups, use_z, dd, mw, B, R, W);
+        sweep_f32(P, C, (float **)acc_ptrs, flat, q, n_accs, groups, n_groups, use_z, dd, mw, B, R, W);
     else
-        pair_f64(P, C, (double **)acc_ptrs, coefs[0], coefs[1], n_accs, groups, n_groups, use_z, dd, mw, B, R, W);
+        sweep_f64(P, C, (double **)acc_ptrs, flat, q, n_accs, groups, n_groups, use_z, dd, mw, B, R, W);
     Py_END_ALLOW_THREADS
     release_all(&h);
     Py_RETURN_NONE;
@@ -324,8 +346,8 @@ fail:
 static PyMethodDef methods[] = {
     {"step", py_step, METH_VARARGS,
      "step(X, T, out, accs, coefs, groups, use_z, dd, mw, half, B, R, is32): one fused Chebyshev step."},
-    {"pair", py_pair, METH_VARARGS,
-     "pair(P, C, accs, coefs1, coefs2, groups, use_z, dd, mw, B, R, W, is32): two steps in one sweep."},
+    {"sweep", py_sweep, METH_VARARGS,
+     "sweep(P, C, accs, (coefs_k, ...), groups, use_z, dd, mw, B, R, W, is32): q <= 8 steps in one sweep."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -19,6 +19,7 @@ import pytest
 from scipy import ndimage
 
 import hksmooth as hk
+from hksmooth.solvers import operators
 from hksmooth.solvers.operators import cstencil
 from hksmooth.solvers.exact import heat_apply
 from hksmooth.solvers.chebyshev import chebyshev_apply, coefficient_tails
@@ -97,6 +98,52 @@ def test_pair_equals_two_steps(connectivity):
     np.testing.assert_array_equal(acc2, acc1)
 
 
+@pytest.mark.parametrize("q", [3, 4, 5])
+def test_sweep_of_q_steps_equals_q_steps(q):
+    """``step_sweep`` with ``q`` fronts gives exactly the vectors and sums of ``q`` ``step``
+    calls (the newest vector in ``P`` for odd ``q``)."""
+    dom = hk.Domain.from_mask(_mask((21, 19, 40), 11), connectivity=18)
+    op = VoxelStencilHeatOperator(dom.grid.mask, dom.stencil, "dirichlet", np.float64)
+    rng = np.random.default_rng(12)
+    P, C = op.new_state(1), op.new_state(1)
+    B = op.B
+    P[B:-B] = rng.standard_normal(op.E) * op.layout.inside
+    C[B:-B] = rng.standard_normal(op.E) * op.layout.inside
+    coefs = [(float(c), float(-c / 2)) for c in rng.standard_normal(q)]
+    refs = (P.copy(), C.copy())
+    acc_ref = [op.new_state(1), op.new_state(1)]
+    prev, cur = refs
+    for i in range(q):
+        op.step(cur, prev, 1, acc_ref, coefs[i], k=2 + i, out=prev)
+        prev, cur = cur, prev
+    accs = [op.new_state(1), op.new_state(1)]
+    op.step_sweep(P, C, 1, accs, coefs)
+    newest, older = (P, C) if q % 2 else (C, P)
+    np.testing.assert_array_equal(newest, cur)
+    np.testing.assert_array_equal(older, prev)
+    for a, b in zip(accs, acc_ref):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_the_driver_with_three_steps_per_sweep(monkeypatch):
+    """A whole Chebyshev run with three steps per sweep (odd: the driver swaps its
+    vectors) equals the NumPy step's to rounding."""
+    monkeypatch.setattr(operators, "SWEEP_CACHE_BYTES", 1 << 40)
+    dom = hk.Domain.from_mask(_mask((23, 26, 21), 13))
+    fast, ref = _operators(dom, "neumann", np.float64)
+    assert fast.sweep_steps == 4 and ref.sweep_steps == 0
+    monkeypatch.setattr(operators, "SWEEP_CACHE_BYTES", 3 * fast.lag * fast.B * 8 * 5)
+    assert fast.sweep_steps == 3
+    f = np.random.default_rng(14).standard_normal((dom.n_points, 1))
+    coefs, _ = coefficient_tails(np.array([1.5]), ref.lambda_max, 24)  # degree 23: 1 + 7 sweeps of 3 + 1
+    outs = []
+    for op in (fast, ref):
+        out = np.zeros((dom.n_points, 1, 1))
+        chebyshev_apply(op, f, coefs, out, [0])
+        outs.append(out)
+    assert np.abs(outs[0] - outs[1]).max() <= 1e-12 * np.abs(outs[1]).max()
+
+
 def test_pair_refuses_a_short_lag():
     """The C code checks that the lag covers every neighbour row (a wrong lag would
     read vectors already overwritten)."""
@@ -104,8 +151,8 @@ def test_pair_refuses_a_short_lag():
     op = VoxelStencilHeatOperator(dom.grid.mask, dom.stencil, "neumann", np.float64)
     P, C, acc = op.new_state(1), op.new_state(1), op.new_state(1)
     with pytest.raises(ValueError, match="lag"):
-        cstencil.pair(P, C, (acc,), (0.1,), (0.2,), op.compiled, True, op.dd, op.mw, op.B, op.R,
-                              op.lag - 1, False)
+        cstencil.sweep(P, C, (acc,), ((0.1,), (0.2,)), op.compiled, True, op.dd, op.mw, op.B, op.R,
+                       op.lag - 1, False)
 
 
 def test_smooth_image_uses_the_compiled_step():

@@ -221,12 +221,18 @@ def chebyshev_apply(op, F, coefs, out, idx):
             T = op.new_state(mb)
             op.step(X, None, mb, accs, coefs[1], k=1, out=T, bufs=bufs, chunks=chunks)
             prev, cur = X, T
-            pairs = getattr(op, "pairs", False) and mb == 1
+            q_max = getattr(op, "sweep_steps", 0) if mb == 1 else 0
             k = 2
             while k <= d:
-                if pairs and k < d and (owned or k > 2):  # two steps per sweep, in place
-                    op.step_pair(prev, cur, mb, accs, coefs[k], coefs[k + 1])
-                    k += 2
+                left = d - k + 1
+                q = min(q_max, left)
+                if left == q_max + 1 and q_max > 2:
+                    q = q_max - 1  # leave two for the last sweep rather than one single step
+                if q >= 2 and (owned or k > 2):  # q steps per sweep over the memory, in place
+                    op.step_sweep(prev, cur, mb, accs, coefs[k : k + q])
+                    if q % 2:  # the newest vector went into prev's array
+                        prev, cur = cur, prev
+                    k += q
                     continue
                 dst = prev if (owned or k > 2) else op.new_state(mb)  # never write the input
                 op.step(cur, prev, mb, accs, coefs[k], k=k, out=dst, bufs=bufs, chunks=chunks)

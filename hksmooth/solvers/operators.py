@@ -66,6 +66,9 @@ logger = logging.getLogger(__name__)
 #: signal, CSR about 2x faster per signal from 8-16 signals on (2 mm), but its
 #: assembly costs as much as about ten stencil applications.
 STENCIL_MAX_COLUMNS = 16
+#: cache the fronts of one compiled sweep may keep busy (bytes): the steps per sweep
+#: (2 to 4) are chosen so that they fit
+SWEEP_CACHE_BYTES = 1 << 22
 #: target number of scalars per chunk of the voxel stencil (cache blocking)
 _CHUNK_SCALARS = 1 << 17
 
@@ -185,13 +188,21 @@ class VoxelStencilHeatOperator:
         E = R * B
         X = np.zeros(E + 2 * B)
         X[B:-B] = lay.inside
-        Z = np.zeros(E)
         if lay.z_weight > 0:
+            Z = np.empty(E)
             np.add(X[B - 1 : B - 1 + E], X[B + 1 : B + 1 + E], out=Z)
             Z *= lay.z_weight
-        P = np.zeros(E + 2 * B)
+        else:
+            Z = np.zeros(E)
+        P = None
         for dz, A in lay.row_adjacency.items():
-            P[B:-B] = 0.0
+            if dz == 0:  # no shift: accumulate straight into Z
+                _rows_matvecs(A, 0, R, B, X[B:-B], Z)
+                continue
+            if P is None:
+                P = np.zeros(E + 2 * B)
+            else:
+                P[B:-B] = 0.0
             _rows_matvecs(A, 0, R, B, X[B:-B], P[B:-B])
             Z += P[B + dz : B + dz + E]
         Z *= lay.inside
@@ -293,22 +304,39 @@ class VoxelStencilHeatOperator:
         self._reflected_step(X, m, accs, coefs, half, out)
 
     @property
+    def sweep_steps(self) -> int:
+        """How many Chebyshev steps :meth:`step_sweep` does per sweep over the memory (0: none).
+
+        The fronts run ``lag`` block rows apart, so a sweep keeps about
+        ``steps * lag`` rows of each array in cache; the count is the most
+        that keeps that under :data:`SWEEP_CACHE_BYTES` (at least 2, at most 4).
+        """
+        if self.lag is None or self.compiled is None:
+            return 0
+        row_bytes = self.B * self.dtype.itemsize * 5  # the two vectors, one sum, the two diagonals
+        return int(min(4, max(2, SWEEP_CACHE_BYTES // max(1, self.lag * row_bytes))))
+
+    @property
     def pairs(self) -> bool:
-        """Whether :meth:`step_pair` is available."""
-        return self.lag is not None and self.compiled is not None
+        """Whether :meth:`step_sweep` is available."""
+        return self.sweep_steps >= 2
 
-    def step_pair(self, P, C, m, accs, coefs1, coefs2):
-        """Chebyshev vectors ``k`` and ``k + 1`` (``k >= 2``) in one sweep, in place.
+    def step_sweep(self, P, C, m, accs, coefs):
+        """Chebyshev vectors ``k .. k + q - 1`` (``k >= 2``, ``q = len(coefs)``) in one sweep, in place.
 
-        On entry ``P`` and ``C`` hold vectors ``k - 2`` and ``k - 1``; on return
-        vectors ``k`` and ``k + 1``, and ``acc_i += coefs1_i T_k + coefs2_i T_{k+1}``.
-        The same arithmetic as two :meth:`step` calls, row by row.
+        On entry ``P`` and ``C`` hold vectors ``k - 2`` and ``k - 1``; vector
+        ``k + i`` replaces vector ``k + i - 2`` (in ``P`` for even ``i``, ``C`` for
+        odd ``i``), and ``acc_j += coefs[i][j] T_{k+i}``.  The same arithmetic as
+        ``q`` :meth:`step` calls, row by row.
         """
         if not self.pairs or m != 1:
-            raise ValueError("step_pair needs the compiled step, one column and no reflected edges")
-        cstencil.pair(P, C, tuple(accs), tuple(float(c) for c in coefs1), tuple(float(c) for c in coefs2),
-                    self.compiled, self.wz > 0, self.dd, self.mw, self.B, self.R, self.lag,
-                    self.dtype == np.float32)
+            raise ValueError("step_sweep needs the compiled step, one column and no correction")
+        cstencil.sweep(P, C, tuple(accs), tuple(tuple(float(c) for c in row) for row in coefs), self.compiled,
+                       self.wz > 0, self.dd, self.mw, self.B, self.R, self.lag, self.dtype == np.float32)
+
+    def step_pair(self, P, C, m, accs, coefs1, coefs2):
+        """Two steps in one sweep: :meth:`step_sweep` with ``(coefs1, coefs2)``."""
+        self.step_sweep(P, C, m, accs, (coefs1, coefs2))
 
     def _reflected_step(self, X, m, accs, coefs, half, out):
         dt, B, R = self.dtype, self.B, self.R
