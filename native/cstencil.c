@@ -343,9 +343,76 @@ fail:
     return NULL;
 }
 
+/* degree(inside, groups, wz, B, R, out): out[j] = weighted count of voxel j's in-mask
+   neighbours (float64, 0 outside the mask), from the mask's indicator in the layout
+   (uint8, R B slots) and the block-row adjacencies with their true weights. */
+static PyObject *py_degree(PyObject *self, PyObject *args)
+{
+    PyObject *oin, *ogroups, *oout;
+    double wz;
+    Py_ssize_t B, R;
+    if (!PyArg_ParseTuple(args, "OOdnnO", &oin, &ogroups, &wz, &B, &R, &oout)) return NULL;
+    if (B <= 0 || B > 512 || R < 0) {
+        PyErr_SetString(PyExc_ValueError, "block must be in 1..512");
+        return NULL;
+    }
+    const Py_ssize_t E = R * B;
+    held_t h = {.n = 0};
+    group_t groups[MAX_GROUPS];
+    void *acc_ptrs[1];
+    double coefs[1][MAX_ACCS];
+    int n_accs, n_groups;
+    PyObject *empty = PyTuple_New(0);
+    if (!empty) return NULL;
+    const unsigned char *in = hold(&h, oin, 1, E, 0, "inside");
+    double *out = in ? hold(&h, oout, 8, E, 1, "out") : NULL;
+    if (!out || parse_common(&h, empty, &empty, 1, coefs, ogroups, acc_ptrs, &n_accs, groups, &n_groups, 8,
+                             0, R) < 0) {
+        Py_DECREF(empty);
+        release_all(&h);
+        return NULL;
+    }
+    Py_DECREF(empty);
+    Py_BEGIN_ALLOW_THREADS
+    for (long r = 0; r < R; r++) {
+        double z[512];
+        const long j0 = r * B;
+        for (long i = 0; i < B; i++) {
+            const long j = j0 + i;
+            z[i] = wz * ((j > 0 ? in[j - 1] : 0) + (j + 1 < E ? in[j + 1] : 0));
+        }
+        for (int g = 0; g < n_groups; g++) { /* as row_f64, on the indicator */
+            const long dz = groups[g].dz;
+            const int *ip = groups[g].indptr, *ix = groups[g].indices;
+            const double *a = (const double *)groups[g].data;
+            const long lo = dz > 0 ? 0 : (dz < 0 ? 1 : 0), hi = dz > 0 ? B - 1 : B;
+            for (int e = ip[r]; e < ip[r + 1]; e++) {
+                const double w = a[e];
+                const unsigned char *c = in + (long)ix[e] * B + dz;
+                for (long i = lo; i < hi; i++) z[i] += w * c[i];
+            }
+            if (dz != 0) {
+                const long rr = dz > 0 ? r + 1 : r - 1;
+                if (rr >= 0 && rr < R) {
+                    const long i = dz > 0 ? B - 1 : 0, q = dz > 0 ? 0 : B - 1;
+                    double t = 0;
+                    for (int e = ip[rr]; e < ip[rr + 1]; e++) t += a[e] * in[(long)ix[e] * B + q];
+                    z[i] += t;
+                }
+            }
+        }
+        for (long i = 0; i < B; i++) out[j0 + i] = in[j0 + i] ? z[i] : 0.0;
+    }
+    Py_END_ALLOW_THREADS
+    release_all(&h);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
     {"step", py_step, METH_VARARGS,
      "step(X, T, out, accs, coefs, groups, use_z, dd, mw, half, B, R, is32): one fused Chebyshev step."},
+    {"degree", py_degree, METH_VARARGS,
+     "degree(inside_u8, groups, wz, B, R, out): the weighted in-mask neighbour count of every slot."},
     {"sweep", py_sweep, METH_VARARGS,
      "sweep(P, C, accs, (coefs_k, ...), groups, use_z, dd, mw, B, R, W, is32): q <= 8 steps in one sweep."},
     {NULL, NULL, 0, NULL},

@@ -109,7 +109,7 @@ class VoxelStencilHeatOperator:
             self.groups[dz] = A
         self.terms = 2 * len(stencil.offsets) + 1
         inside = lay.inside  # (E,) bool
-        degree = self._in_mask_degree(lay)  # Neumann diagonal: sum of in-mask edge weights
+        degree = self._in_mask_degree(lay, compiled=use_compiled)  # Neumann diagonal: in-mask edge weights
         total = stencil.total_weight
         self._extra = None
         if bc == "dirichlet":  # mirror ghost: + 2 w per exterior edge, diag = 2 total - degree
@@ -182,10 +182,15 @@ class VoxelStencilHeatOperator:
         return "numpy" if self.compiled is None else "compiled"
 
     @staticmethod
-    def _in_mask_degree(lay):
+    def _in_mask_degree(lay, compiled: bool = True):
         """Weighted count of each voxel's in-mask neighbours (float64, 0 outside), ``(E,)``."""
         B, R = lay.block, lay.n_blocks
         E = R * B
+        groups = _compiled_groups(lay.row_adjacency, B) if compiled else None
+        if groups is not None:  # one pass over the indicator, no float temporaries
+            Z = np.empty(E)
+            cstencil.degree(np.ascontiguousarray(lay.inside), groups, float(lay.z_weight), B, R, Z)
+            return Z
         X = np.zeros(E + 2 * B)
         X[B:-B] = lay.inside
         if lay.z_weight > 0:
