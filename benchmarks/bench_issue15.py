@@ -66,22 +66,36 @@ def _row(name, target, figure, baseline=None, ratio=None, holds=None, **extra):
 
 
 def _surface(levels):
-    from bench_surface import _subdivide, _surface_10k
+    from bench_surface import _subdivide, surface_10k
 
-    name, v, f = _surface_10k()
+    name, v, f = surface_10k()
     if levels:
         v, f = _subdivide(v, f, levels)
     return name, v, f
 
 
+def _hk_basis(v, f, k, solve_peak):
+    dom = hk.Domain.from_mesh(v, f)
+    # the eigen-solve's own peak (the memory target), apart from the domain's arrays
+    tracemalloc.reset_peak()
+    base = tracemalloc.get_traced_memory()[0]
+    basis = hk.compute_eigenbasis(dom, k, dense=False)
+    solve_peak.append((tracemalloc.get_traced_memory()[1] - base) / 1e9)
+    return dom, basis
+
+
 def row_surface(levels, k, target_ratio, label, memory_target=True):
     load = _load()
     _, v, f = _surface(levels)
-    dom = hk.Domain.from_mesh(v, f)
-    t, peak, basis = _measure(lambda: hk.compute_eigenbasis(dom, k, dense=False))
     from lapy import Solver, TriaMesh
 
-    t_lap, peak_lap, (lam, _) = _measure(lambda: Solver(TriaMesh(v, f)).eigs(k=k))
+    # both sides from the arrays: hksmooth's domain (validation, cotan stiffness, P1 masses) and
+    # eigen-solve against LaPy's assembly and eigs with its cholespy factorisation (use_cholmod)
+    solve_peak = []
+    t, peak_total, (dom, basis) = _measure(lambda: _hk_basis(v, f, k, solve_peak))
+    peak = solve_peak[0]
+    load_lapy = _load()
+    t_lap, peak_lap, (lam, _) = _measure(lambda: Solver(TriaMesh(v, f), use_cholmod=True).eigs(k=k))
     lam = np.sort(lam)
     eig_bytes = dom.n_points * k * 8 / 1e9
     diff = float(np.max(np.abs(lam[:k] - basis.eigenvalues[:k])) / basis.eigenvalues[k - 1])
@@ -91,9 +105,13 @@ def row_surface(levels, k, target_ratio, label, memory_target=True):
     holds = ratio <= target_ratio and (peak <= 2 * eig_bytes or not memory_target)
     return _row(label, target, t, baseline=t_lap, ratio=ratio, holds=bool(holds),
                 n_points=dom.n_points, n_eigs=k, modes_returned=basis.n_eigs, inertia=basis.inertia,
-                tracemalloc_peak_gb=round(peak, 3), lapy_tracemalloc_peak_gb=round(peak_lap, 3),
+                tracemalloc_peak_gb=round(peak, 3), tracemalloc_peak_with_domain_gb=round(peak_total, 3),
+                lapy_tracemalloc_peak_gb=round(peak_lap, 3),
                 eigenfunction_array_gb=round(eig_bytes, 3), memory_ratio=round(peak / eig_bytes, 2),
-                max_eigenvalue_difference_rel=diff, max_residual=float(basis.residuals.max()), load=load)
+                max_eigenvalue_difference_rel=diff, max_residual=float(basis.residuals.max()), load=load,
+                load_at_lapy=load_lapy,
+                timing_note="hksmooth: Domain.from_mesh + compute_eigenbasis; LaPy: Solver(TriaMesh, use_cholmod=True) "
+                            "+ eigs; memory_ratio: the eigen-solve's tracemalloc peak / the n x k float64 array")
 
 
 def _mni(resolution):

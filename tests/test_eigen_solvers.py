@@ -136,3 +136,27 @@ def test_factorizations_solve_several_right_hand_sides():
         X = solve(B)
         assert X.shape == B.shape
         assert np.abs(M @ X - B).max() <= 1e-10 * np.abs(B).max() * sp.linalg.norm(M, 1)
+
+
+def test_pardiso_inertia_with_diagonal_pivots_agrees_with_bunch_kaufman_and_a_dense_count():
+    """PARDISO's 1x1-pivot L D L^T (the fast first try of inertia_count) counts as its 2x2 pivots and eigvalsh do.
+
+    Without PARDISO the same counts are checked on SuperLU by the test above;
+    here both pivoting modes are compared where PARDISO is installed, else the
+    public count (SuperLU) against the dense spectrum, so the check always runs."""
+    dom = Domain.from_mask(np.ones((9, 8, 7), bool))
+    C, A = dom.operators("neumann").reduced
+    lam = np.linalg.eigvalsh(C.toarray() / dom.voxel_volume)
+    for mu in (0.05, 0.9, 2.3):
+        expected = int(np.sum(lam < mu))
+        assert 0 < expected < lam.size and abs(lam - mu).min() > 1e-3
+        assert inertia_count(C, A, mu) == expected
+        if pardiso_available():
+            from hksmooth.solvers.factor import PardisoFactor
+
+            M = (C - mu * A).tocsr()
+            for two_by_two in (False, True):
+                f = PardisoFactor(M, definite=False, two_by_two=two_by_two)
+                assert f.n_perturbed == 0
+                assert (f.n_negative, f.n_positive) == (expected, lam.size - expected), (two_by_two, mu)
+

@@ -372,17 +372,24 @@ def _rayleigh_ritz(C, A, V):
 
 def _residuals(C, A, lam, V, normC, normA):
     num = np.empty(V.shape[1])
+    vnorm = np.empty(V.shape[1])
     for c0, c1 in _column_chunks(V.shape[1]):
         Vc = V[:, c0:c1]
         num[c0:c1] = np.linalg.norm(C @ Vc - (A @ Vc) * lam[c0:c1], axis=0)
-    denom = (normC + np.abs(lam) * normA) * np.linalg.norm(V, axis=0)
+        vnorm[c0:c1] = np.linalg.norm(Vc, axis=0)  # by chunks: norm(V) of the whole basis squares an n x k copy
+    denom = (normC + np.abs(lam) * normA) * vnorm
     # denom is 0 only when C = 0 and lambda = 0, where R = 0 exactly
     return np.divide(num, denom, out=np.zeros_like(num), where=denom > 0)
 
 
 def _fix_signs(V):
-    """Deterministic signs: the entry of largest magnitude of each column is positive (in place when possible)."""
-    idx = np.argmax(np.abs(V), axis=0)
+    """Deterministic signs: the entry of largest magnitude of each column is positive (in place when possible).
+
+    The largest magnitude is found a few columns at a time: ``np.abs(V)`` of
+    the whole basis would be one more ``n x k`` array at the solver's peak."""
+    idx = np.empty(V.shape[1], dtype=np.intp)
+    for c0, c1 in _column_chunks(V.shape[1]):
+        idx[c0:c1] = np.argmax(np.abs(V[:, c0:c1]), axis=0)
     signs = np.sign(V[idx, np.arange(V.shape[1])])
     signs[signs == 0] = 1.0
     if V.flags.writeable:

@@ -71,6 +71,10 @@ class PardisoFactor:
         True: positive definite (Cholesky, ``mtype=2``); False: symmetric
         indefinite (Bunch-Kaufman ``L D L^T``, ``mtype=-2``), which also
         gives the inertia.
+    two_by_two : bool
+        Indefinite mode: Bunch-Kaufman 1x1 and 2x2 pivots (True) or 1x1
+        diagonal pivots only (False: about twice as fast on a 3D mask, and
+        the inertia is still exact when no pivot was perturbed).
 
     Attributes
     ----------
@@ -80,7 +84,7 @@ class PardisoFactor:
         Pivots PARDISO perturbed (then the inertia is not reliable).
     """
 
-    def __init__(self, M, *, definite: bool = True):
+    def __init__(self, M, *, definite: bool = True, two_by_two: bool = True):
         self._fn = _pardiso_function()
         U = sp.triu(sp.csr_matrix(M), format="csr")
         U.sum_duplicates()
@@ -99,7 +103,7 @@ class PardisoFactor:
         iparm[9] = 8 if definite else 13  # pivot perturbation 1e-8 / 1e-13
         iparm[10] = 0 if definite else 1  # symmetric scaling (indefinite)
         iparm[12] = 0 if definite else 1  # weighted matching (indefinite)
-        iparm[20] = 1  # Bunch-Kaufman 1x1 and 2x2 pivots
+        iparm[20] = 1 if two_by_two else 0  # Bunch-Kaufman 1x1 and 2x2 pivots, or 1x1 diagonal pivots only
         iparm[23] = 0
         iparm[26] = 0
         iparm[34] = 0  # one-based indices
@@ -220,18 +224,24 @@ def inertia_count(C, A, mu: float, *, backend: str = "auto") -> int:
     """
     M = sp.csr_matrix(C) - float(mu) * sp.csr_matrix(A)
     if backend in ("auto", "pardiso"):
-        try:
-            f = PardisoFactor(M, definite=False)
-        except (ImportError, OSError, AttributeError):
-            if backend == "pardiso":
-                raise ImportError("backend='pardiso' needs MKL PARDISO: pip install pypardiso") from None
-        else:
+        # 1x1 diagonal pivots first (2 mm MNI152 mask, one thread: 8.4 s against 19.7 s with
+        # Bunch-Kaufman 2x2 pivots, the same count); a perturbed pivot voids the count, then
+        # the 2x2 pivots, then SuperLU
+        for two_by_two in (False, True):
+            try:
+                f = PardisoFactor(M, definite=False, two_by_two=two_by_two)
+            except (ImportError, OSError, AttributeError):
+                if backend == "pardiso":
+                    raise ImportError("backend='pardiso' needs MKL PARDISO: pip install pypardiso") from None
+                break
             try:
                 if f.n_perturbed == 0 and f.n_positive + f.n_negative == M.shape[0]:
                     return f.n_negative
             finally:
                 del f
-            logger.info("PARDISO perturbed pivots of C - %.6g A; counting the inertia with SuperLU", mu)
+            logger.info("PARDISO (%s pivots) perturbed pivots of C - %.6g A", "2x2" if two_by_two else "1x1", mu)
+        else:
+            logger.info("counting the inertia of C - %.6g A with SuperLU", mu)
     lu = spla.splu(M.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     if not np.array_equal(lu.perm_r, lu.perm_c):  # pragma: no cover - an off-diagonal pivot was taken
         raise RuntimeError("the factorisation pivoted off the diagonal; the inertia is unknown")

@@ -74,24 +74,29 @@ def block_fits(k: int, n: int) -> bool:
     return m + b < n
 
 
-def _a_products(A, W, a_diag):
-    """``A @ W`` for a block of rows ``W`` (``(b, n)``): ``(b, n)``."""
+def _a_products(A, W, a_diag, contiguous=True):
+    """``A @ W`` for a block of rows ``W`` (``(b, n)``): ``(b, n)``.
+
+    ``contiguous=False`` may return a transposed (Fortran-ordered) view, which
+    saves a ``b x n`` copy where the product only enters BLAS products."""
     if a_diag is not None:
         return W * a_diag
-    return np.ascontiguousarray((A @ W.T).T)
+    AW = (A @ W.T).T
+    return np.ascontiguousarray(AW) if contiguous else AW
 
 
 def _gram_schmidt(W, basis, A, a_diag):
     """Sweeps of block classical Gram-Schmidt of the rows of ``W`` against ``basis`` (in place): the coefficients."""
     h = np.zeros((basis.shape[0], W.shape[0]))
-    AW = _a_products(A, W, a_diag)
+    AW = _a_products(A, W, a_diag, contiguous=False)
     before = np.einsum("ij,ij->i", W, AW)
     start = before
     for sweep in range(3):
         c = basis @ AW.T
+        del AW  # one b x n product alive at a time (the memory peak is the basis plus a few blocks)
         W -= c.T @ basis
         h += c
-        AW = _a_products(A, W, a_diag)
+        AW = _a_products(A, W, a_diag, contiguous=False)
         after = np.einsum("ij,ij->i", W, AW)
         if sweep >= 1 and np.all(after > _DGKS * _DGKS * before):
             break
@@ -134,7 +139,7 @@ def _orthonormalize_block(W, A, a_diag, basis):
     R_total = np.eye(b)
     cond = 1.0
     for sweep in range(2):
-        G = W @ _a_products(A, W, a_diag).T
+        G = W @ _a_products(A, W, a_diag, contiguous=False).T
         G = 0.5 * (G + G.T)
         sig, U = la.eigh(G)
         sig, U = sig[::-1], U[:, ::-1]
@@ -240,8 +245,10 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
         while j < m:
             # expand: W = T V_j (b new vectors), then orthogonalise against V[:j + b]
             t0 = time.perf_counter()
+            W = None  # the last block, already copied into V: not alive during this solve
             AVj = _a_products(A, V[j:j + b], a_diag)
             W = np.ascontiguousarray(solve(AVj.T).T)
+            del AVj  # not needed by the orthogonalisation: one b x n block less at the peak
             timings["solves"] += time.perf_counter() - t0
             n_solves += b
             t0 = time.perf_counter()
@@ -276,7 +283,7 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
         timings["restarts"] += time.perf_counter() - t0
         if done:
             lam = 1.0 / theta[:k] - shift  # ascending, since theta is descending
-            del basis, W, AVj
+            del basis, W
             V.resize((k, n), refcheck=False)  # in place: no second n x k array
             return lam, V.T, n_solves
         V[keep:keep + b] = V[m:m + b]
