@@ -416,6 +416,7 @@ def _solve_sparse(C, A, k, *, shift, backend, timings, solver="lanczos", lumped=
     t0 = time.perf_counter()
     M = (C + shift * A).tocsr()
     solve, used = factorize(M, backend)
+    del M  # the factor holds what it needs; C + s A is not alive during the iteration (memory peak)
     timings["factorisation"] = time.perf_counter() - t0
     logger.info("factorised C + %.3g A (%d unknowns) with %s in %.3f s", shift, n, used, timings["factorisation"])
     if solver == "block":
