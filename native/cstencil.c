@@ -122,18 +122,34 @@ HK_CLONES static void step_##SUFFIX(const REAL *X, const REAL *T, REAL *out, REA
    each array is overwritten only where no front reads it again. */                       \
 HK_CLONES static void sweep_##SUFFIX(REAL *P, REAL *C, REAL **accs, const double *coefs, int q,      \
                            int n_accs, const group_t *groups, int n_groups, int use_z,     \
-                           const REAL *dd, const REAL *mw, long B, long R, long W)         \
+                           const REAL *dd, const REAL *mw, long B, long R, long W,         \
+                           const double *coefs0)                                          \
 {                                                                                        \
-    REAL c[MAX_SWEEP][MAX_ACCS];                                                         \
+    REAL c[MAX_SWEEP][MAX_ACCS], c0[MAX_ACCS];                                            \
     for (int i = 0; i < q; i++)                                                          \
         for (int a = 0; a < n_accs; a++) c[i][a] = (REAL)coefs[i * n_accs + a];          \
+    if (coefs0)                                                                          \
+        for (int a = 0; a < n_accs; a++) c0[a] = (REAL)coefs0[a];                        \
+    /* first (coefs0 given): front 0 is the half step T_1 = S T_0 from P into C, and      \
+       sets acc = c0 T_0 before adding c[0] T_1; the roles of P and C then alternate      \
+       from C, so that front i writes T_{1+i} */                                          \
+    REAL *A0 = coefs0 ? C : P, *A1 = coefs0 ? P : C;                                     \
     for (long r = 0; r < R + (q - 1) * W; r++)                                           \
         for (int i = 0; i < q; i++) {                                                    \
             const long rr = r - i * W;                                                   \
             if (rr < 0 || rr >= R) continue;                                             \
-            REAL *out = (i % 2 == 0) ? P : C;                                            \
-            const REAL *X = (i % 2 == 0) ? C : P;                                        \
-            row_##SUFFIX(X, out, out, accs, c[i], n_accs, groups, n_groups, use_z, dd, mw, 0, B, R, rr); \
+            REAL *out = (i % 2 == 0) ? A0 : A1;                                          \
+            const REAL *X = (i % 2 == 0) ? A1 : A0;                                      \
+            if (coefs0 && i == 0) {                                                      \
+                const REAL *Xr = X + B + rr * B;                                         \
+                for (int a = 0; a < n_accs; a++) {                                       \
+                    REAL *ar = accs[a] + B + rr * B;                                     \
+                    for (long j = 0; j < B; j++) ar[j] = c0[a] * Xr[j];                  \
+                }                                                                        \
+                row_##SUFFIX(X, NULL, out, accs, c[0], n_accs, groups, n_groups, use_z, dd, mw, 1, B, R, rr); \
+            } else {                                                                     \
+                row_##SUFFIX(X, out, out, accs, c[i], n_accs, groups, n_groups, use_z, dd, mw, 0, B, R, rr); \
+            }                                                                            \
         }                                                                                \
 }
 
@@ -285,11 +301,11 @@ fail:
 
 static PyObject *py_sweep(PyObject *self, PyObject *args)
 {
-    PyObject *oP, *oC, *oaccs, *ocoefs, *ogroups, *odd, *omw;
+    PyObject *oP, *oC, *oaccs, *ocoefs, *ogroups, *odd, *omw, *ocoefs0 = Py_None;
     int use_z, is32;
     Py_ssize_t B, R, W;
-    if (!PyArg_ParseTuple(args, "OOOOOpOOnnnp", &oP, &oC, &oaccs, &ocoefs, &ogroups, &use_z,
-                          &odd, &omw, &B, &R, &W, &is32))
+    if (!PyArg_ParseTuple(args, "OOOOOpOOnnnp|O", &oP, &oC, &oaccs, &ocoefs, &ogroups, &use_z,
+                          &odd, &omw, &B, &R, &W, &is32, &ocoefs0))
         return NULL;
     if (B <= 0 || B > 512 || R < 0 || W < 1) {
         PyErr_SetString(PyExc_ValueError, "block must be in 1..512 and the lag at least 1");
@@ -304,20 +320,23 @@ static PyObject *py_sweep(PyObject *self, PyObject *args)
     held_t h = {.n = 0};
     group_t groups[MAX_GROUPS];
     void *acc_ptrs[MAX_ACCS];
-    double coefs[MAX_SWEEP][MAX_ACCS];
+    double coefs[MAX_SWEEP + 1][MAX_ACCS];
     double flat[MAX_SWEEP * MAX_ACCS];
-    PyObject *sets[MAX_SWEEP];
+    PyObject *sets[MAX_SWEEP + 1];
+    const int first = ocoefs0 != Py_None;
     int n_accs, n_groups;
     void *P, *C;
     const void *dd, *mw;
     for (int i = 0; i < q; i++) sets[i] = PyTuple_GET_ITEM(ocoefs, i);
+    if (first) sets[q] = ocoefs0; /* the coefficients of T_0 (acc = c0 T_0 + ...) */
     if (!(P = hold(&h, oP, isz, S, 1, "P")) || !(C = hold(&h, oC, isz, S, 1, "C"))) goto fail;
     if (P == C) {
         PyErr_SetString(PyExc_ValueError, "P and C must differ");
         goto fail;
     }
     if (!(dd = hold(&h, odd, isz, E, 0, "dd")) || !(mw = hold(&h, omw, isz, E, 0, "mw"))) goto fail;
-    if (parse_common(&h, oaccs, sets, q, coefs, ogroups, acc_ptrs, &n_accs, groups, &n_groups, isz, S, R) < 0)
+    if (parse_common(&h, oaccs, sets, q + first, coefs, ogroups, acc_ptrs, &n_accs, groups, &n_groups, isz, S,
+                     R) < 0)
         goto fail;
     for (long g = 0; g < n_groups; g++) /* the lag must cover every neighbour row */
         for (long r = 0; r < R; r++)
@@ -332,9 +351,11 @@ static PyObject *py_sweep(PyObject *self, PyObject *args)
         for (int a = 0; a < n_accs; a++) flat[i * n_accs + a] = coefs[i][a];
     Py_BEGIN_ALLOW_THREADS
     if (is32)
-        sweep_f32(P, C, (float **)acc_ptrs, flat, q, n_accs, groups, n_groups, use_z, dd, mw, B, R, W);
+        sweep_f32(P, C, (float **)acc_ptrs, flat, q, n_accs, groups, n_groups, use_z, dd, mw, B, R, W,
+                  first ? coefs[q] : NULL);
     else
-        sweep_f64(P, C, (double **)acc_ptrs, flat, q, n_accs, groups, n_groups, use_z, dd, mw, B, R, W);
+        sweep_f64(P, C, (double **)acc_ptrs, flat, q, n_accs, groups, n_groups, use_z, dd, mw, B, R, W,
+                  first ? coefs[q] : NULL);
     Py_END_ALLOW_THREADS
     release_all(&h);
     Py_RETURN_NONE;
@@ -373,6 +394,7 @@ static PyObject *py_degree(PyObject *self, PyObject *args)
         return NULL;
     }
     Py_DECREF(empty);
+    double lo = 1.0 / 0.0, hi = -1.0 / 0.0; /* over the mask's slots (inf, -inf: none) */
     Py_BEGIN_ALLOW_THREADS
     for (long r = 0; r < R; r++) {
         double z[512];
@@ -401,20 +423,60 @@ static PyObject *py_degree(PyObject *self, PyObject *args)
                 }
             }
         }
-        for (long i = 0; i < B; i++) out[j0 + i] = in[j0 + i] ? z[i] : 0.0;
+        for (long i = 0; i < B; i++) {
+            out[j0 + i] = in[j0 + i] ? z[i] : 0.0;
+            if (in[j0 + i]) {
+                if (z[i] < lo) lo = z[i];
+                if (z[i] > hi) hi = z[i];
+            }
+        }
     }
     Py_END_ALLOW_THREADS
     release_all(&h);
-    Py_RETURN_NONE;
+    return Py_BuildValue("dd", lo, hi);
+}
+
+/* lag(groups, R): the largest distance in block rows between a row and a row it reads */
+static PyObject *py_lag(PyObject *self, PyObject *args)
+{
+    PyObject *ogroups;
+    Py_ssize_t R;
+    int is32;
+    if (!PyArg_ParseTuple(args, "Onp", &ogroups, &R, &is32)) return NULL;
+    held_t h = {.n = 0};
+    group_t groups[MAX_GROUPS];
+    void *acc_ptrs[1];
+    double coefs[1][MAX_ACCS];
+    int n_accs, n_groups;
+    PyObject *empty = PyTuple_New(0);
+    if (!empty) return NULL;
+    if (parse_common(&h, empty, &empty, 1, coefs, ogroups, acc_ptrs, &n_accs, groups, &n_groups, is32 ? 4 : 8, 0,
+                     R) < 0) {
+        Py_DECREF(empty);
+        release_all(&h);
+        return NULL;
+    }
+    Py_DECREF(empty);
+    long W = 1;
+    for (int g = 0; g < n_groups; g++)
+        for (long r = 0; r < R; r++)
+            for (int e = groups[g].indptr[r]; e < groups[g].indptr[r + 1]; e++) {
+                const long d = labs((long)groups[g].indices[e] - r) + (groups[g].dz != 0);
+                if (d > W) W = d;
+            }
+    release_all(&h);
+    return PyLong_FromLong(W);
 }
 
 static PyMethodDef methods[] = {
     {"step", py_step, METH_VARARGS,
      "step(X, T, out, accs, coefs, groups, use_z, dd, mw, half, B, R, is32): one fused Chebyshev step."},
     {"degree", py_degree, METH_VARARGS,
-     "degree(inside_u8, groups, wz, B, R, out): the weighted in-mask neighbour count of every slot."},
+     "degree(inside_u8, groups, wz, B, R, out) -> (min, max) over the mask: the weighted in-mask neighbour count of every slot."},
+    {"lag", py_lag, METH_VARARGS, "lag(groups, R, is32): the largest block-row distance a row reads."},
     {"sweep", py_sweep, METH_VARARGS,
-     "sweep(P, C, accs, (coefs_k, ...), groups, use_z, dd, mw, B, R, W, is32): q <= 8 steps in one sweep."},
+     "sweep(P, C, accs, (coefs_k, ...), groups, use_z, dd, mw, B, R, W, is32[, coefs_0]): q <= 8 steps in one "
+     "sweep; with coefs_0 the sweep starts at T_1 = S P (into C) and sets acc = coefs_0 T_0 first."},
     {NULL, NULL, 0, NULL},
 };
 

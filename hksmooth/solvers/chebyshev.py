@@ -197,6 +197,32 @@ def _plan(sigmas, c, tails, unit, tol, dtype, terms_per_row, rho, local_error):
 
 
 
+def _sweep_size(q_max, left):
+    """Steps in the next sweep: at most ``q_max``, leaving two rather than one for the last."""
+    q = min(q_max, left)
+    if left == q_max + 1 and q_max > 2:
+        q = q_max - 1
+    return q
+
+
+def _recur(op, prev, cur, k, d, mb, accs, coefs, *, owned, bufs=None, chunks=None):
+    """Chebyshev vectors ``k .. d`` from ``prev = T_{k-2}``, ``cur = T_{k-1}``, added to the sums:
+    in sweeps of several steps where the operator has them, single steps otherwise."""
+    q_max = getattr(op, "sweep_steps", 0) if mb == 1 else 0
+    while k <= d:
+        q = _sweep_size(q_max, d - k + 1)
+        if q >= 2 and (owned or k > 2):  # q steps per sweep over the memory, in place
+            op.step_sweep(prev, cur, mb, accs, coefs[k : k + q])
+            if q % 2:  # the newest vector went into prev's array
+                prev, cur = cur, prev
+            k += q
+            continue
+        dst = prev if (owned or k > 2) else op.new_state(mb)  # never write the input
+        op.step(cur, prev, mb, accs, coefs[k], k=k, out=dst, bufs=bufs, chunks=chunks)
+        prev, cur = cur, dst
+        k += 1
+
+
 def chebyshev_apply(op, F, coefs, out, idx):
     """``out[:, :, idx[i]] = sum_k coefs[k, i] T_k(S~) F``, in column batches."""
     n, m = F.shape
@@ -210,36 +236,29 @@ def chebyshev_apply(op, F, coefs, out, idx):
         j1 = min(m, j0 + batch)
         mb = j1 - j0
         X, owned = op.initial_state(F[:, j0:j1])
-        if direct:
-            accs = [out.reshape(-1)]
-            np.multiply(X, dt.type(coefs[0, 0]), out=accs[0])
-        else:
-            accs = [X * dt.type(c) for c in coefs[0]]
-        if d >= 1:
-            chunks = op.make_chunks(mb)
-            bufs = op.make_buffers(mb)
+        q_max = getattr(op, "sweep_steps", 0) if mb == 1 else 0
+        if q_max >= 2 and owned and d >= 2 and not direct:
+            # the first sweep starts the recurrence (T_1 = S T_0) and sets the sums:
+            # no separate first step and no pass to initialise them
+            accs = [np.empty_like(X) for _ in coefs[0]]
             T = op.new_state(mb)
-            op.step(X, None, mb, accs, coefs[1], k=1, out=T, bufs=bufs, chunks=chunks)
-            prev, cur = X, T
-            q_max = getattr(op, "sweep_steps", 0) if mb == 1 else 0
-            k = 2
-            while k <= d:
-                left = d - k + 1
-                q = min(q_max, left)
-                if left == q_max + 1 and q_max > 2:
-                    q = q_max - 1  # leave two for the last sweep rather than one single step
-                if q >= 2 and (owned or k > 2):  # q steps per sweep over the memory, in place
-                    op.step_sweep(prev, cur, mb, accs, coefs[k : k + q])
-                    if q % 2:  # the newest vector went into prev's array
-                        prev, cur = cur, prev
-                    k += q
-                    continue
-                dst = prev if (owned or k > 2) else op.new_state(mb)  # never write the input
-                op.step(cur, prev, mb, accs, coefs[k], k=k, out=dst, bufs=bufs, chunks=chunks)
-                prev, cur = cur, dst
-                k += 1
+            q = _sweep_size(q_max, d)
+            op.step_sweep(X, T, mb, accs, coefs[1 : q + 1], first=coefs[0])
+            # T_q is in T for odd q, in X for even q; the other array holds T_{q-1}
+            prev, cur = (X, T) if q % 2 else (T, X)
+            _recur(op, prev, cur, q + 1, d, mb, accs, coefs, owned=True)
+        else:
+            if direct:
+                accs = [out.reshape(-1)]
+                np.multiply(X, dt.type(coefs[0, 0]), out=accs[0])
+            else:
+                accs = [X * dt.type(c) for c in coefs[0]]
+            if d >= 1:
+                chunks = op.make_chunks(mb)
+                bufs = op.make_buffers(mb)
+                T = op.new_state(mb)
+                op.step(X, None, mb, accs, coefs[1], k=1, out=T, bufs=bufs, chunks=chunks)
+                _recur(op, X, T, 2, d, mb, accs, coefs, owned=owned, bufs=bufs, chunks=chunks)
         if not direct:
             for i, acc in zip(idx, accs):
                 op.gather(acc, mb, out[:, j0:j1, i])
-
-

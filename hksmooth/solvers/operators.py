@@ -109,7 +109,7 @@ class VoxelStencilHeatOperator:
             self.groups[dz] = A
         self.terms = 2 * len(stencil.offsets) + 1
         inside = lay.inside  # (E,) bool
-        degree = self._in_mask_degree(lay, compiled=use_compiled)  # Neumann diagonal: in-mask edge weights
+        degree, degree_range = self._in_mask_degree(lay, compiled=use_compiled)  # in-mask edge weights
         total = stencil.total_weight
         self._extra = None
         if bc == "dirichlet":  # mirror ghost: + 2 w per exterior edge, diag = 2 total - degree
@@ -136,7 +136,9 @@ class VoxelStencilHeatOperator:
         if bc == "dirichlet":
             lam = 2.0 * total  # Gershgorin: diag + in-domain degree = 2 total on every row (extra keeps that)
         else:
-            lam = 2.0 * float(diag.max(initial=0.0))  # Gershgorin: a graph Laplacian's off-diagonal sum is diag
+            # Gershgorin: a graph Laplacian's off-diagonal sum is diag
+            lam = 2.0 * (max(degree_range[1], 0.0) if degree_range is not None and self._extra is None
+                         else float(diag.max(initial=0.0)))
         self.lambda_max = lam * (1.0 + 1e-9) if lam > 0 else 1.0
         al = 4.0 / self.lambda_max
         if self._extra is not None:
@@ -151,8 +153,11 @@ class VoxelStencilHeatOperator:
         # the sum is convex in v and its maximum over the rows is at the extreme v
         h = 0.5 * al
         v = degree if bc == "dirichlet" else diag
-        v_lo = float(np.min(v, where=inside, initial=np.inf))
-        v_hi = float(np.max(v, where=inside, initial=-np.inf))
+        if degree_range is not None and (bc == "dirichlet" or self._extra is None):  # v is the degree
+            v_lo, v_hi = degree_range
+        else:
+            v_lo = float(np.min(v, where=inside, initial=np.inf))
+            v_hi = float(np.max(v, where=inside, initial=-np.inf))
         if off is not None:  # a correction: row by row (for reflected edges alone off = diag, as below)
             t = np.abs(h * diag - 1.0)
             t += h * off
@@ -174,7 +179,7 @@ class VoxelStencilHeatOperator:
         self.compiled = _compiled_groups(self.groups, self.B) if use_compiled else None
         # two steps per sweep over the memory (the compiled step, no reflected-edge correction,
         # which is applied after a whole step): the second front runs `lag` rows behind
-        self.lag = _row_lag(self.groups) if self.compiled is not None and self._extra is None else None
+        self.lag = _row_lag(self.groups, self.compiled) if self.compiled is not None and self._extra is None else None
 
     @property
     def implementation(self) -> str:
@@ -183,14 +188,15 @@ class VoxelStencilHeatOperator:
 
     @staticmethod
     def _in_mask_degree(lay, compiled: bool = True):
-        """Weighted count of each voxel's in-mask neighbours (float64, 0 outside), ``(E,)``."""
+        """Weighted count of each voxel's in-mask neighbours (float64, 0 outside), ``(E,)``, and
+        its ``(min, max)`` over the mask's voxels (``None`` where not counted on the way)."""
         B, R = lay.block, lay.n_blocks
         E = R * B
         groups = _compiled_groups(lay.row_adjacency, B) if compiled else None
         if groups is not None:  # one pass over the indicator, no float temporaries
             Z = np.empty(E)
-            cstencil.degree(np.ascontiguousarray(lay.inside), groups, float(lay.z_weight), B, R, Z)
-            return Z
+            lo, hi = cstencil.degree(np.ascontiguousarray(lay.inside), groups, float(lay.z_weight), B, R, Z)
+            return Z, (lo, hi)
         X = np.zeros(E + 2 * B)
         X[B:-B] = lay.inside
         if lay.z_weight > 0:
@@ -211,7 +217,7 @@ class VoxelStencilHeatOperator:
             _rows_matvecs(A, 0, R, B, X[B:-B], P[B:-B])
             Z += P[B + dz : B + dz + E]
         Z *= lay.inside
-        return Z
+        return Z, None
 
     # -- state vectors: flat (R + 2) * B * m with one zero block-row of padding each side
     def new_state(self, m):
@@ -326,18 +332,24 @@ class VoxelStencilHeatOperator:
         """Whether :meth:`step_sweep` is available."""
         return self.sweep_steps >= 2
 
-    def step_sweep(self, P, C, m, accs, coefs):
+    def step_sweep(self, P, C, m, accs, coefs, *, first=None):
         """Chebyshev vectors ``k .. k + q - 1`` (``k >= 2``, ``q = len(coefs)``) in one sweep, in place.
 
         On entry ``P`` and ``C`` hold vectors ``k - 2`` and ``k - 1``; vector
         ``k + i`` replaces vector ``k + i - 2`` (in ``P`` for even ``i``, ``C`` for
         odd ``i``), and ``acc_j += coefs[i][j] T_{k+i}``.  The same arithmetic as
         ``q`` :meth:`step` calls, row by row.
+
+        ``first`` (the coefficients of ``T_0``): the sweep starts the recurrence
+        instead; ``P`` holds ``T_0``, vector ``1 + i`` goes into ``C`` for even
+        ``i`` and ``P`` for odd ``i``, and the sums are set to
+        ``first_j T_0 + sum_i coefs[i][j] T_{1+i}`` (they need no zeroing).
         """
         if not self.pairs or m != 1:
             raise ValueError("step_sweep needs the compiled step, one column and no correction")
+        extra = () if first is None else (tuple(float(c) for c in first),)
         cstencil.sweep(P, C, tuple(accs), tuple(tuple(float(c) for c in row) for row in coefs), self.compiled,
-                       self.wz > 0, self.dd, self.mw, self.B, self.R, self.lag, self.dtype == np.float32)
+                       self.wz > 0, self.dd, self.mw, self.B, self.R, self.lag, self.dtype == np.float32, *extra)
 
     def step_pair(self, P, C, m, accs, coefs1, coefs2):
         """Two steps in one sweep: :meth:`step_sweep` with ``(coefs1, coefs2)``."""
@@ -379,9 +391,13 @@ def _compiled_groups(groups, B):
     return tuple(out)
 
 
-def _row_lag(groups) -> int:
+def _row_lag(groups, compiled=None) -> int:
     """The largest distance in block rows between a row and one it reads (at least 1: the
-    pure last-axis neighbours of a row's end voxels are in the next and previous rows)."""
+    pure last-axis neighbours of a row's end voxels are in the next and previous rows).
+    ``compiled``: the groups as the C step takes them (then counted there)."""
+    if compiled is not None and groups:
+        some = next(iter(groups.values()))
+        return int(cstencil.lag(compiled, some.shape[0], some.dtype == np.float32))
     lag = 1
     for dz, A in groups.items():
         if A.nnz:
