@@ -28,6 +28,7 @@ import numpy as np
 
 import hksmooth
 from hksmooth.errors import ConvergenceError, HKSmoothError, MaskError
+from hksmooth.validation import NAN_POLICIES
 from hksmooth.io import (
     check_output_path,
     load_nifti,
@@ -282,7 +283,7 @@ def _smooth_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--nan",
-        choices=("error", "exclude"),
+        choices=NAN_POLICIES,
         default="error",
         help="NaN/Inf voxels inside the mask or labels (in any volume): error, or exclude them from the domain "
         "(holes with the boundary condition, not zeros; they stay NaN in the output; the count is in the "
