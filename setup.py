@@ -22,12 +22,14 @@ setup(
         Extension(
             "hksmooth_native.cstencil",
             ["native/cstencil.c"],
+            depends=["native/buffers.h"],
             extra_compile_args=["-O3"],
             optional=True,
         ),
         Extension(
             "hksmooth_native.ctfce",
             ["native/ctfce.c"],
+            depends=["native/buffers.h"],
             extra_compile_args=["-O3"],
             optional=True,
         ),

@@ -24,6 +24,8 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 
+#include "buffers.h"
+
 /* On x86-64 Linux with GCC the two loops are also compiled for x86-64-v3 (AVX2, FMA) and
    the best version is picked when the module loads (function multi-versioning): a
    portable build that still uses the wider vectors where the processor has them. */
@@ -156,20 +158,6 @@ HK_CLONES static void sweep_##SUFFIX(REAL *P, REAL *C, REAL **accs, const double
 DEFINE_STEP(f64, double)
 DEFINE_STEP(f32, float)
 
-/* a contiguous buffer of the expected item size and at least n items */
-static int get_buffer(PyObject *obj, Py_buffer *view, Py_ssize_t itemsize, Py_ssize_t n,
-                      int writable, const char *name)
-{
-    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(obj, view, flags) < 0) return -1;
-    if (view->itemsize != itemsize || view->len < n * itemsize) {
-        PyErr_Format(PyExc_ValueError, "%s: expected at least %zd items of %zd bytes", name, n, itemsize);
-        PyBuffer_Release(view);
-        return -1;
-    }
-    return 0;
-}
-
 /* the buffers of one call */
 typedef struct {
     Py_buffer b[8 + MAX_ACCS + 3 * MAX_GROUPS];
@@ -188,32 +176,17 @@ static void *hold(held_t *h, PyObject *obj, Py_ssize_t itemsize, Py_ssize_t n, i
     return h->b[h->n++].buf;
 }
 
-/* accs (tuple of state vectors), coefficient tuples (one per acc) and groups */
-static int parse_common(held_t *h, PyObject *oaccs, PyObject **ocoefs, int n_coef_sets, double coefs[][MAX_ACCS],
-                        PyObject *ogroups, void **acc_ptrs, int *n_accs, group_t *groups, int *n_groups,
-                        Py_ssize_t isz, Py_ssize_t S, Py_ssize_t R)
+/* the block-row adjacencies: a tuple of (dz, indptr, indices, data), data of item size isz */
+static int parse_groups(held_t *h, PyObject *ogroups, group_t *groups, int *n_groups, Py_ssize_t isz, Py_ssize_t R)
 {
-    if (!PyTuple_Check(oaccs) || !PyTuple_Check(ogroups)) {
-        PyErr_SetString(PyExc_TypeError, "accs and groups must be tuples");
+    if (!PyTuple_Check(ogroups)) {
+        PyErr_SetString(PyExc_TypeError, "groups must be a tuple");
         return -1;
     }
-    *n_accs = (int)PyTuple_GET_SIZE(oaccs);
-    if (*n_accs > MAX_ACCS || PyTuple_GET_SIZE(ogroups) > MAX_GROUPS) {
-        PyErr_SetString(PyExc_ValueError, "too many accumulators or groups");
+    if (PyTuple_GET_SIZE(ogroups) > MAX_GROUPS) {
+        PyErr_SetString(PyExc_ValueError, "too many groups");
         return -1;
     }
-    for (int t = 0; t < n_coef_sets; t++) {
-        if (!PyTuple_Check(ocoefs[t]) || PyTuple_GET_SIZE(ocoefs[t]) != *n_accs) {
-            PyErr_SetString(PyExc_ValueError, "coefs must be a tuple with one value per accumulator");
-            return -1;
-        }
-        for (int i = 0; i < *n_accs; i++) {
-            coefs[t][i] = PyFloat_AsDouble(PyTuple_GET_ITEM(ocoefs[t], i));
-            if (PyErr_Occurred()) return -1;
-        }
-    }
-    for (int i = 0; i < *n_accs; i++)
-        if (!(acc_ptrs[i] = hold(h, PyTuple_GET_ITEM(oaccs, i), isz, S, 1, "acc"))) return -1;
     *n_groups = (int)PyTuple_GET_SIZE(ogroups);
     for (int g = 0; g < *n_groups; g++) {
         long dz;
@@ -250,6 +223,49 @@ static int parse_common(held_t *h, PyObject *oaccs, PyObject **ocoefs, int n_coe
         groups[g].data = a;
     }
     return 0;
+}
+
+/* accs (tuple of state vectors), coefficient tuples (one per acc) and groups */
+static int parse_common(held_t *h, PyObject *oaccs, PyObject **ocoefs, int n_coef_sets, double coefs[][MAX_ACCS],
+                        PyObject *ogroups, void **acc_ptrs, int *n_accs, group_t *groups, int *n_groups,
+                        Py_ssize_t isz, Py_ssize_t S, Py_ssize_t R)
+{
+    if (!PyTuple_Check(oaccs)) {
+        PyErr_SetString(PyExc_TypeError, "accs must be a tuple");
+        return -1;
+    }
+    *n_accs = (int)PyTuple_GET_SIZE(oaccs);
+    if (*n_accs > MAX_ACCS) {
+        PyErr_SetString(PyExc_ValueError, "too many accumulators");
+        return -1;
+    }
+    for (int t = 0; t < n_coef_sets; t++) {
+        if (!PyTuple_Check(ocoefs[t]) || PyTuple_GET_SIZE(ocoefs[t]) != *n_accs) {
+            PyErr_SetString(PyExc_ValueError, "coefs must be a tuple with one value per accumulator");
+            return -1;
+        }
+        for (int i = 0; i < *n_accs; i++) {
+            coefs[t][i] = PyFloat_AsDouble(PyTuple_GET_ITEM(ocoefs[t], i));
+            if (PyErr_Occurred()) return -1;
+        }
+    }
+    for (int i = 0; i < *n_accs; i++)
+        if (!(acc_ptrs[i] = hold(h, PyTuple_GET_ITEM(oaccs, i), isz, S, 1, "acc"))) return -1;
+    return parse_groups(h, ogroups, groups, n_groups, isz, R);
+}
+
+/* the largest distance in block rows between a row and a row it reads (at least 1: the
+   pure last-axis neighbours of a row's end voxels are in the next and previous rows) */
+static long max_lag(const group_t *groups, int n_groups, long R)
+{
+    long W = 1;
+    for (int g = 0; g < n_groups; g++)
+        for (long r = 0; r < R; r++)
+            for (int e = groups[g].indptr[r]; e < groups[g].indptr[r + 1]; e++) {
+                const long d = labs((long)groups[g].indices[e] - r) + (groups[g].dz != 0);
+                if (d > W) W = d;
+            }
+    return W;
 }
 
 static PyObject *py_step(PyObject *self, PyObject *args)
@@ -338,15 +354,10 @@ static PyObject *py_sweep(PyObject *self, PyObject *args)
     if (parse_common(&h, oaccs, sets, q + first, coefs, ogroups, acc_ptrs, &n_accs, groups, &n_groups, isz, S,
                      R) < 0)
         goto fail;
-    for (long g = 0; g < n_groups; g++) /* the lag must cover every neighbour row */
-        for (long r = 0; r < R; r++)
-            for (int e = groups[g].indptr[r]; e < groups[g].indptr[r + 1]; e++) {
-                long d = labs((long)groups[g].indices[e] - r) + (groups[g].dz != 0);
-                if (d > W) {
-                    PyErr_SetString(PyExc_ValueError, "the lag is smaller than a neighbour distance");
-                    goto fail;
-                }
-            }
+    if (max_lag(groups, n_groups, R) > W) { /* the lag must cover every neighbour row */
+        PyErr_SetString(PyExc_ValueError, "the lag is smaller than a neighbour distance");
+        goto fail;
+    }
     for (int i = 0; i < q; i++)
         for (int a = 0; a < n_accs; a++) flat[i * n_accs + a] = coefs[i][a];
     Py_BEGIN_ALLOW_THREADS
@@ -380,20 +391,13 @@ static PyObject *py_degree(PyObject *self, PyObject *args)
     const Py_ssize_t E = R * B;
     held_t h = {.n = 0};
     group_t groups[MAX_GROUPS];
-    void *acc_ptrs[1];
-    double coefs[1][MAX_ACCS];
-    int n_accs, n_groups;
-    PyObject *empty = PyTuple_New(0);
-    if (!empty) return NULL;
+    int n_groups;
     const unsigned char *in = hold(&h, oin, 1, E, 0, "inside");
     double *out = in ? hold(&h, oout, 8, E, 1, "out") : NULL;
-    if (!out || parse_common(&h, empty, &empty, 1, coefs, ogroups, acc_ptrs, &n_accs, groups, &n_groups, 8,
-                             0, R) < 0) {
-        Py_DECREF(empty);
+    if (!out || parse_groups(&h, ogroups, groups, &n_groups, 8, R) < 0) {
         release_all(&h);
         return NULL;
     }
-    Py_DECREF(empty);
     double lo = 1.0 / 0.0, hi = -1.0 / 0.0; /* over the mask's slots (inf, -inf: none) */
     Py_BEGIN_ALLOW_THREADS
     for (long r = 0; r < R; r++) {
@@ -445,25 +449,12 @@ static PyObject *py_lag(PyObject *self, PyObject *args)
     if (!PyArg_ParseTuple(args, "Onp", &ogroups, &R, &is32)) return NULL;
     held_t h = {.n = 0};
     group_t groups[MAX_GROUPS];
-    void *acc_ptrs[1];
-    double coefs[1][MAX_ACCS];
-    int n_accs, n_groups;
-    PyObject *empty = PyTuple_New(0);
-    if (!empty) return NULL;
-    if (parse_common(&h, empty, &empty, 1, coefs, ogroups, acc_ptrs, &n_accs, groups, &n_groups, is32 ? 4 : 8, 0,
-                     R) < 0) {
-        Py_DECREF(empty);
+    int n_groups;
+    if (parse_groups(&h, ogroups, groups, &n_groups, is32 ? 4 : 8, R) < 0) {
         release_all(&h);
         return NULL;
     }
-    Py_DECREF(empty);
-    long W = 1;
-    for (int g = 0; g < n_groups; g++)
-        for (long r = 0; r < R; r++)
-            for (int e = groups[g].indptr[r]; e < groups[g].indptr[r + 1]; e++) {
-                const long d = labs((long)groups[g].indices[e] - r) + (groups[g].dz != 0);
-                if (d > W) W = d;
-            }
+    const long W = max_lag(groups, n_groups, R);
     release_all(&h);
     return PyLong_FromLong(W);
 }

@@ -28,6 +28,8 @@
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+
+#include "buffers.h"
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
@@ -203,20 +205,6 @@ static void tfce_map(work_t *w, const int64_t *L, const int64_t *indptr, const i
         }
     }
     for (int32_t p = 0; p < n; p++) out[p] = L[p] > 0 ? w->tval[w->pnode[p]] : 0.0;
-}
-
-/* a contiguous buffer of the expected item size and at least n items */
-static int get_buffer(PyObject *obj, Py_buffer *view, Py_ssize_t itemsize, Py_ssize_t n, int writable,
-                      const char *name)
-{
-    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(obj, view, flags) < 0) return -1;
-    if (view->itemsize != itemsize || view->len < n * itemsize) {
-        PyErr_Format(PyExc_ValueError, "%s: expected at least %zd items of %zd bytes", name, n, itemsize);
-        PyBuffer_Release(view);
-        return -1;
-    }
-    return 0;
 }
 
 static PyObject *py_positive(PyObject *self, PyObject *args)

@@ -1,7 +1,7 @@
 """The compiled voxel-stencil step (``hksmooth_native.cstencil``) against the NumPy step.
 
 The C step fuses the passes of :meth:`VoxelStencilHeatOperator.step` and
-``step_pair`` runs two steps per sweep over the memory; both must compute the
+``step_sweep`` runs several steps per sweep over the memory; both must compute the
 same Chebyshev vectors as the NumPy step, to rounding (the only difference is
 the association of a few additions per voxel).  The NumPy step itself is
 checked against dense ``expm`` in ``test_one_heat_equation.py``.
@@ -78,11 +78,11 @@ def test_compiled_chebyshev_equals_numpy(shape, connectivity, bc, dtype):
 
 @pytest.mark.parametrize("connectivity", [6, 26])
 def test_pair_equals_two_steps(connectivity):
-    """``step_pair`` gives exactly the vectors and sums of two ``step`` calls (same
+    """``step_sweep`` with two steps gives exactly the vectors and sums of two ``step`` calls (same
     arithmetic per row, another order of rows)."""
     dom = hk.Domain.from_mask(_mask((19, 24, 37), 5), connectivity=connectivity)
     op = VoxelStencilHeatOperator(dom.grid.mask, dom.stencil, "dirichlet", np.float64)
-    assert op.pairs and op.lag >= 1
+    assert op.sweep_steps >= 2 and op.lag >= 1
     rng = np.random.default_rng(6)
     P, C = op.new_state(1), op.new_state(1)
     B = op.B
@@ -92,7 +92,7 @@ def test_pair_equals_two_steps(connectivity):
     P1, C1 = P.copy(), C.copy()
     op.step(C1, P1, 1, [acc1], [0.3], k=2, out=P1)
     op.step(P1, C1, 1, [acc1], [-0.2], k=3, out=C1)
-    op.step_pair(P, C, 1, [acc2], [0.3], [-0.2])
+    op.step_sweep(P, C, 1, [acc2], [[0.3], [-0.2]])
     np.testing.assert_array_equal(P, P1)
     np.testing.assert_array_equal(C, C1)
     np.testing.assert_array_equal(acc2, acc1)

@@ -205,10 +205,9 @@ def _sweep_size(q_max, left):
     return q
 
 
-def _recur(op, prev, cur, k, d, mb, accs, coefs, *, owned, bufs=None, chunks=None):
+def _recur(op, prev, cur, k, d, mb, accs, coefs, *, q_max, owned, bufs=None, chunks=None):
     """Chebyshev vectors ``k .. d`` from ``prev = T_{k-2}``, ``cur = T_{k-1}``, added to the sums:
-    in sweeps of several steps where the operator has them, single steps otherwise."""
-    q_max = getattr(op, "sweep_steps", 0) if mb == 1 else 0
+    in sweeps of up to ``q_max`` steps where the operator has them, single steps otherwise."""
     while k <= d:
         q = _sweep_size(q_max, d - k + 1)
         if q >= 2 and (owned or k > 2):  # q steps per sweep over the memory, in place
@@ -246,7 +245,7 @@ def chebyshev_apply(op, F, coefs, out, idx):
             op.step_sweep(X, T, mb, accs, coefs[1 : q + 1], first=coefs[0])
             # T_q is in T for odd q, in X for even q; the other array holds T_{q-1}
             prev, cur = (X, T) if q % 2 else (T, X)
-            _recur(op, prev, cur, q + 1, d, mb, accs, coefs, owned=True)
+            _recur(op, prev, cur, q + 1, d, mb, accs, coefs, q_max=q_max, owned=True)
         else:
             if direct:
                 accs = [out.reshape(-1)]
@@ -258,7 +257,7 @@ def chebyshev_apply(op, F, coefs, out, idx):
                 bufs = op.make_buffers(mb)
                 T = op.new_state(mb)
                 op.step(X, None, mb, accs, coefs[1], k=1, out=T, bufs=bufs, chunks=chunks)
-                _recur(op, X, T, 2, d, mb, accs, coefs, owned=owned, bufs=bufs, chunks=chunks)
+                _recur(op, X, T, 2, d, mb, accs, coefs, q_max=q_max, owned=owned, bufs=bufs, chunks=chunks)
         if not direct:
             for i, acc in zip(idx, accs):
                 op.gather(acc, mb, out[:, j0:j1, i])

@@ -14,9 +14,10 @@ accumulates the weighted sums; the domain chooses which one it hands out
   with a float32 CSR product (``benchmarks/bench_volume.py``).  Where the
   C extension :mod:`hksmooth_native.cstencil` is built (``setup.py``, any C
   compiler; optional), a step is one fused pass over the memory instead of
-  about ten NumPy passes, and two steps share one sweep (``step_pair``: the
-  second step runs a fixed number of block rows behind the first, in place);
-  on a 1.86M-voxel ellipsoid, float64, 7.5 ms per step against 16 ms.  The
+  about ten NumPy passes, and several steps share one sweep (``step_sweep``: the
+  step i runs i times a fixed number of block rows behind the first, in place);
+  on a 1.86M-voxel ellipsoid, float64, 6.1 ms per step (four per sweep)
+  against 16 ms.  The
   NumPy step is the fallback and the reference (``tests/test_cstencil.py``).
 * :class:`CsrHeatOperator`: CSR products with ``M^-1/2 C M^-1/2`` for a
   diagonal (lumped) mass ``M``.
@@ -179,7 +180,7 @@ class VoxelStencilHeatOperator:
         self.compiled = _compiled_groups(self.groups, self.B) if use_compiled else None
         # two steps per sweep over the memory (the compiled step, no reflected-edge correction,
         # which is applied after a whole step): the second front runs `lag` rows behind
-        self.lag = _row_lag(self.groups, self.compiled) if self.compiled is not None and self._extra is None else None
+        self.lag = _row_lag(self.compiled, self.R, dt) if self.compiled is not None and self._extra is None else None
 
     @property
     def implementation(self) -> str:
@@ -327,11 +328,6 @@ class VoxelStencilHeatOperator:
         row_bytes = self.B * self.dtype.itemsize * 5  # the two vectors, one sum, the two diagonals
         return int(min(4, max(2, SWEEP_CACHE_BYTES // max(1, self.lag * row_bytes))))
 
-    @property
-    def pairs(self) -> bool:
-        """Whether :meth:`step_sweep` is available."""
-        return self.sweep_steps >= 2
-
     def step_sweep(self, P, C, m, accs, coefs, *, first=None):
         """Chebyshev vectors ``k .. k + q - 1`` (``k >= 2``, ``q = len(coefs)``) in one sweep, in place.
 
@@ -345,15 +341,11 @@ class VoxelStencilHeatOperator:
         ``i`` and ``P`` for odd ``i``, and the sums are set to
         ``first_j T_0 + sum_i coefs[i][j] T_{1+i}`` (they need no zeroing).
         """
-        if not self.pairs or m != 1:
+        if self.sweep_steps < 2 or m != 1:
             raise ValueError("step_sweep needs the compiled step, one column and no correction")
         extra = () if first is None else (tuple(float(c) for c in first),)
         cstencil.sweep(P, C, tuple(accs), tuple(tuple(float(c) for c in row) for row in coefs), self.compiled,
                        self.wz > 0, self.dd, self.mw, self.B, self.R, self.lag, self.dtype == np.float32, *extra)
-
-    def step_pair(self, P, C, m, accs, coefs1, coefs2):
-        """Two steps in one sweep: :meth:`step_sweep` with ``(coefs1, coefs2)``."""
-        self.step_sweep(P, C, m, accs, (coefs1, coefs2))
 
     def _reflected_step(self, X, m, accs, coefs, half, out):
         dt, B, R = self.dtype, self.B, self.R
@@ -391,19 +383,11 @@ def _compiled_groups(groups, B):
     return tuple(out)
 
 
-def _row_lag(groups, compiled=None) -> int:
+def _row_lag(compiled, R: int, dtype) -> int:
     """The largest distance in block rows between a row and one it reads (at least 1: the
-    pure last-axis neighbours of a row's end voxels are in the next and previous rows).
-    ``compiled``: the groups as the C step takes them (then counted there)."""
-    if compiled is not None and groups:
-        some = next(iter(groups.values()))
-        return int(cstencil.lag(compiled, some.shape[0], some.dtype == np.float32))
-    lag = 1
-    for dz, A in groups.items():
-        if A.nnz:
-            rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
-            lag = max(lag, int(np.abs(A.indices.astype(np.int64) - rows).max()) + (dz != 0))
-    return lag
+    pure last-axis neighbours of a row's end voxels are in the next and previous rows),
+    counted by the C code from the groups as it takes them (``compiled``)."""
+    return int(cstencil.lag(compiled, R, np.dtype(dtype) == np.float32))
 
 
 def _rows_matvecs(A, r0, r1, Bm, Xc, out, data=None):
