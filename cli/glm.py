@@ -20,7 +20,6 @@ from pathlib import Path
 from hksmooth.analysis.design import load_design
 from hksmooth.analysis.inference import check_design, permutation_test, plan_permutations
 from hksmooth.bandwidth import resolve_sigma
-from hksmooth.io import write_all_or_none
 
 from .main import EXIT_OK, UsageError, register_subcommand
 from .subjects import (
@@ -32,6 +31,7 @@ from .subjects import (
     output_paths,
     permutation_client,
     print_summary,
+    write_maps,
     smooth_subjects,
     tfce_from_args,
 )
@@ -109,21 +109,8 @@ def run(args) -> int:
     log.info("permutation test: %.2f s", time.perf_counter() - t0)
 
     terms = " ".join(f"{w:+g}*{n}" for w, n in zip(c, design.columns) if w != 0)
-    meta = {
-        "test": f"GLM contrast {terms}, {args.tail}",
-        "sigma": sigma,
-        "design": ",".join(design.columns),
-        "contrast": ",".join(f"{w:g}" for w in c),
-        "df": result.df,
-        "n_perm": result.n_perm,
-        "exact": result.exact,
-        "n_labellings": result.n_labellings,
-        "seed": args.seed,
-        "smoothing": method,
-    }
-    with write_all_or_none():  # every map complete, or none
-        for key, path in outputs.items():
-            subjects.write(key, path, getattr(result, names[key][0]), meta)
+    write_maps(args, subjects, outputs, names, result, test=f"GLM contrast {terms}, {args.tail}", sigma=sigma,
+               method=method, design=",".join(design.columns), contrast=",".join(f"{w:g}" for w in c))
 
     print(
         f"GLM: {len(paths)} subjects, columns {', '.join(design.columns)}"
@@ -133,10 +120,8 @@ def run(args) -> int:
         f"contrast {args.contrast!r} = {terms} ({args.tail}): df {result.df}, {domain.n_points} {subjects.unit}, "
         f"sigma {sigma:.6g} ({method})"
     )
-    print_summary(args, result, subjects, what="Freedman-Lane permutations",
+    print_summary(args, result, subjects, outputs=outputs, what="Freedman-Lane permutations",
                   sampled_exact=f"orderings of {len(paths)} subjects ({len(paths)}!)")
-    for key, path in outputs.items():
-        print(f"{key}: {path}")
     log.info("done in %.2f s", time.perf_counter() - t_start)
     return EXIT_OK
 

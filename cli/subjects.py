@@ -36,6 +36,7 @@ from hksmooth.io import (
     nifti_suffix,
     save_nifti,
     save_vertex_data,
+    write_all_or_none,
 )
 
 from .main import UsageError, add_method_arguments, lumped_from_args, positive_float, positive_int, tolerance
@@ -353,7 +354,19 @@ def permutation_client(args):
         yield None
 
 
-def print_summary(args, result, subjects: Subjects, *, what: str, sampled_exact: str, labellings: str = "labellings"):
+def write_maps(args, subjects: Subjects, outputs: dict, names: dict, result, *, test: str, sigma: float, method: str,
+               **facts):
+    """Every map of ``result`` (``names[key][0]`` is its attribute), all complete or none, each with the
+    test, the bandwidth, ``facts`` and the permutation facts in its metadata."""
+    meta = {"test": test, "sigma": sigma, **facts, "df": result.df, "n_perm": result.n_perm, "exact": result.exact,
+            "n_labellings": result.n_labellings, "seed": args.seed, "smoothing": method}
+    with write_all_or_none():  # every map complete, or none
+        for key, path in outputs.items():
+            subjects.write(key, path, getattr(result, names[key][0]), meta)
+
+
+def print_summary(args, result, subjects: Subjects, *, outputs: dict, what: str, sampled_exact: str,
+                  labellings: str = "labellings"):
     """The lines every test prints after its first one: peak, exactness, FWER, FDR, TFCE, the files."""
     log = logging.getLogger("hksmooth")
     unit = subjects.unit
@@ -390,3 +403,5 @@ def print_summary(args, result, subjects: Subjects, *, what: str, sampled_exact:
             f"FWER {args.alpha:g}: threshold {result.threshold_tfce:.4g}, "
             f"{int(np.sum(result.p_fwer_tfce <= args.alpha))} significant {unit}"
         )
+    for key, path in outputs.items():
+        print(f"{key}: {path}")

@@ -36,7 +36,6 @@ from pathlib import Path
 
 from hksmooth.analysis.inference import paired_test, plan_permutations, two_sample_test
 from hksmooth.bandwidth import resolve_sigma
-from hksmooth.io import write_all_or_none
 
 from .main import EXIT_OK, UsageError, register_subcommand
 from .subjects import (
@@ -49,6 +48,7 @@ from .subjects import (
     output_paths,
     permutation_client,
     print_summary,
+    write_maps,
     smooth_subjects,
     tfce_from_args,
 )
@@ -138,38 +138,23 @@ def run(args) -> int:
 
     # ---- write
     kind = "paired t, A minus B" if args.paired else "two-sample t, A minus B"
-    meta = {
-        "test": f"{kind}, {args.tail}",
-        "sigma": sigma,
-        "n_a": na,
-        "n_b": nb,
-        "df": result.df,
-        "n_perm": result.n_perm,
-        "exact": result.exact,
-        "n_labellings": result.n_labellings,
-        "seed": args.seed,
-        "smoothing": method,
-    }
-    with write_all_or_none():  # every map complete, or none
-        for key, path in outputs.items():
-            subjects.write(key, path, getattr(result, names[key][0]), meta)
+    write_maps(args, subjects, outputs, names, result, test=f"{kind}, {args.tail}", sigma=sigma, method=method,
+               n_a=na, n_b=nb)
 
     if args.paired:
         print(
             f"paired t (A minus B, {args.tail}): {na} subjects, df {result.df}, "
             f"{domain.n_points} {subjects.unit}, sigma {sigma:.6g} ({method})"
         )
-        print_summary(args, result, subjects, what="sign flips", labellings="sign flips",
+        print_summary(args, result, subjects, outputs=outputs, what="sign flips", labellings="sign flips",
                       sampled_exact=f"sign flips of {na} subjects (2^{na})")
     else:
         print(
             f"two-sample t (A minus B, {args.tail}): {na} vs {nb} subjects, df {result.df}, "
             f"{domain.n_points} {subjects.unit}, sigma {sigma:.6g} ({method})"
         )
-        print_summary(args, result, subjects, what="permutations",
+        print_summary(args, result, subjects, outputs=outputs, what="permutations",
                       sampled_exact=f"ways to split {na} + {nb} subjects into the groups")
-    for key, path in outputs.items():
-        print(f"{key}: {path}")
     log.info("done in %.2f s", time.perf_counter() - t_start)
     return EXIT_OK
 
