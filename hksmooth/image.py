@@ -699,9 +699,7 @@ class ImageSmoother:
             for k in range(n_sig):
                 if point_values is not None:
                     point_values[k][:, start:stop] = smoothed[:, :, k]
-                inside = dom.to_mask_values(smoothed[:, :, k])
-                for j in range(start, stop):  # volume by volume (a boolean index of the spatial axes is fast)
-                    outs[k][..., j][m] = inside[:, j - start]
+                _put_inside(outs[k], m, dom.to_mask_values(smoothed[:, :, k]), start)
             if progress is not None:
                 progress(stop, n_vol)
         timings["smoothing"] = time.perf_counter() - t0
@@ -802,7 +800,7 @@ class ImageSmoother:
         if progress is not None:
             progress(n_vol, n_vol)
         out = np.array(data4, dtype=np.float32)
-        out[m] = dom.to_mask_values(values)
+        _put_inside(out, m, dom.to_mask_values(values))
         report = SmoothingReport(
             sigma=total, bc=self.smoother.bc, method="exact", n_voxels=int(m.sum()), smoothed_domain=dom,
             n_volumes=n_vol, n_eigs=None, degree=degree, error_estimate=err, timings=timings,
@@ -818,6 +816,13 @@ class ImageSmoother:
         result = _output_image(img, out.reshape(data.shape), report)
         result.hksmooth_domain = dom
         return result
+
+
+def _put_inside(out, m, inside, start: int = 0):
+    """``out[m, start + j] = inside[:, j]`` for a ``(..., T)`` volume, volume by volume: NumPy's
+    boolean index of the spatial axes alone is several times faster than one with a trailing axis."""
+    for j in range(inside.shape[1]):
+        out[..., start + j][m] = inside[:, j]
 
 
 def _first_step(data4, mask, affine, target):
