@@ -361,6 +361,18 @@ def _data_from_pyvista(p: Path):
     return np.hstack(columns), names
 
 
+def _load_npy(p, what: str, not_numeric: str) -> np.ndarray:
+    """A numeric ``.npy`` array (no pickles), or an error naming ``what`` and the file
+    (``not_numeric`` ends the message for an array of another type)."""
+    try:
+        a = np.load(p, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as exc:
+        raise InputFileError(f"{what} {p}: not a readable .npy array ({exc})") from None
+    if a.dtype.kind not in "biuf":
+        raise InputFileError(f"{what} {p}: array of type {a.dtype}{not_numeric}")
+    return a
+
+
 def load_vertex_data(path, *, n_vertices: int | None = None, mesh_name=None, allow_nonfinite: bool = False) -> VertexData:
     """Read per-vertex values and check them against the mesh.
 
@@ -419,13 +431,7 @@ def load_vertex_data(path, *, n_vertices: int | None = None, mesh_name=None, all
         a = a.reshape(a.shape[0], -1)
         names = ["frame0"] if a.shape[1] == 1 else [f"frame{j}" for j in range(a.shape[1])]
     elif suffix == ".npy":
-        try:
-            a = np.load(p, allow_pickle=False)
-        except (OSError, ValueError, EOFError) as exc:
-            raise InputFileError(f"data {p}: not a readable .npy array ({exc})") from None
-        if a.dtype.kind not in "biuf":
-            raise InputFileError(f"data {p}: array of type {a.dtype}, not real numbers")
-        a = a.astype(float)
+        a = _load_npy(p, "data", ", not real numbers").astype(float)
         if a.ndim not in (1, 2):
             raise InputFileError(f"data {p}: array of shape {a.shape}; expected (n,) or (n, m)")
         names = None
@@ -531,13 +537,7 @@ def load_roi(path) -> np.ndarray:
             raise InputFileError(f"roi {p}: NaN or Inf values; an ROI is a 0/1 mask or labels")
         return a != 0  # label arrays: a nonzero key; shape / func arrays: a nonzero value
     if suffix == ".npy":
-        try:
-            a = np.load(p, allow_pickle=False)
-        except (OSError, ValueError, EOFError) as exc:
-            raise InputFileError(f"roi {p}: not a readable .npy array ({exc})") from None
-        if a.dtype.kind not in "biuf":
-            raise InputFileError(f"roi {p}: array of type {a.dtype}; expected a boolean mask or vertex indices")
-        return a
+        return _load_npy(p, "roi", "; expected a boolean mask or vertex indices")
     raise InputFileError(
         f"roi {p}: unknown ROI format; use a FreeSurfer .label, a GIfTI .label.gii / .shape.gii / .func.gii, "
         "a .npy mask or vertex indices, or 'nonzero'"
