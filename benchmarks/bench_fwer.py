@@ -26,11 +26,12 @@ import hksmooth as hk
 SEED = 20261214
 
 
-def domain_basis():
+def domain_basis(connectivity=4):
+    """The full eigenbasis of a small L-shaped 2D mask with a hole (anisotropic pixels)."""
     m = np.ones((15, 13), bool)
     m[8:, 7:] = False
     m[3:5, 2:4] = False
-    d = hk.Domain.from_mask(m, spacing=(0.5, 0.7))
+    d = hk.Domain.from_mask(m, spacing=(0.5, 0.7), connectivity=connectivity)
     return hk.compute_eigenbasis(d, d.n_points)
 
 
@@ -39,17 +40,22 @@ def fields(basis, rng, n, sigma):
     return hk.heat_kernel_smooth(e, basis, sigma).T
 
 
-def summary(hits, n_sim, alpha, elapsed):
+def summary(hits, n_sim, alpha, elapsed=None):
+    """The FWER of ``hits`` false-positive studies in ``n_sim``, its Clopper-Pearson 95 % interval and
+    the central 99.9 % binomial range at ``alpha`` (and the runtime, when given)."""
     lo, hi = stats.binomtest(hits, n_sim).proportion_ci(0.95, method="exact")
     accept = (stats.binom.ppf(0.0005, n_sim, alpha) / n_sim, stats.binom.isf(0.0005, n_sim, alpha) / n_sim)
-    return {
+    out = {
         "fwer": hits / n_sim,
         "false_positive_studies": hits,
         "n_sim": n_sim,
         "ci95": [round(lo, 4), round(hi, 4)],
         "accepted_range_99.9": [round(accept[0], 4), round(accept[1], 4)],
-        "seconds": round(elapsed, 2),
+        "within_range": bool(accept[0] <= hits / n_sim <= accept[1]),
     }
+    if elapsed is not None:
+        out["seconds"] = round(elapsed, 2)
+    return out
 
 
 def main(argv=None):

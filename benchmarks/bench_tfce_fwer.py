@@ -18,39 +18,23 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
 import hksmooth as hk
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_fwer  # noqa: E402 (the null fields and the binomial summary are bench_fwer's)
+from bench_fwer import fields, summary  # noqa: E402
 
 SEED = 20261215
 
 
 def domain_basis():
-    m = np.ones((15, 13), bool)
-    m[8:, 7:] = False
-    m[3:5, 2:4] = False
-    d = hk.Domain.from_mask(m, spacing=(0.5, 0.7), connectivity=8)
-    return hk.compute_eigenbasis(d, d.n_points)
-
-
-def fields(basis, rng, n, sigma):
-    e = rng.standard_normal((basis.n_points, n)) / np.sqrt(basis.domain.point_masses)[:, None]
-    return hk.heat_kernel_smooth(e, basis, sigma).T
-
-
-def summary(hits, n_sim, alpha):
-    lo, hi = stats.binomtest(hits, n_sim).proportion_ci(0.95, method="exact")
-    accept = (stats.binom.ppf(0.0005, n_sim, alpha) / n_sim, stats.binom.isf(0.0005, n_sim, alpha) / n_sim)
-    return {
-        "fwer": hits / n_sim,
-        "false_positive_studies": hits,
-        "ci95": [round(lo, 4), round(hi, 4)],
-        "accepted_range_99.9": [round(accept[0], 4), round(accept[1], 4)],
-        "within_range": bool(accept[0] <= hits / n_sim <= accept[1]),
-    }
+    return bench_fwer.domain_basis(connectivity=8)
 
 
 def run(design, basis, tf, args, rng):
