@@ -115,7 +115,7 @@ def _smooth_volume_structures(volume_structures, data, affine, sigma, *, connect
     """Every volume structure in one voxel domain cut into labels (one label per structure:
     a block-diagonal operator, one solve, nothing crosses between touching structures).
 
-    Returns ``{name: (values (grayordinates, maps), SmoothingInfo)}``.
+    Returns ``{name: (values (grayordinates, maps), SmoothingInfo, grayordinates smoothed)}``.
     """
     if not volume_structures:
         return {}
@@ -123,13 +123,14 @@ def _smooth_volume_structures(volume_structures, data, affine, sigma, *, connect
     mask, local, box_affine = _voxel_box(np.concatenate(ijk), affine)
     labels = np.zeros(mask.shape, dtype=np.int32)
     volume = np.zeros(mask.shape + (data.shape[0],))
-    start = 0
+    start, finite = 0, []
     for k, ((_, slc, _), vox) in enumerate(zip(volume_structures, ijk), start=1):
         where = tuple(local[start : start + len(vox)].T)
         if np.any(labels[where]):
             raise InputDataError("two volume structures of the CIFTI file share a voxel")
         # non-finite grayordinates (nan='exclude'; 'error' refused them already) are not in the domain
-        labels[where] = np.where(np.isfinite(data[:, slc]).all(axis=0), k, 0)
+        finite.append(np.isfinite(data[:, slc]).all(axis=0))
+        labels[where] = np.where(finite[-1], k, 0)
         volume[where] = data[:, slc].T
         start += len(vox)
     n_bad = int(np.count_nonzero(mask & (labels == 0)))
@@ -140,8 +141,8 @@ def _smooth_volume_structures(volume_structures, data, affine, sigma, *, connect
     smoothed, info = heat_kernel_smooth(domain.from_volume(volume), domain, sigma, return_info=True, **options)
     volume[mask] = domain.to_mask_values(smoothed)
     out, start = {}, 0
-    for (name, _, _), vox in zip(volume_structures, ijk):
-        out[name] = (volume[tuple(local[start : start + len(vox)].T)], info)
+    for (name, _, _), vox, ok in zip(volume_structures, ijk, finite):
+        out[name] = (volume[tuple(local[start : start + len(vox)].T)], info, int(np.count_nonzero(ok)))
         start += len(vox)
     logger.info("%d volume structures smoothed in one voxel domain of %d labels (%d voxels)",
                 len(volume_structures), len(volume_structures), domain.n_points)
@@ -269,9 +270,8 @@ def smooth_cifti(img, surfaces=None, sigma=None, *, fwhm=None, unsmoothed=(), me
             out[:, slc] = result[vertex].T
             infos.append(StructureSmoothing(name, "surface", n_cols, sinfo.n_smoothed, sinfo.smoothing))
         else:
-            smoothed, info = volume_smoothed[name]
+            smoothed, info, n_ok = volume_smoothed[name]  # n_ok: nan='exclude' left the rest out
             out[:, slc] = smoothed.T
-            n_ok = int(np.count_nonzero(np.isfinite(values).all(axis=1)))  # nan='exclude' left the rest out
             infos.append(StructureSmoothing(name, "volume", n_cols, n_ok, info))
         logger.info("%s: %d grayordinates smoothed (%s)", name, infos[-1].n_smoothed, infos[-1].info.method)
     result = cifti_like(img, out)
