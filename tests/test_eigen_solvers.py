@@ -46,14 +46,16 @@ def _agree(block, ref, subspace_distance, clusters):
     return groups
 
 
-def test_block_solver_matches_lanczos_on_the_sphere(icosphere, subspace_distance, clusters):
+def test_block_solver_matches_lanczos_on_the_sphere(icosphere, subspace_distance, clusters, monkeypatch):
     v, f = icosphere(nsub=3)  # 642 vertices
     dom = Domain.from_mesh(v, f)
+    # blocks of 4 vectors, smaller than the sphere's clusters (the default for 66 pairs is 5)
+    monkeypatch.setattr(krylov, "default_block_size", lambda k: 4)
     block = compute_eigenbasis(dom, 60, dense=False, solver="block")
     ref = compute_eigenbasis(dom, 60, dense=False, solver="lanczos")
     groups = _agree(block, ref, subspace_distance, clusters)
     # the test means something: clusters larger than the block (4 vectors) are present
-    assert max(g.stop - g.start for g in groups) > krylov.default_block_size(block.n_eigs + 6)
+    assert max(g.stop - g.start for g in groups) > 4
     # and the spectrum is the sphere's: l (l + 1) with multiplicity 2 l + 1, to the mesh's accuracy
     lam = block.eigenvalues
     assert lam[0] == 0.0
@@ -160,3 +162,65 @@ def test_pardiso_inertia_with_diagonal_pivots_agrees_with_bunch_kaufman_and_a_de
                 assert f.n_perturbed == 0
                 assert (f.n_negative, f.n_positive) == (expected, lam.size - expected), (two_by_two, mu)
 
+
+
+def test_inertia_count_runs_ahead_of_convergence_and_verifies_the_same_cut(caplog, monkeypatch):
+    """The inertia count started in a second thread, once the cut had converged loosely, is the count
+    of the final basis: the same eigenvalues below its mu as a dense eigvalsh, and the same basis as
+    the serial count (INERTIA_AHEAD off)."""
+    from hksmooth.solvers import eigen
+
+    monkeypatch.setattr(eigen, "_cpu_count", lambda: 2)
+    dom = Domain.from_mask(np.ones((15, 13, 12), bool))  # 2340 voxels: the sparse block solver
+    with caplog.at_level("INFO", logger="hksmooth.solvers.eigen"):
+        basis = compute_eigenbasis(dom, 60)
+    assert "in a second thread" in caplog.text
+    assert "counting again" not in caplog.text
+    monkeypatch.setattr(eigen, "INERTIA_AHEAD", False)
+    serial = compute_eigenbasis(dom, 60)
+    np.testing.assert_array_equal(basis.eigenvalues, serial.eigenvalues)
+    assert basis.inertia == serial.inertia == basis.n_eigs
+    C, A = dom.operators("neumann").reduced
+    lam_d = np.linalg.eigvalsh(C.toarray() / dom.voxel_volume)
+    mu = float(caplog.text.split("eigenvalues below ")[1].split()[0])
+    assert basis.eigenvalues[-1] < mu < lam_d[basis.n_eigs]
+    assert int(np.sum(lam_d < mu)) == basis.n_eigs
+
+
+def test_an_early_cut_outside_the_final_gap_is_counted_again():
+    """_InertiaAhead waits for the cut (and one value past it) to converge, puts mu in the middle of the
+    gap, and hands its count back only where mu lies in the middle half of the final gap."""
+    from hksmooth.solvers.eigen import _InertiaAhead
+
+    d = np.arange(20, dtype=float)  # the pencil (diag(0..19), I): i eigenvalues below i - 0.5
+    C, A = sp.diags(d).tocsr(), sp.identity(20, format="csr")
+    ahead = _InertiaAhead(C, A, 0.01, lambda lam: min(5, lam.size))
+    lam = d[:8].copy()
+    rel = np.full(8, 1e-12)
+    rel[5:] = 1e-3  # the value past the cut has not converged: no start
+    ahead(lam, rel)
+    assert ahead.mu is None
+    rel[5] = 1e-9
+    lam[5] = 5.0 + 1e-7
+    ahead(lam, rel)
+    assert ahead.mu == pytest.approx(4.5 + 5e-8)
+    assert ahead.count(4.0, 5.0, {}) == 5
+    late = _InertiaAhead(C, A, 0.01, lambda lam: min(5, lam.size))
+    late(lam, rel)
+    # the final gap moved: mu = 4.5 is no longer in its middle half
+    assert late.count(4.0, 4.6, {}) is None
+
+
+def test_auto_factorisation_prefers_cholespy_on_surfaces_and_pardiso_in_3d():
+    from hksmooth.solvers.factor import auto_backends
+
+    assert auto_backends(2)[0] == "cholespy" and auto_backends(1)[0] == "cholespy"
+    assert auto_backends(3)[0] == "pardiso" and auto_backends(None)[0] == "pardiso"
+    dom = _vessels()
+    C, A = dom.operators("neumann").reduced
+    M = (C + 1e-3 * dom.stiffness_scale * A).tocsr()
+    B = np.random.default_rng(1).standard_normal((M.shape[0], 3))
+    for dim, expected in ((2, "cholespy"), (3, "pardiso" if pardiso_available() else "cholespy")):
+        solve, used = factorize(M, "auto", dim=dim)
+        assert used == expected
+        assert np.abs(M @ solve(B) - B).max() <= 1e-10 * np.abs(B).max() * sp.linalg.norm(M, 1)

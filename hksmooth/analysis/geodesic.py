@@ -122,11 +122,11 @@ class HeatGeodesicSolver:
         else:
             C_heat, M_heat = C, M
         self.heat_operator = use
-        self._heat_solve, backend = factorize((sp.diags(M_heat) + t * C_heat).tocsr(), "auto")
+        self._heat_solve, backend = factorize((sp.diags(M_heat) + t * C_heat).tocsr(), "auto", dim=domain.dim)
         # C is singular (constants); a tiny mass shift makes it definite and
         # changes the compatible right-hand sides by a relative O(eps / lambda_1)
         eps = 1e-11 * float(np.mean(C.diagonal() / M))
-        self._poisson_solve, _ = factorize((C + eps * sp.diags(M)).tocsr(), "auto")
+        self._poisson_solve, _ = factorize((C + eps * sp.diags(M)).tocsr(), "auto", dim=domain.dim)
         self._labels = domain.component_labels
         self._n_comp = domain.n_components
         # per-face geometry for gradient and divergence

@@ -32,7 +32,7 @@ from ..domains import Domain
 from ..errors import ConvergenceError, InputDataError, MemoryBudgetError
 from ..validation import check_bc, check_lumped, check_positive_int, check_sigma, check_sigmas, check_tol
 from .factor import factorize, inertia_count
-from .krylov import block_fits, block_krylov_schur
+from .krylov import BASIS_FACTOR, BASIS_FACTOR_3D, block_fits, block_krylov_schur
 
 __all__ = [
     "Eigenbasis",
@@ -411,11 +411,12 @@ SOLVERS = ("auto", "block", "lanczos")
 BLOCK_MIN_MODES = 48
 
 
-def _solve_sparse(C, A, k, *, shift, backend, timings, solver="lanczos", lumped=False):
+def _solve_sparse(C, A, k, *, shift, backend, timings, solver="lanczos", lumped=False, monitor=None, dim=None):
+
     n = C.shape[0]
     t0 = time.perf_counter()
     M = (C + shift * A).tocsr()
-    solve, used = factorize(M, backend)
+    solve, used = factorize(M, backend, dim=dim)
     del M  # the factor holds what it needs; C + s A is not alive during the iteration (memory peak)
     timings["factorisation"] = time.perf_counter() - t0
     logger.info("factorised C + %.3g A (%d unknowns) with %s in %.3f s", shift, n, used, timings["factorisation"])
@@ -423,7 +424,8 @@ def _solve_sparse(C, A, k, *, shift, backend, timings, solver="lanczos", lumped=
         t0 = time.perf_counter()
         parts = {}
         lam, V, n_solves = block_krylov_schur(C, A, k, solve=solve, shift=shift, timings=parts,
-                                              a_diag=A.diagonal() if lumped else None)
+                                              a_diag=A.diagonal() if lumped else None, monitor=monitor,
+                                              basis_factor=BASIS_FACTOR_3D if dim == 3 else BASIS_FACTOR)
         timings["eigensolve"] = time.perf_counter() - t0
         logger.info("block Krylov-Schur: %d pairs, %d solves (%s)", k, n_solves,
                     ", ".join(f"{key} {val:.2f} s" for key, val in parts.items()))
@@ -598,6 +600,23 @@ def compute_eigenbasis(
     shift = max((1e-6 if low_modes else 1e-3) * scale, 1e-300)
     timings = {}
     backend = "dense"
+
+    def keep_count(lam, k):
+        # the modes kept of the ascending computed eigenvalues lam: k (or the sigma cut-off), extended
+        # to the end of a cluster; lam.size where the cut falls at the end of what was computed
+        k_keep = cluster_end(lam, min(k, lam.size))
+        if auto and k_keep < n_free:
+            with np.errstate(over="ignore"):  # sigma lambda may overflow to inf: far above the cut-off
+                above = np.flatnonzero(sigma * np.maximum(lam, 0.0) > math.log(1.0 / tol))
+            if above.size:
+                k_keep = cluster_end(lam, max(int(above[0]) + 1, domain.n_components))
+            else:
+                k_keep = lam.size  # cut-off not reached: need more modes
+        return k_keep
+
+    ahead = None
+    if verify and not low_modes and INERTIA_AHEAD and _cpu_count() >= 2:
+        ahead = _InertiaAhead(C, A, shift, lambda lam: keep_count(lam, k))
     while True:
         k_solve = solve_size(k)
         use_dense = dense_for(k)
@@ -621,20 +640,13 @@ def compute_eigenbasis(
             if kind == "block" and not block_fits(k_solve, n_free):
                 kind = "lanczos"  # the block basis would not fit: ARPACK handles k close to n
             lam, V, backend = _solve_sparse(C, A, k_solve, shift=shift, backend=factorization, timings=timings,
-                                            solver=kind, lumped=ops.lumped)
+                                            solver=kind, lumped=ops.lumped, monitor=ahead, dim=domain.dim)
             backend = f"{kind}/{backend}"
         lam, V = _rayleigh_ritz(C, A, V)
         if low_modes:
             k_keep = lam.size
             break
-        k_keep = cluster_end(lam, min(k, lam.size))
-        if auto and k_keep < n_free:
-            with np.errstate(over="ignore"):  # sigma lambda may overflow to inf: far above the cut-off
-                above = np.flatnonzero(sigma * np.maximum(lam, 0.0) > math.log(1.0 / tol))
-            if above.size:
-                k_keep = cluster_end(lam, max(int(above[0]) + 1, domain.n_components))
-            else:
-                k_keep = lam.size  # cut-off not reached: need more modes
+        k_keep = keep_count(lam, k)
         if k_keep < lam.size or lam.size >= n_free:
             break
         # a cluster (or the cut-off) reaches the end of what was computed
@@ -662,7 +674,7 @@ def compute_eigenbasis(
         )
     inertia = None
     if backend != "dense" and verify and not low_modes and lam_next is not None:
-        inertia = _check_inertia(C, A, lam, lam_next, k_keep, timings)
+        inertia = _check_inertia(C, A, lam, lam_next, k_keep, timings, ahead)
     if n_free < n:
         full = np.zeros((n, V.shape[1]))
         full[ops.free] = V
@@ -704,23 +716,116 @@ def cached_basis_exists(domain: Domain, n_eigs=None, *, bc="neumann", lumped=Non
     return path.exists()
 
 
-def _check_inertia(C, A, lam, lam_next, k_keep, timings):
-    """Count the eigenvalues below the cut-off; raise if the solver missed one."""
+def _check_inertia(C, A, lam, lam_next, k_keep, timings, ahead=None):
+    """Count the eigenvalues below the cut-off; raise if the solver missed one.
+
+    ``ahead``: an :class:`_InertiaAhead` whose count, started while the solver
+    iterated, is used when its ``mu`` lies inside the final gap."""
     top = float(lam[-1])
-    mu = 0.5 * (top + lam_next) if lam_next is not None else top + max(1e-6 * abs(top), 1e-12)
-    t0 = time.perf_counter()
-    try:
-        count = inertia_count(C, A, mu)
-    except (RuntimeError, MemoryError) as exc:  # mu numerically an eigenvalue, or no memory: say so
-        logger.warning("could not count the eigenvalues below %.6g (%s); the basis is not verified", mu, exc)
-        return None
-    timings["inertia"] = time.perf_counter() - t0
+    count = ahead.count(top, lam_next, timings) if ahead is not None else None
+    if count is not None:
+        mu = ahead.mu
+    else:
+        mu = 0.5 * (top + lam_next) if lam_next is not None else top + max(1e-6 * abs(top), 1e-12)
+        t0 = time.perf_counter()
+        try:
+            count = inertia_count(C, A, mu)
+        except (RuntimeError, MemoryError) as exc:  # mu numerically an eigenvalue, or no memory: say so
+            logger.warning("could not count the eigenvalues below %.6g (%s); the basis is not verified", mu, exc)
+            return None
+        timings["inertia"] = time.perf_counter() - t0
     if count != k_keep:
         raise ConvergenceError(
             f"the eigen-solver found {k_keep} eigenvalues below {mu:.6g}, but the inertia of C - mu A counts "
             f"{count}: eigenvalues were missed; try dense=True or another factorization"
         )
     return count
+
+
+def _cpu_count() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+#: count the inertia in a second thread while the block solver converges (where there are 2 or
+#: more CPUs): PARDISO's L D L^T (a compiled call that releases the GIL) overlaps the iteration
+INERTIA_AHEAD = True
+#: Ritz values whose relative residual is below this are good enough to place the cut-off ``mu``
+_AHEAD_RTOL = 1e-6
+
+
+class _InertiaAhead:
+    """The inertia count of ``C - mu A``, started in a second thread once the cut-off is known.
+
+    The block solver calls it (``monitor``) with its Ritz values and their
+    relative residuals.  Once the pairs up to one past the cut are accurate
+    to :data:`_AHEAD_RTOL` and the gap at the cut is a hundred times their
+    error bounds, ``mu`` is put in the middle of that gap and the count
+    starts, overlapping the rest of the iteration.  :meth:`count` returns it
+    only where ``mu`` lies in the middle half of the *final* gap (the count
+    then verifies exactly what the serial check would); otherwise ``None``
+    and the caller counts again at the final midpoint.
+    """
+
+    def __init__(self, C, A, shift, keep_count):
+        self._C, self._A, self._shift, self._keep_count = C, A, float(shift), keep_count
+        self.mu = None
+        self._future = None
+        self._pool = None
+        self._t_start = None
+
+    def __call__(self, lam, rel_res):
+        if self._future is not None:
+            return
+        loose = rel_res <= _AHEAD_RTOL
+        n_loose = int(np.argmin(loose)) if not loose.all() else lam.size
+        if n_loose < 2:
+            return
+        lam = lam[:n_loose]
+        k_keep = self._keep_count(lam)
+        if not 0 < k_keep < n_loose:
+            return  # the cut, or the first value past it, has not converged yet
+        bound = rel_res[:n_loose] * np.abs(lam + self._shift)
+        lo, hi = float(lam[k_keep - 1]), float(lam[k_keep])
+        if hi - lo <= 100.0 * (bound[k_keep - 1] + bound[k_keep]):
+            return
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.mu = 0.5 * (lo + hi)
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hksmooth-inertia")
+        self._t_start = time.perf_counter()
+        self._future = self._pool.submit(inertia_count, self._C, self._A, self.mu)
+        logger.info("counting the eigenvalues below %.6g in a second thread while the solver converges", self.mu)
+
+    def count(self, top, lam_next, timings):
+        """The count, where ``mu`` is inside the final gap ``(top, lam_next)``; else ``None``."""
+        if self._future is None:
+            return None
+        t0 = time.perf_counter()
+        try:
+            count = self._future.result()
+        except (RuntimeError, MemoryError) as exc:
+            logger.info("the early inertia count failed (%s); counting again", exc)
+            return None
+        finally:
+            self.close()
+        timings["inertia_wait"] = time.perf_counter() - t0
+        gap = lam_next - top
+        if not top + 0.25 * gap < self.mu < lam_next - 0.25 * gap:
+            logger.info("the early cut-off %.6g is not inside the final gap (%.6g, %.6g); counting again",
+                        self.mu, top, lam_next)
+            return None
+        return count
+
+    def close(self, wait=True):
+        if self._pool is not None:
+            self._pool.shutdown(wait=wait)
+            self._pool = None
+
+    def __del__(self):  # an error left the count running: let it finish on its own
+        self.close(wait=False)
 
 
 #: bump when the solver changes what a cached basis holds

@@ -13,7 +13,8 @@ Backends:
 * ``'cholespy'``: a wheel-installable sparse Cholesky (fast on surfaces).
 * ``'superlu'``: SciPy's SuperLU (always available).
 
-``'auto'`` takes the first installed of pardiso, cholespy, superlu.
+``'auto'`` takes the first installed backend in the order of :func:`auto_backends`:
+PARDISO first for 3D volumes, cholespy first for surfaces and 2D masks.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import scipy.sparse.linalg as spla
 
 from ..errors import InputDataError
 
-__all__ = ["factorize", "inertia_count", "FACTORIZATIONS", "PardisoFactor", "pardiso_available"]
+__all__ = ["factorize", "auto_backends", "inertia_count", "FACTORIZATIONS", "PardisoFactor", "pardiso_available"]
 
 logger = logging.getLogger(__name__)
 
@@ -161,49 +162,75 @@ class PardisoFactor:
                 pass
 
 
-def factorize(M: sp.csr_matrix, backend: str):
+def auto_backends(dim=None) -> tuple:
+    """The backends ``'auto'`` tries, in order, for a problem of intrinsic dimension ``dim``.
+
+    3D (a voxel or tetrahedral volume, or ``None``: unknown): PARDISO first,
+    whose nested dissection fills in far less than cholespy's minimum degree
+    (2 mm MNI152 mask: 8.5 s against 151 s).  1D and 2D (a surface, a 2D
+    mask): cholespy first, whose supernodal solves are the cheaper part of
+    an eigen-solve there.  Measured on a 163,842-vertex surface, one
+    thread: an 8-column solve takes 66 ms against PARDISO's 118-138 ms,
+    which outweighs the factorisation (2.6 s against 1.0 s) within 20
+    block solves; on fsaverage5 (10,242 vertices) 1.8 ms against 6.6 ms,
+    and cholespy does not load MKL (0.8 s on its first call in a process).
+    """
+    if dim is not None and dim < 3:
+        return ("cholespy", "pardiso", "superlu")
+    return ("pardiso", "cholespy", "superlu")
+
+
+def _cholespy_solver(M):
+    import cholespy  # optional dependency: ImportError handled by factorize
+
+    L = sp.tril(M, format="csr")
+    n = M.shape[0]
+    solver = cholespy.CholeskySolverD(
+        n,
+        L.indptr.astype(np.int32),
+        L.indices.astype(np.int32),
+        np.ascontiguousarray(L.data, dtype=np.float64),
+        cholespy.MatrixType.CSR,
+    )
+
+    def solve(b):
+        b = np.ascontiguousarray(b, dtype=np.float64)
+        x = np.empty_like(b)
+        solver.solve(b, x)
+        return x
+
+    return solve
+
+
+_INSTALL_HINTS = {
+    "pardiso": "factorization='pardiso' needs MKL PARDISO: pip install pypardiso (or pip install hksmooth[pardiso])",
+    "cholespy": "factorization='cholespy' needs the cholespy package: pip install cholespy",
+}
+
+
+def factorize(M: sp.csr_matrix, backend: str, *, dim=None):
     """Return ``solve(b)`` for the SPD matrix ``M`` and the backend used.
 
     ``solve`` takes ``b`` of shape ``(n,)`` or ``(n, m)`` (several right-hand
-    sides at once are cheaper per column).
+    sides at once are cheaper per column).  ``backend='auto'`` tries the
+    installed backends in the order of :func:`auto_backends` for the
+    problem's intrinsic dimension ``dim``.
     """
     if backend not in FACTORIZATIONS:
         raise InputDataError(f"factorization must be one of {', '.join(map(repr, FACTORIZATIONS))}, got {backend!r}")
-    if backend in ("auto", "pardiso"):
+    for name in (auto_backends(dim) if backend == "auto" else (backend,)):
         try:
-            factor = PardisoFactor(M, definite=True)
+            if name == "pardiso":
+                return PardisoFactor(M, definite=True).solve, "pardiso"
+            if name == "cholespy":
+                return _cholespy_solver(M), "cholespy"
         except (ImportError, OSError, AttributeError):
-            if backend == "pardiso":
-                raise ImportError("factorization='pardiso' needs MKL PARDISO: pip install pypardiso "
-                                  "(or pip install hksmooth[pardiso])") from None
-        else:
-            return factor.solve, "pardiso"
-    if backend in ("auto", "cholespy"):
-        try:
-            import cholespy
-        except ImportError:
-            if backend == "cholespy":
-                raise ImportError("factorization='cholespy' needs the cholespy package: pip install cholespy") from None
-        else:
-            L = sp.tril(M, format="csr")
-            n = M.shape[0]
-            solver = cholespy.CholeskySolverD(
-                n,
-                L.indptr.astype(np.int32),
-                L.indices.astype(np.int32),
-                np.ascontiguousarray(L.data, dtype=np.float64),
-                cholespy.MatrixType.CSR,
-            )
-
-            def solve(b):
-                b = np.ascontiguousarray(b, dtype=np.float64)
-                x = np.empty_like(b)
-                solver.solve(b, x)
-                return x
-
-            return solve, "cholespy"
-    lu = spla.splu(M.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
-    return lu.solve, "superlu"
+            if backend != "auto":
+                raise ImportError(_INSTALL_HINTS[name]) from None
+            continue
+        lu = spla.splu(M.tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+        return lu.solve, "superlu"
+    raise AssertionError("unreachable: superlu is always available")  # pragma: no cover
 
 
 def inertia_count(C, A, mu: float, *, backend: str = "auto") -> int:

@@ -36,7 +36,8 @@ import scipy.linalg as la
 
 from ..errors import ConvergenceError
 
-__all__ = ["block_krylov_schur", "block_fits", "default_block_size", "default_basis_size"]
+__all__ = ["block_krylov_schur", "block_fits", "default_block_size", "default_basis_size", "BASIS_FACTOR",
+           "BASIS_FACTOR_3D"]
 
 logger = logging.getLogger(__name__)
 
@@ -47,22 +48,34 @@ _ROW_CHUNK = 4096
 #: single sweep with a looser test was tried (0.1: half the orthogonalisation time on fsaverage5)
 #: and lost orthogonality geometrically on a cube's repeated eigenvalues
 _DGKS = 0.7
+#: orthogonalise first against the blocks of the recurrence (see _gram_schmidt); False: two full sweeps
+_LOCAL_FIRST = True
 #: block directions with a Gram eigenvalue below this fraction of the largest are dependent
 _RANK_RTOL = 1e-20
 
 
 def default_block_size(k: int) -> int:
-    """Block size for ``k`` wanted pairs: ``k / 16`` between 4 and 8.
+    """Block size for ``k`` wanted pairs: ``k / 12`` between 4 and 8.
 
     Measured on fsaverage5 (220 pairs): block 8 needs 680 solves, 16 needs
     944 and 24 needs 1128; the larger blocks' cheaper solves do not pay for
-    the extra ones."""
-    return int(min(8, max(4, k // 16)))
+    the extra ones.  On the 2 mm MNI152 mask (110 pairs, PARDISO) block 8
+    beat block 6 (52 s against 56 s): PARDISO solves 8 columns in the time
+    of 6."""
+    return int(min(8, max(4, k // 12)))
 
 
-def default_basis_size(k: int, block: int, n: int) -> int:
-    """Basis columns for ``k`` wanted pairs: ``k`` plus the larger of ``k / 2`` and 3 blocks (at most ``n``)."""
-    m = k + max(int(math.ceil(0.5 * k)), 3 * block)
+#: basis columns per wanted pair of :func:`default_basis_size`: where solves are dear (the fill of a
+#: 3D factor) a larger basis needs fewer of them (2 mm MNI152 mask, 110 pairs, block 8: 512 solves
+#: and 39 s with 2 k columns, 608 solves and 52 s with 1.5 k); on a surface the orthogonalisation
+#: dominates and 1.5 k keeps the basis within twice the result (163,842 vertices, 220 pairs: 44 s
+#: with 2 k, 47 s with 1.5 k)
+BASIS_FACTOR_3D, BASIS_FACTOR = 2.0, 1.5
+
+
+def default_basis_size(k: int, block: int, n: int, factor: float = BASIS_FACTOR) -> int:
+    """Basis columns for ``k`` wanted pairs: ``factor k``, at least ``k`` plus 3 blocks (at most ``n``)."""
+    m = k + max(int(math.ceil((factor - 1.0) * k)), 3 * block)
     m = int(math.ceil(m / block)) * block
     return int(min(m, n - (n % block) if n > block else n))
 
@@ -85,12 +98,32 @@ def _a_products(A, W, a_diag, contiguous=True):
     return np.ascontiguousarray(AW) if contiguous else AW
 
 
-def _gram_schmidt(W, basis, A, a_diag):
-    """Sweeps of block classical Gram-Schmidt of the rows of ``W`` against ``basis`` (in place): the coefficients."""
+def _gram_schmidt(W, basis, A, a_diag, lo=0):
+    """Block classical Gram-Schmidt of the rows of ``W`` against ``basis`` (in place): the coefficients.
+
+    ``lo > 0``: the rows ``basis[lo:]`` hold every component of ``W`` that
+    exact arithmetic gives it (the Lanczos recurrence couples a new block to
+    the last two only), so a first, cheap pass projects those out, and one
+    sweep over the whole basis then removes the rounding-level rest; a
+    second full sweep runs only where that sweep still cut a row's A-norm
+    below ``_DGKS`` (Daniel-Gragg-Kaufman-Stewart).  ``lo = 0``: two full
+    sweeps ("twice is enough"), a third by the same test.  Each full sweep
+    reads the ``n x j`` basis twice, which is what the orthogonalisation
+    costs: the local first pass halves it.
+    """
     h = np.zeros((basis.shape[0], W.shape[0]))
     AW = _a_products(A, W, a_diag, contiguous=False)
     before = np.einsum("ij,ij->i", W, AW)
     start = before
+    if lo > 0:
+        local = basis[lo:]
+        c = local @ AW.T
+        del AW
+        W -= c.T @ local
+        h[lo:] += c
+        AW = _a_products(A, W, a_diag, contiguous=False)
+        before = np.einsum("ij,ij->i", W, AW)
+    first_check = 0 if lo > 0 else 1
     for sweep in range(3):
         c = basis @ AW.T
         del AW  # one b x n product alive at a time (the memory peak is the basis plus a few blocks)
@@ -98,7 +131,7 @@ def _gram_schmidt(W, basis, A, a_diag):
         h += c
         AW = _a_products(A, W, a_diag, contiguous=False)
         after = np.einsum("ij,ij->i", W, AW)
-        if sweep >= 1 and np.all(after > _DGKS * _DGKS * before):
+        if sweep >= first_check and np.all(after > _DGKS * _DGKS * before):
             break
         before = after
     # a row (numerically) in the span of the basis: the Krylov space is invariant there
@@ -106,15 +139,16 @@ def _gram_schmidt(W, basis, A, a_diag):
     return h
 
 
-def _orthogonalize(W, basis, A, a_diag):
+def _orthogonalize(W, basis, A, a_diag, lo=0):
     """Orthogonalise the new block ``W`` against ``basis`` and A-orthonormalise it, in place.
 
+    ``lo``: see :func:`_gram_schmidt`.
     Returns ``(h, R)`` with ``W_old.T = basis.T @ h + W_new.T @ R`` (column form).
     An ill-conditioned block is swept against the basis once more after
     its normalisation, so the amplified rounding does not leave it
     non-orthogonal to the basis.
     """
-    h = _gram_schmidt(W, basis, A, a_diag)
+    h = _gram_schmidt(W, basis, A, a_diag, lo)
     R, cond = _orthonormalize_block(W, A, a_diag, basis)
     if cond > 1e4:
         h2 = _gram_schmidt(W, basis, A, a_diag)
@@ -169,8 +203,33 @@ def _orthonormalize_block(W, A, a_diag, basis):
     return R_total, cond
 
 
+def _ritz_pairs(H, j, b, rtol):
+    """Ritz pairs of the first ``j`` basis vectors: ``(theta, S, coupling, n_conv)``, largest ``theta`` first.
+
+    ``coupling`` (``(b, j)``) is each Ritz pair's residual along the next block
+    ``V[j:j + b]``; ``n_conv`` the length of the converged prefix
+    (``||coupling_i|| <= rtol |theta_i|``)."""
+    Hm = H[:j, :j]
+    theta, S = la.eigh(0.5 * (Hm + Hm.T))
+    theta, S = theta[::-1], S[:, ::-1]
+    coupling = H[j:j + b, j - b:j] @ S[j - b:j]
+    res = np.linalg.norm(coupling, axis=0)
+    ok = res <= rtol * np.abs(theta)
+    n_conv = int(np.argmin(ok)) if not ok.all() else j
+    return theta, S, coupling, n_conv
+
+
+def _report(monitor, ritz, shift):
+    if monitor is None:
+        return
+    theta, _, coupling, _ = ritz
+    with np.errstate(divide="ignore"):
+        monitor(1.0 / theta - shift, np.linalg.norm(coupling, axis=0) / np.abs(theta))
+
+
 def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None = None, basis_size: int | None = None,
-                       rtol: float = 1e-12, seed: int = 0, max_restarts: int = 200, a_diag=None, timings=None):
+                       rtol: float = 1e-12, seed: int = 0, max_restarts: int = 200, a_diag=None, timings=None,
+                       monitor=None, basis_factor: float = BASIS_FACTOR):
     """The ``k`` lowest eigenpairs of ``C psi = lambda A psi`` by block Krylov-Schur on ``(C + s A)^-1 A``.
 
     Parameters
@@ -188,6 +247,9 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
     block, basis_size : int, optional
         Block size and number of basis columns (defaults:
         :func:`default_block_size`, :func:`default_basis_size`).
+    basis_factor : float
+        Default basis columns per wanted pair (:data:`BASIS_FACTOR_3D` for
+        3D volumes, :data:`BASIS_FACTOR` otherwise).
     rtol : float
         Convergence: ``||T y - theta y||_A <= rtol theta`` for every wanted pair.
     seed : int
@@ -197,6 +259,13 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
         The diagonal of ``A`` when ``A`` is diagonal (lumped): products by scaling.
     timings : dict, optional
         Filled with ``'solves'``, ``'orthogonalisation'`` and ``'restarts'`` seconds.
+    monitor : callable, optional
+        ``monitor(lam, rel_res)`` at every convergence check, with the
+        ascending Ritz values ``lam`` (``1 / theta - s``) of the current
+        basis and their relative residuals ``||T y - theta y||_A / theta``
+        (``lam_i`` is within about ``rel_res_i (lam_i + s)`` of an
+        eigenvalue).  Lets the caller start work that needs the
+        eigenvalues' approximate positions before they have converged.
 
     Returns
     -------
@@ -218,7 +287,7 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
     k = int(k)
     b = int(block) if block else default_block_size(k)
     b = max(1, min(b, max(1, (n - k) // 2)))
-    m = int(basis_size) if basis_size else default_basis_size(k, b, n)
+    m = int(basis_size) if basis_size else default_basis_size(k, b, n, basis_factor)
     m = max(m, k + 2 * b)
     m = int(math.ceil(m / b)) * b
     if m + b > n:
@@ -242,6 +311,7 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
     n_conv = 0
     for restart in range(max_restarts + 1):
         j = p
+        ritz = None
         while j < m:
             # expand: W = T V_j (b new vectors), then orthogonalise against V[:j + b]
             t0 = time.perf_counter()
@@ -253,33 +323,41 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
             n_solves += b
             t0 = time.perf_counter()
             basis = V[:j + b]
-            h, R = _orthogonalize(W, basis, A, a_diag)
+            # past the first block after a restart, T V_j lies in span(V_{j-1}, V_j) plus the new
+            # direction in exact arithmetic (the kept Ritz vectors couple to V_p only)
+            lo = j - b if j > p else 0
+            h, R = _orthogonalize(W, basis, A, a_diag, lo if _LOCAL_FIRST else 0)
             H[:j + b, j:j + b] = h
             H[j + b:j + 2 * b, j:j + b] = R
             V[j + b:j + 2 * b] = W
             timings["orthogonalisation"] += time.perf_counter() - t0
             j += b
-        # Rayleigh-Ritz on the basis: largest theta first
+            if k + b <= j < m:
+                # the Krylov-Schur relation holds at every block: stop as soon as the wanted pairs have
+                # converged instead of filling the basis first (an eigh of j x j, against b solves)
+                t0 = time.perf_counter()
+                ritz = _ritz_pairs(H, j, b, rtol)
+                timings["restarts"] += time.perf_counter() - t0
+                _report(monitor, ritz, shift)
+                if ritz[3] >= k:
+                    break
+                ritz = None
+        mj = j  # basis size of this cycle: m, or less where the wanted pairs converged early
         t0 = time.perf_counter()
-        Hm = H[:m, :m]
-        Hs = 0.5 * (Hm + Hm.T)
-        theta, S = la.eigh(Hs)
-        theta, S = theta[::-1], S[:, ::-1]
-        B = H[m:m + b, m - b:m]  # coupling of the next block
-        coupling = B @ S[m - b:m]  # (b, m): residual of each Ritz pair along V[m:m + b]
-        res = np.linalg.norm(coupling, axis=0)
-        ok = res <= rtol * np.abs(theta)
-        n_conv = int(np.argmin(ok)) if not ok.all() else m
+        if ritz is None:
+            ritz = _ritz_pairs(H, mj, b, rtol)
+            _report(monitor, ritz, shift)
+        theta, S, coupling, n_conv = ritz
         logger.debug("block Krylov-Schur restart %d: %d of %d wanted pairs converged", restart, min(n_conv, k), k)
         done = n_conv >= k
         # keep the wanted pairs plus half the rest of the basis (Krylov-Schur),
         # a whole number of blocks so that the expansion ends at m
         keep = k if done else min(m - b, int(math.ceil((k + max(b, (m - k) // 2)) / b)) * b)
-        # rotate the basis in place: V[:keep] = S[:, :keep].T @ V[:m], row chunk by row chunk
+        # rotate the basis in place: V[:keep] = S[:, :keep].T @ V[:mj], row chunk by row chunk
         Sk = np.ascontiguousarray(S[:, :keep].T)
         for c0 in range(0, n, _ROW_CHUNK):
             c1 = min(n, c0 + _ROW_CHUNK)
-            V[:keep, c0:c1] = Sk @ V[:m, c0:c1]
+            V[:keep, c0:c1] = Sk @ V[:mj, c0:c1]
         timings["restarts"] += time.perf_counter() - t0
         if done:
             lam = 1.0 / theta[:k] - shift  # ascending, since theta is descending
