@@ -285,14 +285,14 @@ def estimate_eigen_cost(n_unknowns: int, k: int, *, dense: bool, dim=None, solve
     magnitude, calibrated on this project's machines; bytes as
     :func:`memory_needed`.
     """
-    from .factor import pardiso_available
+    from .factor import pardiso_installed
 
     n, k = float(n_unknowns), float(k)
     if dense:
         seconds = _COST_DENSE * n**3
     else:
-        pardiso = factorization == "pardiso" or (factorization == "auto" and pardiso_available())
         if dim == 3:
+            pardiso = factorization == "pardiso" or (factorization == "auto" and pardiso_installed())
             factor = (_COST_FACTOR_3D_PARDISO if pardiso else _COST_FACTOR_3D) * n * n
             solve = _COST_SOLVE_3D * n ** (4.0 / 3.0) * (1.0 if pardiso else 4.0)
         else:

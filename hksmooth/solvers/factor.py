@@ -28,7 +28,8 @@ import scipy.sparse.linalg as spla
 
 from ..errors import InputDataError
 
-__all__ = ["factorize", "auto_backends", "inertia_count", "FACTORIZATIONS", "PardisoFactor", "pardiso_available"]
+__all__ = ["factorize", "auto_backends", "inertia_count", "FACTORIZATIONS", "PardisoFactor", "pardiso_available",
+           "pardiso_installed"]
 
 logger = logging.getLogger(__name__)
 
@@ -52,6 +53,13 @@ def _pardiso_function():
     return fn
 
 
+def pardiso_installed() -> bool:
+    """Whether ``pypardiso`` is installed, without importing it (loading MKL takes about 0.8 s)."""
+    import importlib.util
+
+    return bool(_PARDISO_LIB) or importlib.util.find_spec("pypardiso") is not None
+
+
 def pardiso_available() -> bool:
     """Whether the PARDISO backend can be used (``pypardiso`` and MKL installed)."""
     try:
@@ -59,6 +67,13 @@ def pardiso_available() -> bool:
     except (ImportError, OSError, AttributeError):
         return False
     return True
+
+
+def _is_upper_csr(M) -> bool:
+    if not (sp.issparse(M) and M.format == "csr"):
+        return False
+    rows = np.repeat(np.arange(M.shape[0], dtype=M.indices.dtype), np.diff(M.indptr))
+    return bool(np.all(M.indices >= rows))
 
 
 class PardisoFactor:
@@ -87,7 +102,7 @@ class PardisoFactor:
 
     def __init__(self, M, *, definite: bool = True, two_by_two: bool = True):
         self._fn = _pardiso_function()
-        U = sp.triu(sp.csr_matrix(M), format="csr")
+        U = M if _is_upper_csr(M) else sp.triu(sp.csr_matrix(M), format="csr")
         U.sum_duplicates()
         U.sort_indices()
         self.n = int(U.shape[0])
@@ -233,11 +248,17 @@ def factorize(M: sp.csr_matrix, backend: str, *, dim=None):
     raise AssertionError("unreachable: superlu is always available")  # pragma: no cover
 
 
+#: ``inertia_count(backend='auto')`` uses SuperLU up to this many unknowns unless MKL is already loaded:
+#: fsaverage5 (10,242 vertices) 0.09 s, where PARDISO's first call in a process takes 0.8 s
+_SUPERLU_INERTIA_MAX = 20_000
+
+
 def inertia_count(C, A, mu: float, *, backend: str = "auto") -> int:
     """The number of eigenvalues of the pencil ``(C, A)`` below ``mu`` (Sylvester's law of inertia).
 
     ``C - mu A = L D L^T`` by PARDISO's symmetric-indefinite factorisation
-    (``backend='pardiso'``, the default when installed: nested-dissection
+    (``backend='pardiso'``, the default when installed, except for problems of at
+    most ``_SUPERLU_INERTIA_MAX`` unknowns before MKL is loaded: nested-dissection
     ordering, Bunch-Kaufman pivots; refused if it perturbed a pivot), or by
     SuperLU in symmetric mode with diagonal pivots only (``'superlu'``), so
     that ``U = D L^T`` and the count is the number of negative entries of
@@ -249,26 +270,44 @@ def inertia_count(C, A, mu: float, *, backend: str = "auto") -> int:
     RuntimeError
         ``mu`` is (numerically) an eigenvalue, so ``C - mu A`` is singular.
     """
-    M = sp.csr_matrix(C) - float(mu) * sp.csr_matrix(A)
+    n = C.shape[0]
+
+    def full():
+        return sp.csr_matrix(C) - float(mu) * sp.csr_matrix(A)
+
+    if backend == "auto" and n <= _SUPERLU_INERTIA_MAX and not _PARDISO_LIB:
+        try:  # a small problem: SuperLU's count costs less than loading MKL
+            return _superlu_inertia(full())
+        except RuntimeError:  # an off-diagonal pivot: PARDISO's count, where installed
+            pass
     if backend in ("auto", "pardiso"):
         # 1x1 diagonal pivots first (2 mm MNI152 mask, one thread: 8.4 s against 19.7 s with
         # Bunch-Kaufman 2x2 pivots, the same count); a perturbed pivot voids the count, then
         # the 2x2 pivots, then SuperLU
+        # the upper triangle only (C and A are symmetric): the count may run beside an eigen-solve
+        # at its memory peak, and PARDISO reads no more
+        U = sp.triu(C, format="csr") - float(mu) * sp.triu(A, format="csr")
         for two_by_two in (False, True):
             try:
-                f = PardisoFactor(M, definite=False, two_by_two=two_by_two)
+                f = PardisoFactor(U, definite=False, two_by_two=two_by_two)
             except (ImportError, OSError, AttributeError):
                 if backend == "pardiso":
                     raise ImportError("backend='pardiso' needs MKL PARDISO: pip install pypardiso") from None
                 break
             try:
-                if f.n_perturbed == 0 and f.n_positive + f.n_negative == M.shape[0]:
+                if f.n_perturbed == 0 and f.n_positive + f.n_negative == n:
                     return f.n_negative
             finally:
                 del f
             logger.info("PARDISO (%s pivots) perturbed pivots of C - %.6g A", "2x2" if two_by_two else "1x1", mu)
         else:
             logger.info("counting the inertia of C - %.6g A with SuperLU", mu)
+        del U
+    return _superlu_inertia(full())
+
+
+def _superlu_inertia(M) -> int:
+    """Negative pivots of SuperLU's symmetric-mode ``L U`` with diagonal pivots (``U = D L^T``)."""
     lu = spla.splu(M.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     if not np.array_equal(lu.perm_r, lu.perm_c):  # pragma: no cover - an off-diagonal pivot was taken
         raise RuntimeError("the factorisation pivoted off the diagonal; the inertia is unknown")

@@ -50,6 +50,9 @@ _ROW_CHUNK = 4096
 _DGKS = 0.7
 #: orthogonalise first against the blocks of the recurrence (see _gram_schmidt); False: two full sweeps
 _LOCAL_FIRST = True
+#: a convergence check inside a cycle (an eigh of the basis's H) runs once the blocks expanded since the
+#: last one took this many times its cost (fsaverage5: a check after every block cost 1 s of 2.5)
+_CHECK_RATIO = 20.0
 #: block directions with a Gram eigenvalue below this fraction of the largest are dependent
 _RANK_RTOL = 1e-20
 
@@ -110,6 +113,9 @@ def _gram_schmidt(W, basis, A, a_diag, lo=0):
     sweeps ("twice is enough"), a third by the same test.  Each full sweep
     reads the ``n x j`` basis twice, which is what the orthogonalisation
     costs: the local first pass halves it.
+
+    Returns the coefficients and ``A W`` of the final rows (``None`` where a
+    row was zeroed), which the block's normalisation reuses.
     """
     h = np.zeros((basis.shape[0], W.shape[0]))
     AW = _a_products(A, W, a_diag, contiguous=False)
@@ -135,8 +141,11 @@ def _gram_schmidt(W, basis, A, a_diag, lo=0):
             break
         before = after
     # a row (numerically) in the span of the basis: the Krylov space is invariant there
-    W[after <= 1e-24 * start] = 0.0
-    return h
+    dead = after <= 1e-24 * start
+    if dead.any():
+        W[dead] = 0.0
+        AW = None
+    return h, AW
 
 
 def _orthogonalize(W, basis, A, a_diag, lo=0):
@@ -148,18 +157,20 @@ def _orthogonalize(W, basis, A, a_diag, lo=0):
     its normalisation, so the amplified rounding does not leave it
     non-orthogonal to the basis.
     """
-    h = _gram_schmidt(W, basis, A, a_diag, lo)
-    R, cond = _orthonormalize_block(W, A, a_diag, basis)
+    h, AW = _gram_schmidt(W, basis, A, a_diag, lo)
+    R, cond = _orthonormalize_block(W, A, a_diag, basis, AW)
     if cond > 1e4:
-        h2 = _gram_schmidt(W, basis, A, a_diag)
-        R2, _ = _orthonormalize_block(W, A, a_diag, basis)
+        h2, AW = _gram_schmidt(W, basis, A, a_diag)
+        R2, _ = _orthonormalize_block(W, A, a_diag, basis, AW)
         h = h + h2 @ R
         R = R2 @ R
     return h, R
 
 
-def _orthonormalize_block(W, A, a_diag, basis):
+def _orthonormalize_block(W, A, a_diag, basis, AW=None):
     """A-orthonormalise the rows of ``W`` in place; returns ``R`` with ``W_old = R.T @ W_new``.
+
+    ``AW``: ``A W`` of the rows as given (saves one product with a consistent mass).
 
     By the eigen-decomposition of the block's Gram matrix (twice: stable for
     any conditioning).  Directions of the block that are numerically
@@ -173,7 +184,8 @@ def _orthonormalize_block(W, A, a_diag, basis):
     R_total = np.eye(b)
     cond = 1.0
     for sweep in range(2):
-        G = W @ _a_products(A, W, a_diag, contiguous=False).T
+        G = W @ (AW if sweep == 0 and AW is not None else _a_products(A, W, a_diag, contiguous=False)).T
+        AW = None
         G = 0.5 * (G + G.T)
         sig, U = la.eigh(G)
         sig, U = sig[::-1], U[:, ::-1]
@@ -309,12 +321,13 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
     _orthonormalize_block(V[:b], A, a_diag, V[:0])
     p = 0  # vectors kept from the last restart (their H block is diagonal)
     n_conv = 0
+    since_check = check_seconds = 0.0  # expansion seconds since the last convergence check; its cost
     for restart in range(max_restarts + 1):
         j = p
         ritz = None
         while j < m:
             # expand: W = T V_j (b new vectors), then orthogonalise against V[:j + b]
-            t0 = time.perf_counter()
+            t0 = t_block = time.perf_counter()
             W = None  # the last block, already copied into V: not alive during this solve
             AVj = _a_products(A, V[j:j + b], a_diag)
             W = np.ascontiguousarray(solve(AVj.T).T)
@@ -331,13 +344,16 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
             H[j + b:j + 2 * b, j:j + b] = R
             V[j + b:j + 2 * b] = W
             timings["orthogonalisation"] += time.perf_counter() - t0
+            since_check += time.perf_counter() - t_block
             j += b
-            if k + b <= j < m:
+            if k + b <= j < m and since_check >= _CHECK_RATIO * check_seconds:
                 # the Krylov-Schur relation holds at every block: stop as soon as the wanted pairs have
                 # converged instead of filling the basis first (an eigh of j x j, against b solves)
                 t0 = time.perf_counter()
                 ritz = _ritz_pairs(H, j, b, rtol)
-                timings["restarts"] += time.perf_counter() - t0
+                check_seconds = time.perf_counter() - t0
+                timings["restarts"] += check_seconds
+                since_check = 0.0
                 _report(monitor, ritz, shift)
                 if ritz[3] >= k:
                     break
@@ -349,6 +365,9 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
             _report(monitor, ritz, shift)
         theta, S, coupling, n_conv = ritz
         logger.debug("block Krylov-Schur restart %d: %d of %d wanted pairs converged", restart, min(n_conv, k), k)
+        # all k must converge, the guard pairs past the caller's cut included: stopping once the
+        # prefix reaches the cut was tried and stopped before the last copies of a repeated
+        # eigenvalue (a cube's, more copies than the block has vectors) had emerged
         done = n_conv >= k
         # keep the wanted pairs plus half the rest of the basis (Krylov-Schur),
         # a whole number of blocks so that the expansion ends at m
