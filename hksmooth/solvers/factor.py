@@ -286,7 +286,13 @@ def inertia_count(C, A, mu: float, *, backend: str = "auto") -> int:
         # the 2x2 pivots, then SuperLU
         # the upper triangle only (C and A are symmetric): the count may run beside an eigen-solve
         # at its memory peak, and PARDISO reads no more
-        U = sp.triu(C, format="csr") - float(mu) * sp.triu(A, format="csr")
+        U = sp.triu(C, format="csr")
+        Au = sp.triu(A, format="csr")
+        if np.array_equal(U.indptr, Au.indptr) and np.array_equal(U.indices, Au.indices):
+            U.data -= float(mu) * Au.data  # one pattern (a mesh's stiffness and consistent mass): in place
+        else:
+            U = U - float(mu) * Au
+        del Au
         for two_by_two in (False, True):
             try:
                 f = PardisoFactor(U, definite=False, two_by_two=two_by_two)

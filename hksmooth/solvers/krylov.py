@@ -51,7 +51,7 @@ _DGKS = 0.7
 #: orthogonalise first against the blocks of the recurrence (see _gram_schmidt); False: two full sweeps
 _LOCAL_FIRST = True
 #: a convergence check inside a cycle (an eigh of the basis's H) runs once the blocks expanded since the
-#: last one took this many times its cost (fsaverage5: a check after every block cost 1 s of 2.5)
+#: last one cost this many times its flops (fsaverage5: a check after every block cost 1 s of 2.5)
 _CHECK_RATIO = 20.0
 #: block directions with a Gram eigenvalue below this fraction of the largest are dependent
 _RANK_RTOL = 1e-20
@@ -101,6 +101,14 @@ def _a_products(A, W, a_diag, contiguous=True):
     return np.ascontiguousarray(AW) if contiguous else AW
 
 
+def _subtract_product(W, c, Q):
+    """``W -= c.T @ Q`` a chunk of columns at a time: no ``b x n`` temporary beside the basis."""
+    cT = np.ascontiguousarray(c.T)
+    for c0 in range(0, W.shape[1], _ROW_CHUNK):
+        c1 = min(W.shape[1], c0 + _ROW_CHUNK)
+        W[:, c0:c1] -= cT @ Q[:, c0:c1]
+
+
 def _gram_schmidt(W, basis, A, a_diag, lo=0):
     """Block classical Gram-Schmidt of the rows of ``W`` against ``basis`` (in place): the coefficients.
 
@@ -125,7 +133,7 @@ def _gram_schmidt(W, basis, A, a_diag, lo=0):
         local = basis[lo:]
         c = local @ AW.T
         del AW
-        W -= c.T @ local
+        _subtract_product(W, c, local)
         h[lo:] += c
         AW = _a_products(A, W, a_diag, contiguous=False)
         before = np.einsum("ij,ij->i", W, AW)
@@ -133,7 +141,7 @@ def _gram_schmidt(W, basis, A, a_diag, lo=0):
     for sweep in range(3):
         c = basis @ AW.T
         del AW  # one b x n product alive at a time (the memory peak is the basis plus a few blocks)
-        W -= c.T @ basis
+        _subtract_product(W, c, basis)
         h += c
         AW = _a_products(A, W, a_diag, contiguous=False)
         after = np.einsum("ij,ij->i", W, AW)
@@ -215,28 +223,63 @@ def _orthonormalize_block(W, A, a_diag, basis, AW=None):
     return R_total, cond
 
 
-def _ritz_pairs(H, j, b, rtol):
-    """Ritz pairs of the first ``j`` basis vectors: ``(theta, S, coupling, n_conv)``, largest ``theta`` first.
+class _Ritz:
+    """Ritz pairs of the basis ``V[:j]``: the locked ones (fixed) and those of the active block ``H[nl:j, nl:j]``.
 
-    ``coupling`` (``(b, j)``) is each Ritz pair's residual along the next block
-    ``V[j:j + b]``; ``n_conv`` the length of the converged prefix
-    (``||coupling_i|| <= rtol |theta_i|``)."""
-    Hm = H[:j, :j]
-    theta, S = la.eigh(0.5 * (Hm + Hm.T))
-    theta, S = theta[::-1], S[:, ::-1]
-    coupling = H[j:j + b, j - b:j] @ S[j - b:j]
-    res = np.linalg.norm(coupling, axis=0)
-    ok = res <= rtol * np.abs(theta)
-    n_conv = int(np.argmin(ok)) if not ok.all() else j
-    return theta, S, coupling, n_conv
+    ``theta_a, S_a, coupling_a, res_a``: the active pairs, largest ``theta``
+    first, their eigenvectors in ``H``, their residual along the next block
+    ``V[j:j + b]`` and its norm.  ``order`` sorts all pairs (locked first in
+    the arrays) by descending ``theta``; ``n_conv`` is the converged prefix in
+    that order (locked pairs converged when they were locked)."""
+
+    def __init__(self, H, j, b, rtol, nl, theta_l, res_l):
+        Hm = H[nl:j, nl:j]
+        theta, S = la.eigh(0.5 * (Hm + Hm.T))
+        self.theta_a, self.S_a = theta[::-1], S[:, ::-1]
+        self.coupling_a = H[j:j + b, j - b:j] @ self.S_a[j - b - nl:j - nl]
+        self.res_a = np.linalg.norm(self.coupling_a, axis=0)
+        self.theta = np.concatenate([theta_l, self.theta_a])
+        self.res = np.concatenate([res_l, self.res_a])
+        self.order = np.argsort(-self.theta, kind="stable")
+        ok = (self.res <= rtol * np.abs(self.theta))[self.order]
+        self.n_conv = int(np.argmin(ok)) if not ok.all() else ok.size
+
+    def report(self, monitor, shift):
+        if monitor is None:
+            return
+        th = self.theta[self.order]
+        with np.errstate(divide="ignore"):
+            monitor(1.0 / th - shift, self.res[self.order] / np.abs(th))
 
 
-def _report(monitor, ritz, shift):
-    if monitor is None:
+def _rotate(V, S, r0, r1, rows):
+    """``V[r0:r0 + S.shape[1]] = S.T @ V[r0:r1]`` in place, a chunk of columns at a time."""
+    Sk = np.ascontiguousarray(S.T)
+    for c0 in range(0, V.shape[1], _ROW_CHUNK):
+        c1 = min(V.shape[1], c0 + _ROW_CHUNK)
+        V[r0:r0 + rows, c0:c1] = Sk @ V[r0:r1, c0:c1]
+
+
+def _gather_rows(V, src):
+    """``V[:len(src)] = V[src]`` in place (``src``: distinct rows), with one row of workspace."""
+    n_rows = int(max(src.max() + 1, src.size))
+    perm = np.concatenate([src, np.setdiff1d(np.arange(n_rows), src)])
+    if np.array_equal(perm, np.arange(n_rows)):
         return
-    theta, _, coupling, _ = ritz
-    with np.errstate(divide="ignore"):
-        monitor(1.0 / theta - shift, np.linalg.norm(coupling, axis=0) / np.abs(theta))
+    done = np.zeros(n_rows, bool)
+    for start in range(n_rows):
+        if done[start] or perm[start] == start:
+            continue
+        tmp = V[start].copy()
+        cur = start
+        while True:
+            done[cur] = True
+            nxt = int(perm[cur])
+            if nxt == start:
+                V[cur] = tmp
+                break
+            V[cur] = V[nxt]
+            cur = nxt
 
 
 def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None = None, basis_size: int | None = None,
@@ -320,14 +363,20 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
     n_solves = b
     _orthonormalize_block(V[:b], A, a_diag, V[:0])
     p = 0  # vectors kept from the last restart (their H block is diagonal)
+    # locked: the converged Ritz vectors V[:nl], kept as they are and decoupled from the rest (their
+    # couplings, below rtol theta, are dropped), so that a restart rotates and a Rayleigh-Ritz step
+    # diagonalises only the active part of the basis
+    nl = 0
+    theta_l = np.empty(0)
+    res_l = np.empty(0)
     n_conv = 0
-    since_check = check_seconds = 0.0  # expansion seconds since the last convergence check; its cost
+    since_check = 0.0  # orthogonalisation flops since the last convergence check
     for restart in range(max_restarts + 1):
         j = p
         ritz = None
         while j < m:
             # expand: W = T V_j (b new vectors), then orthogonalise against V[:j + b]
-            t0 = t_block = time.perf_counter()
+            t0 = time.perf_counter()
             W = None  # the last block, already copied into V: not alive during this solve
             AVj = _a_products(A, V[j:j + b], a_diag)
             W = np.ascontiguousarray(solve(AVj.T).T)
@@ -340,53 +389,61 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
             # direction in exact arithmetic (the kept Ritz vectors couple to V_p only)
             lo = j - b if j > p else 0
             h, R = _orthogonalize(W, basis, A, a_diag, lo if _LOCAL_FIRST else 0)
+            h[:nl] = 0.0  # the locked vectors' couplings: rounding and below rtol theta
             H[:j + b, j:j + b] = h
             H[j + b:j + 2 * b, j:j + b] = R
             V[j + b:j + 2 * b] = W
             timings["orthogonalisation"] += time.perf_counter() - t0
-            since_check += time.perf_counter() - t_block
             j += b
-            if k + b <= j < m and since_check >= _CHECK_RATIO * check_seconds:
+            since_check += 4.0 * b * j * n  # the block's orthogonalisation flops (its solves aside)
+            if k + b <= j < m and since_check >= _CHECK_RATIO * 10.0 * (j - nl) ** 3:
                 # the Krylov-Schur relation holds at every block: stop as soon as the wanted pairs have
-                # converged instead of filling the basis first (an eigh of j x j, against b solves)
+                # converged instead of filling the basis first (an eigh of the active H, about 10 (j - nl)^3
+                # flops, against b solves); by flop counts, not timings, so that the result is reproducible
                 t0 = time.perf_counter()
-                ritz = _ritz_pairs(H, j, b, rtol)
-                check_seconds = time.perf_counter() - t0
-                timings["restarts"] += check_seconds
+                ritz = _Ritz(H, j, b, rtol, nl, theta_l, res_l)
+                timings["restarts"] += time.perf_counter() - t0
                 since_check = 0.0
-                _report(monitor, ritz, shift)
-                if ritz[3] >= k:
+                ritz.report(monitor, shift)
+                if ritz.n_conv >= k:
                     break
                 ritz = None
         mj = j  # basis size of this cycle: m, or less where the wanted pairs converged early
         t0 = time.perf_counter()
         if ritz is None:
-            ritz = _ritz_pairs(H, mj, b, rtol)
-            _report(monitor, ritz, shift)
-        theta, S, coupling, n_conv = ritz
-        logger.debug("block Krylov-Schur restart %d: %d of %d wanted pairs converged", restart, min(n_conv, k), k)
-        # all k must converge, the guard pairs past the caller's cut included: stopping once the
-        # prefix reaches the cut was tried and stopped before the last copies of a repeated
-        # eigenvalue (a cube's, more copies than the block has vectors) had emerged
-        done = n_conv >= k
-        # keep the wanted pairs plus half the rest of the basis (Krylov-Schur),
-        # a whole number of blocks so that the expansion ends at m
-        keep = k if done else min(m - b, int(math.ceil((k + max(b, (m - k) // 2)) / b)) * b)
-        # rotate the basis in place: V[:keep] = S[:, :keep].T @ V[:mj], row chunk by row chunk
-        Sk = np.ascontiguousarray(S[:, :keep].T)
-        for c0 in range(0, n, _ROW_CHUNK):
-            c1 = min(n, c0 + _ROW_CHUNK)
-            V[:keep, c0:c1] = Sk @ V[:mj, c0:c1]
-        timings["restarts"] += time.perf_counter() - t0
-        if done:
-            lam = 1.0 / theta[:k] - shift  # ascending, since theta is descending
+            ritz = _Ritz(H, mj, b, rtol, nl, theta_l, res_l)
+            ritz.report(monitor, shift)
+        n_conv = ritz.n_conv
+        logger.debug("block Krylov-Schur restart %d: %d of %d wanted pairs converged (%d locked)", restart,
+                     min(n_conv, k), k, nl)
+        if n_conv >= k:
+            sel = ritz.order[:k]  # the k largest theta, locked or active
+            active = np.sort(sel[sel >= nl] - nl)
+            _rotate(V, ritz.S_a[:, active], nl, mj, active.size)
+            # rows now: the locked ones, then the selected active ones in descending theta
+            src = np.where(sel < nl, sel, nl + np.searchsorted(active, sel - nl))
+            _gather_rows(V, src)
+            timings["restarts"] += time.perf_counter() - t0
+            lam = 1.0 / ritz.theta[sel] - shift  # ascending, since theta is descending
             del basis, W
             V.resize((k, n), refcheck=False)  # in place: no second n x k array
             return lam, V.T, n_solves
+        # keep the wanted pairs plus half the rest of the basis (Krylov-Schur), a whole number of
+        # blocks so that the expansion ends at m: every locked vector and the leading active ones
+        keep = min(m - b, int(math.ceil((k + max(b, (m - k) // 2)) / b)) * b)
+        ka = keep - nl
+        _rotate(V, ritz.S_a[:, :ka], nl, mj, ka)
+        conv_a = ritz.res_a[:ka] <= rtol * np.abs(ritz.theta_a[:ka])
+        q = int(np.argmin(conv_a)) if not conv_a.all() else ka
+        q = min(q, max(0, k - nl))  # lock the converged leading active pairs, at most k in all
+        theta_l = np.concatenate([theta_l, ritz.theta_a[:q]])
+        res_l = np.concatenate([res_l, ritz.res_a[:q]])
+        timings["restarts"] += time.perf_counter() - t0
         V[keep:keep + b] = V[m:m + b]
         H[:] = 0.0
-        H[np.arange(keep), np.arange(keep)] = theta[:keep]
-        H[keep:keep + b, :keep] = coupling[:, :keep]
+        H[np.arange(keep), np.arange(keep)] = np.concatenate([theta_l, ritz.theta_a[q:ka]])
+        H[keep:keep + b, nl + q:keep] = ritz.coupling_a[:, q:ka]
+        nl += q
         p = keep
     raise ConvergenceError(
         f"the block Krylov-Schur solver did not converge {k} eigenpairs in {max_restarts} restarts "
