@@ -753,7 +753,7 @@ def _cpu_count() -> int:
 #: more CPUs): PARDISO's L D L^T (a compiled call that releases the GIL) overlaps the iteration
 INERTIA_AHEAD = True
 #: Ritz values whose relative residual is below this are good enough to place the cut-off ``mu``
-_AHEAD_RTOL = 1e-6
+_AHEAD_RTOL = 1e-4
 
 
 class _InertiaAhead:
