@@ -10,12 +10,16 @@ hundreds, this solver
 
 * applies ``T`` to a block of ``b`` vectors at once (one multi-right-hand-side
   solve with the sparse factor: 2-3x cheaper per vector than single solves);
-* orthogonalises blocks against the basis with two passes of classical
-  Gram-Schmidt in the ``A``-inner product and Cholesky-QR inside the block
-  (``dgemm``: BLAS-3);
+* orthogonalises blocks in the ``A``-inner product by classical Gram-Schmidt
+  (``dgemm``: BLAS-3), first against the two blocks the Lanczos recurrence
+  couples a new block to and then in one sweep over the whole basis (a
+  second only where the DGKS test asks), and inside the block by the
+  eigen-decomposition of its Gram matrix;
 * restarts by keeping the wanted Ritz vectors (Krylov-Schur: the basis is
-  rotated in place, row chunk by row chunk, so the basis is the only
-  ``n x m`` array).
+  rotated in place, chunk by chunk, so the basis is the only ``n x m``
+  array), locks the converged ones (a restart rotates only the rest), and
+  checks convergence inside a cycle where that costs little, so it stops
+  without filling the basis.
 
 The basis is stored as rows (``(m, n)``, C order), so that the first ``k``
 rows, the result, are shrunk in place at the end without a copy.
