@@ -412,7 +412,6 @@ BLOCK_MIN_MODES = 48
 
 
 def _solve_sparse(C, A, k, *, shift, backend, timings, solver="lanczos", lumped=False, monitor=None, dim=None):
-
     n = C.shape[0]
     t0 = time.perf_counter()
     M = (C + shift * A).tocsr()
@@ -774,7 +773,6 @@ class _InertiaAhead:
         self.mu = None
         self._future = None
         self._pool = None
-        self._t_start = None
 
     def __call__(self, lam, rel_res):
         if self._future is not None:
@@ -795,13 +793,18 @@ class _InertiaAhead:
 
         self.mu = 0.5 * (lo + hi)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hksmooth-inertia")
-        self._t_start = time.perf_counter()
         self._future = self._pool.submit(inertia_count, self._C, self._A, self.mu)
         logger.info("counting the eigenvalues below %.6g in a second thread while the solver converges", self.mu)
 
     def count(self, top, lam_next, timings):
         """The count, where ``mu`` is inside the final gap ``(top, lam_next)``; else ``None``."""
         if self._future is None:
+            return None
+        gap = lam_next - top
+        if not top + 0.25 * gap < self.mu < lam_next - 0.25 * gap:
+            logger.info("the early cut-off %.6g is not inside the final gap (%.6g, %.6g); counting again",
+                        self.mu, top, lam_next)
+            self.close(wait=False)  # its count is of no use: not waited for
             return None
         t0 = time.perf_counter()
         try:
@@ -812,11 +815,6 @@ class _InertiaAhead:
         finally:
             self.close()
         timings["inertia_wait"] = time.perf_counter() - t0
-        gap = lam_next - top
-        if not top + 0.25 * gap < self.mu < lam_next - 0.25 * gap:
-            logger.info("the early cut-off %.6g is not inside the final gap (%.6g, %.6g); counting again",
-                        self.mu, top, lam_next)
-            return None
         return count
 
     def close(self, wait=True):
