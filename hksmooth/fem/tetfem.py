@@ -304,8 +304,15 @@ def boundary_faces(tets) -> np.ndarray:
     # faces opposite vertex 0..3 with outward orientation for a positive tet
     local = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
     faces = tets[:, local].reshape(-1, 3)
-    key = np.sort(faces, axis=1)
-    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    srt = np.sort(faces, axis=1).astype(np.int64)
+    n = int(srt.max()) + 1 if srt.size else 1
+    if n < (1 << 21):
+        # one int64 per face (n^3 < 2^63): np.unique of integers, several times faster than
+        # the row-wise np.unique(axis=0)
+        key = (srt[:, 0] * n + srt[:, 1]) * n + srt[:, 2]
+        _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    else:
+        _, inverse, counts = np.unique(srt, axis=0, return_inverse=True, return_counts=True)
     return faces[counts[inverse.ravel()] == 1]
 
 
