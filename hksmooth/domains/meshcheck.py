@@ -170,22 +170,6 @@ class MeshRepair:
 
 
 # ------------------------------------------------------------------ edges
-def _edge_table(faces, n_vertices):
-    """Half-edges of every face and their undirected edge ids.
-
-    Returns ``start, end`` (3m,) vertex indices of half-edge ``3 f + k`` (from
-    corner ``k`` to corner ``k + 1`` of face ``f``), ``edge_id`` (3m,) into the
-    sorted unique undirected edges, and ``counts`` (E,) faces per edge.
-    """
-    start = faces.ravel()
-    end = np.roll(faces, -1, axis=1).ravel()
-    lo = np.minimum(start, end)
-    hi = np.maximum(start, end)
-    key = lo * np.int64(n_vertices) + hi
-    uniq, edge_id, counts = np.unique(key, return_inverse=True, return_counts=True)
-    return start, end, edge_id, counts, uniq
-
-
 def _pairs(edge_id, counts):
     """For manifold interior edges: the two half-edges ``(h1, h2)`` of each."""
     order = np.argsort(edge_id, kind="stable")
@@ -246,7 +230,7 @@ def orient_faces(vertices, faces):
     ndarray of int, shape (m, 3)
     """
     v, f = trifem.validate_triangles(vertices, faces, allow_degenerate=True)
-    start, _, edge_id, counts, _ = _edge_table(f, len(v))
+    start, _, edge_id, counts, _ = trifem.edge_table(f, len(v))
     h1, h2 = _pairs(edge_id, counts)
     flip, _, _ = _face_orientation(len(f), h1, h2, start)
     out = f.copy()
@@ -308,7 +292,7 @@ def check_mesh(vertices, faces, *, what: str = "mesh") -> MeshReport:
             + _REPAIR_HINT
         )
 
-    start, end, edge_id, counts, uniq = _edge_table(f, n)
+    start, end, edge_id, counts, uniq = trifem.edge_table(f, n)
     bad_edges = np.flatnonzero(counts > 2)
     if bad_edges.size:
         e = int(bad_edges[0])

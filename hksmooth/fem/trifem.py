@@ -26,6 +26,7 @@ __all__ = [
     "consistent_mass",
     "lumped_mass",
     "boundary_vertices",
+    "edge_table",
     "edge_adjacency",
     "intrinsic_delaunay_operators",
 ]
@@ -178,16 +179,29 @@ def lumped_mass(vertices, faces):
     return np.bincount(faces.ravel(), weights=np.repeat(areas / 3.0, 3), minlength=len(vertices))
 
 
-def boundary_vertices(n_vertices, faces):
-    """Vertices on a boundary edge (an edge used by exactly one face), ``(n,)`` bool."""
-    faces = np.asarray(faces, dtype=np.int64)
+def edge_table(faces, n_vertices):
+    """Half-edges of every face and their undirected edge ids.
+
+    Returns ``start, end`` (3m,) vertex indices of half-edge ``3 f + k`` (from
+    corner ``k`` to corner ``k + 1`` of face ``f``), ``edge_id`` (3m,) into the
+    sorted unique undirected edges, ``counts`` (E,) faces per edge, and
+    ``keys`` (E,) the edges as ``lo * n_vertices + hi``: one int64 per edge, so
+    that ``np.unique`` sorts integers (the row-wise ``np.unique(axis=0)`` took
+    1.0 s on 163,842 vertices, this 0.1 s).
+    """
+    faces = np.asarray(faces)
     start = faces.ravel()
     end = np.roll(faces, -1, axis=1).ravel()
-    # one integer per undirected edge: np.unique of int64 keys, where the row-wise
-    # np.unique(axis=0) took 1.0 s on 163,842 vertices (0.1 s now)
-    key = np.minimum(start, end) * np.int64(n_vertices) + np.maximum(start, end)
-    uniq, counts = np.unique(key, return_counts=True)
-    single = uniq[counts == 1]
+    lo = np.minimum(start, end).astype(np.int64)
+    hi = np.maximum(start, end)
+    uniq, edge_id, counts = np.unique(lo * np.int64(n_vertices) + hi, return_inverse=True, return_counts=True)
+    return start, end, edge_id, counts, uniq
+
+
+def boundary_vertices(n_vertices, faces):
+    """Vertices on a boundary edge (an edge used by exactly one face), ``(n,)`` bool."""
+    _, _, _, counts, keys = edge_table(faces, n_vertices)
+    single = keys[counts == 1]
     on_boundary = np.zeros(n_vertices, dtype=bool)
     on_boundary[single // n_vertices] = True
     on_boundary[single % n_vertices] = True
