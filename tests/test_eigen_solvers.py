@@ -170,7 +170,7 @@ def test_inertia_count_runs_ahead_of_convergence_and_verifies_the_same_cut(caplo
     the serial count (INERTIA_AHEAD off)."""
     from hksmooth.solvers import eigen
 
-    monkeypatch.setattr(eigen, "_cpu_count", lambda: 2)
+    monkeypatch.setattr(eigen, "usable_cpus", lambda: 2)
     dom = Domain.from_mask(np.ones((15, 13, 12), bool))  # 2340 voxels: the sparse block solver
     with caplog.at_level("INFO", logger="hksmooth.solvers.eigen"):
         basis = compute_eigenbasis(dom, 60)

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import os
 import re
 
+from .._cpu import usable_cpus
 from ..errors import InputDataError
 
 __all__ = ["cohort_client", "default_n_workers", "dashboard_address", "import_distributed", "DASK_INSTALL_HINT"]
@@ -39,10 +39,7 @@ def import_distributed():
 
 def default_n_workers() -> int:
     """Workers of a local cluster: the CPUs this process may run on."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - not Linux
-        return max(1, os.cpu_count() or 1)
+    return usable_cpus()
 
 
 def dashboard_address(client):

@@ -28,11 +28,12 @@ import scipy.linalg as la
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from .._cpu import usable_cpus
 from ..domains import Domain
 from ..errors import ConvergenceError, InputDataError, MemoryBudgetError
 from ..validation import check_bc, check_lumped, check_positive_int, check_sigma, check_sigmas, check_tol
 from .factor import factorize, inertia_count
-from .krylov import BASIS_FACTOR, BASIS_FACTOR_3D, block_fits, block_krylov_schur
+from .krylov import BASIS_FACTOR, BASIS_FACTOR_3D, block_fits, block_krylov_schur, converged_prefix
 
 __all__ = [
     "Eigenbasis",
@@ -614,7 +615,7 @@ def compute_eigenbasis(
         return k_keep
 
     ahead = None
-    if verify and not low_modes and INERTIA_AHEAD and _cpu_count() >= 2:
+    if verify and not low_modes and INERTIA_AHEAD and usable_cpus() >= 2:
         ahead = _InertiaAhead(C, A, shift, lambda lam: keep_count(lam, k))
     while True:
         k_solve = solve_size(k)
@@ -741,13 +742,6 @@ def _check_inertia(C, A, lam, lam_next, k_keep, timings, ahead=None):
     return count
 
 
-def _cpu_count() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):  # pragma: no cover - not Linux
-        return os.cpu_count() or 1
-
-
 #: count the inertia in a second thread while the block solver converges (where there are 2 or
 #: more CPUs): PARDISO's L D L^T (a compiled call that releases the GIL) overlaps the iteration
 INERTIA_AHEAD = True
@@ -777,8 +771,7 @@ class _InertiaAhead:
     def __call__(self, lam, rel_res):
         if self._future is not None:
             return
-        loose = rel_res <= _AHEAD_RTOL
-        n_loose = int(np.argmin(loose)) if not loose.all() else lam.size
+        n_loose = converged_prefix(rel_res <= _AHEAD_RTOL)
         if n_loose < 2:
             return
         lam = lam[:n_loose]

@@ -69,13 +69,6 @@ def pardiso_available() -> bool:
     return True
 
 
-def _is_upper_csr(M) -> bool:
-    if not (sp.issparse(M) and M.format == "csr"):
-        return False
-    rows = np.repeat(np.arange(M.shape[0], dtype=M.indices.dtype), np.diff(M.indptr))
-    return bool(np.all(M.indices >= rows))
-
-
 class PardisoFactor:
     """A PARDISO factorisation of a real symmetric matrix (upper triangle, one-based CSR).
 
@@ -91,6 +84,9 @@ class PardisoFactor:
         Indefinite mode: Bunch-Kaufman 1x1 and 2x2 pivots (True) or 1x1
         diagonal pivots only (False: about twice as fast on a 3D mask, and
         the inertia is still exact when no pivot was perturbed).
+    upper : bool
+        ``M`` is already its upper triangle in CSR (used as it is, without
+        a copy; its indices may be sorted in place).
 
     Attributes
     ----------
@@ -100,9 +96,9 @@ class PardisoFactor:
         Pivots PARDISO perturbed (then the inertia is not reliable).
     """
 
-    def __init__(self, M, *, definite: bool = True, two_by_two: bool = True):
+    def __init__(self, M, *, definite: bool = True, two_by_two: bool = True, upper: bool = False):
         self._fn = _pardiso_function()
-        U = M if _is_upper_csr(M) else sp.triu(sp.csr_matrix(M), format="csr")
+        U = M if upper else sp.triu(sp.csr_matrix(M), format="csr")
         U.sum_duplicates()
         U.sort_indices()
         self.n = int(U.shape[0])
@@ -295,7 +291,7 @@ def inertia_count(C, A, mu: float, *, backend: str = "auto") -> int:
         del Au
         for two_by_two in (False, True):
             try:
-                f = PardisoFactor(U, definite=False, two_by_two=two_by_two)
+                f = PardisoFactor(U, definite=False, two_by_two=two_by_two, upper=True)
             except (ImportError, OSError, AttributeError):
                 if backend == "pardiso":
                     raise ImportError("backend='pardiso' needs MKL PARDISO: pip install pypardiso") from None

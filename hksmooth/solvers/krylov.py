@@ -41,7 +41,7 @@ import scipy.linalg as la
 from ..errors import ConvergenceError
 
 __all__ = ["block_krylov_schur", "block_fits", "default_block_size", "default_basis_size", "BASIS_FACTOR",
-           "BASIS_FACTOR_3D"]
+           "BASIS_FACTOR_3D", "converged_prefix"]
 
 logger = logging.getLogger(__name__)
 
@@ -227,6 +227,11 @@ def _orthonormalize_block(W, A, a_diag, basis, AW=None):
     return R_total, cond
 
 
+def converged_prefix(ok) -> int:
+    """Length of the leading run of True in the boolean array ``ok``."""
+    return int(np.argmin(ok)) if not ok.all() else int(ok.size)
+
+
 class _Ritz:
     """Ritz pairs of the basis ``V[:j]``: the locked ones (fixed) and those of the active block ``H[nl:j, nl:j]``.
 
@@ -245,8 +250,7 @@ class _Ritz:
         self.theta = np.concatenate([theta_l, self.theta_a])
         self.res = np.concatenate([res_l, self.res_a])
         self.order = np.argsort(-self.theta, kind="stable")
-        ok = (self.res <= rtol * np.abs(self.theta))[self.order]
-        self.n_conv = int(np.argmin(ok)) if not ok.all() else ok.size
+        self.n_conv = converged_prefix((self.res <= rtol * np.abs(self.theta))[self.order])
 
     def report(self, monitor, shift):
         if monitor is None:
@@ -437,8 +441,7 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
         keep = min(m - b, int(math.ceil((k + max(b, (m - k) // 2)) / b)) * b)
         ka = keep - nl
         _rotate(V, ritz.S_a[:, :ka], nl, mj, ka)
-        conv_a = ritz.res_a[:ka] <= rtol * np.abs(ritz.theta_a[:ka])
-        q = int(np.argmin(conv_a)) if not conv_a.all() else ka
+        q = converged_prefix(ritz.res_a[:ka] <= rtol * np.abs(ritz.theta_a[:ka]))
         q = min(q, max(0, k - nl))  # lock the converged leading active pairs, at most k in all
         theta_l = np.concatenate([theta_l, ritz.theta_a[:q]])
         res_l = np.concatenate([res_l, ritz.res_a[:q]])
