@@ -23,6 +23,7 @@
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <string.h>
 
 #include "buffers.h"
 
@@ -35,9 +36,28 @@
 #define HK_CLONES
 #endif
 
+#if defined(__GNUC__)
+#define HK_INLINE __attribute__((always_inline))
+/* 32-byte vectors (AVX2; split in two elsewhere), loads and stores at any element boundary */
+#define HK_VBYTES 32
+#define HK_ROW16 1
+typedef double hk_vf64 __attribute__((vector_size(HK_VBYTES), aligned(sizeof(double))));
+typedef float hk_vf32 __attribute__((vector_size(HK_VBYTES), aligned(sizeof(float))));
+#else
+#define HK_INLINE
+#define HK_VBYTES 32
+#define HK_ROW16 0
+typedef double hk_vf64; /* unused: row16 is compiled out */
+typedef float hk_vf32;
+#endif
+
 #define MAX_GROUPS 3
 #define MAX_ACCS 64
 #define MAX_SWEEP 8
+/* rows a sweep's front does per visit: long enough runs of each array for the hardware
+   prefetchers (one row per visit, 2 cache lines per stream, measured 1.5x slower than
+   plain steps on an AMD EPYC), short enough that the fronts' rows stay in cache */
+#define SWEEP_ROWS 64
 
 typedef struct {
     long dz;
@@ -46,9 +66,35 @@ typedef struct {
     const void *data;
 } group_t;
 
-#define DEFINE_STEP(SUFFIX, REAL)                                                        \
+#define DEFINE_STEP(SUFFIX, REAL, VEC)                                                      \
+/* z += the group's products for row r (dz != 0): P on row r shifted by dz, voxel i     \
+   reading P[j0 + i + dz], and the one voxel whose source is the neighbouring row */     \
+static inline HK_INLINE void shifted_##SUFFIX(REAL *z, const REAL *X, const group_t *gr,  \
+                                             long B, long R, long r)                    \
+{                                                                                        \
+    const long dz = gr->dz;                                                              \
+    const int *ip = gr->indptr;                                                          \
+    const int *ix = gr->indices;                                                         \
+    const REAL *a = (const REAL *)gr->data;                                              \
+    const long lo = dz > 0 ? 0 : 1; /* the voxels whose source lies in row r */          \
+    const long hi = dz > 0 ? B - 1 : B;                                                  \
+    for (int e = ip[r]; e < ip[r + 1]; e++) {                                            \
+        const REAL w = a[e];                                                             \
+        const REAL *Xc = X + B + (long)ix[e] * B + dz;                                   \
+        for (long i = lo; i < hi; i++) z[i] += w * Xc[i];                                \
+    }                                                                                    \
+    const long rr = dz > 0 ? r + 1 : r - 1;                                              \
+    if (rr >= 0 && rr < R) {                                                             \
+        const long i = dz > 0 ? B - 1 : 0;                                               \
+        const long q = dz > 0 ? 0 : B - 1; /* position inside row rr */                  \
+        REAL s = 0;                                                                      \
+        for (int e = ip[rr]; e < ip[rr + 1]; e++) s += a[e] * X[B + (long)ix[e] * B + q]; \
+        z[i] += s;                                                                       \
+    }                                                                                    \
+}                                                                                        \
+                                                                                         \
 /* one block row r of the step */                                                        \
-static inline void row_##SUFFIX(const REAL *X, const REAL *T, REAL *out, REAL **accs,     \
+static inline HK_INLINE void row_impl_##SUFFIX(const REAL *X, const REAL *T, REAL *out, REAL **accs, \
                                 const REAL *c, int n_accs, const group_t *groups,         \
                                 int n_groups, int use_z, const REAL *dd, const REAL *mw,  \
                                 int half, long B, long R, long r)                         \
@@ -74,23 +120,7 @@ static inline void row_##SUFFIX(const REAL *X, const REAL *T, REAL *out, REAL **
             }                                                                            \
             continue;                                                                    \
         }                                                                                \
-        /* P on row r, shifted by dz: voxel i reads P[j0 + i + dz] */                    \
-        const long lo = dz > 0 ? 0 : 1; /* the voxels whose source lies in row r */      \
-        const long hi = dz > 0 ? B - 1 : B;                                              \
-        for (int e = ip[r]; e < ip[r + 1]; e++) {                                        \
-            const REAL w = a[e];                                                         \
-            const REAL *Xc = X + B + (long)ix[e] * B + dz;                               \
-            for (long i = lo; i < hi; i++) z[i] += w * Xc[i];                            \
-        }                                                                                \
-        /* the voxel whose source is the neighbouring row */                            \
-        const long rr = dz > 0 ? r + 1 : r - 1;                                          \
-        if (rr >= 0 && rr < R) {                                                         \
-            const long i = dz > 0 ? B - 1 : 0;                                           \
-            const long q = dz > 0 ? 0 : B - 1; /* position inside row rr */              \
-            REAL s = 0;                                                                  \
-            for (int e = ip[rr]; e < ip[rr + 1]; e++) s += a[e] * X[B + (long)ix[e] * B + q]; \
-            z[i] += s;                                                                   \
-        }                                                                                \
+        shifted_##SUFFIX(z, X, &groups[g], B, R, r);                                     \
     }                                                                                    \
     const REAL *ddr = dd + j0, *mwr = mw + j0;                                           \
     REAL *outr = out + B + j0;                                                           \
@@ -105,6 +135,68 @@ static inline void row_##SUFFIX(const REAL *X, const REAL *T, REAL *out, REAL **
         const REAL ck = c[k];                                                            \
         for (long i = 0; i < B; i++) ar[i] += ck * outr[i];                              \
     }                                                                                    \
+}                                                                                        \
+                                                                                         \
+/* row r for blocks of 16 voxels (the layout's default) with the sums in vector registers: \
+   the same arithmetic as row_impl, in the same order, per voxel.  GCC and clang vector    \
+   extensions; other compilers take row_impl. */                                         \
+static inline HK_INLINE void row16_##SUFFIX(const REAL *X, const REAL *T, REAL *out, REAL **accs, \
+                                const REAL *c, int n_accs, const group_t *groups,         \
+                                int n_groups, int use_z, const REAL *dd, const REAL *mw,  \
+                                int half, long R, long r)                                 \
+{                                                                                        \
+    enum { L = HK_VBYTES / sizeof(REAL), NV = 16 / L };                                  \
+    VEC z[NV], o[NV];                                                                    \
+    const long j0 = r * 16;                                                              \
+    const REAL *Xr = X + 16 + j0;                                                        \
+    for (int v = 0; v < NV; v++)                                                         \
+        z[v] = use_z ? *(const VEC *)(Xr + v * L - 1) + *(const VEC *)(Xr + v * L + 1)    \
+                     : (VEC){0};                                                         \
+    int shifted = 0;                                                                     \
+    for (int g = 0; g < n_groups; g++) {                                                 \
+        if (groups[g].dz != 0) {                                                         \
+            shifted = 1;                                                                 \
+            continue;                                                                    \
+        }                                                                                \
+        const int *ip = groups[g].indptr;                                                \
+        const int *ix = groups[g].indices;                                               \
+        const REAL *a = (const REAL *)groups[g].data;                                    \
+        for (int e = ip[r]; e < ip[r + 1]; e++) {                                        \
+            const REAL w = a[e];                                                         \
+            const REAL *Xc = X + 16 + (long)ix[e] * 16;                                  \
+            for (int v = 0; v < NV; v++) z[v] += w * *(const VEC *)(Xc + v * L);         \
+        }                                                                                \
+    }                                                                                    \
+    if (shifted) { /* a 26- or 18-neighbour stencil: the shifted groups on a copy */     \
+        REAL zs[16];                                                                     \
+        memcpy(zs, z, sizeof z);                                                        \
+        for (int g = 0; g < n_groups; g++)                                               \
+            if (groups[g].dz != 0) shifted_##SUFFIX(zs, X, &groups[g], 16, R, r);        \
+        memcpy(z, zs, sizeof z);                                                        \
+    }                                                                                    \
+    const REAL *ddr = dd + j0, *mwr = mw + j0, *Tr = half ? NULL : T + 16 + j0;          \
+    REAL *outr = out + 16 + j0;                                                          \
+    for (int v = 0; v < NV; v++) {                                                       \
+        const VEC t = *(const VEC *)(mwr + v * L) * z[v] + *(const VEC *)(ddr + v * L) * *(const VEC *)(Xr + v * L); \
+        o[v] = half ? (REAL)0.5 * t : t - *(const VEC *)(Tr + v * L);                    \
+        *(VEC *)(outr + v * L) = o[v];                                                   \
+    }                                                                                    \
+    for (int k = 0; k < n_accs; k++) {                                                   \
+        REAL *ar = accs[k] + 16 + j0;                                                    \
+        const REAL ck = c[k];                                                            \
+        for (int v = 0; v < NV; v++) *(VEC *)(ar + v * L) += ck * o[v];                  \
+    }                                                                                    \
+}                                                                                        \
+                                                                                         \
+static inline HK_INLINE void row_##SUFFIX(const REAL *X, const REAL *T, REAL *out, REAL **accs, \
+                                const REAL *c, int n_accs, const group_t *groups,         \
+                                int n_groups, int use_z, const REAL *dd, const REAL *mw,  \
+                                int half, long B, long R, long r)                         \
+{                                                                                        \
+    if (HK_ROW16 && B == 16)                                                             \
+        row16_##SUFFIX(X, T, out, accs, c, n_accs, groups, n_groups, use_z, dd, mw, half, R, r); \
+    else                                                                                 \
+        row_impl_##SUFFIX(X, T, out, accs, c, n_accs, groups, n_groups, use_z, dd, mw, half, B, R, r); \
 }                                                                                        \
                                                                                          \
 HK_CLONES static void step_##SUFFIX(const REAL *X, const REAL *T, REAL *out, REAL **accs,           \
@@ -125,7 +217,7 @@ HK_CLONES static void step_##SUFFIX(const REAL *X, const REAL *T, REAL *out, REA
 HK_CLONES static void sweep_##SUFFIX(REAL *P, REAL *C, REAL **accs, const double *coefs, int q,      \
                            int n_accs, const group_t *groups, int n_groups, int use_z,     \
                            const REAL *dd, const REAL *mw, long B, long R, long W,         \
-                           const double *coefs0)                                          \
+                           const double *coefs0, long G)                                  \
 {                                                                                        \
     REAL c[MAX_SWEEP][MAX_ACCS], c0[MAX_ACCS];                                            \
     for (int i = 0; i < q; i++)                                                          \
@@ -136,12 +228,13 @@ HK_CLONES static void sweep_##SUFFIX(REAL *P, REAL *C, REAL **accs, const double
        sets acc = c0 T_0 before adding c[0] T_1; the roles of P and C then alternate      \
        from C, so that front i writes T_{1+i} */                                          \
     REAL *A0 = coefs0 ? C : P, *A1 = coefs0 ? P : C;                                     \
-    for (long r = 0; r < R + (q - 1) * W; r++)                                           \
+    for (long r = 0; r < R + (q - 1) * W; r += G)                                        \
         for (int i = 0; i < q; i++) {                                                    \
-            const long rr = r - i * W;                                                   \
-            if (rr < 0 || rr >= R) continue;                                             \
+            const long r0 = r - i * W < 0 ? 0 : r - i * W;                               \
+            const long r1 = r - i * W + G > R ? R : r - i * W + G;                       \
             REAL *out = (i % 2 == 0) ? A0 : A1;                                          \
             const REAL *X = (i % 2 == 0) ? A1 : A0;                                      \
+            for (long rr = r0; rr < r1; rr++) {                                          \
             if (coefs0 && i == 0) {                                                      \
                 const REAL *Xr = X + B + rr * B;                                         \
                 for (int a = 0; a < n_accs; a++) {                                       \
@@ -152,11 +245,12 @@ HK_CLONES static void sweep_##SUFFIX(REAL *P, REAL *C, REAL **accs, const double
             } else {                                                                     \
                 row_##SUFFIX(X, out, out, accs, c[i], n_accs, groups, n_groups, use_z, dd, mw, 0, B, R, rr); \
             }                                                                            \
+            }                                                                            \
         }                                                                                \
 }
 
-DEFINE_STEP(f64, double)
-DEFINE_STEP(f32, float)
+DEFINE_STEP(f64, double, hk_vf64)
+DEFINE_STEP(f32, float, hk_vf32)
 
 /* the buffers of one call */
 typedef struct {
@@ -319,12 +413,12 @@ static PyObject *py_sweep(PyObject *self, PyObject *args)
 {
     PyObject *oP, *oC, *oaccs, *ocoefs, *ogroups, *odd, *omw, *ocoefs0 = Py_None;
     int use_z, is32;
-    Py_ssize_t B, R, W;
-    if (!PyArg_ParseTuple(args, "OOOOOpOOnnnp|O", &oP, &oC, &oaccs, &ocoefs, &ogroups, &use_z,
-                          &odd, &omw, &B, &R, &W, &is32, &ocoefs0))
+    Py_ssize_t B, R, W, G = SWEEP_ROWS;
+    if (!PyArg_ParseTuple(args, "OOOOOpOOnnnp|On", &oP, &oC, &oaccs, &ocoefs, &ogroups, &use_z,
+                          &odd, &omw, &B, &R, &W, &is32, &ocoefs0, &G))
         return NULL;
-    if (B <= 0 || B > 512 || R < 0 || W < 1) {
-        PyErr_SetString(PyExc_ValueError, "block must be in 1..512 and the lag at least 1");
+    if (B <= 0 || B > 512 || R < 0 || W < 1 || G < 1) {
+        PyErr_SetString(PyExc_ValueError, "block must be in 1..512, the lag and the rows per visit at least 1");
         return NULL;
     }
     if (!PyTuple_Check(ocoefs) || PyTuple_GET_SIZE(ocoefs) < 1 || PyTuple_GET_SIZE(ocoefs) > MAX_SWEEP) {
@@ -363,10 +457,10 @@ static PyObject *py_sweep(PyObject *self, PyObject *args)
     Py_BEGIN_ALLOW_THREADS
     if (is32)
         sweep_f32(P, C, (float **)acc_ptrs, flat, q, n_accs, groups, n_groups, use_z, dd, mw, B, R, W,
-                  first ? coefs[q] : NULL);
+                  first ? coefs[q] : NULL, G);
     else
         sweep_f64(P, C, (double **)acc_ptrs, flat, q, n_accs, groups, n_groups, use_z, dd, mw, B, R, W,
-                  first ? coefs[q] : NULL);
+                  first ? coefs[q] : NULL, G);
     Py_END_ALLOW_THREADS
     release_all(&h);
     Py_RETURN_NONE;

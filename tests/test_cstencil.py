@@ -99,11 +99,16 @@ def test_pair_equals_two_steps(connectivity):
 
 
 @pytest.mark.parametrize("q", [3, 4, 5])
-def test_sweep_of_q_steps_equals_q_steps(q):
+@pytest.mark.parametrize("connectivity", [6, 18])
+@pytest.mark.parametrize("rows", [1, 7, 64, 5000])
+def test_sweep_of_q_steps_equals_q_steps(q, connectivity, rows, monkeypatch):
     """``step_sweep`` with ``q`` fronts gives exactly the vectors and sums of ``q`` ``step``
-    calls (the newest vector in ``P`` for odd ``q``)."""
-    dom = hk.Domain.from_mask(_mask((21, 19, 40), 11), connectivity=18)
+    calls (the newest vector in ``P`` for odd ``q``), whether a front does fewer block rows
+    per visit than the fronts' lag (about 60 rows here), about as many, or all of them."""
+    monkeypatch.setattr(operators, "SWEEP_ROWS", rows)
+    dom = hk.Domain.from_mask(_mask((21, 19, 40), 11), connectivity=connectivity)
     op = VoxelStencilHeatOperator(dom.grid.mask, dom.stencil, "dirichlet", np.float64)
+    assert op.B == 16 and 20 < op.lag < 100 and op.R > 10 * op.lag  # the vector row; several visits
     rng = np.random.default_rng(12)
     P, C = op.new_state(1), op.new_state(1)
     B = op.B

@@ -70,6 +70,10 @@ STENCIL_MAX_COLUMNS = 16
 #: cache the fronts of one compiled sweep may keep busy (bytes): the steps per sweep
 #: (2 to 4) are chosen so that they fit
 SWEEP_CACHE_BYTES = 1 << 22
+#: block rows a front of a compiled sweep does per visit: runs long enough for the
+#: hardware prefetchers (one row per visit was 1.5x slower than single steps on an
+#: AMD EPYC), short enough to stay in cache (32 to 512 measured alike there)
+SWEEP_ROWS = 64
 #: target number of scalars per chunk of the voxel stencil (cache blocking)
 _CHUNK_SCALARS = 1 << 17
 
@@ -343,9 +347,10 @@ class VoxelStencilHeatOperator:
         """
         if self.sweep_steps < 2 or m != 1:
             raise ValueError("step_sweep needs the compiled step, one column and no correction")
-        extra = () if first is None else (tuple(float(c) for c in first),)
+        first = None if first is None else tuple(float(c) for c in first)
         cstencil.sweep(P, C, tuple(accs), tuple(tuple(float(c) for c in row) for row in coefs), self.compiled,
-                       self.wz > 0, self.dd, self.mw, self.B, self.R, self.lag, self.dtype == np.float32, *extra)
+                       self.wz > 0, self.dd, self.mw, self.B, self.R, self.lag, self.dtype == np.float32, first,
+                       SWEEP_ROWS)
 
     def _reflected_step(self, X, m, accs, coefs, half, out):
         dt, B, R = self.dtype, self.B, self.R
