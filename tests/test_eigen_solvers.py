@@ -224,3 +224,26 @@ def test_auto_factorisation_prefers_cholespy_on_surfaces_and_pardiso_in_3d():
         solve, used = factorize(M, "auto", dim=dim)
         assert used == expected
         assert np.abs(M @ solve(B) - B).max() <= 1e-10 * np.abs(B).max() * sp.linalg.norm(M, 1)
+
+
+def test_block_pairs_out_of_order_are_sorted_with_their_vectors(monkeypatch):
+    """The block solver's pairs take their Rayleigh quotients (no Rayleigh-Ritz step): pairs handed back out
+    of ascending order are put in order, vectors with their values, before the truncation."""
+    from hksmooth.solvers import eigen
+
+    dom = _vessels()
+    ref = compute_eigenbasis(dom, 60, solver="block")
+    real = eigen._solve_sparse
+
+    def swapped(C, A, k, **kw):
+        lam, V, used = real(C, A, k, **kw)
+        order = np.arange(lam.size)
+        order[[20, 40]] = [40, 20]
+        return lam[order], np.ascontiguousarray(V.T[order]).T, used
+
+    monkeypatch.setattr(eigen, "_solve_sparse", swapped)
+    out = compute_eigenbasis(dom, 60, solver="block")
+    assert out.n_eigs == ref.n_eigs and np.all(np.diff(out.eigenvalues) >= 0)
+    np.testing.assert_allclose(out.eigenvalues, ref.eigenvalues, rtol=0, atol=1e-12 * ref.eigenvalues[-1])
+    np.testing.assert_allclose(np.abs(out.eigenfunctions[:, [20, 40]]), np.abs(ref.eigenfunctions[:, [20, 40]]),
+                               atol=1e-8)

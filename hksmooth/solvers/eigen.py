@@ -5,10 +5,12 @@ mass-orthonormal (``Psi.T @ A @ Psi = I``).  Small problems use dense
 ``eigh``; larger ones shift-invert Lanczos (``scipy.sparse.linalg.eigsh``)
 around a *negative* shift ``-s`` so that ``C + s A`` is positive definite even
 for the singular Neumann pencil, factorised once by a sparse Cholesky
-(``cholespy``) or SuperLU.  Every basis is refined by a Rayleigh-Ritz step on
-the computed subspace, which makes it A-orthonormal to rounding and gives
-eigenvalues to full accuracy, and it carries the backward-error residual of
-every pair.
+(``cholespy``) or SuperLU.  ARPACK's basis is refined by a Rayleigh-Ritz step
+on the computed subspace, which makes it A-orthonormal to rounding and gives
+eigenvalues to full accuracy; the block Krylov-Schur solver's Ritz vectors
+are A-orthonormal already (to about 1e-13, measured) and take their
+eigenvalues from their Rayleigh quotients.  Every basis carries the
+backward-error residual of every pair.
 
 A truncation never splits a cluster of (near-)repeated eigenvalues: ``k`` is
 extended to the end of the cluster.
@@ -33,7 +35,7 @@ from ..domains import Domain
 from ..errors import ConvergenceError, InputDataError, MemoryBudgetError
 from ..validation import check_bc, check_lumped, check_positive_int, check_sigma, check_sigmas, check_tol
 from .factor import factorize, inertia_count
-from .krylov import BASIS_FACTOR, BASIS_FACTOR_3D, block_fits, block_krylov_schur, converged_prefix
+from .krylov import BASIS_FACTOR, BASIS_FACTOR_3D, _gather_rows, block_fits, block_krylov_schur, converged_prefix
 
 __all__ = [
     "Eigenbasis",
@@ -371,16 +373,29 @@ def _rayleigh_ritz(C, A, V):
     return lam, V
 
 
-def _residuals(C, A, lam, V, normC, normA):
+def _residuals(C, A, lam, V, normC, normA, *, quotients=False):
+    """Backward errors ``||C v - lam A v|| / ((||C|| + |lam| ||A||) ||v||)`` of the pairs.
+
+    ``quotients=True``: ``lam`` is replaced by the Rayleigh quotients
+    ``v.C v / v.A v`` of the columns, formed from the same products (a chunk of
+    columns at a time); returns ``(lam, residuals)``.
+    """
     num = np.empty(V.shape[1])
     vnorm = np.empty(V.shape[1])
+    if quotients:
+        lam = np.empty(V.shape[1])
     for c0, c1 in _column_chunks(V.shape[1]):
         Vc = V[:, c0:c1]
-        num[c0:c1] = np.linalg.norm(C @ Vc - (A @ Vc) * lam[c0:c1], axis=0)
+        CV, AV = C @ Vc, A @ Vc
+        if quotients:
+            lam[c0:c1] = np.einsum("ij,ij->j", Vc, CV) / np.einsum("ij,ij->j", Vc, AV)
+        CV -= AV * lam[c0:c1]
+        num[c0:c1] = np.linalg.norm(CV, axis=0)
         vnorm[c0:c1] = np.linalg.norm(Vc, axis=0)  # by chunks: norm(V) of the whole basis squares an n x k copy
     denom = (normC + np.abs(lam) * normA) * vnorm
     # denom is 0 only when C = 0 and lambda = 0, where R = 0 exactly
-    return np.divide(num, denom, out=np.zeros_like(num), where=denom > 0)
+    res = np.divide(num, denom, out=np.zeros_like(num), where=denom > 0)
+    return (lam, res) if quotients else res
 
 
 def _fix_signs(V):
@@ -516,8 +531,9 @@ def compute_eigenbasis(
         faster than ARPACK for hundreds of modes), or ``'lanczos'``, ARPACK's
         shift-invert Lanczos (:func:`scipy.sparse.linalg.eigsh`, the
         reference).  ``'auto'``: block from :data:`BLOCK_MIN_MODES` computed
-        pairs on.  Both feed the same Rayleigh-Ritz refinement, residual
-        guard and inertia check.
+        pairs on.  Both feed the same residual guard and inertia check;
+        ARPACK's vectors get a Rayleigh-Ritz step first, the block solver's
+        (A-orthonormal Ritz vectors already) their Rayleigh quotients.
 
     Returns
     -------
@@ -642,7 +658,19 @@ def compute_eigenbasis(
             lam, V, backend = _solve_sparse(C, A, k_solve, shift=shift, backend=factorization, timings=timings,
                                             solver=kind, lumped=ops.lumped, monitor=ahead, dim=domain.dim)
             backend = f"{kind}/{backend}"
-        lam, V = _rayleigh_ritz(C, A, V)
+        res = None
+        if backend.startswith("block/"):
+            # Ritz vectors of an A-orthonormal Krylov basis rotated by an orthogonal matrix: A-orthonormal to
+            # rounding already, and each Rayleigh quotient is exact to second order in the pair's residual; a
+            # Rayleigh-Ritz step would add two n x k GEMMs and a rotation for nothing measurable (163,842
+            # vertices, 220 pairs: 2.3 s of 34).  The quotients come with the residuals, from one set of products.
+            lam, res = _residuals(C, A, None, V, normC, normA, quotients=True)
+            if np.any(np.diff(lam) < 0):  # a swap at rounding level inside a cluster
+                order = np.argsort(lam, kind="stable")
+                _gather_rows(V.T, order)
+                lam, res = lam[order], res[order]
+        else:
+            lam, V = _rayleigh_ritz(C, A, V)
         if low_modes:
             k_keep = lam.size
             break
@@ -664,7 +692,7 @@ def compute_eigenbasis(
     if lam.min() < 0:
         logger.warning("negative eigenvalue %.3g: the stiffness matrix is not positive semi-definite", lam.min())
     V = _fix_signs(V)
-    res = _residuals(C, A, lam, V, normC, normA)
+    res = _residuals(C, A, lam, V, normC, normA) if res is None else res[:k_keep]
     if res.size and float(res.max()) > RESIDUAL_TOL:
         worst = int(np.argmax(res))
         raise ConvergenceError(

@@ -126,12 +126,12 @@ def _gram_schmidt(W, basis, A, a_diag, lo=0):
     reads the ``n x j`` basis twice, which is what the orthogonalisation
     costs: the local first pass halves it.
 
-    Returns the coefficients and ``A W`` of the final rows (``None`` where a
-    row was zeroed), which the block's normalisation reuses.
+    Returns the coefficients and the Gram matrix ``W A W^T`` of the final rows
+    (``None`` where a row was zeroed), which the block's normalisation reuses.
     """
     h = np.zeros((basis.shape[0], W.shape[0]))
     AW = _a_products(A, W, a_diag, contiguous=False)
-    before = np.einsum("ij,ij->i", W, AW)
+    before = np.diag(_gram(W, AW))
     start = before
     if lo > 0:
         local = basis[lo:]
@@ -140,7 +140,7 @@ def _gram_schmidt(W, basis, A, a_diag, lo=0):
         _subtract_product(W, c, local)
         h[lo:] += c
         AW = _a_products(A, W, a_diag, contiguous=False)
-        before = np.einsum("ij,ij->i", W, AW)
+        before = np.diag(_gram(W, AW))
     first_check = 0 if lo > 0 else 1
     for sweep in range(3):
         c = basis @ AW.T
@@ -148,7 +148,8 @@ def _gram_schmidt(W, basis, A, a_diag, lo=0):
         _subtract_product(W, c, basis)
         h += c
         AW = _a_products(A, W, a_diag, contiguous=False)
-        after = np.einsum("ij,ij->i", W, AW)
+        G = _gram(W, AW)
+        after = np.diag(G)
         if sweep >= first_check and np.all(after > _DGKS * _DGKS * before):
             break
         before = after
@@ -156,33 +157,44 @@ def _gram_schmidt(W, basis, A, a_diag, lo=0):
     dead = after <= 1e-24 * start
     if dead.any():
         W[dead] = 0.0
-        AW = None
-    return h, AW
+        G = None
+    return h, G
+
+
+def _gram(W, AW):
+    """The symmetric ``b x b`` Gram matrix ``W (A W)^T`` (one small GEMM; its diagonal holds the A-norms)."""
+    G = W @ AW.T
+    return 0.5 * (G + G.T)
 
 
 def _orthogonalize(W, basis, A, a_diag, lo=0):
     """Orthogonalise the new block ``W`` against ``basis`` and A-orthonormalise it, in place.
 
     ``lo``: see :func:`_gram_schmidt`.
-    Returns ``(h, R)`` with ``W_old.T = basis.T @ h + W_new.T @ R`` (column form).
+    Returns ``(h, R, AW)`` with ``W_old.T = basis.T @ h + W_new.T @ R`` (column form)
+    and ``AW``, ``A W_new`` or ``None`` (see :func:`_orthonormalize_block`).
     An ill-conditioned block is swept against the basis once more after
     its normalisation, so the amplified rounding does not leave it
     non-orthogonal to the basis.
     """
-    h, AW = _gram_schmidt(W, basis, A, a_diag, lo)
-    R, cond = _orthonormalize_block(W, A, a_diag, basis, AW)
+    h, G = _gram_schmidt(W, basis, A, a_diag, lo)
+    R, cond, AW = _orthonormalize_block(W, A, a_diag, basis, G)
     if cond > 1e4:
-        h2, AW = _gram_schmidt(W, basis, A, a_diag)
-        R2, _ = _orthonormalize_block(W, A, a_diag, basis, AW)
+        h2, G = _gram_schmidt(W, basis, A, a_diag)
+        R2, _, AW = _orthonormalize_block(W, A, a_diag, basis, G)
         h = h + h2 @ R
         R = R2 @ R
-    return h, R
+    return h, R, AW
 
 
-def _orthonormalize_block(W, A, a_diag, basis, AW=None):
-    """A-orthonormalise the rows of ``W`` in place; returns ``R`` with ``W_old = R.T @ W_new``.
+def _orthonormalize_block(W, A, a_diag, basis, G=None):
+    """A-orthonormalise the rows of ``W`` in place; returns ``(R, cond, AW_new)`` with ``W_old = R.T @ W_new``.
 
-    ``AW``: ``A W`` of the rows as given (saves one product with a consistent mass).
+    ``G``: the Gram matrix ``W A W^T`` of the rows as given (saves one product with a
+    consistent mass).
+    ``AW_new``: ``A W_new``, from the second sweep's product by the same ``b x b``
+    transform as the rows (the next Lanczos step's right-hand side, one sparse
+    product saved), or ``None`` where random rows replaced dependent ones.
 
     By the eigen-decomposition of the block's Gram matrix (twice: stable for
     any conditioning).  Directions of the block that are numerically
@@ -195,10 +207,11 @@ def _orthonormalize_block(W, A, a_diag, basis, AW=None):
     rng = np.random.default_rng(b + basis.shape[0])
     R_total = np.eye(b)
     cond = 1.0
+    AW = None
     for sweep in range(2):
-        G = W @ (AW if sweep == 0 and AW is not None else _a_products(A, W, a_diag, contiguous=False)).T
-        AW = None
-        G = 0.5 * (G + G.T)
+        if sweep == 1 or G is None:
+            AW = _a_products(A, W, a_diag, contiguous=False)
+            G = _gram(W, AW)
         sig, U = la.eigh(G)
         sig, U = sig[::-1], U[:, ::-1]
         top = max(float(sig[0]), 1e-300)
@@ -206,9 +219,12 @@ def _orthonormalize_block(W, A, a_diag, basis, AW=None):
         if sweep == 0:
             cond = math.sqrt(top / max(float(sig[-1]), 1e-300))
         if good.all():
-            Wn = (U / np.sqrt(sig)).T @ W
+            Tn = (U / np.sqrt(sig)).T
+            Wn = Tn @ W
             R = (U * np.sqrt(sig)).T  # W = R.T @ Wn
+            AW = Tn @ AW if sweep == 1 else None
         else:
+            AW = None
             g = int(good.sum())
             Wn = np.empty_like(W)
             Wn[:g] = (U[:, :g] / np.sqrt(sig[:g])).T @ W
@@ -224,7 +240,7 @@ def _orthonormalize_block(W, A, a_diag, basis, AW=None):
             Wn[g:] = (Uf / np.sqrt(np.maximum(sf, 1e-300))).T @ fresh
         W[:] = Wn
         R_total = R @ R_total
-    return R_total, cond
+    return R_total, cond, AW
 
 
 def converged_prefix(ok) -> int:
@@ -369,7 +385,8 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
     V[:b] = solve(_a_products(A, V[:b], a_diag).T).T
     timings["solves"] += time.perf_counter() - t0
     n_solves = b
-    _orthonormalize_block(V[:b], A, a_diag, V[:0])
+    # AV: A times the newest block V[j:j + b], the next right-hand side (None: to be formed)
+    _, _, AV = _orthonormalize_block(V[:b], A, a_diag, V[:0])
     p = 0  # vectors kept from the last restart (their H block is diagonal)
     # locked: the converged Ritz vectors V[:nl], kept as they are and decoupled from the rest (their
     # couplings, below rtol theta, are dropped), so that a restart rotates and a Rayleigh-Ritz step
@@ -386,9 +403,10 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
             # expand: W = T V_j (b new vectors), then orthogonalise against V[:j + b]
             t0 = time.perf_counter()
             W = None  # the last block, already copied into V: not alive during this solve
-            AVj = _a_products(A, V[j:j + b], a_diag)
-            W = np.ascontiguousarray(solve(AVj.T).T)
-            del AVj  # not needed by the orthogonalisation: one b x n block less at the peak
+            if AV is None:
+                AV = _a_products(A, V[j:j + b], a_diag)
+            W = np.ascontiguousarray(solve(AV.T).T)
+            AV = None  # not needed by the orthogonalisation: one b x n block less at the peak
             timings["solves"] += time.perf_counter() - t0
             n_solves += b
             t0 = time.perf_counter()
@@ -396,7 +414,7 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
             # past the first block after a restart, T V_j lies in span(V_{j-1}, V_j) plus the new
             # direction in exact arithmetic (the kept Ritz vectors couple to V_p only)
             lo = j - b if j > p else 0
-            h, R = _orthogonalize(W, basis, A, a_diag, lo if _LOCAL_FIRST else 0)
+            h, R, AV = _orthogonalize(W, basis, A, a_diag, lo if _LOCAL_FIRST else 0)
             h[:nl] = 0.0  # the locked vectors' couplings: rounding and below rtol theta
             H[:j + b, j:j + b] = h
             H[j + b:j + 2 * b, j:j + b] = R
