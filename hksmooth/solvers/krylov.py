@@ -454,9 +454,11 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
             del basis, W
             V.resize((k, n), refcheck=False)  # in place: no second n x k array
             return lam, V.T, n_solves
-        # keep the wanted pairs plus half the rest of the basis (Krylov-Schur), a whole number of
-        # blocks so that the expansion ends at m: every locked vector and the leading active ones
-        keep = min(m - b, int(math.ceil((k + max(b, (m - k) // 2)) / b)) * b)
+        # keep the wanted pairs plus a quarter of the rest of the basis (Krylov-Schur), a whole number of
+        # blocks so that the expansion ends at m: every locked vector and the leading active ones.  A
+        # quarter, not half: fewer, cheaper restarts for a few more solves (163,842 vertices, 220 pairs:
+        # 872 solves against 840, restarts 2.8 s against 4.0 s, 28.1 s against 29.4 s in all)
+        keep = min(m - b, int(math.ceil((k + max(b, (m - k) // 4)) / b)) * b)
         ka = keep - nl
         _rotate(V, ritz.S_a[:, :ka], nl, mj, ka)
         q = converged_prefix(ritz.res_a[:ka] <= rtol * np.abs(ritz.theta_a[:ka]))
