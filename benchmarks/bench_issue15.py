@@ -141,13 +141,33 @@ def _mask_file(resolution, tmp):
     return path, mask
 
 
+#: runs the CLI and writes its own peak memory after exec (Linux VmHWM, kB) to the file argv[1]; the
+#: children's ru_maxrss also counts the benchmark's own pages, mapped in the child between fork and exec
+_CLI_WRAPPER = """
+import atexit, resource, runpy, sys
+out = sys.argv.pop(1)
+def _peak():
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    try:
+        kb = int(open("/proc/self/status").read().split("VmHWM:")[1].split()[0])
+    except (OSError, IndexError, ValueError):
+        pass
+    open(out, "w").write(str(kb))
+atexit.register(_peak)
+sys.argv[0] = "hksmooth"
+runpy.run_module("hksmooth_cli", run_name="__main__")
+"""
+
+
 def _run_cli(args):
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "hksmooth_cli", *args], capture_output=True, text=True)
-    dt = time.perf_counter() - t0
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return dt, max(peak, before) / 1e6, proc
+    with tempfile.TemporaryDirectory() as tmp:
+        peak_file = Path(tmp) / "peak_kb"
+        t0 = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-c", _CLI_WRAPPER, str(peak_file), *args], capture_output=True,
+                              text=True)
+        dt = time.perf_counter() - t0
+        peak_kb = int(peak_file.read_text()) if peak_file.exists() else -1
+    return dt, peak_kb / 1e6, proc
 
 
 def row_components(tmp):
@@ -160,7 +180,7 @@ def row_components(tmp):
     ok = proc.returncode == 0 and f"scipy.ndimage.label: {n_label}" in proc.stdout
     return _row("components_1mm_cli", "<= 15 s wall and <= 3 GB, zero-mode count cross-checked", dt,
                 baseline=t_lab, ratio=dt / t_lab, holds=bool(ok and dt <= 15 and rss <= 3),
-                child_peak_rss_gb=round(rss, 3), n_label=int(n_label), output=proc.stdout.strip().splitlines(),
+                child_peak_memory_gb=round(rss, 3), n_label=int(n_label), output=proc.stdout.strip().splitlines(),
                 load=load)
 
 
@@ -206,7 +226,7 @@ def row_cli_1mm(tmp):
     out = Path(tmp) / "out.nii.gz"
     dt, rss, proc = _run_cli([str(t1), "--fwhm", "6", "--mask", str(path), "-o", str(out), "--force"])
     return _row("cli_1mm_fwhm6_fresh_process", "<= 3 s wall", dt, holds=bool(proc.returncode == 0 and dt <= 3),
-                child_peak_rss_gb=round(rss, 3), returncode=proc.returncode, stderr=proc.stderr.strip()[-300:],
+                child_peak_memory_gb=round(rss, 3), returncode=proc.returncode, stderr=proc.stderr.strip()[-300:],
                 load=load)
 
 

@@ -15,9 +15,11 @@ accumulates the weighted sums; the domain chooses which one it hands out
   C extension :mod:`hksmooth_native.cstencil` is built (``setup.py``, any C
   compiler; optional), a step is one fused pass over the memory instead of
   about ten NumPy passes, and several steps share one sweep (``step_sweep``: the
-  step i runs i times a fixed number of block rows behind the first, in place);
-  on a 1.86M-voxel ellipsoid, float64, 6.1 ms per step (four per sweep)
-  against 16 ms.  The
+  step i runs i times a fixed number of block rows behind the first, in place,
+  each visiting :data:`SWEEP_ROWS` rows at a time; rows of 16 voxels are summed in
+  vector registers); on a 1.86M-voxel ellipsoid, float64, 4.4 ms per step (four
+  per sweep) against 10.9 ms with one row per visit and scalar-loop rows (AMD
+  EPYC, one thread).  The
   NumPy step is the fallback and the reference (``tests/test_cstencil.py``).
 * :class:`CsrHeatOperator`: CSR products with ``M^-1/2 C M^-1/2`` for a
   diagonal (lumped) mass ``M``.
