@@ -35,7 +35,7 @@ from ..domains import Domain
 from ..errors import ConvergenceError, InputDataError, MemoryBudgetError
 from ..validation import check_bc, check_lumped, check_positive_int, check_sigma, check_sigmas, check_tol
 from .factor import factorize, inertia_count
-from .krylov import BASIS_FACTOR, BASIS_FACTOR_3D, _gather_rows, block_fits, block_krylov_schur, converged_prefix
+from .krylov import BASIS_FACTOR, BASIS_FACTOR_3D, block_fits, block_krylov_schur, converged_prefix, gather_rows
 
 __all__ = [
     "Eigenbasis",
@@ -667,7 +667,7 @@ def compute_eigenbasis(
             lam, res = _residuals(C, A, None, V, normC, normA, quotients=True)
             if np.any(np.diff(lam) < 0):  # a swap at rounding level inside a cluster
                 order = np.argsort(lam, kind="stable")
-                _gather_rows(V.T, order)
+                gather_rows(V.T, order)
                 lam, res = lam[order], res[order]
         else:
             lam, V = _rayleigh_ritz(C, A, V)

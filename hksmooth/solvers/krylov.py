@@ -41,7 +41,7 @@ import scipy.linalg as la
 from ..errors import ConvergenceError
 
 __all__ = ["block_krylov_schur", "block_fits", "default_block_size", "default_basis_size", "BASIS_FACTOR",
-           "BASIS_FACTOR_3D", "converged_prefix"]
+           "BASIS_FACTOR_3D", "converged_prefix", "gather_rows"]
 
 logger = logging.getLogger(__name__)
 
@@ -284,7 +284,7 @@ def _rotate(V, S, r0, r1, rows):
         V[r0:r0 + rows, c0:c1] = Sk @ V[r0:r1, c0:c1]
 
 
-def _gather_rows(V, src):
+def gather_rows(V, src):
     """``V[:len(src)] = V[src]`` in place (``src``: distinct rows), with one row of workspace."""
     n_rows = int(max(src.max() + 1, src.size))
     perm = np.concatenate([src, np.setdiff1d(np.arange(n_rows), src)])
@@ -448,7 +448,7 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
             _rotate(V, ritz.S_a[:, active], nl, mj, active.size)
             # rows now: the locked ones, then the selected active ones in descending theta
             src = np.where(sel < nl, sel, nl + np.searchsorted(active, sel - nl))
-            _gather_rows(V, src)
+            gather_rows(V, src)
             timings["restarts"] += time.perf_counter() - t0
             lam = 1.0 / ritz.theta[sel] - shift  # ascending, since theta is descending
             del basis, W
