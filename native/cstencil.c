@@ -38,16 +38,21 @@
 
 #if defined(__GNUC__)
 #define HK_INLINE __attribute__((always_inline))
+#else
+#define HK_INLINE
+#endif
+
+/* HK_SCALAR_ROWS (-DHK_SCALAR_ROWS): build the scalar rows only, as other compilers do */
+#if defined(__GNUC__) && !defined(HK_SCALAR_ROWS)
 /* 32-byte vectors (AVX2; split in two elsewhere), loads and stores at any element boundary */
 #define HK_VBYTES 32
 #define HK_ROW16 1
 typedef double hk_vf64 __attribute__((vector_size(HK_VBYTES), aligned(sizeof(double))));
 typedef float hk_vf32 __attribute__((vector_size(HK_VBYTES), aligned(sizeof(float))));
 #else
-#define HK_INLINE
 #define HK_VBYTES 32
 #define HK_ROW16 0
-typedef double hk_vf64; /* unused: row16 is compiled out */
+typedef double hk_vf64; /* unused: row16 is never called */
 typedef float hk_vf32;
 #endif
 
