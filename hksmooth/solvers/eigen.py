@@ -66,14 +66,17 @@ DENSE_MAX_POINTS = 1500
 SPECTRAL_MAX_FRACTION = 0.5
 #: seconds per unit of the cost model of :func:`estimate_eigen_cost`, measured on
 #: this project's 2-core machines (OPENBLAS_NUM_THREADS=1, MKL_NUM_THREADS=1): ARPACK
-#: Lanczos ``n k^2`` (fsaverage5, 200 modes: 6.9 s), the block Krylov-Schur solver ``n k^2``
-#: (fsaverage5: 2.3 s; 163,842 vertices: 60 s, 220 pairs), dense ``eigh`` ``n^3``, a 3D sparse
-#: Cholesky ``n^2`` (cholespy: 151 s on 235,375 voxels; PARDISO 8.5 s), a surface's
-#: ``n log2 n``; one solve per column ``n^(4/3)`` in 3D (PARDISO, 235,375 voxels: 0.035 s in
-#: blocks) and ``n log2 n`` on surfaces (0.017 s at 163,842 vertices); about 3.5 solves per pair
-_COST_LANCZOS, _COST_DENSE, _COST_FACTOR_3D, _COST_FACTOR_2D = 1.7e-8, 2e-9, 2.7e-9, 5e-7
-_COST_BLOCK, _COST_FACTOR_3D_PARDISO = 6e-9, 1.5e-10
-_COST_SOLVE_3D, _COST_SOLVE_2D, _SOLVES_PER_PAIR = 2.3e-9, 6e-9, 3.5
+#: Lanczos ``n k^2`` (fsaverage5, 200 modes: 6.9 s), dense ``eigh`` ``n^3``, a 3D sparse
+#: Cholesky ``n^2`` (cholespy: 151 s on 235,375 voxels), a surface's ``n log2 n``, about 3.5
+#: solves per pair (ARPACK).  The block Krylov-Schur solver, re-measured on a 2-core AMD EPYC
+#: (2026-12-18): its orthogonalisation and restarts ``n k^2`` (163,842 vertices, 200 modes:
+#: about 17 s; MNI152 2 mm, 100 modes: 10 s), 4.5 solves per wanted pair (872 for 200, 528
+#: for 100), one solve per column ``n^(4/3)`` in 3D (PARDISO, 235,375 voxels: 50 ms in blocks
+#: of 8) and ``n log2 n`` on surfaces (cholespy: 7.5 ms at 163,842 vertices), PARDISO's 3D
+#: factorisation ``n^2`` (13 s) and cholespy's on a surface (2.1 s at 163,842 vertices)
+_COST_LANCZOS, _COST_DENSE, _COST_FACTOR_3D, _COST_FACTOR_2D = 1.7e-8, 2e-9, 2.7e-9, 7.4e-7
+_COST_BLOCK, _COST_FACTOR_3D_PARDISO = 3e-9, 2.35e-10
+_COST_SOLVE_3D, _COST_SOLVE_2D, _SOLVES_PER_PAIR, _SOLVES_PER_PAIR_BLOCK = 3.4e-9, 2.6e-9, 3.5, 4.5
 #: default budget for the eigenfunction array, bytes (override with
 #: the environment variable ``HKSMOOTH_MEMORY_BUDGET``, e.g. ``8G``)
 DEFAULT_MEMORY_BUDGET = 4 * 1024**3
@@ -302,7 +305,8 @@ def estimate_eigen_cost(n_unknowns: int, k: int, *, dense: bool, dim=None, solve
             factor = _COST_FACTOR_2D * n * math.log2(max(n, 2.0))
             solve = _COST_SOLVE_2D * n * math.log2(max(n, 2.0))
         block = solver == "block" or (solver == "auto" and k >= BLOCK_MIN_MODES)
-        seconds = factor + _SOLVES_PER_PAIR * k * solve + (_COST_BLOCK if block else _COST_LANCZOS) * n * k * k
+        per_pair = _SOLVES_PER_PAIR_BLOCK if block else _SOLVES_PER_PAIR
+        seconds = factor + per_pair * k * solve + (_COST_BLOCK if block else _COST_LANCZOS) * n * k * k
     return seconds, memory_needed(int(n), int(k), dense_unknowns=int(n) if dense else 0)
 
 
