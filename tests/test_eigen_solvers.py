@@ -247,3 +247,58 @@ def test_block_pairs_out_of_order_are_sorted_with_their_vectors(monkeypatch):
     np.testing.assert_allclose(out.eigenvalues, ref.eigenvalues, rtol=0, atol=1e-12 * ref.eigenvalues[-1])
     np.testing.assert_allclose(np.abs(out.eigenfunctions[:, [20, 40]]), np.abs(ref.eigenfunctions[:, [20, 40]]),
                                atol=1e-8)
+
+
+@pytest.mark.parametrize("bc", ["neumann", "dirichlet"])
+def test_block_solver_stops_once_the_inertia_count_verifies_the_cut(bc, subspace_distance, clusters, monkeypatch,
+                                                                     caplog):
+    """The pairs computed past the cut need not converge once the count in the second thread matches the
+    converged pairs below it: the solver stops early, and the kept basis still agrees with ARPACK's."""
+    import logging
+
+    from hksmooth.solvers import eigen
+
+    monkeypatch.setattr(eigen, "usable_cpus", lambda: 2)  # the second thread, whatever this machine has
+    real = eigen._InertiaAhead.__call__
+
+    def synchronous(self, lam, rel_res):  # the count done at once: the stop does not depend on timing
+        real(self, lam, rel_res)
+        if self._future is not None:
+            self._future.result()
+
+    monkeypatch.setattr(eigen._InertiaAhead, "__call__", synchronous)
+    dom = _vessels()
+    with caplog.at_level(logging.INFO, logger="hksmooth.solvers.krylov"):
+        block = compute_eigenbasis(dom, 60, bc=bc, solver="block")
+    stops = [r.getMessage() for r in caplog.records if "stopped with" in r.getMessage()]
+    assert stops, "the solver did not stop before all pairs had converged"
+    ref = compute_eigenbasis(dom, 60, bc=bc, solver="lanczos")
+    _agree(block, ref, subspace_distance, clusters)
+    assert block.inertia == block.n_eigs
+
+
+def test_the_early_stop_needs_a_finished_count_that_matches_inside_the_gap():
+    """``_InertiaAhead.verified``: a count not finished, failed, of another value, or at a ``mu`` outside the
+    middle half of the converged gap never lets the solver stop early."""
+    from concurrent.futures import Future
+
+    from hksmooth.solvers import eigen
+
+    lam = np.array([0.0, 1.0, 2.0, 3.0, 5.0, 5.5])  # cut after 4 values: the gap (3, 5)
+    ahead = eigen._InertiaAhead(None, None, 0.1, lambda x: min(4, x.size) if x.size > 4 else x.size)
+
+    def with_count(value, mu=4.0, done=True):
+        fut = Future()
+        if done:
+            fut.set_exception(value) if isinstance(value, Exception) else fut.set_result(value)
+        ahead._future, ahead.mu = fut, mu
+        return ahead.verified(lam)
+
+    assert with_count(4) is True
+    assert with_count(5) is False  # one more eigenvalue below mu than found: a copy is still missing
+    assert with_count(4, done=False) is False  # never waited for
+    assert with_count(RuntimeError("singular")) is False
+    assert with_count(4, mu=3.4) is False and with_count(4, mu=4.6) is False  # outside the middle half
+    assert ahead.verified(lam[:4]) is False  # the value past the cut has not converged
+    ahead._future = None
+    assert ahead.verified(lam) is False  # no count started

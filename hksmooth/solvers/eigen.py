@@ -431,7 +431,8 @@ SOLVERS = ("auto", "block", "lanczos")
 BLOCK_MIN_MODES = 48
 
 
-def _solve_sparse(C, A, k, *, shift, backend, timings, solver="lanczos", lumped=False, monitor=None, dim=None):
+def _solve_sparse(C, A, k, *, shift, backend, timings, solver="lanczos", lumped=False, monitor=None, dim=None,
+                  enough=None):
     n = C.shape[0]
     t0 = time.perf_counter()
     M = (C + shift * A).tocsr()
@@ -444,7 +445,8 @@ def _solve_sparse(C, A, k, *, shift, backend, timings, solver="lanczos", lumped=
         parts = {}
         lam, V, n_solves = block_krylov_schur(C, A, k, solve=solve, shift=shift, timings=parts,
                                               a_diag=A.diagonal() if lumped else None, monitor=monitor,
-                                              basis_factor=BASIS_FACTOR_3D if dim == 3 else BASIS_FACTOR)
+                                              basis_factor=BASIS_FACTOR_3D if dim == 3 else BASIS_FACTOR,
+                                              enough=enough)
         timings["eigensolve"] = time.perf_counter() - t0
         logger.info("block Krylov-Schur: %d pairs, %d solves (%s)", k, n_solves,
                     ", ".join(f"{key} {val:.2f} s" for key, val in parts.items()))
@@ -659,8 +661,11 @@ def compute_eigenbasis(
             kind = solver if solver != "auto" else ("block" if k_solve >= BLOCK_MIN_MODES else "lanczos")
             if kind == "block" and not block_fits(k_solve, n_free):
                 kind = "lanczos"  # the block basis would not fit: ARPACK handles k close to n
+            # the block solver may stop before the pairs past the cut have converged once the count in the
+            # second thread has verified the cut (they then only served to speed up the wanted ones)
             lam, V, backend = _solve_sparse(C, A, k_solve, shift=shift, backend=factorization, timings=timings,
-                                            solver=kind, lumped=ops.lumped, monitor=ahead, dim=domain.dim)
+                                            solver=kind, lumped=ops.lumped, monitor=ahead, dim=domain.dim,
+                                            enough=ahead.verified if ahead is not None else None)
             backend = f"{kind}/{backend}"
         res = None
         if backend.startswith("block/"):
@@ -820,6 +825,25 @@ class _InertiaAhead:
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hksmooth-inertia")
         self._future = self._pool.submit(inertia_count, self._C, self._A, self.mu)
         logger.info("counting the eigenvalues below %.6g in a second thread while the solver converges", self.mu)
+
+    def verified(self, lam_conv):
+        """Whether the finished count verifies the cut of the converged eigenvalues ``lam_conv`` (ascending).
+
+        True where the count has finished (never waited for), the cut of
+        ``lam_conv`` and the value past it have converged, ``mu`` lies in the
+        middle half of the gap between them, and the count equals the modes
+        kept: no eigenvalue below the cut is missing, so the pairs past it
+        need not converge.  A copy of a multiple eigenvalue that the solver
+        has not found yet makes the count larger: it goes on (a stop on a
+        wrong count would only end in :func:`_check_inertia`'s error)."""
+        if self._future is None or not self._future.done() or self._future.exception() is not None:
+            return False
+        k_keep = self._keep_count(lam_conv)
+        if not 0 < k_keep < lam_conv.size:
+            return False
+        top, nxt = float(lam_conv[k_keep - 1]), float(lam_conv[k_keep])
+        gap = nxt - top
+        return bool(top + 0.25 * gap < self.mu < nxt - 0.25 * gap and self._future.result() == k_keep)
 
     def count(self, top, lam_next, timings):
         """The count, where ``mu`` is inside the final gap ``(top, lam_next)``; else ``None``."""

@@ -268,6 +268,14 @@ class _Ritz:
         self.order = np.argsort(-self.theta, kind="stable")
         self.n_conv = converged_prefix((self.res <= rtol * np.abs(self.theta))[self.order])
 
+    def done(self, k, enough, shift):
+        """Whether the iteration may stop: ``k`` pairs converged, or ``enough`` of the converged ones."""
+        if self.n_conv >= k:
+            return True
+        if enough is None or self.n_conv == 0:
+            return False
+        return bool(enough(1.0 / self.theta[self.order[:self.n_conv]] - shift))
+
     def report(self, monitor, shift):
         if monitor is None:
             return
@@ -308,7 +316,7 @@ def gather_rows(V, src):
 
 def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None = None, basis_size: int | None = None,
                        rtol: float = 1e-12, seed: int = 0, max_restarts: int = 200, a_diag=None, timings=None,
-                       monitor=None, basis_factor: float = BASIS_FACTOR):
+                       monitor=None, basis_factor: float = BASIS_FACTOR, enough=None):
     """The ``k`` lowest eigenpairs of ``C psi = lambda A psi`` by block Krylov-Schur on ``(C + s A)^-1 A``.
 
     Parameters
@@ -345,6 +353,14 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
         (``lam_i`` is within about ``rel_res_i (lam_i + s)`` of an
         eigenvalue).  Lets the caller start work that needs the
         eigenvalues' approximate positions before they have converged.
+    enough : callable, optional
+        ``enough(lam)`` at every convergence check, with the ascending
+        eigenvalues ``1 / theta - s`` of the converged leading pairs: True
+        ends the iteration before all ``k`` pairs have converged, and the
+        rest are returned as they are (Ritz pairs of the basis, not
+        converged).  The caller must know that nothing it keeps is missing
+        (:func:`hksmooth.solvers.eigen.compute_eigenbasis`: an inertia count
+        that matches the converged pairs below the cut).
 
     Returns
     -------
@@ -431,7 +447,7 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
                 timings["restarts"] += time.perf_counter() - t0
                 since_check = 0.0
                 ritz.report(monitor, shift)
-                if ritz.n_conv >= k:
+                if ritz.done(k, enough, shift):
                     break
                 ritz = None
         mj = j  # basis size of this cycle: m, or less where the wanted pairs converged early
@@ -442,7 +458,9 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
         n_conv = ritz.n_conv
         logger.debug("block Krylov-Schur restart %d: %d of %d wanted pairs converged (%d locked)", restart,
                      min(n_conv, k), k, nl)
-        if n_conv >= k:
+        if ritz.done(k, enough, shift):
+            if n_conv < k:
+                logger.info("block Krylov-Schur: stopped with %d of %d pairs converged, the cut verified", n_conv, k)
             sel = ritz.order[:k]  # the k largest theta, locked or active
             active = np.sort(sel[sel >= nl] - nl)
             _rotate(V, ritz.S_a[:, active], nl, mj, active.size)
