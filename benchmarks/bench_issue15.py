@@ -5,12 +5,13 @@ the baseline run in the same process (LaPy + its cholespy factorisation, the
 ARPACK reference, ``scipy.ndimage``), the ratio, the target, whether it holds,
 the peak memory (``tracemalloc`` peak of Python/NumPy allocations during the
 row, and the process's resident high-water mark so far), and the load average
-when the row started.
+when the row started.  The eigen-solve rows are timed with tracemalloc off and
+run a second time, traced, for their memory.
 
     OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 python benchmarks/bench_issue15.py [--rows a,b,...] [--out FILE]
 
 Rows: surface_163k, surface_10k, mni2_100_modes, components_1mm, smooth_image_ellipsoid,
-smooth_image_ellipsoid_float32 (not by default: the opt-in float32 arithmetic), cli_1mm, auto_2mm.  The 163k row takes minutes (LaPy alone about 150 s).
+smooth_image_ellipsoid_float32 (not by default: the opt-in float32 arithmetic), cli_1mm, auto_2mm.  The 163k row takes minutes (LaPy alone about 70 s, twice: timed, then traced).
 """
 
 from __future__ import annotations
@@ -52,6 +53,19 @@ def _measure(fn):
     return dt, peak / 1e9, out
 
 
+def _timed_untraced(fn):
+    """``(seconds, result)`` of ``fn`` with tracemalloc off: tracing every allocation slows Python-level
+    code, so the eigen-solve rows are timed without it and their memory comes from a second, traced run
+    (MNI 2 mm, 100 modes: 49.0 s untraced, 49.9 s traced, in one process)."""
+    tracemalloc.stop()
+    try:
+        t0 = time.perf_counter()
+        out = fn()
+        return time.perf_counter() - t0, out
+    finally:
+        tracemalloc.start()
+
+
 def _row(name, target, figure, baseline=None, ratio=None, holds=None, **extra):
     row = {"row": name, "target": target, "seconds": round(figure, 3)}
     if baseline is not None:
@@ -91,11 +105,16 @@ def row_surface(levels, k, target_ratio, label, memory_target=True):
 
     # both sides from the arrays: hksmooth's domain (validation, cotan stiffness, P1 masses) and
     # eigen-solve against LaPy's assembly and eigs with its cholespy factorisation (use_cholmod)
+    def lapy():
+        return Solver(TriaMesh(v, f), use_cholmod=True).eigs(k=k)
+
     solve_peak = []
-    t, peak_total, (dom, basis) = _measure(lambda: _hk_basis(v, f, k, solve_peak))
+    t, (dom, basis) = _timed_untraced(lambda: _hk_basis(v, f, k, []))
+    _, peak_total, _ = _measure(lambda: _hk_basis(v, f, k, solve_peak))  # the memory, traced
     peak = solve_peak[0]
     load_lapy = _load()
-    t_lap, peak_lap, (lam, _) = _measure(lambda: Solver(TriaMesh(v, f), use_cholmod=True).eigs(k=k))
+    t_lap, (lam, _) = _timed_untraced(lapy)
+    _, peak_lap, _ = _measure(lapy)
     lam = np.sort(lam)
     eig_bytes = dom.n_points * k * 8 / 1e9
     diff = float(np.max(np.abs(lam[:k] - basis.eigenvalues[:k])) / basis.eigenvalues[k - 1])
@@ -111,7 +130,8 @@ def row_surface(levels, k, target_ratio, label, memory_target=True):
                 max_eigenvalue_difference_rel=diff, max_residual=float(basis.residuals.max()), load=load,
                 load_at_lapy=load_lapy,
                 timing_note="hksmooth: Domain.from_mesh + compute_eigenbasis; LaPy: Solver(TriaMesh, use_cholmod=True) "
-                            "+ eigs; memory_ratio: the eigen-solve's tracemalloc peak / the n x k float64 array")
+                            "+ eigs; both timed with tracemalloc off, their memory from a second, traced run; "
+                            "memory_ratio: the eigen-solve's tracemalloc peak / the n x k float64 array")
 
 
 def _mni(resolution):
@@ -125,8 +145,10 @@ def row_mni2_modes():
     load = _load()
     mask, affine = _mni(2)
     dom = hk.Domain.from_mask(mask, affine=affine)
-    t, peak, basis = _measure(lambda: hk.compute_eigenbasis(dom, 100, bc="neumann"))
+    t, basis = _timed_untraced(lambda: hk.compute_eigenbasis(dom, 100, bc="neumann"))
+    t_traced, peak, _ = _measure(lambda: hk.compute_eigenbasis(dom, 100, bc="neumann"))  # the memory
     return _row("mni2_100_neumann_modes", "<= 40 s", t, holds=bool(t <= 40), n_points=dom.n_points,
+                seconds_traced=round(t_traced, 3),
                 modes_returned=basis.n_eigs, inertia=basis.inertia, max_residual=float(basis.residuals.max()),
                 tracemalloc_peak_gb=round(peak, 3), load=load,
                 baseline_note="ARPACK + cholespy took about 180 s (issue 15); cholespy's factorisation alone 151 s here")
