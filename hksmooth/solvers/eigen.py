@@ -655,7 +655,7 @@ def compute_eigenbasis(
         t0 = time.perf_counter()
         if use_dense:
             lam, V = _solve_dense(C, A, k_solve)
-            backend = "dense"
+            kind = backend = "dense"
             timings["eigensolve"] = time.perf_counter() - t0
         else:
             kind = solver if solver != "auto" else ("block" if k_solve >= BLOCK_MIN_MODES else "lanczos")
@@ -668,7 +668,7 @@ def compute_eigenbasis(
                                             enough=ahead.verified if ahead is not None else None)
             backend = f"{kind}/{backend}"
         res = None
-        if backend.startswith("block/"):
+        if kind == "block":
             # Ritz vectors of an A-orthonormal Krylov basis rotated by an orthogonal matrix: A-orthonormal to
             # rounding already, and each Rayleigh quotient is exact to second order in the pair's residual; a
             # Rayleigh-Ritz step would add two n x k GEMMs and a rotation for nothing measurable (163,842
@@ -841,16 +841,18 @@ class _InertiaAhead:
         k_keep = self._keep_count(lam_conv)
         if not 0 < k_keep < lam_conv.size:
             return False
-        top, nxt = float(lam_conv[k_keep - 1]), float(lam_conv[k_keep])
+        return self._inside(float(lam_conv[k_keep - 1]), float(lam_conv[k_keep])) and self._future.result() == k_keep
+
+    def _inside(self, top, nxt) -> bool:
+        """Whether ``mu`` lies in the middle half of the gap ``(top, nxt)``."""
         gap = nxt - top
-        return bool(top + 0.25 * gap < self.mu < nxt - 0.25 * gap and self._future.result() == k_keep)
+        return bool(top + 0.25 * gap < self.mu < nxt - 0.25 * gap)
 
     def count(self, top, lam_next, timings):
         """The count, where ``mu`` is inside the final gap ``(top, lam_next)``; else ``None``."""
         if self._future is None:
             return None
-        gap = lam_next - top
-        if not top + 0.25 * gap < self.mu < lam_next - 0.25 * gap:
+        if not self._inside(top, lam_next):
             logger.info("the early cut-off %.6g is not inside the final gap (%.6g, %.6g); counting again",
                         self.mu, top, lam_next)
             self.close(wait=False)  # its count is of no use: not waited for
