@@ -9,6 +9,10 @@ operator (plain C, the CPython API only, no NumPy headers).  It is optional:
 without a C compiler the build goes on and hksmooth uses its NumPy
 implementation of the same step (``hksmooth.solvers.operators``).
 
+``hksmooth_native.csparse`` is a CSR matrix times a block of vectors stored
+as rows (the mass products of the block eigen-solver), optional in the same
+way: without it hksmooth uses scipy's product (``hksmooth.solvers.krylov``).
+
 ``hksmooth_native.ctfce`` is the exact incremental (union-find) TFCE
 (plain C, the CPython buffer API only), optional in the same way: without it
 hksmooth uses the scipy ``connected_components`` implementation
@@ -22,6 +26,13 @@ setup(
         Extension(
             "hksmooth_native.cstencil",
             ["native/cstencil.c"],
+            depends=["native/buffers.h"],
+            extra_compile_args=["-O3"],
+            optional=True,
+        ),
+        Extension(
+            "hksmooth_native.csparse",
+            ["native/csparse.c"],
             depends=["native/buffers.h"],
             extra_compile_args=["-O3"],
             optional=True,

@@ -2,6 +2,8 @@
 
 * ``cstencil``: one fused Chebyshev step of the voxel-stencil heat operator,
   and two steps per sweep (:class:`hksmooth.solvers.operators.VoxelStencilHeatOperator`).
+* ``csparse``: a CSR matrix times a block of vectors stored as rows
+  (:class:`hksmooth.solvers.krylov.MassRows`).
 * ``ctfce``: the exact incremental (union-find) TFCE (:mod:`hksmooth.analysis.tfce`).
 
 Plain C with the CPython buffer API only (no NumPy headers), built by

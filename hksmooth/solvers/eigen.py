@@ -47,6 +47,7 @@ __all__ = [
     "estimate_n_modes",
     "estimate_eigen_cost",
     "weyl_count",
+    "weyl_eigenvalue",
     "default_memory_budget",
     "DENSE_MAX_POINTS",
     "SOLVERS",
@@ -257,6 +258,46 @@ def weyl_count(measure: float, dim: int, eigenvalue: float) -> float:
     else:
         log_n = math.log(measure) + 1.5 * math.log(eigenvalue) - math.log(6.0 * math.pi**2)
     return math.exp(log_n) if log_n < 700 else math.inf
+
+
+def weyl_eigenvalue(measure: float, dim: int, count: float) -> float:
+    """Weyl's law inverted: the eigenvalue below which about ``count`` eigenvalues lie (0 if none)."""
+    if dim not in (2, 3):
+        raise InputDataError(f"Weyl's law is implemented for dimension 2 and 3, not {dim}")
+    if measure <= 0 or count <= 0:
+        return 0.0
+    if dim == 2:
+        return 4.0 * math.pi * count / measure
+    return (6.0 * math.pi**2 * count / measure) ** (2.0 / 3.0)
+
+
+#: the shift-invert shift ``s`` (``C + s A`` is factorised) is at most this fraction of the
+#: eigenvalue at the cut (Weyl's estimate), and at most ``_SHIFT_SCALE`` times the stiffness scale.
+#: The block solver's convergence at the cut goes with ``(lambda_k+1 - lambda_k) / (lambda_k + s)``:
+#: 163,842 vertices, 220 pairs, s / lambda_k = 1.3, 0.43, 0.13, 0.043, 0.013: 968, 768, 688, 664,
+#: 656 solves (31.8, 25.7, 22.2, 22.2, 23.0 s); 2 mm MNI152 mask, 110 pairs, 0.094, 0.028, 0.0094:
+#: 528, 512, 504 solves.  Not smaller: ``C + s A`` grows ill-conditioned as ``s`` goes to 0
+_SHIFT_FRACTION, _SHIFT_SCALE, _SHIFT_LOW_MODES = 0.05, 1e-3, 1e-6
+
+
+def _shift(domain, k, scale, low_modes):
+    """The positive shift ``s`` of the shift-invert operator ``(C + s A)^-1 A`` for ``k`` pairs.
+
+    ``low_modes`` (the eigenvalues nearest 0, component analysis): ``1e-6`` times
+    the stiffness scale.  Otherwise :data:`_SHIFT_FRACTION` of Weyl's estimate of
+    ``lambda_k``, at most ``1e-3`` times the stiffness scale (graph domains, which
+    have no dimension for Weyl's law: that bound alone), and never below the
+    low-mode shift.
+    """
+    floor = max(_SHIFT_LOW_MODES * scale, 1e-300)
+    if low_modes:
+        return floor
+    shift = _SHIFT_SCALE * scale
+    if domain.dim in (2, 3):
+        lam_k = weyl_eigenvalue(domain.measure, domain.dim, k)
+        if math.isfinite(lam_k) and lam_k > 0:
+            shift = min(shift, _SHIFT_FRACTION * lam_k)
+    return max(shift, floor)
 
 
 def estimate_n_modes(domain: Domain, sigma: float, tol: float = 1e-6, *, pieces=None) -> int:
@@ -619,7 +660,7 @@ def compute_eigenbasis(
     normC = float(abs(C).sum(axis=0).max())
     normA = float(abs(A).sum(axis=0).max())
     scale = domain.stiffness_scale
-    shift = max((1e-6 if low_modes else 1e-3) * scale, 1e-300)
+    shift = _shift(domain, solve_size(k), scale, low_modes)
     timings = {}
     backend = "dense"
 

@@ -37,10 +37,16 @@ import math
 
 import numpy as np
 import scipy.linalg as la
+import scipy.sparse as sp
 
 from ..errors import ConvergenceError
 
-__all__ = ["block_krylov_schur", "block_fits", "default_block_size", "default_basis_size", "BASIS_FACTOR",
+try:  # the compiled mass product (setup.py, optional): scipy's product without it
+    from hksmooth_native import csparse
+except ImportError:  # pragma: no cover - no C compiler at install time
+    csparse = None
+
+__all__ = ["block_krylov_schur", "MassRows", "block_fits", "default_block_size", "default_basis_size", "BASIS_FACTOR",
            "BASIS_FACTOR_3D", "converged_prefix", "gather_rows"]
 
 logger = logging.getLogger(__name__)
@@ -94,15 +100,43 @@ def block_fits(k: int, n: int) -> bool:
     return m + b < n
 
 
-def _a_products(A, W, a_diag, contiguous=True):
-    """``A @ W`` for a block of rows ``W`` (``(b, n)``): ``(b, n)``.
+class MassRows:
+    """``A W`` for blocks of vectors stored as rows: ``rows(W)`` for ``W`` of shape ``(b, n)``.
 
-    ``contiguous=False`` may return a transposed (Fortran-ordered) view, which
-    saves a ``b x n`` copy where the product only enters BLAS products."""
-    if a_diag is not None:
-        return W * a_diag
-    AW = (A @ W.T).T
-    return np.ascontiguousarray(AW) if contiguous else AW
+    Returns ``(b, n)``: C-ordered for a diagonal ``A`` (``a_diag``, lumped),
+    else the transposed view of a C-ordered ``(n, b)`` array (what BLAS
+    products and cholespy's solve take as they are).  A sparse ``A`` uses the
+    compiled :mod:`hksmooth_native.csparse` kernel where it is built and the
+    matrix has int32 indices (163,842-vertex cotangent mass, ``b = 8``: about
+    3.3 ms against 7.5-10 ms for scipy's product with its copies), else
+    scipy's product.
+    """
+
+    def __init__(self, A, a_diag=None):
+        self.n = int(A.shape[0])
+        self._diag = None if a_diag is None else np.ascontiguousarray(a_diag, dtype=np.float64)
+        self._csr = None
+        self._A = None
+        if self._diag is not None:
+            return
+        A = sp.csr_matrix(A)
+        if csparse is not None and A.indices.dtype == np.int32 and A.indptr.dtype == np.int32:
+            self._csr = (np.ascontiguousarray(A.indptr), np.ascontiguousarray(A.indices),
+                         np.ascontiguousarray(A.data, dtype=np.float64))
+        else:
+            self._A = A
+
+    def __call__(self, W):
+        if self._diag is not None:
+            return W * self._diag
+        if self._csr is None:
+            return (self._A @ W.T).T
+        W = np.ascontiguousarray(W, dtype=np.float64)
+        b = W.shape[0]
+        out = np.empty((self.n, b))
+        scratch = np.empty(self.n * min(b, 8))  # the rows transposed, 8 at a time
+        csparse.rows_product(*self._csr, W, scratch, out, self.n, b)
+        return out.T
 
 
 def _subtract_product(W, c, Q):
@@ -113,7 +147,7 @@ def _subtract_product(W, c, Q):
         W[:, c0:c1] -= cT @ Q[:, c0:c1]
 
 
-def _gram_schmidt(W, basis, A, a_diag, lo=0):
+def _gram_schmidt(W, basis, aprod, lo=0):
     """Block classical Gram-Schmidt of the rows of ``W`` against ``basis`` (in place): the coefficients.
 
     ``lo > 0``: the rows ``basis[lo:]`` hold every component of ``W`` that
@@ -130,7 +164,7 @@ def _gram_schmidt(W, basis, A, a_diag, lo=0):
     (``None`` where a row was zeroed), which the block's normalisation reuses.
     """
     h = np.zeros((basis.shape[0], W.shape[0]))
-    AW = _a_products(A, W, a_diag, contiguous=False)
+    AW = aprod(W)
     before = np.diag(_gram(W, AW))
     start = before
     if lo > 0:
@@ -139,7 +173,7 @@ def _gram_schmidt(W, basis, A, a_diag, lo=0):
         del AW
         _subtract_product(W, c, local)
         h[lo:] += c
-        AW = _a_products(A, W, a_diag, contiguous=False)
+        AW = aprod(W)
         before = np.diag(_gram(W, AW))
     first_check = 0 if lo > 0 else 1
     for sweep in range(3):
@@ -147,7 +181,7 @@ def _gram_schmidt(W, basis, A, a_diag, lo=0):
         del AW  # one b x n product alive at a time (the memory peak is the basis plus a few blocks)
         _subtract_product(W, c, basis)
         h += c
-        AW = _a_products(A, W, a_diag, contiguous=False)
+        AW = aprod(W)
         G = _gram(W, AW)
         after = np.diag(G)
         if sweep >= first_check and np.all(after > _DGKS * _DGKS * before):
@@ -167,7 +201,7 @@ def _gram(W, AW):
     return 0.5 * (G + G.T)
 
 
-def _orthogonalize(W, basis, A, a_diag, lo=0):
+def _orthogonalize(W, basis, aprod, lo=0):
     """Orthogonalise the new block ``W`` against ``basis`` and A-orthonormalise it, in place.
 
     ``lo``: see :func:`_gram_schmidt`.
@@ -177,17 +211,17 @@ def _orthogonalize(W, basis, A, a_diag, lo=0):
     its normalisation, so the amplified rounding does not leave it
     non-orthogonal to the basis.
     """
-    h, G = _gram_schmidt(W, basis, A, a_diag, lo)
-    R, cond, AW = _orthonormalize_block(W, A, a_diag, basis, G)
+    h, G = _gram_schmidt(W, basis, aprod, lo)
+    R, cond, AW = _orthonormalize_block(W, aprod, basis, G)
     if cond > 1e4:
-        h2, G = _gram_schmidt(W, basis, A, a_diag)
-        R2, _, AW = _orthonormalize_block(W, A, a_diag, basis, G)
+        h2, G = _gram_schmidt(W, basis, aprod)
+        R2, _, AW = _orthonormalize_block(W, aprod, basis, G)
         h = h + h2 @ R
         R = R2 @ R
     return h, R, AW
 
 
-def _orthonormalize_block(W, A, a_diag, basis, G=None):
+def _orthonormalize_block(W, aprod, basis, G=None):
     """A-orthonormalise the rows of ``W`` in place; returns ``(R, cond, AW_new)`` with ``W_old = R.T @ W_new``.
 
     ``G``: the Gram matrix ``W A W^T`` of the rows as given (saves one product with a
@@ -210,7 +244,7 @@ def _orthonormalize_block(W, A, a_diag, basis, G=None):
     AW = None
     for sweep in range(2):
         if sweep == 1 or G is None:
-            AW = _a_products(A, W, a_diag, contiguous=False)
+            AW = aprod(W)
             G = _gram(W, AW)
         sig, U = la.eigh(G)
         sig, U = sig[::-1], U[:, ::-1]
@@ -234,8 +268,8 @@ def _orthonormalize_block(W, A, a_diag, basis, G=None):
             for _ in range(3):
                 for Q in (basis, Wn[:g]):
                     if Q.shape[0]:
-                        fresh -= (Q @ _a_products(A, fresh, a_diag).T).T @ Q
-            Gf = fresh @ _a_products(A, fresh, a_diag).T
+                        fresh -= (Q @ aprod(fresh).T).T @ Q
+            Gf = fresh @ aprod(fresh).T
             sf, Uf = la.eigh(0.5 * (Gf + Gf.T))
             Wn[g:] = (Uf / np.sqrt(np.maximum(sf, 1e-300))).T @ fresh
         W[:] = Wn
@@ -398,11 +432,12 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
     V[:b] = rng.standard_normal((b, n))
     # project the start onto range(T): one solve removes the high modes' noise
     t0 = time.perf_counter()
-    V[:b] = solve(_a_products(A, V[:b], a_diag).T).T
+    aprod = MassRows(A, a_diag)
+    V[:b] = solve(aprod(V[:b]).T).T
     timings["solves"] += time.perf_counter() - t0
     n_solves = b
     # AV: A times the newest block V[j:j + b], the next right-hand side (None: to be formed)
-    _, _, AV = _orthonormalize_block(V[:b], A, a_diag, V[:0])
+    _, _, AV = _orthonormalize_block(V[:b], aprod, V[:0])
     p = 0  # vectors kept from the last restart (their H block is diagonal)
     # locked: the converged Ritz vectors V[:nl], kept as they are and decoupled from the rest (their
     # couplings, below rtol theta, are dropped), so that a restart rotates and a Rayleigh-Ritz step
@@ -420,7 +455,7 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
             t0 = time.perf_counter()
             W = None  # the last block, already copied into V: not alive during this solve
             if AV is None:
-                AV = _a_products(A, V[j:j + b], a_diag)
+                AV = aprod(V[j:j + b])
             W = np.ascontiguousarray(solve(AV.T).T)
             AV = None  # not needed by the orthogonalisation: one b x n block less at the peak
             timings["solves"] += time.perf_counter() - t0
@@ -430,7 +465,7 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
             # past the first block after a restart, T V_j lies in span(V_{j-1}, V_j) plus the new
             # direction in exact arithmetic (the kept Ritz vectors couple to V_p only)
             lo = j - b if j > p else 0
-            h, R, AV = _orthogonalize(W, basis, A, a_diag, lo if _LOCAL_FIRST else 0)
+            h, R, AV = _orthogonalize(W, basis, aprod, lo if _LOCAL_FIRST else 0)
             h[:nl] = 0.0  # the locked vectors' couplings: rounding and below rtol theta
             H[:j + b, j:j + b] = h
             H[j + b:j + 2 * b, j:j + b] = R
