@@ -35,7 +35,8 @@ from ..domains import Domain
 from ..errors import ConvergenceError, InputDataError, MemoryBudgetError
 from ..validation import check_bc, check_lumped, check_positive_int, check_sigma, check_sigmas, check_tol
 from .factor import factorize, inertia_count
-from .krylov import BASIS_FACTOR, BASIS_FACTOR_3D, block_fits, block_krylov_schur, converged_prefix, gather_rows
+from .krylov import (BASIS_FACTOR, BASIS_FACTOR_3D, MassRows, block_fits, block_krylov_schur, converged_prefix,
+                     gather_rows)
 
 __all__ = [
     "Eigenbasis",
@@ -429,14 +430,15 @@ def _residuals(C, A, lam, V, normC, normA, *, quotients=False):
     vnorm = np.empty(V.shape[1])
     if quotients:
         lam = np.empty(V.shape[1])
+    times_C, times_A = MassRows(C), MassRows(A)
     for c0, c1 in _column_chunks(V.shape[1]):
-        Vc = V[:, c0:c1]
-        CV, AV = C @ Vc, A @ Vc
+        R = V[:, c0:c1].T  # the columns as rows: C-ordered where V is the block solver's transposed rows
+        CR, AR = times_C(R), times_A(R)
         if quotients:
-            lam[c0:c1] = np.einsum("ij,ij->j", Vc, CV) / np.einsum("ij,ij->j", Vc, AV)
-        CV -= AV * lam[c0:c1]
-        num[c0:c1] = np.linalg.norm(CV, axis=0)
-        vnorm[c0:c1] = np.linalg.norm(Vc, axis=0)  # by chunks: norm(V) of the whole basis squares an n x k copy
+            lam[c0:c1] = np.einsum("ij,ij->i", R, CR) / np.einsum("ij,ij->i", R, AR)
+        CR = CR - AR * lam[c0:c1, None]
+        num[c0:c1] = np.linalg.norm(CR, axis=1)
+        vnorm[c0:c1] = np.linalg.norm(R, axis=1)  # by chunks: norm(V) of the whole basis squares an n x k copy
     denom = (normC + np.abs(lam) * normA) * vnorm
     # denom is 0 only when C = 0 and lambda = 0, where R = 0 exactly
     res = np.divide(num, denom, out=np.zeros_like(num), where=denom > 0)

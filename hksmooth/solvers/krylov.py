@@ -63,6 +63,10 @@ _LOCAL_FIRST = True
 #: a convergence check inside a cycle (an eigh of the basis's H) runs once the blocks expanded since the
 #: last one cost this many times its flops (fsaverage5: a check after every block cost 1 s of 2.5)
 _CHECK_RATIO = 20.0
+#: a block at most this ill-conditioned is A-orthonormalised by one sweep of its Gram matrix's
+#: eigen-decomposition (orthonormal to about eps cond^2), from the products the Gram-Schmidt
+#: sweeps left; above it, a second sweep from fresh products (one sparse product more a block)
+_ONE_SWEEP_COND = 2.0
 #: block directions with a Gram eigenvalue below this fraction of the largest are dependent
 _RANK_RTOL = 1e-20
 
@@ -160,8 +164,9 @@ def _gram_schmidt(W, basis, aprod, lo=0):
     reads the ``n x j`` basis twice, which is what the orthogonalisation
     costs: the local first pass halves it.
 
-    Returns the coefficients and the Gram matrix ``W A W^T`` of the final rows
-    (``None`` where a row was zeroed), which the block's normalisation reuses.
+    Returns the coefficients, the Gram matrix ``W A W^T`` of the final rows
+    and their products ``A W`` (both ``None`` where a row was zeroed), which
+    the block's normalisation reuses.
     """
     h = np.zeros((basis.shape[0], W.shape[0]))
     AW = aprod(W)
@@ -191,8 +196,8 @@ def _gram_schmidt(W, basis, aprod, lo=0):
     dead = after <= 1e-24 * start
     if dead.any():
         W[dead] = 0.0
-        G = None
-    return h, G
+        G = AW = None
+    return h, G, AW
 
 
 def _gram(W, AW):
@@ -211,27 +216,30 @@ def _orthogonalize(W, basis, aprod, lo=0):
     its normalisation, so the amplified rounding does not leave it
     non-orthogonal to the basis.
     """
-    h, G = _gram_schmidt(W, basis, aprod, lo)
-    R, cond, AW = _orthonormalize_block(W, aprod, basis, G)
+    h, G, AW = _gram_schmidt(W, basis, aprod, lo)
+    R, cond, AW = _orthonormalize_block(W, aprod, basis, G, AW)
     if cond > 1e4:
-        h2, G = _gram_schmidt(W, basis, aprod)
-        R2, _, AW = _orthonormalize_block(W, aprod, basis, G)
+        h2, G, AW = _gram_schmidt(W, basis, aprod)
+        R2, _, AW = _orthonormalize_block(W, aprod, basis, G, AW)
         h = h + h2 @ R
         R = R2 @ R
     return h, R, AW
 
 
-def _orthonormalize_block(W, aprod, basis, G=None):
+def _orthonormalize_block(W, aprod, basis, G=None, AW=None):
     """A-orthonormalise the rows of ``W`` in place; returns ``(R, cond, AW_new)`` with ``W_old = R.T @ W_new``.
 
-    ``G``: the Gram matrix ``W A W^T`` of the rows as given (saves one product with a
-    consistent mass).
-    ``AW_new``: ``A W_new``, from the second sweep's product by the same ``b x b``
+    ``G``, ``AW``: the Gram matrix ``W A W^T`` of the rows as given and their
+    products ``A W`` (each saves one product with a consistent mass).
+    ``AW_new``: ``A W_new``, from the last sweep's product by the same ``b x b``
     transform as the rows (the next Lanczos step's right-hand side, one sparse
     product saved), or ``None`` where random rows replaced dependent ones.
+    A block whose condition number is at most ``_ONE_SWEEP_COND`` (nearly
+    every block after the Gram-Schmidt sweeps: median 1.35 on fsaverage5)
+    is normalised by one sweep, from the given products.
 
     By the eigen-decomposition of the block's Gram matrix (twice: stable for
-    any conditioning).  Directions of the block that are numerically
+    any conditioning; once, see above).  Directions of the block that are numerically
     dependent (the Krylov space is exhausted or a multiple eigenvalue has
     more copies than the block has vectors) are replaced by random rows
     orthogonalised against ``basis`` and the rest of the block; their entries
@@ -241,7 +249,6 @@ def _orthonormalize_block(W, aprod, basis, G=None):
     rng = np.random.default_rng(b + basis.shape[0])
     R_total = np.eye(b)
     cond = 1.0
-    AW = None
     for sweep in range(2):
         if sweep == 1 or G is None:
             AW = aprod(W)
@@ -256,7 +263,11 @@ def _orthonormalize_block(W, aprod, basis, G=None):
             Tn = (U / np.sqrt(sig)).T
             Wn = Tn @ W
             R = (U * np.sqrt(sig)).T  # W = R.T @ Wn
-            AW = Tn @ AW if sweep == 1 else None
+            one_sweep = sweep == 0 and cond <= _ONE_SWEEP_COND and AW is not None
+            AW = Tn @ AW if (sweep == 1 or one_sweep) and AW is not None else None
+            if one_sweep:  # Wn is A-orthonormal to about eps cond^2: a second sweep would change nothing
+                W[:] = Wn
+                return R, cond, AW
         else:
             AW = None
             g = int(good.sum())
