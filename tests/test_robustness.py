@@ -109,5 +109,5 @@ def test_the_cost_estimate_is_said_before_the_solve(icosphere, caplog):
     first = next(r for r in caplog.records if "computing 20 eigenpairs" in r.getMessage())
     assert " s and " in first.getMessage() and "GB" in first.getMessage()
     seconds, nbytes = eigen.estimate_eigen_cost(163842, 200, dense=False, dim=2)
-    # measured 28-30 s (block solver, cholespy, 2-core AMD EPYC): the estimate within 3x of that
-    assert 10 < seconds < 90 and nbytes == 163842 * 200 * 8
+    # measured 21-22 s (block solver, cholespy, 2-core AMD EPYC): the estimate within 3x of that
+    assert 7 < seconds < 65 and nbytes == 163842 * 200 * 8
