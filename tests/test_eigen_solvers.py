@@ -302,3 +302,56 @@ def test_the_early_stop_needs_a_finished_count_that_matches_inside_the_gap():
     assert ahead.verified(lam[:4]) is False  # the value past the cut has not converged
     ahead._future = None
     assert ahead.verified(lam) is False  # no count started
+
+
+def test_the_count_and_a_pardiso_solver_share_mkls_threads(monkeypatch):
+    """With a PARDISO factor, the count in the second thread runs on one MKL thread and the solver's
+    thread drops to one while it runs, then gets its setting back; with another factor nothing is set."""
+    import threading
+
+    from hksmooth.solvers import eigen
+
+    calls = []
+    setting = {}
+
+    def fake_threads(n):  # MKL's per-thread setting, recorded by thread
+        me = threading.get_ident()
+        calls.append((me, n))
+        prev = setting.get(me, 0)
+        setting[me] = n
+        return prev
+
+    monkeypatch.setattr(eigen, "mkl_local_threads", fake_threads)
+    d = np.arange(20, dtype=float)
+    C, A = sp.diags(d).tocsr(), sp.identity(20, format="csr")
+    lam, rel = d[:8].copy(), np.full(8, 1e-12)
+    main = threading.get_ident()
+    for backend, shared in (("pardiso", True), ("cholespy", False)):
+        calls.clear()
+        setting.clear()
+        ahead = eigen._InertiaAhead(C, A, 0.01, lambda lam: min(5, lam.size))
+        ahead.share_cores(backend)
+        ahead(lam, rel)  # the count starts
+        ahead._future.result()
+        ahead(lam, rel)  # the next report sees it finished: the solver's thread gets its threads back
+        ahead.release_cores()  # idempotent
+        assert ahead.count(4.0, 5.0, {}) == 5
+        if shared:
+            worker = [t for t, _ in calls if t != main]
+            assert len(worker) == 1 and (worker[0], 1) in calls  # the count: one thread
+            assert [n for t, n in calls if t == main] == [1, 0]  # the solver: one, then its setting back
+        else:
+            assert calls == []
+
+
+def test_mkl_local_threads_sets_and_restores_or_is_a_no_op_without_mkl():
+    from hksmooth.solvers import factor
+
+    if not pardiso_available():
+        assert factor.mkl_local_threads(1) is None
+        return
+    prev = factor.mkl_local_threads(1)
+    try:
+        assert factor.mkl_local_threads(1) == 1
+    finally:
+        factor.mkl_local_threads(prev)

@@ -34,7 +34,7 @@ from .._cpu import usable_cpus
 from ..domains import Domain
 from ..errors import ConvergenceError, InputDataError, MemoryBudgetError
 from ..validation import check_bc, check_lumped, check_positive_int, check_sigma, check_sigmas, check_tol
-from .factor import factorize, inertia_count
+from .factor import factorize, inertia_count, mkl_local_threads
 from .krylov import (BASIS_FACTOR, BASIS_FACTOR_3D, MassRows, block_fits, block_krylov_schur, converged_prefix,
                      gather_rows)
 
@@ -474,8 +474,8 @@ SOLVERS = ("auto", "block", "lanczos")
 BLOCK_MIN_MODES = 48
 
 
-def _solve_sparse(C, A, k, *, shift, backend, timings, solver="lanczos", lumped=False, monitor=None, dim=None,
-                  enough=None):
+def _solve_sparse(C, A, k, *, shift, backend, timings, solver="lanczos", lumped=False, ahead=None, dim=None):
+    """``ahead``: an :class:`_InertiaAhead` that the block solver reports to, and that may stop it."""
     n = C.shape[0]
     t0 = time.perf_counter()
     M = (C + shift * A).tocsr()
@@ -486,10 +486,18 @@ def _solve_sparse(C, A, k, *, shift, backend, timings, solver="lanczos", lumped=
     if solver == "block":
         t0 = time.perf_counter()
         parts = {}
-        lam, V, n_solves = block_krylov_schur(C, A, k, solve=solve, shift=shift, timings=parts,
-                                              a_diag=A.diagonal() if lumped else None, monitor=monitor,
-                                              basis_factor=BASIS_FACTOR_3D if dim == 3 else BASIS_FACTOR,
-                                              enough=enough)
+        if ahead is not None:
+            ahead.share_cores(used)
+        try:
+            # the block solver may stop before the pairs past the cut have converged once the count in
+            # the second thread has verified the cut (they then only served to speed up the wanted ones)
+            lam, V, n_solves = block_krylov_schur(C, A, k, solve=solve, shift=shift, timings=parts,
+                                                  a_diag=A.diagonal() if lumped else None, monitor=ahead,
+                                                  basis_factor=BASIS_FACTOR_3D if dim == 3 else BASIS_FACTOR,
+                                                  enough=ahead.verified if ahead is not None else None)
+        finally:
+            if ahead is not None:
+                ahead.release_cores()
         timings["eigensolve"] = time.perf_counter() - t0
         logger.info("block Krylov-Schur: %d pairs, %d solves (%s)", k, n_solves,
                     ", ".join(f"{key} {val:.2f} s" for key, val in parts.items()))
@@ -704,11 +712,8 @@ def compute_eigenbasis(
             kind = solver if solver != "auto" else ("block" if k_solve >= BLOCK_MIN_MODES else "lanczos")
             if kind == "block" and not block_fits(k_solve, n_free):
                 kind = "lanczos"  # the block basis would not fit: ARPACK handles k close to n
-            # the block solver may stop before the pairs past the cut have converged once the count in the
-            # second thread has verified the cut (they then only served to speed up the wanted ones)
             lam, V, backend = _solve_sparse(C, A, k_solve, shift=shift, backend=factorization, timings=timings,
-                                            solver=kind, lumped=ops.lumped, monitor=ahead, dim=domain.dim,
-                                            enough=ahead.verified if ahead is not None else None)
+                                            solver=kind, lumped=ops.lumped, ahead=ahead, dim=domain.dim)
             backend = f"{kind}/{backend}"
         res = None
         if kind == "block":
@@ -829,6 +834,13 @@ INERTIA_AHEAD = True
 _AHEAD_RTOL = 1e-4
 
 
+def _count_in_thread(C, A, mu, one_thread):
+    """:func:`inertia_count` in the count's own thread, on one MKL thread where ``one_thread``."""
+    if one_thread:
+        mkl_local_threads(1)
+    return inertia_count(C, A, mu)
+
+
 class _InertiaAhead:
     """The inertia count of ``C - mu A``, started in a second thread once the cut-off is known.
 
@@ -840,6 +852,13 @@ class _InertiaAhead:
     only where ``mu`` lies in the middle half of the *final* gap (the count
     then verifies exactly what the serial check would); otherwise ``None``
     and the caller counts again at the final midpoint.
+
+    Where the solver's factor is PARDISO's, MKL's threads are shared while
+    the count runs: the count takes one thread and the solver's solves one
+    (:meth:`share_cores`), instead of MKL's default (one per core) in each,
+    and the solver has them all again once the count has finished.  2 mm
+    MNI152 mask, 100 modes, 2 cores, MKL's default threads: 38.9 s against
+    42.4 s with the two threads each.
     """
 
     def __init__(self, C, A, shift, keep_count):
@@ -847,9 +866,23 @@ class _InertiaAhead:
         self.mu = None
         self._future = None
         self._pool = None
+        self._split = False  # share MKL's threads between the count and the solver's PARDISO solves
+        self._main_threads = None  # the solver thread's MKL setting before the count took a thread
+
+    def share_cores(self, backend):
+        """Called with the solver's factorisation backend before it iterates (in the solver's thread)."""
+        self._split = backend == "pardiso"
+
+    def release_cores(self):
+        """The solver's thread gets its MKL threads back (in the solver's thread; idempotent)."""
+        if self._main_threads is not None:
+            mkl_local_threads(self._main_threads)
+            self._main_threads = None
 
     def __call__(self, lam, rel_res):
         if self._future is not None:
+            if self._future.done():
+                self.release_cores()
             return
         n_loose = converged_prefix(rel_res <= _AHEAD_RTOL)
         if n_loose < 2:
@@ -866,7 +899,9 @@ class _InertiaAhead:
 
         self.mu = 0.5 * (lo + hi)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hksmooth-inertia")
-        self._future = self._pool.submit(inertia_count, self._C, self._A, self.mu)
+        self._future = self._pool.submit(_count_in_thread, self._C, self._A, self.mu, self._split)
+        if self._split:
+            self._main_threads = mkl_local_threads(1)
         logger.info("counting the eigenvalues below %.6g in a second thread while the solver converges", self.mu)
 
     def verified(self, lam_conv):

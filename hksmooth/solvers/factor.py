@@ -29,13 +29,14 @@ import scipy.sparse.linalg as spla
 from ..errors import InputDataError
 
 __all__ = ["factorize", "auto_backends", "inertia_count", "FACTORIZATIONS", "PardisoFactor", "pardiso_available",
-           "pardiso_installed"]
+           "pardiso_installed", "mkl_local_threads"]
 
 logger = logging.getLogger(__name__)
 
 FACTORIZATIONS = ("auto", "pardiso", "cholespy", "superlu")
 
 _PARDISO_LIB = []  # the loaded mkl_rt pardiso function, once
+_MKL_LIB = []  # the loaded mkl_rt library, once
 
 
 def _pardiso_function():
@@ -44,13 +45,33 @@ def _pardiso_function():
         return _PARDISO_LIB[0]
     import pypardiso  # optional dependency: ImportError propagates with the hint below
 
-    fn = pypardiso.PyPardisoSolver().libmkl.pardiso
+    lib = pypardiso.PyPardisoSolver().libmkl
+    fn = lib.pardiso
     i32p = ctypes.POINTER(ctypes.c_int32)
     fn.argtypes = [ctypes.POINTER(ctypes.c_int64), i32p, i32p, i32p, i32p, i32p, ctypes.c_void_p, i32p, i32p, i32p,
                    i32p, i32p, i32p, ctypes.c_void_p, ctypes.c_void_p, i32p]
     fn.restype = None
+    _MKL_LIB.append(lib)
     _PARDISO_LIB.append(fn)
     return fn
+
+
+def mkl_local_threads(n: int):
+    """Set the MKL threads of the calling thread (``0``: back to MKL's global setting); the previous value.
+
+    ``None`` (and nothing set) where MKL has not been loaded by the PARDISO
+    backend.  Only lowers what MKL would use: ``MKL_NUM_THREADS`` stays the
+    ceiling of MKL's own threads.
+    """
+    if not _PARDISO_LIB:
+        return None
+    try:
+        fn = _MKL_LIB[0].MKL_Set_Num_Threads_Local
+    except (IndexError, AttributeError):  # pragma: no cover - an MKL without the service function
+        return None
+    fn.restype = ctypes.c_int
+    fn.argtypes = [ctypes.c_int]
+    return int(fn(int(n)))
 
 
 def pardiso_installed() -> bool:
@@ -116,7 +137,10 @@ class PardisoFactor:
         iparm[10] = 0 if definite else 1  # symmetric scaling (indefinite)
         iparm[12] = 0 if definite else 1  # weighted matching (indefinite)
         iparm[20] = 1 if two_by_two else 0  # Bunch-Kaufman 1x1 and 2x2 pivots, or 1x1 diagonal pivots only
-        iparm[23] = 0
+        # two-level factorisation for the Cholesky factor: 2 mm MNI152 mask, one thread, 10.6-10.8 s
+        # against 11.7-12.5 s, and an 8-column solve 334-338 ms against 394-402 ms (the same fill,
+        # residuals 4e-14); no faster for the indefinite L D L^T of the inertia count (11.6 s either way)
+        iparm[23] = 1 if definite else 0
         iparm[26] = 0
         iparm[34] = 0  # one-based indices
         self._iparm = iparm
