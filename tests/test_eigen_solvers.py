@@ -305,14 +305,16 @@ def test_the_early_stop_needs_a_finished_count_that_matches_inside_the_gap():
 
 
 def test_the_count_and_a_pardiso_solver_share_mkls_threads(monkeypatch):
-    """With a PARDISO factor, the count in the second thread runs on one MKL thread and the solver's
-    thread drops to one while it runs, then gets its setting back; with another factor nothing is set."""
+    """The count in the second thread asks for all but one core's MKL threads; with a PARDISO factor the
+    solver's thread drops to one MKL thread while the count runs and gets its setting back once it has
+    finished; with another factor the solver's setting is left alone."""
     import threading
 
     from hksmooth.solvers import eigen
 
     calls = []
     setting = {}
+    counts = []
 
     def fake_threads(n):  # MKL's per-thread setting, recorded by thread
         me = threading.get_ident()
@@ -321,7 +323,15 @@ def test_the_count_and_a_pardiso_solver_share_mkls_threads(monkeypatch):
         setting[me] = n
         return prev
 
+    real_count = eigen.inertia_count
+
+    def recorded_count(C, A, mu, **kw):
+        counts.append((threading.get_ident(), kw.get("threads")))
+        return real_count(C, A, mu, **kw)
+
     monkeypatch.setattr(eigen, "mkl_local_threads", fake_threads)
+    monkeypatch.setattr(eigen, "inertia_count", recorded_count)
+    monkeypatch.setattr(eigen, "usable_cpus", lambda: 4)
     d = np.arange(20, dtype=float)
     C, A = sp.diags(d).tocsr(), sp.identity(20, format="csr")
     lam, rel = d[:8].copy(), np.full(8, 1e-12)
@@ -329,6 +339,7 @@ def test_the_count_and_a_pardiso_solver_share_mkls_threads(monkeypatch):
     for backend, shared in (("pardiso", True), ("cholespy", False)):
         calls.clear()
         setting.clear()
+        counts.clear()
         ahead = eigen._InertiaAhead(C, A, 0.01, lambda lam: min(5, lam.size))
         ahead.share_cores(backend)
         ahead(lam, rel)  # the count starts
@@ -336,22 +347,36 @@ def test_the_count_and_a_pardiso_solver_share_mkls_threads(monkeypatch):
         ahead(lam, rel)  # the next report sees it finished: the solver's thread gets its threads back
         ahead.release_cores()  # idempotent
         assert ahead.count(4.0, 5.0, {}) == 5
-        if shared:
-            worker = [t for t, _ in calls if t != main]
-            assert len(worker) == 1 and (worker[0], 1) in calls  # the count: one thread
-            assert [n for t, n in calls if t == main] == [1, 0]  # the solver: one, then its setting back
-        else:
-            assert calls == []
+        assert len(counts) == 1 and counts[0][0] != main and counts[0][1] == 3  # 4 cores, one for the solver
+        assert calls == ([(main, 1), (main, 0)] if shared else [])
 
 
-def test_mkl_local_threads_sets_and_restores_or_is_a_no_op_without_mkl():
+def test_inertia_count_on_fewer_mkl_threads_counts_the_same_and_restores_them(monkeypatch):
+    """``inertia_count(threads=...)``: PARDISO's factorisation runs on at most that many MKL threads (never
+    more than MKL's own setting), the thread's setting is restored afterwards, and the count is the same."""
     from hksmooth.solvers import factor
 
-    if not pardiso_available():
-        assert factor.mkl_local_threads(1) is None
+    dom = Domain.from_mask(np.ones((14, 12, 11), bool))
+    C, A = dom.operators("neumann").reduced
+    lam = np.linalg.eigvalsh(C.toarray() / dom.voxel_volume)
+    mu = 0.5 * (lam[30] + lam[31]) if lam[31] - lam[30] > 1e-9 else 0.5 * (lam[29] + lam[30])
+    expected = int(np.sum(lam < mu))
+    if not pardiso_available():  # SuperLU counts (no MKL): the argument changes nothing
+        assert factor.mkl_max_threads() is None and factor.mkl_local_threads(1) is None
+        assert inertia_count(C, A, mu, threads=1) == expected
         return
-    prev = factor.mkl_local_threads(1)
-    try:
-        assert factor.mkl_local_threads(1) == 1
-    finally:
-        factor.mkl_local_threads(prev)
+    seen = []
+    real = factor.PardisoFactor
+
+    class Recording(real):
+        def __init__(self, *a, **kw):
+            seen.append(factor.mkl_max_threads())
+            super().__init__(*a, **kw)
+
+    monkeypatch.setattr(factor, "PardisoFactor", Recording)
+    before = factor.mkl_max_threads()
+    assert inertia_count(C, A, mu, backend="pardiso", threads=1) == expected
+    assert seen[0] == 1 and factor.mkl_max_threads() == before
+    seen.clear()
+    assert inertia_count(C, A, mu, backend="pardiso", threads=10 * before) == expected
+    assert seen[0] == before  # never more than MKL's own setting

@@ -834,13 +834,6 @@ INERTIA_AHEAD = True
 _AHEAD_RTOL = 1e-4
 
 
-def _count_in_thread(C, A, mu, one_thread):
-    """:func:`inertia_count` in the count's own thread, on one MKL thread where ``one_thread``."""
-    if one_thread:
-        mkl_local_threads(1)
-    return inertia_count(C, A, mu)
-
-
 class _InertiaAhead:
     """The inertia count of ``C - mu A``, started in a second thread once the cut-off is known.
 
@@ -853,12 +846,13 @@ class _InertiaAhead:
     then verifies exactly what the serial check would); otherwise ``None``
     and the caller counts again at the final midpoint.
 
-    Where the solver's factor is PARDISO's, MKL's threads are shared while
-    the count runs: the count takes one thread and the solver's solves one
-    (:meth:`share_cores`), instead of MKL's default (one per core) in each,
-    and the solver has them all again once the count has finished.  2 mm
-    MNI152 mask, 100 modes, 2 cores, MKL's default threads: 38.9 s against
-    42.4 s with the two threads each.
+    The cores are shared while the count runs: the count's PARDISO
+    factorisation takes all but one of MKL's threads (one on 2 cores), and
+    where the solver's factor is PARDISO's too, its solves take one
+    (:meth:`share_cores`), instead of MKL's default (one per core) in each;
+    the solver has them all again once the count has finished.  2 mm MNI152
+    mask, 100 modes, 2 cores, MKL's default threads: 38.9 s against 42.4 s
+    with the two threads each.
     """
 
     def __init__(self, C, A, shift, keep_count):
@@ -899,7 +893,8 @@ class _InertiaAhead:
 
         self.mu = 0.5 * (lo + hi)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hksmooth-inertia")
-        self._future = self._pool.submit(_count_in_thread, self._C, self._A, self.mu, self._split)
+        self._future = self._pool.submit(inertia_count, self._C, self._A, self.mu,
+                                         threads=max(1, usable_cpus() - 1))
         if self._split:
             self._main_threads = mkl_local_threads(1)
         logger.info("counting the eigenvalues below %.6g in a second thread while the solver converges", self.mu)

@@ -29,7 +29,7 @@ import scipy.sparse.linalg as spla
 from ..errors import InputDataError
 
 __all__ = ["factorize", "auto_backends", "inertia_count", "FACTORIZATIONS", "PardisoFactor", "pardiso_available",
-           "pardiso_installed", "mkl_local_threads"]
+           "pardiso_installed", "mkl_local_threads", "mkl_max_threads"]
 
 logger = logging.getLogger(__name__)
 
@@ -72,6 +72,18 @@ def mkl_local_threads(n: int):
     fn.restype = ctypes.c_int
     fn.argtypes = [ctypes.c_int]
     return int(fn(int(n)))
+
+
+def mkl_max_threads():
+    """The threads MKL would use in the calling thread (``MKL_NUM_THREADS`` or one per core), ``None`` if not loaded."""
+    if not _MKL_LIB:
+        return None
+    try:
+        fn = _MKL_LIB[0].MKL_Get_Max_Threads
+    except AttributeError:  # pragma: no cover
+        return None
+    fn.restype = ctypes.c_int
+    return int(fn())
 
 
 def pardiso_installed() -> bool:
@@ -273,7 +285,7 @@ def factorize(M: sp.csr_matrix, backend: str, *, dim=None):
 _SUPERLU_INERTIA_MAX = 20_000
 
 
-def inertia_count(C, A, mu: float, *, backend: str = "auto") -> int:
+def inertia_count(C, A, mu: float, *, backend: str = "auto", threads=None) -> int:
     """The number of eigenvalues of the pencil ``(C, A)`` below ``mu`` (Sylvester's law of inertia).
 
     ``C - mu A = L D L^T`` by PARDISO's symmetric-indefinite factorisation
@@ -283,7 +295,9 @@ def inertia_count(C, A, mu: float, *, backend: str = "auto") -> int:
     SuperLU in symmetric mode with diagonal pivots only (``'superlu'``), so
     that ``U = D L^T`` and the count is the number of negative entries of
     ``diag(U)``.  An independent check that an iterative eigen-solver missed
-    no eigenvalue below ``mu``.
+    no eigenvalue below ``mu``.  ``threads``: at most this many MKL threads for
+    PARDISO's factorisation (default: MKL's setting), for a count that runs
+    beside other work.
 
     Raises
     ------
@@ -313,21 +327,31 @@ def inertia_count(C, A, mu: float, *, backend: str = "auto") -> int:
         else:
             U = U - float(mu) * Au
         del Au
-        for two_by_two in (False, True):
-            try:
-                f = PardisoFactor(U, definite=False, two_by_two=two_by_two, upper=True)
-            except (ImportError, OSError, AttributeError):
-                if backend == "pardiso":
-                    raise ImportError("backend='pardiso' needs MKL PARDISO: pip install pypardiso") from None
-                break
-            try:
-                if f.n_perturbed == 0 and f.n_positive + f.n_negative == n:
-                    return f.n_negative
-            finally:
-                del f
-            logger.info("PARDISO (%s pivots) perturbed pivots of C - %.6g A", "2x2" if two_by_two else "1x1", mu)
-        else:
-            logger.info("counting the inertia of C - %.6g A with SuperLU", mu)
+        previous = None
+        try:
+            for two_by_two in (False, True):
+                try:
+                    _pardiso_function()
+                    if threads is not None and previous is None:
+                        ceiling = mkl_max_threads()
+                        previous = mkl_local_threads(max(1, min(int(threads), ceiling or int(threads))))
+                    f = PardisoFactor(U, definite=False, two_by_two=two_by_two, upper=True)
+                except (ImportError, OSError, AttributeError):
+                    if backend == "pardiso":
+                        raise ImportError("backend='pardiso' needs MKL PARDISO: pip install pypardiso") from None
+                    break
+                try:
+                    if f.n_perturbed == 0 and f.n_positive + f.n_negative == n:
+                        return f.n_negative
+                finally:
+                    del f
+                logger.info("PARDISO (%s pivots) perturbed pivots of C - %.6g A", "2x2" if two_by_two else "1x1",
+                            mu)
+            else:
+                logger.info("counting the inertia of C - %.6g A with SuperLU", mu)
+        finally:
+            if previous is not None:
+                mkl_local_threads(previous)
         del U
     return _superlu_inertia(full())
 
