@@ -8,7 +8,13 @@ row, and the process's resident high-water mark so far), and the load average
 when the row started.  The eigen-solve rows are timed with tracemalloc off and
 run a second time, traced, for their memory.
 
-    OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 python benchmarks/bench_issue15.py [--rows a,b,...] [--out FILE]
+    OPENBLAS_NUM_THREADS=1 python benchmarks/bench_issue15.py [--rows a,b,...] [--out FILE]
+
+Each row records the thread settings it ran under (``threads``).  OpenBLAS on
+one thread; MKL (PARDISO, where installed) on its default, one thread per
+core: hksmooth shares them between the eigen-solver and the inertia count it
+runs beside it (one each on 2 cores).  ``MKL_NUM_THREADS=1`` gives the
+one-thread figures (2 mm MNI152, 100 modes: about 45-49 s instead of 37-39 s).
 
 Rows: surface_163k, surface_10k, mni2_100_modes, components_1mm, smooth_image_ellipsoid,
 smooth_image_ellipsoid_float32 (not by default: the opt-in float32 arithmetic), cli_1mm, auto_2mm.  The 163k row takes minutes (LaPy alone about 70 s, twice: timed, then traced).
@@ -66,6 +72,14 @@ def _timed_untraced(fn):
         tracemalloc.start()
 
 
+def _threads():
+    """The thread settings the row ran under: the environment's, and MKL's own where it is loaded."""
+    from hksmooth.solvers.factor import mkl_max_threads
+
+    env = {key: os.environ.get(key) for key in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS")}
+    return {**env, "mkl_max_threads": mkl_max_threads(), "cpus": len(os.sched_getaffinity(0))}
+
+
 def _row(name, target, figure, baseline=None, ratio=None, holds=None, **extra):
     row = {"row": name, "target": target, "seconds": round(figure, 3)}
     if baseline is not None:
@@ -75,6 +89,7 @@ def _row(name, target, figure, baseline=None, ratio=None, holds=None, **extra):
     row["holds"] = holds
     row.update(extra)
     row["rss_high_water_gb"] = round(_rss_gb(), 3)
+    row["threads"] = _threads()
     print(json.dumps(row), file=sys.stderr, flush=True)
     return row
 
