@@ -16,20 +16,14 @@ skip, except on CI (``CI=true``), where a missing build is a failure.
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from nativehelpers import require_compiled
 
 from hksmooth.solvers.krylov import MassRows, csparse
 
-ON_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
-
-if csparse is None:
-    if ON_CI:
-        raise RuntimeError("the compiled product hksmooth_native.csparse is not built (setup.py); CI must build it")
-    pytest.skip("the compiled product is not built (no C compiler at install)", allow_module_level=True)
+require_compiled(csparse, "csparse", "product")
 
 
 def _matrix(n, seed, *, empty_rows=0):

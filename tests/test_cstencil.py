@@ -12,25 +12,18 @@ skip, except on CI (``CI=true``), where a missing build is a failure.
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
+from nativehelpers import require_compiled
 from scipy import ndimage
 
 import hksmooth as hk
 from hksmooth.solvers import operators
-from hksmooth.solvers.operators import cstencil
-from hksmooth.solvers.exact import heat_apply
 from hksmooth.solvers.chebyshev import chebyshev_apply, coefficient_tails
-from hksmooth.solvers.operators import VoxelStencilHeatOperator
+from hksmooth.solvers.exact import heat_apply
+from hksmooth.solvers.operators import VoxelStencilHeatOperator, cstencil
 
-ON_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
-
-if cstencil is None:
-    if ON_CI:
-        raise RuntimeError("the compiled step hksmooth_native.cstencil is not built (setup.py); CI must build it")
-    pytest.skip("the compiled step is not built (no C compiler at install)", allow_module_level=True)
+require_compiled(cstencil, "cstencil", "step")
 
 
 def _mask(shape, seed):

@@ -14,11 +14,11 @@ except on CI (``CI=true``), where a missing build is a failure.
 
 from __future__ import annotations
 
-import os
 import pickle
 
 import numpy as np
 import pytest
+from nativehelpers import require_compiled
 from scipy import ndimage
 from tfcehelpers import brute_tfce, grid_neighbours, mesh_neighbours
 
@@ -27,12 +27,7 @@ import hksmooth.analysis.tfce as tfce_module
 from hksmooth import paired_test, permutation_test, two_sample_test
 from hksmooth.analysis.tfce import TFCE, ctfce
 
-ON_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
-
-if ctfce is None:
-    if ON_CI:
-        raise RuntimeError("the compiled TFCE hksmooth_native.ctfce is not built (setup.py); CI must build it")
-    pytest.skip("the compiled TFCE is not built (no C compiler at install)", allow_module_level=True)
+require_compiled(ctfce, "ctfce", "TFCE")
 
 SEED = 20261216
 RTOL = 1e-12
