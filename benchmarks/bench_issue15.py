@@ -267,6 +267,10 @@ def row_cli_1mm(tmp):
                 load=load)
 
 
+#: more runs of each method of an auto row where a run takes under a second (the best is reported)
+_FAST_REPEATS = 3
+
+
 def row_auto(tmp):
     import nibabel as nib
     from nilearn import datasets
@@ -284,6 +288,14 @@ def row_auto(tmp):
                 res[method] = (t, peak, out.hksmooth_report.method)
             except Exception as exc:  # spectral infeasible (too many modes): say so
                 res[method] = (float("inf"), 0.0, f"refused: {type(exc).__name__}: {str(exc)[:120]}")
+        # runs under a second (FWHM 6 and 20: about 0.05 s) vary by tens of percent from run to run on a
+        # shared machine, and the first of a row pays for what the others find warm: their times are the
+        # best of the traced run and _FAST_REPEATS more, untraced, the methods taking turns
+        fast = [m for m, v in res.items() if v[0] < 1.0]
+        for _ in range(_FAST_REPEATS if fast else 0):
+            for method in fast:
+                t, _ = _timed_untraced(lambda: hk.smooth_image(img, fwhm=fwhm, mask=mask, method=method))
+                res[method] = (min(res[method][0], t),) + res[method][1:]
         best = min(res["exact"][0], res["spectral"][0])
         ratio = res["auto"][0] / best
         rows.append(_row(f"auto_2mm_fwhm{fwhm:g}", "auto <= 1.5 x the faster method", res["auto"][0], baseline=best,
