@@ -804,14 +804,16 @@ def cached_basis_exists(domain: Domain, n_eigs=None, *, bc="neumann", lumped=Non
 def _check_inertia(C, A, lam, lam_next, k_keep, timings, ahead=None):
     """Count the eigenvalues below the cut-off; raise if the solver missed one.
 
-    ``ahead``: an :class:`_InertiaAhead` whose count, started while the solver
-    iterated, is used when its ``mu`` lies inside the final gap."""
+    ``lam_next``: the first computed eigenvalue past the cut (the count is at
+    the middle of the gap).  ``ahead``: an :class:`_InertiaAhead` whose count,
+    started while the solver iterated, is used when its ``mu`` lies inside the
+    final gap."""
     top = float(lam[-1])
     count = ahead.count(top, lam_next, timings) if ahead is not None else None
     if count is not None:
         mu = ahead.mu
     else:
-        mu = 0.5 * (top + lam_next) if lam_next is not None else top + max(1e-6 * abs(top), 1e-12)
+        mu = 0.5 * (top + lam_next)
         t0 = time.perf_counter()
         try:
             count = inertia_count(C, A, mu)

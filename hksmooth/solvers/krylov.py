@@ -105,15 +105,15 @@ def block_fits(k: int, n: int) -> bool:
 
 
 class MassRows:
-    """``A W`` for blocks of vectors stored as rows: ``rows(W)`` for ``W`` of shape ``(b, n)``.
+    """``A W`` for blocks of vectors stored as rows: ``MassRows(A)(W)`` for ``W`` of shape ``(b, n)``.
 
     Returns ``(b, n)``: C-ordered for a diagonal ``A`` (``a_diag``, lumped),
     else the transposed view of a C-ordered ``(n, b)`` array (what BLAS
     products and cholespy's solve take as they are).  A sparse ``A`` uses the
     compiled :mod:`hksmooth_native.csparse` kernel where it is built and the
     matrix has int32 indices (163,842-vertex cotangent mass, ``b = 8``: about
-    3.3 ms against 7.5-10 ms for scipy's product with its copies), else
-    scipy's product.
+    5 ms against 7-10 ms for scipy's product with its copies), else scipy's
+    product.
     """
 
     def __init__(self, A, a_diag=None):
