@@ -60,8 +60,10 @@ def mkl_local_threads(n: int):
     """Set the MKL threads of the calling thread (``0``: back to MKL's global setting); the previous value.
 
     ``None`` (and nothing set) where MKL has not been loaded by the PARDISO
-    backend.  Only lowers what MKL would use: ``MKL_NUM_THREADS`` stays the
-    ceiling of MKL's own threads.
+    backend.  MKL takes ``n`` as it is, above ``MKL_NUM_THREADS`` too: callers
+    that raise a count cap it by :func:`mkl_max_threads` (as
+    :func:`inertia_count` does); hksmooth's eigen-solver only lowers its own
+    thread to one and restores it.
     """
     if not _PARDISO_LIB:
         return None
