@@ -74,8 +74,9 @@ SPECTRAL_MAX_FRACTION = 0.5
 #: (2026-12-18, with the compiled mass product and the Weyl shift): its orthogonalisation and
 #: restarts ``n k^2`` (163,842 vertices, 200 modes: about 12.5 s; MNI152 2 mm, 100 modes: 9 s),
 #: 4 solves per wanted pair (664 for 200, 504-520 for 100), one solve per column ``n^(4/3)``
-#: in 3D (PARDISO, 235,375 voxels: 50 ms in blocks of 8) and ``n log2 n`` on surfaces (cholespy: 7.5 ms at 163,842 vertices), PARDISO's 3D
-#: factorisation ``n^2`` (13 s) and cholespy's on a surface (2.1 s at 163,842 vertices)
+#: in 3D (PARDISO, 235,375 voxels: 50 ms in blocks of 8) and ``n log2 n`` on surfaces
+#: (cholespy: 7.5 ms at 163,842 vertices), PARDISO's 3D factorisation ``n^2`` (13 s) and
+#: cholespy's on a surface (2.1 s at 163,842 vertices)
 _COST_LANCZOS, _COST_DENSE, _COST_FACTOR_3D, _COST_FACTOR_2D = 1.7e-8, 2e-9, 2.7e-9, 7.4e-7
 _COST_BLOCK, _COST_FACTOR_3D_PARDISO = 2.5e-9, 2.35e-10
 _COST_SOLVE_3D, _COST_SOLVE_2D, _SOLVES_PER_PAIR, _SOLVES_PER_PAIR_BLOCK = 3.4e-9, 2.6e-9, 3.5, 4.0
