@@ -21,28 +21,18 @@ hksmooth uses the scipy ``connected_components`` implementation
 
 from setuptools import Extension, setup
 
+#: the kernels, each ``native/<name>.c`` built as ``hksmooth_native.<name>``, all alike
+KERNELS = ("cstencil", "csparse", "ctfce")
+
 setup(
     ext_modules=[
         Extension(
-            "hksmooth_native.cstencil",
-            ["native/cstencil.c"],
+            f"hksmooth_native.{name}",
+            [f"native/{name}.c"],
             depends=["native/buffers.h"],
             extra_compile_args=["-O3"],
             optional=True,
-        ),
-        Extension(
-            "hksmooth_native.csparse",
-            ["native/csparse.c"],
-            depends=["native/buffers.h"],
-            extra_compile_args=["-O3"],
-            optional=True,
-        ),
-        Extension(
-            "hksmooth_native.ctfce",
-            ["native/ctfce.c"],
-            depends=["native/buffers.h"],
-            extra_compile_args=["-O3"],
-            optional=True,
-        ),
+        )
+        for name in KERNELS
     ]
 )
