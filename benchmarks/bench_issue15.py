@@ -74,10 +74,11 @@ def _timed_untraced(fn):
 
 def _threads():
     """The thread settings the row ran under: the environment's, and MKL's own where it is loaded."""
+    from hksmooth._cpu import usable_cpus
     from hksmooth.solvers.factor import mkl_max_threads
 
     env = {key: os.environ.get(key) for key in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS")}
-    return {**env, "mkl_max_threads": mkl_max_threads(), "cpus": len(os.sched_getaffinity(0))}
+    return {**env, "mkl_max_threads": mkl_max_threads(), "cpus": usable_cpus()}
 
 
 def _row(name, target, figure, baseline=None, ratio=None, holds=None, **extra):
@@ -292,7 +293,7 @@ def row_auto(tmp):
         # shared machine, and the first of a row pays for what the others find warm: their times are the
         # best of the traced run and _FAST_REPEATS more, untraced, the methods taking turns
         fast = [m for m, v in res.items() if v[0] < 1.0]
-        for _ in range(_FAST_REPEATS if fast else 0):
+        for _ in range(_FAST_REPEATS):
             for method in fast:
                 t, _ = _timed_untraced(lambda: hk.smooth_image(img, fwhm=fwhm, mask=mask, method=method))
                 res[method] = (min(res[method][0], t),) + res[method][1:]
@@ -317,10 +318,11 @@ def main():
     from hksmooth.solvers.factor import pardiso_available
 
     tracemalloc.start()
+    pardiso = pardiso_available()  # loads MKL where installed: its thread count is then known
     result = {
         "cpu_count": os.cpu_count(),
-        "threads": {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS")},
-        "pardiso": pardiso_available(),
+        "threads": _threads(),
+        "pardiso": pardiso,
         "hksmooth": hk.__version__,
         "rows": [],
     }
