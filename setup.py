@@ -13,6 +13,12 @@ implementation of the same step (``hksmooth.solvers.operators``).
 as rows (the mass products of the block eigen-solver), optional in the same
 way: without it hksmooth uses scipy's product (``hksmooth.solvers.krylov``).
 
+``hksmooth_native.ccheb`` is the fused Chebyshev step of the CSR heat
+operator (surfaces, tets and graphs with a diagonal mass), and sweeps of
+several steps over its banded (reverse Cuthill-McKee) ordering, optional in
+the same way: without it hksmooth uses scipy's product
+(``hksmooth.solvers.operators.CsrHeatOperator``).
+
 ``hksmooth_native.ctfce`` is the exact incremental (union-find) TFCE
 (plain C, the CPython buffer API only), optional in the same way: without it
 hksmooth uses the scipy ``connected_components`` implementation
@@ -22,7 +28,7 @@ hksmooth uses the scipy ``connected_components`` implementation
 from setuptools import Extension, setup
 
 #: the kernels, each ``native/<name>.c`` built as ``hksmooth_native.<name>``, all alike
-KERNELS = ("cstencil", "csparse", "ctfce")
+KERNELS = ("cstencil", "csparse", "ctfce", "ccheb")
 
 setup(
     ext_modules=[

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 
+from hksmooth.domains.surface import DEFAULT_LAPLACIAN
 from hksmooth.cohort import MANIFEST_NAME, read_input_list, smooth_cohort
 
 from .main import (
@@ -85,8 +86,8 @@ def build(p):
     p.add_argument("--domain", choices=("voxel", "tet"), default="voxel",
                    help="voxel graph of the mask or a tetrahedral mesh of it, built once per mask (default voxel)")
     p.add_argument("--edge-length", type=positive_float, help="target tet edge length (--domain tet)")
-    p.add_argument("--laplacian", choices=("cotan", "robust"), default="cotan",
-                   help="surface operators (--surface; default cotan)")
+    p.add_argument("--laplacian", choices=("cotan", "robust"), default=DEFAULT_LAPLACIAN,
+                   help=f"surface operators (--surface; default {DEFAULT_LAPLACIAN}: intrinsic Delaunay, monotone)")
     add_basis_cache_arguments(p)
     add_report_argument(p)
     p.add_argument("--force", action="store_true", help="overwrite existing outputs and start a new manifest")

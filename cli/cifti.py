@@ -15,7 +15,7 @@ import warnings
 from pathlib import Path
 
 from hksmooth.cifti import smooth_cifti
-from hksmooth.domains.surface import LAPLACIANS
+from hksmooth.domains.surface import DEFAULT_LAPLACIAN, LAPLACIANS
 from hksmooth.errors import HKSmoothError
 from hksmooth.bandwidth import resolve_sigma
 from hksmooth.io import check_output_path, load_surface
@@ -66,7 +66,7 @@ def build(p):
     p.add_argument("--bc", choices=("neumann", "dirichlet"), default="neumann",
                    help="boundary condition on the border of every structure (default neumann)")
     add_method_arguments(p)
-    p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help="surface operators (default cotan)")
+    p.add_argument("--laplacian", choices=LAPLACIANS, default=DEFAULT_LAPLACIAN, help=f"surface operators (default {DEFAULT_LAPLACIAN}: intrinsic Delaunay, monotone)")
     p.add_argument("--connectivity", type=int, choices=(6, 18, 26), default=6,
                    help="voxel neighbours of the volume structures (default 6)")
     p.add_argument("--nan", choices=NAN_POLICIES, default="error",

@@ -16,7 +16,7 @@ import numpy as np
 
 import hksmooth
 from hksmooth.solvers.eigen import compute_eigenbasis
-from hksmooth.domains.surface import LAPLACIANS
+from hksmooth.domains.surface import DEFAULT_LAPLACIAN, LAPLACIANS
 from hksmooth.errors import HKSmoothError
 from hksmooth.io.surfaces import check_output_columns
 from hksmooth.io import (
@@ -60,7 +60,7 @@ def build(p):
     p.add_argument("--n-eigs", type=positive_int, default=200, help="eigenmodes (default 200, at most vertices - 3)")
     p.add_argument("--scaled", action="store_true", help="divide by the heat trace (scale-normalised HKS)")
     p.add_argument("--bc", choices=("neumann", "dirichlet"), default="neumann", help="boundary condition (default neumann)")
-    p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help="operators (default cotan)")
+    p.add_argument("--laplacian", choices=LAPLACIANS, default=DEFAULT_LAPLACIAN, help=f"operators (default {DEFAULT_LAPLACIAN}: intrinsic Delaunay, monotone)")
     p.add_argument("--lumped", action="store_true", help="lumped (diagonal) mass matrix")
     p.add_argument("--repair", action="store_true", help="remove unreferenced vertices and degenerate faces first")
     add_basis_cache_arguments(p)

@@ -158,8 +158,9 @@ def add_method_arguments(p):
     p.add_argument(
         "--mass",
         choices=("consistent", "lumped"),
-        help="mass matrix of every method (default: the domain's, consistent for meshes, the voxel "
-        "volume for voxel graphs, which have no other)",
+        help="mass matrix of every method (default: the operator pair's: lumped for the default surface "
+        "operators (intrinsic Delaunay, whose only mass it is) and voxel graphs, consistent for "
+        "--laplacian cotan and tets)",
     )
 
 

@@ -29,7 +29,7 @@ from hksmooth.analysis.retrieval import (
     shape_bags,
     shape_google_times,
 )
-from hksmooth.domains.surface import LAPLACIANS
+from hksmooth.domains.surface import DEFAULT_LAPLACIAN, LAPLACIANS
 from hksmooth.errors import HKSmoothError
 from hksmooth.io import PYVISTA_SUFFIXES, atomic_write, check_output_path, load_labels, load_surface, save_table
 from hksmooth.io.files import write_all_or_none
@@ -64,7 +64,8 @@ def build(p):
     png.add_argument("--png", help="PNG of the curves (default: the CSV name with .png)")
     png.add_argument("--no-png", action="store_true", help="write no PNG")
     p.add_argument("--n-eigs", type=positive_int, default=100, help="eigenmodes per mesh (default 100)")
-    p.add_argument("--laplacian", choices=LAPLACIANS, default="cotan", help="surface operators (default cotan)")
+    p.add_argument("--laplacian", choices=LAPLACIANS, default=DEFAULT_LAPLACIAN,
+                   help=f"surface operators (default {DEFAULT_LAPLACIAN}: intrinsic Delaunay, monotone)")
     p.add_argument("--lumped", action="store_true", help="lumped (diagonal) mass matrix")
     p.add_argument("--t0", type=positive_float, default=10.0, help="first descriptor time (units^2, default 10)")
     p.add_argument("--alpha", type=positive_float, default=1.32, help="ratio of successive times (default 1.32)")

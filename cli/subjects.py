@@ -24,7 +24,7 @@ from hksmooth.analysis.inference import TAILS
 from hksmooth.analysis.tfce import TFCE
 from hksmooth.cohort import cohort_client
 from hksmooth.domains import Domain
-from hksmooth.domains.surface import LAPLACIANS
+from hksmooth.domains.surface import DEFAULT_LAPLACIAN, LAPLACIANS
 from hksmooth.errors import DomainError, InputDataError
 from hksmooth.image import image_like
 from hksmooth.io import (
@@ -96,7 +96,7 @@ def add_domain_arguments(p):
     p.add_argument("--connectivity", type=int, choices=(4, 6, 8, 18, 26), default=6,
                    help="voxel neighbours (--mask), of the smoothing and of the TFCE clusters")
     p.add_argument(
-        "--laplacian", choices=LAPLACIANS, default="cotan", help="surface operators (--surface; default cotan)"
+        "--laplacian", choices=LAPLACIANS, default=DEFAULT_LAPLACIAN, help=f"surface operators (--surface; default {DEFAULT_LAPLACIAN})"
     )
     p.add_argument(
         "--suffix",

@@ -21,7 +21,7 @@ import numpy as np
 
 import hksmooth
 from hksmooth.domains import Domain
-from hksmooth.domains.surface import LAPLACIANS
+from hksmooth.domains.surface import DEFAULT_LAPLACIAN, LAPLACIANS
 from hksmooth.errors import HKSmoothError, InputDataError
 from hksmooth.bandwidth import resolve_sigma
 from hksmooth.io.surfaces import check_output_columns, load_roi
@@ -104,10 +104,12 @@ def build(p):
     p.add_argument(
         "--laplacian",
         choices=LAPLACIANS,
-        default="cotan",
-        help="cotan weights on the given triangles; robust: intrinsic Delaunay (non-negative weights, "
-        "maximum principle on obtuse meshes; lumped mass); belkin: the Belkin-Sun-Wang mesh Laplace "
-        "operator (Gaussian weights, h = mean edge length squared; lumped mass) (default cotan)",
+        default=DEFAULT_LAPLACIAN,
+        help="robust: the intrinsic Delaunay weights with the lumped mass, a monotone pair (non-negative "
+        "weights: positivity, maximum principle and L1 contraction on any mesh); cotan: cotan weights on the "
+        "given triangles with the consistent mass (the FEM pair of LaPy and FEM.m; it does not keep the "
+        "maximum principle on obtuse meshes); belkin: the Belkin-Sun-Wang mesh Laplace operator (Gaussian "
+        f"weights, h = mean edge length squared; lumped mass) (default {DEFAULT_LAPLACIAN})",
     )
     p.add_argument(
         "--repair",
@@ -180,7 +182,8 @@ def smooth_values(domain, values, sigma, *, method, bc, lumped=None, n_eigs=None
         return_info=True, cache=cache, cache_dir=cache_dir,
     )
     info = sinfo.smoothing
-    meta = {"method": info.method, "bc": info.bc, "mass": info.mass, "error_bound": float(np.max(info.error_estimate))}
+    meta = {"method": info.method, "bc": info.bc, "mass": info.mass, "operator": info.operator,
+            "monotone": info.monotone, "error_bound": float(np.max(info.error_estimate))}
     if sinfo.n_unsmoothed:
         meta.update(smoothed_vertices=sinfo.n_smoothed, roi_vertices=sinfo.n_roi,
                     nonfinite_excluded=sinfo.n_nonfinite, roi_vertices_not_smoothed=sinfo.n_dropped)

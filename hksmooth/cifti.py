@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .domains.surface import DEFAULT_LAPLACIAN
 from .domains import Domain
 from .errors import InputDataError
 from .bandwidth import resolve_sigma
@@ -150,7 +151,7 @@ def _smooth_volume_structures(volume_structures, data, affine, sigma, *, connect
 
 
 def smooth_cifti(img, surfaces=None, sigma=None, *, fwhm=None, unsmoothed=(), method: str = "auto",
-                 bc: str = "neumann", lumped=None, tol: float = 1e-6, n_eigs=None, laplacian: str = "cotan",
+                 bc: str = "neumann", lumped=None, tol: float = 1e-6, n_eigs=None, laplacian: str = DEFAULT_LAPLACIAN,
                  connectivity: int = 6, nan: str = "error", return_info: bool = False):
     """Heat-kernel smoothing of a dense CIFTI-2 image, each brain structure on its own domain.
 
@@ -179,8 +180,10 @@ def smooth_cifti(img, surfaces=None, sigma=None, *, fwhm=None, unsmoothed=(), me
         here, else it is an error).
     method, bc, lumped, tol, n_eigs
         As in :func:`hksmooth.heat_kernel_smooth`, for every structure.
-    laplacian : {'cotan', 'robust', 'belkin'}
-        Operators of the surfaces given as ``(vertices, faces)``.
+    laplacian : {'robust', 'cotan', 'belkin'}
+        Operators of the surfaces given as ``(vertices, faces)`` (default
+        ``'robust'``, the monotone intrinsic-Delaunay pair; see
+        :meth:`hksmooth.Domain.from_mesh`).
     connectivity : {6, 18, 26}
         Voxel neighbours of the volume structures.
     nan : {'error', 'exclude'}

@@ -102,6 +102,16 @@ class SmoothingInfo:
         by an inertia, independently of the eigen-solver (equal to
         ``n_eigs``: none was missed); None when not counted (dense or
         complete basis, exact method).
+    operator : str
+        The operator pair, ``'<stiffness>+<mass>'`` (``'robust+lumped'``,
+        ``'cotan+consistent'``, ``'voxel6+lumped'``, ...;
+        :meth:`hksmooth.Domain.operator_name`); empty when unknown (an
+        eigenbasis without its domain).
+    monotone : bool or None
+        Whether that pair is monotone, read off its matrices
+        (:meth:`hksmooth.Domain.is_monotone`): then the smoothing keeps
+        positivity, the maximum principle and L1 contraction (up to
+        ``error_estimate``).  None when unknown.
     """
 
     method: str
@@ -114,6 +124,8 @@ class SmoothingInfo:
     elapsed: float = 0.0
     reason: str = ""
     inertia: int | None = None
+    operator: str = ""
+    monotone: bool | None = None
 
     @property
     def mass(self) -> str:
@@ -300,7 +312,7 @@ def heat_kernel_smooth(
 
     if method == "exact":
         out, xinfo = heat_apply(domain, f, sigmas if not scalar else float(sigmas[0]), bc=bc, lumped=lumped, tol=tol)
-        info = _exact_info(xinfo, sigmas, reason, time.perf_counter() - t0)
+        info = _exact_info(xinfo, sigmas, reason, time.perf_counter() - t0, domain)
     else:
         if basis is None:
             positive = sigmas[sigmas > 0]
@@ -318,6 +330,13 @@ def heat_kernel_smooth(
     return (out, info) if return_info else out
 
 
+def _operator_fields(domain, bc, lumped) -> dict:
+    """``operator`` and ``monotone`` of :class:`SmoothingInfo` for a domain (empty without one)."""
+    if domain is None:
+        return {}
+    return {"operator": domain.operator_name(lumped), "monotone": domain.is_monotone(bc, lumped=lumped)}
+
+
 def _spectral_info(basis, sigmas, reason, elapsed) -> SmoothingInfo:
     """The :class:`SmoothingInfo` of a spectral smoothing with ``basis``."""
     err = basis.truncation_error(sigmas)
@@ -331,6 +350,7 @@ def _spectral_info(basis, sigmas, reason, elapsed) -> SmoothingInfo:
         elapsed=elapsed,
         reason=reason,
         inertia=basis.inertia,
+        **_operator_fields(basis.domain, basis.bc, basis.lumped),
     )
 
 
@@ -342,7 +362,7 @@ def _warn_truncation(basis, err):
         )
 
 
-def _exact_info(xinfo, sigmas, reason, elapsed) -> SmoothingInfo:
+def _exact_info(xinfo, sigmas, reason, elapsed, domain) -> SmoothingInfo:
     """The :class:`SmoothingInfo` of an exact smoothing from its :class:`~hksmooth.solvers.exact.ExactInfo`."""
     return SmoothingInfo(
         method=xinfo.method,
@@ -354,15 +374,17 @@ def _exact_info(xinfo, sigmas, reason, elapsed) -> SmoothingInfo:
         n_eigs=xinfo.n_modes,
         elapsed=elapsed,
         reason=reason,
+        **_operator_fields(domain, xinfo.bc, xinfo.lumped),
     )
 
 
 def _log_info(info: SmoothingInfo):
     logger.info(
-        "%s smoothing (%s, %s mass): sigma %s, %s, error <= %s, %.3f s",
+        "%s smoothing (%s, %s operators%s): sigma %s, %s, error <= %s, %.3f s",
         info.method,
         info.reason,
-        info.mass,
+        info.operator or f"{info.mass} mass",
+        {True: ", monotone", False: ", not monotone", None: ""}[info.monotone],
         np.array2string(info.sigma, precision=4),
         f"{info.n_eigs} modes" if info.method == "spectral" else f"Chebyshev degree {info.degree}",
         np.array2string(info.error_estimate, precision=2),
@@ -466,5 +488,5 @@ class HeatSmoother:
             info = _spectral_info(self.basis, sigmas, self.reason, time.perf_counter() - t0)
         else:
             out, xinfo = self.exact.apply(values, self.sigma, tol=self.tol)
-            info = _exact_info(xinfo, sigmas, self.reason, time.perf_counter() - t0)
+            info = _exact_info(xinfo, sigmas, self.reason, time.perf_counter() - t0, self.domain)
         return out, info

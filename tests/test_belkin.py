@@ -216,7 +216,7 @@ def test_sliver_heavy_remesh_belkin_beats_cotan():
     v, f = lantern_sphere(24, 60)
     angles = np.degrees(np.arctan2(1.0, trifem.cotangents(v, f)))
     assert np.mean(angles.max(axis=1) > 90) > 0.7                 # a mesh of obtuse triangles
-    cot = Domain.from_mesh(v, f)
+    cot = Domain.from_mesh(v, f, laplacian="cotan")
     C = cot.stiffness()
     assert ((C - sp.diags(C.diagonal())) > 0).sum() / 2 > 0.2 * (3 * len(f) / 2)   # negative cotan weights
     errors = {
@@ -233,7 +233,7 @@ def test_sliver_heavy_remesh_belkin_beats_cotan():
 def test_on_a_well_shaped_mesh_cotan_is_the_more_accurate(icosphere, sphere_series):
     # the other side of the trade-off: Belkin's O(h) bias dominates on a good mesh
     v, f = icosphere(1.0, 4)
-    cotan = max_sphere_error(compute_eigenbasis(Domain.from_mesh(v, f), 16).eigenvalues)
+    cotan = max_sphere_error(compute_eigenbasis(Domain.from_mesh(v, f, laplacian="cotan"), 16).eigenvalues)
     belkin = max_sphere_error(sphere_series[2][-1])
     assert cotan < 0.5 * belkin
 

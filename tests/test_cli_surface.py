@@ -36,7 +36,8 @@ def test_smooth_gifti_data_spectral_equals_the_library(surface, tmp_path, capsys
     img = nib.load(str(out))
     (darray,) = img.darrays
     assert darray.data.dtype == np.float32 and darray.meta["Name"] == "signal"
-    for key, value in (("sigma", "4"), ("bc", "neumann"), ("method", "spectral"), ("laplacian", "cotan")):
+    for key, value in (("sigma", "4"), ("bc", "neumann"), ("method", "spectral"), ("laplacian", "robust"),
+                       ("operator", "robust+lumped"), ("monotone", "True")):
         assert img.meta[key] == value
     dom = hksmooth.Domain.from_mesh(*load_surface(mesh))
     basis = hksmooth.compute_eigenbasis(dom, None, sigma=4.0, tol=1e-6)
@@ -58,7 +59,7 @@ def test_methods_agree_and_auto_picks_exact_for_small_sigma(surface, tmp_path, c
         results[method] = np.load(out)
         if method == "auto":
             assert "exact smoothing (estimated exact" in err
-        assert "consistent mass" in err  # the same mass for every method
+        assert "robust+lumped operators, monotone" in err  # the same operators for every method
     # one heat equation: the two methods agree to their tolerances (mass norm), no O(h^2) gap
     M = hksmooth.Domain.from_mesh(v, f).mass()
     diff = results["spectral"] - results["exact"]

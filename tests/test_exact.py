@@ -251,7 +251,7 @@ def test_multi_column_equals_per_column_calls(operator):
 
 @pytest.mark.parametrize("bc", ["neumann", "dirichlet"])
 def test_multi_column_on_a_surface(rectangle_mesh, bc):
-    dom = Domain.from_mesh(*rectangle_mesh(1.0, 1.5, 6, 8))
+    dom = Domain.from_mesh(*rectangle_mesh(1.0, 1.5, 6, 8), laplacian="cotan")
     F = np.random.default_rng(23).standard_normal((dom.n_points, 4))
     block, info = heat_apply(dom, F, [0.01, 0.05], bc=bc, tol=1e-12)
     # a cotan surface smooths with its consistent mass by default (inner mass solves)

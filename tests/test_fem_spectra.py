@@ -68,7 +68,7 @@ def rectangle_spectra(rectangle_mesh):
             rows = []
             for n in RESOLUTIONS:
                 vertices, faces = rectangle_mesh(a, b, int(round(a * n)), int(round(b * n)))
-                dom = Domain.from_mesh(vertices, faces)
+                dom = Domain.from_mesh(vertices, faces, laplacian="cotan")
                 k = N_MODES + (bc == "neumann")
                 basis = compute_eigenbasis(dom, k, bc=bc, lumped=lumped, dense=False)
                 assert basis.bc == bc
@@ -125,7 +125,7 @@ L_MAX = 4
 @pytest.mark.parametrize("radius", [1.0, 2.5])
 def test_sphere_spectrum_and_multiplicities(icosphere, radius, lumped):
     vertices, faces = icosphere(radius, 4)
-    dom = Domain.from_mesh(vertices, faces)
+    dom = Domain.from_mesh(vertices, faces, laplacian="cotan")
     assert not dom.has_boundary
     n_modes = (L_MAX + 1) ** 2
     basis = compute_eigenbasis(dom, n_modes, lumped=lumped, dense=False)
@@ -151,7 +151,7 @@ def test_sphere_spectrum_and_multiplicities(icosphere, radius, lumped):
 def test_sphere_eigenvalues_scale_as_inverse_radius_squared(icosphere):
     lam = {}
     for r in (1.0, 3.0):
-        dom = Domain.from_mesh(*icosphere(r, 3))
+        dom = Domain.from_mesh(*icosphere(r, 3), laplacian="cotan")
         lam[r] = compute_eigenbasis(dom, 16, dense=False).eigenvalues
     # pyvista builds the icosphere in single precision: agreement to ~1e-7
     np.testing.assert_allclose(lam[3.0] * 9.0, lam[1.0], rtol=1e-5, atol=1e-9)
@@ -163,7 +163,7 @@ def test_sphere_converges_at_second_order(icosphere):
     # l=3 2.02, l=4 2.03.  Asserted in [1.8, 2.2].
     errors = []
     for nsub in (2, 3, 4):
-        dom = Domain.from_mesh(*icosphere(1.0, nsub))
+        dom = Domain.from_mesh(*icosphere(1.0, nsub), laplacian="cotan")
         lam = compute_eigenbasis(dom, (L_MAX + 1) ** 2, dense=False).eigenvalues
         err = np.abs(lam - sphere_eigenvalues(1.0, L_MAX))[1:] / sphere_eigenvalues(1.0, L_MAX)[1:]
         errors.append([err[l * l - 1 : (l + 1) ** 2 - 1].max() for l in range(1, L_MAX + 1)])
@@ -172,3 +172,32 @@ def test_sphere_converges_at_second_order(icosphere):
     for l in range(L_MAX):
         slope = fitted_slope(h, errors[:, l])
         assert 1.8 <= slope <= 2.2, (l + 1, slope)
+
+
+def test_default_surface_pair_converges_at_second_order_and_beats_the_fem_pair(icosphere):
+    """The default operators (intrinsic Delaunay weights, lumped mass) are monotone and converge to
+    ``l(l+1)`` at second order, with errors no larger than the FEM pair's (cotan, consistent mass).
+
+    Measured, max relative error of the l = 4 cluster at nsub = 3, 4, 5: default 0.0257, 0.00650,
+    0.00163; FEM pair 0.0323, 0.00803, 0.00200.  Fitted slopes over nsub 3-5: l = 1 3.65 (its
+    error is 2.8e-6 at nsub 3: the lumped pair superconverges there), l = 2-4 1.92-2.00.
+    """
+    errors, fem = [], []
+    for nsub in (3, 4, 5):
+        dom = Domain.from_mesh(*icosphere(1.0, nsub))
+        assert dom.operator_name() == "robust+lumped" and dom.is_monotone()
+        lam = compute_eigenbasis(dom, (L_MAX + 1) ** 2, dense=False).eigenvalues
+        exact = sphere_eigenvalues(1.0, L_MAX)
+        err = np.abs(lam - exact)[1:] / exact[1:]
+        errors.append([err[l * l - 1 : (l + 1) ** 2 - 1].max() for l in range(1, L_MAX + 1)])
+        cot = Domain.from_mesh(*icosphere(1.0, nsub), laplacian="cotan")
+        assert cot.operator_name() == "cotan+consistent"
+        lam_fem = compute_eigenbasis(cot, (L_MAX + 1) ** 2, dense=False).eigenvalues
+        fem.append(np.abs(lam_fem - exact)[1:].max() / exact[-1])
+    errors = np.array(errors)
+    h = 2.0 ** -np.arange(3)
+    for l in range(L_MAX):
+        assert fitted_slope(h, errors[:, l]) >= 1.8, (l + 1, errors[:, l])
+    for l in range(1, L_MAX):
+        assert fitted_slope(h, errors[:, l]) <= 2.2, (l + 1, errors[:, l])
+    assert np.all(errors[:, -1] <= np.array(fem))

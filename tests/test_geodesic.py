@@ -103,7 +103,7 @@ def test_jittered_mesh_with_obtuse_triangles_cotan_and_robust(rectangle_mesh):
     inner = (v[:, 0] > 0) & (v[:, 0] < 2) & (v[:, 1] > 0) & (v[:, 1] < 1)
     v = v.copy()
     v[inner, :2] += np.random.default_rng(0).uniform(-0.35 * h, 0.35 * h, (int(inner.sum()), 2))
-    C = Domain.from_mesh(v, f).operators().stiffness
+    C = Domain.from_mesh(v, f, laplacian="cotan").operators().stiffness
     assert (C - sp.diags(C.diagonal())).max() > 0  # some cotan weights are negative
     c = int(np.argmin(np.linalg.norm(v - [1.0, 0.5, 0.0], axis=1)))
     exact = np.linalg.norm(v - v[c], axis=1)

@@ -218,7 +218,7 @@ def _heat(C, masses, t):
 
 def test_robust_restores_the_maximum_principle_on_an_obtuse_mesh(obtuse_mesh):
     v, f = obtuse_mesh
-    cot = Domain.from_mesh(v, f)
+    cot = Domain.from_mesh(v, f, laplacian="cotan")
     rob = Domain.from_mesh(v, f, laplacian="robust")
     assert rob.laplacian == "robust" and cot.laplacian == "cotan"
     Cc = cot.operators().stiffness
@@ -251,7 +251,7 @@ def test_robust_restores_the_maximum_principle_on_an_obtuse_mesh(obtuse_mesh):
 def test_robust_equals_cotan_on_a_delaunay_mesh(icosphere):
     v, f = icosphere(1.0, 2)  # icosphere triangles are acute: already Delaunay
     rob = Domain.from_mesh(v, f, laplacian="robust")
-    cot = Domain.from_mesh(v, f)
+    cot = Domain.from_mesh(v, f, laplacian="cotan")
     Cr, Cc = rob.operators().stiffness, cot.operators().stiffness
     assert abs(Cr - Cc).max() < 1e-3 * abs(Cc).max()  # mollification changes lengths by ~1e-5
     lr = compute_eigenbasis(rob, 9).eigenvalues

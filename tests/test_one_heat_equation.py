@@ -57,6 +57,8 @@ def domains(icosphere):
     return {
         "closed surface": hk.Domain.from_mesh(*icosphere(1.0, 2)),
         "open surface": hk.Domain.from_mesh(*open_hemisphere(icosphere)),
+        "closed surface, FEM pair": hk.Domain.from_mesh(*icosphere(1.0, 2), laplacian="cotan"),
+        "open surface, FEM pair": hk.Domain.from_mesh(*open_hemisphere(icosphere), laplacian="cotan"),
         "tet mesh": hk.Domain.from_tets(v, t),
         "voxel mask": hk.Domain.from_mask(mask, spacing=(1.0, 0.8, 1.2)),
         "voxel mask, 26-connected": hk.Domain.from_mask(blob, connectivity=26),
@@ -65,10 +67,11 @@ def domains(icosphere):
 
 CASES = [
     (name, bc, lumped)
-    for name in ("closed surface", "open surface", "tet mesh", "voxel mask", "voxel mask, 26-connected")
+    for name in ("closed surface", "open surface", "closed surface, FEM pair", "open surface, FEM pair", "tet mesh",
+                 "voxel mask", "voxel mask, 26-connected")
     for bc in ("neumann", "dirichlet")
     for lumped in (False, True)
-    if not (name == "closed surface" and bc == "dirichlet")  # no boundary: see test_exact.py
+    if not (name.startswith("closed surface") and bc == "dirichlet")  # no boundary: see test_exact.py
 ]
 
 
@@ -94,7 +97,7 @@ def test_spectral_and_exact_smooth_the_same_heat_equation(domains, name, bc, lum
 
 def test_the_methods_differ_when_the_masses_differ(domains):
     """The check above is not vacuous: lumped and consistent heat equations are different."""
-    dom = domains["closed surface"]
+    dom = domains["closed surface, FEM pair"]
     f = np.random.default_rng(2).standard_normal(dom.n_points)
     sigma = 5.0 / dom.stiffness_scale
     consistent = hk.heat_kernel_smooth(f, dom, sigma, method="exact", lumped=False, tol=TOL)
@@ -104,10 +107,12 @@ def test_the_methods_differ_when_the_masses_differ(domains):
 
 
 @pytest.mark.parametrize("name, default_lumped", [
-    ("closed surface", False), ("open surface", False), ("tet mesh", False), ("voxel mask", True),
+    ("closed surface", True), ("open surface", True), ("closed surface, FEM pair", False),
+    ("open surface, FEM pair", False), ("tet mesh", False), ("voxel mask", True),
 ])
 def test_mass_defaults(domains, name, default_lumped):
-    """Meshes default to the consistent P1 mass, voxel graphs to the voxel volume; every method agrees."""
+    """The default surfaces (intrinsic Delaunay) and voxel graphs have only the lumped mass; the FEM pairs
+    (cotan surfaces, tets) default to the consistent P1 mass; every method agrees."""
     dom = domains[name]
     assert dom.resolve_lumped(None) is default_lumped
     f = np.random.default_rng(3).standard_normal(dom.n_points)

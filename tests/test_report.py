@@ -247,15 +247,14 @@ def test_surface_report_renders_every_view(sphere_files, tmp_path, capsys):
 
 
 def test_surface_report_kernel_of_an_open_surface(rectangle_mesh):
-    """The kernel shown is the column K e_p of the smoother: under Neumann conditions (consistent mass)
-    it integrates to 1; under Dirichlet conditions, which eliminate the boundary vertices, it is that of
+    """The kernel shown is the column K e_p of the smoother: under Neumann conditions it integrates to 1; under Dirichlet conditions, which eliminate the boundary vertices, it is that of
     an unknown next to them and integrates to the smoothed constant there (the kernel is symmetric)."""
     v, f = rectangle_mesh(10.0, 8.0, 14, 12)
     dom = hk.Domain.from_mesh(v, f)
     values = np.random.default_rng(2).standard_normal(dom.n_points)
     out, info = hk.heat_kernel_smooth(values, dom, 1.0, return_info=True)
     rpt = hksmooth.qc.surface_report(dom, values, out, info, sigma=1.0, n_noise_fields=4)
-    assert info.mass == "consistent" and dom.boundary[rpt.extra["probe"]]
+    assert info.operator == "robust+lumped" and info.monotone and dom.boundary[rpt.extra["probe"]]
     assert rpt.extra["heat_integral"] == pytest.approx(1.0, abs=1e-5)
     out, info = hk.heat_kernel_smooth(values, dom, 1.0, bc="dirichlet", lumped=True, return_info=True)
     rpt = hksmooth.qc.surface_report(dom, values, out, info, sigma=1.0, n_noise_fields=4)

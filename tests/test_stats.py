@@ -43,7 +43,7 @@ def sbasis(rectangle_mesh):
     v, f = rectangle_mesh(1.0, 0.8, 8, 6)
     v = v.copy()
     v[:, 2] = 0.05 * np.sin(3 * v[:, 0]) * np.cos(2 * v[:, 1])  # slightly curved
-    d = hksmooth.Domain.from_mesh(v, f)
+    d = hksmooth.Domain.from_mesh(v, f, laplacian="cotan")  # the FEM pair: consistent mass
     return hksmooth.compute_eigenbasis(d, d.n_points)
 
 

@@ -159,7 +159,7 @@ def test_positivity_holds_for_nonnegative_weights_with_lumped_mass(rectangle_mes
 
 @pytest.mark.parametrize("lumped", [False, True])
 def test_obtuse_triangles_violate_positivity_and_the_maximum_principle(obtuse_mesh, lumped):
-    dom = Domain.from_mesh(*obtuse_mesh)
+    dom = Domain.from_mesh(*obtuse_mesh, laplacian="cotan")
     C = dom.operators("neumann").stiffness.toarray()
     off = C - np.diag(np.diag(C))
     assert off.max() > 1.0  # negative cotan weights (positive off-diagonal stiffness)
@@ -184,7 +184,7 @@ def test_obtuse_triangles_violate_positivity_and_the_maximum_principle(obtuse_me
 def test_consistent_mass_is_not_positive_even_with_nonnegative_weights(rectangle_mesh):
     """The maximum principle is a property of the lumped mass: the consistent mass
     breaks it at small sigma although every cotan weight is non-negative."""
-    dom = Domain.from_mesh(*rectangle_mesh(1.0, 1.5, 6, 9))
+    dom = Domain.from_mesh(*rectangle_mesh(1.0, 1.5, 6, 9), laplacian="cotan")
     basis = full_basis(dom, lumped=False)
     assert smoothing_matrix(basis, 1e-3).min() < -1e-2  # measured -0.086
 

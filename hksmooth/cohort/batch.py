@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..domains.surface import DEFAULT_LAPLACIAN
 from .._version import __version__
 from ..domains import Domain
 from ..errors import HKSmoothError, InputDataError
@@ -363,7 +364,7 @@ def smooth_cohort(
     mask=None,
     mask_threshold=None,
     surface=None,
-    laplacian: str = "cotan",
+    laplacian: str = DEFAULT_LAPLACIAN,
     bc: str = "neumann",
     method: str = "auto",
     n_eigs=None,
@@ -408,8 +409,9 @@ def smooth_cohort(
         A triangle surface: the inputs are per-vertex data files of it,
         smoothed with one :class:`~hksmooth.smoothing.HeatSmoother` (one
         eigenbasis for the spectral method).
-    laplacian : {'cotan', 'robust'}
-        Surface operators.
+    laplacian : {'robust', 'cotan'}
+        Surface operators (default ``'robust'``, the monotone intrinsic-Delaunay
+        pair; see :meth:`hksmooth.Domain.from_mesh`).
     bc, method, n_eigs, tol, lumped, connectivity, dtype, domain, edge_length, basis_cache, cache_dir
         As in :func:`hksmooth.smooth_image` (``dtype`` is the exact method's
         arithmetic; ``domain='tet'`` meshes each mask once).

@@ -27,7 +27,7 @@ from scipy.sparse.csgraph import connected_components
 from ..errors import DomainError, InputDataError
 from ..validation import check_bc, check_lumped
 
-__all__ = ["Domain", "Operators", "readonly"]
+__all__ = ["Domain", "Operators", "readonly", "is_monotone_pair"]
 
 logger = logging.getLogger(__name__)
 
@@ -46,6 +46,32 @@ def canonical_labels(labels) -> np.ndarray:
     rank = np.empty(first.size, dtype=np.int64)
     rank[np.argsort(first)] = np.arange(first.size)
     return rank[inverse.ravel()]
+
+
+def is_monotone_pair(stiffness, mass) -> bool:
+    """Whether ``(C, A)`` is a monotone pair: ``A`` diagonal and positive, ``C`` with no positive off-diagonal.
+
+    Then ``C`` is an M-matrix up to its kernel and ``exp(-sigma A^-1 C)`` is
+    entrywise non-negative for every ``sigma``, with unit row sums where the
+    rows of ``C`` sum to zero (Neumann): positivity, the maximum principle and
+    L1 contraction hold exactly (Chung and Wang, Theorems 4.5, 4.7, 5.3).
+    Read off the matrices' entries, not inferred from a name: a stored
+    positive off-diagonal or an off-diagonal mass entry of any size, however
+    small, makes the pair not monotone.
+
+    Parameters
+    ----------
+    stiffness, mass : scipy.sparse matrix, shape (n, n)
+    """
+    A = sp.coo_matrix(mass)
+    off = A.row != A.col
+    if np.any(A.data[off] != 0):
+        return False
+    diag = np.asarray(sp.csr_matrix(mass).diagonal())
+    if diag.size and not np.all(diag > 0):
+        return False
+    C = sp.coo_matrix(stiffness)
+    return not bool(np.any(C.data[C.row != C.col] > 0))
 
 
 class Operators(NamedTuple):
@@ -120,8 +146,10 @@ class Domain:
     point_masses : ndarray, shape (n,)
         Lumped mass of every point (voxel volume, vertex area or volume, 1).
     default_lumped : bool
-        The mass every method uses when ``lumped=None``: diagonal for voxel
-        graphs and graphs (their only mass), consistent for meshes.
+        The mass every method uses when ``lumped=None`` on a domain that has
+        both: consistent for the FEM pairs (``laplacian='cotan'`` surfaces,
+        tets).  Domains whose only mass is diagonal (voxel graphs, graphs,
+        intrinsic-Delaunay and Belkin surfaces) always use it.
     """
 
     #: ``Domain.<constructor>`` name -> the subclass that provides it
@@ -136,6 +164,8 @@ class Domain:
     simplex_dim: int | None = None
     #: neighbour connectivity of a voxel graph, else None
     connectivity: int | None = None
+    #: name of the stiffness construction, for reports (``'robust'``, ``'cotan'``, ``'voxel6'``, ...)
+    stiffness_name = "graph"
     #: implementations of the exact method's operator this kind offers (``prefer=``)
     heat_operator_kinds: tuple = ("csr",)
     #: TFCE extent exponent ``E`` of :func:`hksmooth.analysis.tfce.tfce` (FSL's 0.5 for volumes and
@@ -245,6 +275,26 @@ class Domain:
         if not self.has_consistent_mass:
             return True
         return self.default_lumped if lumped is None else lumped
+
+    def operator_name(self, lumped=None) -> str:
+        """The operator pair in words: ``'<stiffness>+<mass>'``, e.g. ``'robust+lumped'``, ``'cotan+consistent'``."""
+        return f"{self.stiffness_name}+{'lumped' if self.resolve_lumped(lumped) else 'consistent'}"
+
+    def is_monotone(self, bc: str = "neumann", *, lumped=None) -> bool:
+        """Whether the operator pair for ``bc`` and the mass choice is monotone (:func:`is_monotone_pair`).
+
+        Computed once per boundary condition and mass from the matrices the
+        methods use (the stiffness and mass restricted to the free unknowns).
+        """
+        key = (self.effective_bc(bc), self.resolve_lumped(lumped))
+        cache = self.__dict__.setdefault("_monotone", {})
+        if key not in cache:
+            cache[key] = self._compute_monotone(*key)
+        return cache[key]
+
+    def _compute_monotone(self, bc: str, lumped: bool) -> bool:
+        C, A = self.operators(bc, lumped=lumped).reduced
+        return is_monotone_pair(C, A)
 
     def mass(self, lumped=None) -> sp.csr_matrix:
         """The mass matrix ``A`` for a mass choice (see :meth:`resolve_lumped`)."""

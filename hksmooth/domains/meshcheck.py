@@ -45,6 +45,7 @@ __all__ = [
     "check_mesh",
     "repair_mesh",
     "orient_faces",
+    "oriented_faces",
 ]
 
 logger = logging.getLogger(__name__)
@@ -229,13 +230,30 @@ def orient_faces(vertices, faces):
     -------
     ndarray of int, shape (m, 3)
     """
+    oriented, f = _orient(vertices, faces)
+    return f if oriented is None else oriented
+
+
+def oriented_faces(vertices, faces):
+    """Faces reordered so that neighbours agree on orientation, or None if a piece is non-orientable.
+
+    Like :func:`orient_faces`, for code that needs a consistent orientation
+    (the halfedges of :mod:`hksmooth.fem.intrinsic`).
+    """
+    return _orient(vertices, faces)[0]
+
+
+def _orient(vertices, faces):
+    """``(oriented faces or None, validated faces)``."""
     v, f = trifem.validate_triangles(vertices, faces, allow_degenerate=True)
     start, _, edge_id, counts, _ = trifem.edge_table(f, len(v))
     h1, h2 = _pairs(edge_id, counts)
-    flip, _, _ = _face_orientation(len(f), h1, h2, start)
+    flip, orientable, _ = _face_orientation(len(f), h1, h2, start)
+    if not orientable:
+        return None, f
     out = f.copy()
     out[flip] = out[flip][:, ::-1]
-    return out
+    return out, f
 
 
 # ------------------------------------------------------------------ check

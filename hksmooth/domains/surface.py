@@ -13,24 +13,31 @@ from ..fem import belkin, trifem
 from .base import Domain, readonly
 from .meshcheck import check_mesh
 
-__all__ = ["SurfaceDomain", "LAPLACIANS"]
+__all__ = ["SurfaceDomain", "LAPLACIANS", "DEFAULT_LAPLACIAN"]
 
 logger = logging.getLogger(__name__)
 
 #: stiffness constructions of a surface
 LAPLACIANS = ("cotan", "robust", "belkin")
+#: the stiffness of ``Domain.from_mesh`` when none is named: the intrinsic Delaunay weights, whose
+#: pair with the lumped mass is monotone (positivity, maximum principle, L1 contraction), and which
+#: is more accurate than cotan with the consistent mass on fsaverage5 (README, "Operators")
+DEFAULT_LAPLACIAN = "robust"
 
 
 class SurfaceDomain(Domain):
     """A triangle surface (open or closed) with P1 operators.
 
-    Build it with :meth:`Domain.from_mesh`.  ``laplacian='cotan'`` has the
-    consistent P1 mass (the default of every method, as in the papers' FEM,
-    LaPy and Chung's MATLAB code) and its lumped diagonal;
-    ``laplacian='robust'`` has the intrinsic-Delaunay stiffness and
-    ``laplacian='belkin'`` the Belkin-Sun-Wang mesh Laplace operator, each
-    with its lumped mass as the only mass.  Dirichlet eliminates the boundary
-    vertices.
+    Build it with :meth:`Domain.from_mesh`.  The default,
+    ``laplacian='robust'``, has the intrinsic-Delaunay stiffness with its
+    lumped mass as the only mass: a monotone pair (non-negative edge weights,
+    diagonal mass), so smoothing keeps positivity, the maximum principle and
+    L1 contraction on every mesh.  ``laplacian='cotan'`` is the FEM pair of
+    the papers, LaPy and Chung's MATLAB code: the cotan stiffness with the
+    consistent P1 mass (its default) or its lumped diagonal; its weights are
+    negative on obtuse triangles, so it does not keep the maximum principle.
+    ``laplacian='belkin'`` is the Belkin-Sun-Wang mesh Laplace operator with
+    the lumped mass.  Dirichlet eliminates the boundary vertices.
 
     Attributes
     ----------
@@ -48,7 +55,8 @@ class SurfaceDomain(Domain):
     simplex_dim = 2
     tfce_extent_exponent = 1.0
 
-    def __init__(self, vertices, faces, stiffness, point_masses, consistent_mass, laplacian, h=None):
+    def __init__(self, vertices, faces, stiffness, point_masses, consistent_mass, laplacian, h=None, *,
+                 element_bound=None):
         super().__init__(
             boundary=trifem.boundary_vertices(len(vertices), faces),
             point_masses=point_masses,
@@ -60,9 +68,13 @@ class SurfaceDomain(Domain):
         self._stiffness = stiffness
         self.laplacian = laplacian
         self.h = h
+        #: ``max_e lambda_max(C_e, D_e)`` over the triangles the stiffness was built on (the intrinsic
+        #: ones for ``'robust'``), or None: computed from the mesh (cotan) or not known (belkin)
+        self._element_bound = element_bound
 
     @classmethod
-    def from_mesh(cls, vertices, faces, *, laplacian: str = "cotan", h: float | None = None) -> "SurfaceDomain":
+    def from_mesh(cls, vertices, faces, *, laplacian: str = DEFAULT_LAPLACIAN,
+                  h: float | None = None) -> "SurfaceDomain":
         """Triangle-surface domain with P1 stiffness and mass.
 
         The mesh is validated first (:func:`hksmooth.check_mesh`):
@@ -74,15 +86,17 @@ class SurfaceDomain(Domain):
         vertices : array_like, shape (n, 3) (or (n, 2) for a planar mesh)
             Coordinates (length units).
         faces : array_like of int, shape (m, 3)
-        laplacian : {'cotan', 'robust', 'belkin'}
-            ``'cotan'``: cotangent stiffness on the given triangles with the
-            consistent P1 mass (lumped on request).  ``'robust'``: the
-            cotangent stiffness of the intrinsic Delaunay triangulation of the
-            same surface (``robust-laplacian`` package, Sharp and Crane 2020),
-            whose off-diagonal weights are never positive, with its lumped
-            (diagonal) mass as the only mass: together they restore the
-            maximum principle and positivity of heat flow on meshes with
-            obtuse triangles, where plain cotan weights can be negative.
+        laplacian : {'robust', 'cotan', 'belkin'}
+            ``'robust'`` (default): the cotangent stiffness of the intrinsic
+            Delaunay triangulation of the same surface (Fisher et al. 2006;
+            Sharp and Crane 2020), whose off-diagonal weights are never
+            positive, with its lumped (diagonal) mass as the only mass:
+            together a monotone pair, so heat flow keeps positivity and the
+            maximum principle on meshes with obtuse triangles, where plain
+            cotan weights can be negative.  ``'cotan'``: cotangent stiffness
+            on the given triangles with the consistent P1 mass (lumped on
+            request), the FEM pair of LaPy and Chung's FEM.m; it does not
+            keep the maximum principle on obtuse meshes.
             ``'belkin'``: the mesh Laplace operator of Belkin, Sun and Wang
             (2008), Gaussian weights ``exp(-|p - w|^2 / (4 h))`` between all
             vertices of a piece within the cut-off radius
@@ -108,17 +122,18 @@ class SurfaceDomain(Domain):
         v, f = trifem.validate_triangles(vertices, faces, allow_degenerate=True)
         check_mesh(v, f)
         consistent = None
+        bound = None
         if laplacian == "cotan":
             C = trifem.cotan_stiffness(v, f)
             lumped = trifem.lumped_mass(v, f)
             consistent = trifem.consistent_mass(v, f)
         elif laplacian == "robust":
-            C, lumped = trifem.intrinsic_delaunay_operators(v, f)
+            C, lumped, bound = trifem.intrinsic_delaunay_operators(v, f, return_bound=True)
         else:
             h = belkin.default_h(v, f) if h is None else h
             C, lumped = belkin.belkin_operators(v, f, h)
             h = float(h)
-        dom = cls(v, f, C, lumped, consistent, laplacian, h)
+        dom = cls(v, f, C, lumped, consistent, laplacian, h, element_bound=bound)
         logger.info(
             "surface domain: %d vertices, %d faces, %d boundary vertices, %s operators, assembled in %.3f s",
             len(v), len(f), int(dom.boundary.sum()), laplacian, time.perf_counter() - t0,
@@ -132,12 +147,16 @@ class SurfaceDomain(Domain):
     def stiffness(self) -> sp.csr_matrix:
         return self._stiffness
 
+    @property
+    def stiffness_name(self) -> str:
+        return self.laplacian
+
     def _lumped_bound(self, C, masses, ops) -> float:
         """The smaller of Gershgorin and the element bound ``max_e lambda_max(C_e, D_e)``."""
         gershgorin = super()._lumped_bound(C, masses, ops)
-        if self.laplacian != "cotan":
-            return gershgorin
-        return min(gershgorin, trifem.element_spectral_bound(self._points, self.faces))
+        if self._element_bound is None and self.laplacian == "cotan":
+            self._element_bound = trifem.element_spectral_bound(self._points, self.faces)
+        return gershgorin if self._element_bound is None else min(gershgorin, self._element_bound)
 
     component_method = "scipy.sparse.csgraph"
 

@@ -308,6 +308,17 @@ class VoxelDomain(Domain):
     def stiffness(self) -> sp.csr_matrix:
         return self._assembled[0]
 
+    @property
+    def stiffness_name(self) -> str:
+        """``'voxel6'``, ``'voxel18'``, ``'voxel26'`` (2D: ``'voxel4'``, ``'voxel8'``)."""
+        return f"voxel{self.grid.connectivity}"
+
+    def _compute_monotone(self, bc: str, lumped: bool) -> bool:
+        """From the stencil, without assembling: the off-diagonals of ``C`` are ``-V w_o`` for the
+        stencil's weights ``w_o`` (label cuts only remove edges, the mirror ghosts and reflected
+        Neumann edges add to the diagonal and ``+V w_o >= 0`` edges), and the mass is ``V I``."""
+        return bool(np.all(self.stencil.weights >= 0)) and self.voxel_volume > 0
+
     def _dirichlet_operators(self, mass, lumped) -> Operators:
         return Operators(self._assembled[1], mass, np.arange(self.n_points), "dirichlet", True)
 

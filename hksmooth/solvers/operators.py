@@ -53,6 +53,11 @@ try:  # the fused step in C (setup.py builds it when a compiler is there); NumPy
 except ImportError:  # pragma: no cover - depends on the build
     cstencil = None
 
+try:  # the fused CSR steps and sweeps in C; scipy's product otherwise
+    from hksmooth_native import ccheb
+except ImportError:  # pragma: no cover - depends on the build
+    ccheb = None
+
 
 __all__ = [
     "VoxelStencilHeatOperator",
@@ -76,6 +81,15 @@ SWEEP_CACHE_BYTES = 1 << 22
 #: hardware prefetchers (one row per visit was 1.5x slower than single steps on an
 #: AMD EPYC), short enough to stay in cache (32 to 512 measured alike there)
 SWEEP_ROWS = 64
+#: CSR operators of at least this many unknowns are put in reverse Cuthill-McKee order for the
+#: compiled sweeps (below it every vector fits in cache anyway)
+CSR_REORDER_MIN = 2048
+#: most fused steps per compiled CSR sweep
+CSR_MAX_SWEEP = 8
+#: rows a front of a compiled CSR sweep does per visit
+CSR_SWEEP_ROWS = 256
+#: most bandwidths (sums) the compiled CSR kernel takes at once (the C code's MAX_ACCS)
+CCHEB_MAX_SUMS = 16
 #: target number of scalars per chunk of the voxel stencil (cache blocking)
 _CHUNK_SCALARS = 1 << 17
 
@@ -430,13 +444,22 @@ def _put_free(out, view, free, n_points):
 
 
 class CsrHeatOperator:
-    """``2 S~ = (4 / lambda) M^-1/2 C M^-1/2 - 2 I`` on the free unknowns as a CSR matrix."""
+    """``2 S~ = (4 / lambda) M^-1/2 C M^-1/2 - 2 I`` on the free unknowns as a CSR matrix.
+
+    Where the compiled kernel :mod:`hksmooth_native.ccheb` is built, the
+    unknowns are put in reverse Cuthill-McKee order (a small bandwidth ``b``)
+    and a single signal runs in sweeps of :attr:`sweep_steps` fused steps:
+    step ``i`` of a sweep trails step ``i - 1`` by ``b + 1`` rows, so the
+    matrix rows it reads are still in cache (:data:`SWEEP_CACHE_BYTES`).  The
+    same arithmetic as single steps, row by row.  Elsewhere (several signals,
+    no compiler) scipy's product, in the natural order.
+    """
 
     kind = "csr"
     local_error = 0.0
     max_batch_columns = 1 << 30
 
-    def __init__(self, ops, lambda_max: float, dtype):
+    def __init__(self, ops, lambda_max: float, dtype, *, use_compiled: bool = True):
         self.dtype = np.dtype(dtype)
         self.bc = ops.bc
         self.free = ops.free
@@ -449,6 +472,16 @@ class CsrHeatOperator:
             raise InputDataError("the lumped mass has non-positive entries: the mesh is degenerate")
         n = C.shape[0]
         self.n_free = n
+        # reverse Cuthill-McKee order for the compiled sweeps: state row k is free unknown perm[k]
+        self.perm = None
+        if use_compiled and ccheb is not None and n >= CSR_REORDER_MIN and C.nnz < 2**31 - 1:
+            from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+            perm = np.asarray(reverse_cuthill_mckee(C, symmetric_mode=True), dtype=np.int64)
+            C = C[perm][:, perm].tocsr()
+            C.sort_indices()
+            mass = mass[perm]
+            self.perm = perm
         self.sqrt_mass = np.sqrt(mass)
         self.uniform = bool(mass.size) and bool(np.all(mass == mass[0]))
         counts = np.diff(C.indptr)
@@ -487,15 +520,42 @@ class CsrHeatOperator:
         self._neg_data = -self.S_hat.data
         counts = np.diff(self.S_hat.indptr)
         self.terms = int(counts.max()) if counts.size else 1
+        self.lag = None
+        if self.perm is not None:
+            Sh = self.S_hat
+            self.lag = int(ccheb.bandwidth(Sh.indptr, Sh.indices)) + 1
+
+    @property
+    def implementation(self) -> str:
+        """``'compiled'`` (the fused C steps, one signal) or ``'scipy'``."""
+        return "scipy" if self.perm is None else "compiled"
+
+    @property
+    def sweep_steps(self) -> int:
+        """Fused steps per sweep of one signal: as many as keep the ``q + 1`` windows of
+        ``lag`` rows that a sweep touches (matrix rows and three vectors) under
+        :data:`SWEEP_CACHE_BYTES`, 2 to :data:`CSR_MAX_SWEEP` (0: no compiled sweeps)."""
+        if self.perm is None:
+            return 0
+        item = self.dtype.itemsize
+        row_bytes = (self.S_hat.nnz / max(self.n_free, 1)) * (item + 4) + 4 * item
+        fit = int(SWEEP_CACHE_BYTES // max(1.0, self.lag * row_bytes)) - 1
+        return int(min(CSR_MAX_SWEEP, max(2, fit)))
 
     def new_state(self, m):
         return np.zeros(self.n_free * m, dtype=self.dtype)
+
+    def _free_values(self, values):
+        """The values at the free unknowns, in the state's order."""
+        if len(self.free) == self.n_points:
+            return values if self.perm is None else values[self.perm]
+        return values[self.free if self.perm is None else self.free[self.perm]]
 
     def scatter(self, values, out):
         """Put ``M^1/2 f`` (free unknowns) of (n, m) values into a state vector."""
         m = values.shape[1]
         view = out.reshape(self.n_free, m)
-        sub = values if len(self.free) == self.n_points else values[self.free]
+        sub = self._free_values(values)
         if self.uniform:  # M = m0 I: the scaling cancels
             view[...] = sub
         else:
@@ -507,6 +567,10 @@ class CsrHeatOperator:
         view = state.reshape(self.n_free, m)
         if not self.uniform:
             view = view / self.sqrt_mass[:, None].astype(self.dtype)
+        if self.perm is not None:
+            natural = np.empty_like(view)
+            natural[self.perm] = view
+            view = natural
         _put_free(out, view, self.free, self.n_points)
 
     def make_chunks(self, m):
@@ -520,23 +584,42 @@ class CsrHeatOperator:
 
     def initial_state(self, values):
         """``(state, owned)``: the data itself when no scaling is needed (read, never written)."""
-        if (self.uniform and len(self.free) == self.n_points and values.dtype == self.dtype
+        if (self.uniform and self.perm is None and len(self.free) == self.n_points and values.dtype == self.dtype
                 and values.flags.c_contiguous):
             return values.reshape(-1), False
         return self.scatter(values, self.new_state(values.shape[1])), True
 
     def can_alias_output(self):
-        return self.uniform and len(self.free) == self.n_points
+        return self.uniform and self.perm is None and len(self.free) == self.n_points
+
+    def _compiled(self, m, accs):
+        return self.perm is not None and m == 1 and len(accs) <= CCHEB_MAX_SUMS
+
+    def _sweep(self, P, C, accs, coefs, *, start, first=None):
+        Sh = self.S_hat
+        ccheb.sweep(Sh.indptr, Sh.indices, Sh.data, P, C, tuple(accs),
+                    tuple(tuple(float(c) for c in row) for row in coefs), start,
+                    None if first is None else tuple(float(c) for c in first),
+                    self.lag, CSR_SWEEP_ROWS, self.dtype == np.float32)
 
     def step(self, X, T, m, accs, coefs, *, k, out, bufs=None, chunks=None):
         """Chebyshev vector ``k`` into ``out`` from vectors ``k-1`` (``X``) and ``k-2`` (``T``).
 
-        To save a negation pass per step, the buffers hold ``s_k T_k`` with
-        ``s_k = (-1)^(k // 2)``, so that ``B_k = e_k 2S~ B_{k-1} + B_{k-2}``
-        (``e_k = -1`` for even ``k``) is one accumulating product with the
-        stored ``2S~`` or ``-2S~``; ``acc_i += coefs_i T_k`` uses the true sign.
-        ``out`` may be ``T`` (in place).
+        Compiled (one signal): one fused pass, ``out = 2S~ X - T`` and
+        ``acc_i += coefs_i T_k``.  Otherwise, to save a negation pass per step,
+        the buffers hold ``s_k T_k`` with ``s_k = (-1)^(k // 2)``, so that
+        ``B_k = e_k 2S~ B_{k-1} + B_{k-2}`` (``e_k = -1`` for even ``k``) is one
+        accumulating product with the stored ``2S~`` or ``-2S~``;
+        ``acc_i += coefs_i T_k`` uses the true sign.  ``out`` may be ``T`` (in place).
         """
+        if self._compiled(m, accs):
+            if k == 1:
+                self._sweep(X, out, accs, (coefs,), start=True)
+            else:
+                if out is not T:
+                    np.copyto(out, T)
+                self._sweep(out, X, accs, (coefs,), start=False)
+            return
         dt = self.dtype
         if bufs is None:
             bufs = self.make_buffers(m)
@@ -560,7 +643,13 @@ class CsrHeatOperator:
                 ak = acc[a:b]
                 np.add(ak, tmp, out=ak)
 
-
+    def step_sweep(self, P, C, m, accs, coefs, *, first=None):
+        """Chebyshev vectors ``k .. k + q - 1`` in one sweep, in place (the interface of
+        :meth:`VoxelStencilHeatOperator.step_sweep`, compiled only)."""
+        if not self._compiled(m, accs) or len(coefs) > CSR_MAX_SWEEP:
+            raise ValueError("step_sweep needs the compiled kernel, one column, at most "
+                             f"{CCHEB_MAX_SUMS} sums and {CSR_MAX_SWEEP} steps")
+        self._sweep(P, C, accs, coefs, start=first is not None, first=first)
 
 
 class ConsistentMassHeatOperator:
