@@ -29,7 +29,7 @@ import numpy as np
 
 from .domains import Domain
 from .errors import InputDataError
-from .solvers.chebyshev import MAX_DEGREE, chebyshev_degree
+from .solvers.chebyshev import chebyshev_degree, degree_terms
 from .solvers.eigen import (
     DENSE_MAX_POINTS,
     SPECTRAL_MAX_FRACTION,
@@ -41,7 +41,7 @@ from .solvers.eigen import (
     estimate_eigen_cost,
     estimate_n_modes,
 )
-from .solvers.exact import ExactHeatSmoother, heat_apply
+from .solvers.exact import ExactHeatSmoother, exact_path, heat_apply
 from .validation import (
     METHODS,
     check_bc,
@@ -133,9 +133,19 @@ class SmoothingInfo:
         return "lumped" if self.lumped else "consistent"
 
 
+#: ``method='auto'`` picks spectral only when its estimate is below this fraction of the exact
+#: method's: the estimates are good to about 2x, and a tie goes to the method whose cost does not
+#: grow with the number of modes
+AUTO_SPECTRAL_MARGIN = 0.8
+#: ... and only when the eigen-solve takes at most this many times the exact method's memory (or less
+#: than :data:`AUTO_MEMORY_FLOOR` in all, which no machine notices)
+AUTO_MEMORY_RATIO = 4.0
+AUTO_MEMORY_FLOOR = 64 * 1024**2
+
+
 def estimate_method_costs(domain, sigma, *, tol: float = 1e-6, bc: str = "neumann", lumped=None,
                           cache: bool = False, cache_dir=None):
-    """Estimated seconds of the spectral and the exact method on a domain, before either runs.
+    """Estimated seconds and bytes of the spectral and the exact method on a domain, before either runs.
 
     Spectral: the eigen-solve for the Weyl's-law mode count of the smallest
     sigma (:func:`hksmooth.solvers.eigen.estimate_eigen_cost`: the
@@ -144,16 +154,17 @@ def estimate_method_costs(domain, sigma, *, tol: float = 1e-6, bc: str = "neuman
     when it needs more than half the unknowns or more memory than the budget.
     Exact: the Chebyshev degree of the largest sigma (about
     ``sqrt(sigma lambda_max)``) times the domain's cost per point and step
-    (stencil, CSR, or CSR with consistent-mass solves); above the largest
-    degree the exact method computes the few surviving low modes instead,
-    costed as an eigen-solve.
+    (stencil, CSR, or CSR with consistent-mass solves), or, where that is
+    estimated dearer and the degree is large, the few surviving low modes
+    (:func:`hksmooth.solvers.exact.exact_path`).
 
     Returns
     -------
     dict
-        ``spectral_s``, ``exact_s``, ``n_modes``, ``degree`` (-1: low modes), ``cached``, and
-        ``n_modes_at_least``: ``True`` when ``n_modes`` and ``spectral_s`` are lower bounds
-        (the count for a domain of one piece, enough to rule spectral out).
+        ``spectral_s``, ``exact_s``, ``spectral_bytes``, ``exact_bytes``, ``n_modes``,
+        ``degree`` (-1: low modes), ``cached``, and ``n_modes_at_least``: ``True`` when
+        ``n_modes`` and ``spectral_s`` are lower bounds (the count for a domain of one
+        piece, enough to rule spectral out).
     """
     sigmas, _ = check_sigmas(sigma)
     n = domain.n_points
@@ -167,26 +178,23 @@ def estimate_method_costs(domain, sigma, *, tol: float = 1e-6, bc: str = "neuman
             seconds = 0.0
         elif (n > DENSE_MAX_POINTS and k > SPECTRAL_MAX_FRACTION * n) or nbytes > default_memory_budget():
             seconds = math.inf
-        return seconds + 4e-9 * n * k  # the projection and expansion
+        return seconds + 4e-9 * n * k, nbytes  # the projection and expansion
 
     lam_max = domain.spectral_upper_bound(domain.effective_bc(bc), lumped=lumped)
-    degrees, _ = chebyshev_degree(np.array([s_max]), lam_max, tol, max_degree=MAX_DEGREE)
-    degree = int(degrees[0])
-    if degree < 0:  # the exact method's low-mode path: an eigen-solve for the largest sigma's modes
-        k_low = estimate_n_modes(domain, s_max, tol)
-        exact = estimate_eigen_cost(n, k_low, dense=eigen_solve_is_dense(n, k_low), dim=domain.dim)[0]
-    else:
-        exact = degree * n * domain.exact_step_seconds(lumped)
+    degrees, _ = chebyshev_degree(np.array([s_max]), lam_max, tol, max_degree=degree_terms(s_max, lam_max))
+    path, exact = exact_path(domain, int(degrees[0]), s_max, tol, lumped=lumped)
+    degree = int(degrees[0]) if path == "chebyshev" else -1
     # the cost grows with the mode count: when the count for a single piece already
     # costs more than the exact method, the domain's pieces need not be searched
     k = estimate_n_modes(domain, s_min, tol, pieces=1)
-    spectral = spectral_cost(k)
+    spectral, nbytes = spectral_cost(k)
     at_least = spectral > exact
     if not at_least:
         k = estimate_n_modes(domain, s_min, tol)
-        spectral = spectral_cost(k)
-    return {"spectral_s": spectral, "exact_s": exact, "n_modes": k, "degree": degree, "cached": cached,
-            "n_modes_at_least": at_least}
+        spectral, nbytes = spectral_cost(k)
+    return {"spectral_s": spectral, "exact_s": exact, "spectral_bytes": nbytes,
+            "exact_bytes": domain.exact_memory_bytes(lumped, n_sigmas=sigmas.size), "n_modes": k,
+            "degree": degree, "cached": cached, "n_modes_at_least": at_least}
 
 
 def choose_method(domain, sigma, *, tol: float = 1e-6, n_eigs=None, method: str = "auto", bc: str = "neumann",
@@ -196,7 +204,12 @@ def choose_method(domain, sigma, *, tol: float = 1e-6, n_eigs=None, method: str 
     Spectral when ``n_eigs`` is given; otherwise the method with the smaller
     estimate of :func:`estimate_method_costs` (a cached basis makes spectral
     free).  Both smooth the same discrete heat equation, so the choice changes
-    the cost, never the answer beyond ``tol``.
+    the cost, never the answer beyond ``tol``.  Spectral needs a clear win:
+    an estimate below :data:`AUTO_SPECTRAL_MARGIN` times the exact one, and
+    eigenfunctions of at most :data:`AUTO_MEMORY_RATIO` times the exact
+    method's memory (unless the basis is cached, or it needs less than
+    :data:`AUTO_MEMORY_FLOOR`); a method the memory budget refuses is never
+    chosen.
 
     Returns
     -------
@@ -219,9 +232,13 @@ def choose_method(domain, sigma, *, tol: float = 1e-6, n_eigs=None, method: str 
     spectral = f"spectral {said(cost['spectral_s'])} ({modes}{', cached basis' if cost['cached'] else ''})"
     exact = (f"exact {said(cost['exact_s'])} (" +
              (f"Chebyshev degree {cost['degree']})" if cost["degree"] >= 0 else "low modes)"))
-    if cost["spectral_s"] <= cost["exact_s"]:
-        return "spectral", f"estimated {spectral} <= {exact}"
-    return "exact", f"estimated {exact} < {spectral}"
+    memory_ratio = cost["spectral_bytes"] / max(cost["exact_bytes"], 1)
+    if math.isfinite(cost["spectral_s"]) and cost["spectral_s"] < AUTO_SPECTRAL_MARGIN * cost["exact_s"]:
+        if cost["cached"] or memory_ratio <= AUTO_MEMORY_RATIO or cost["spectral_bytes"] <= AUTO_MEMORY_FLOOR:
+            return "spectral", f"estimated {spectral} < {exact}"
+        return "exact", (f"estimated {spectral} < {exact}, but the eigenfunctions need {memory_ratio:.0f}x the "
+                         "exact method's memory")
+    return "exact", f"estimated {exact} <= {spectral}"
 
 
 def heat_kernel_smooth(

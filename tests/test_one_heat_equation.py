@@ -147,7 +147,7 @@ def test_auto_is_continuous_across_its_threshold(icosphere, monkeypatch, lumped)
 
     def costs(*args, **kwargs):
         c = dict(real(*args, **kwargs))
-        c["spectral_s"], c["exact_s"] = float(c["n_modes"]), 40.0
+        c["spectral_s"], c["exact_s"] = float(c["n_modes"]), 40.0 / smoothing.AUTO_SPECTRAL_MARGIN
         return c
 
     monkeypatch.setattr(smoothing, "estimate_method_costs", costs)

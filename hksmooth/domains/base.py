@@ -397,14 +397,30 @@ class Domain:
             return 1.0, 1.0
         return 1.0 / (self.simplex_dim + 2), 1.0
 
-    #: seconds per point and Chebyshev step of the exact method's CSR operator (lumped mass),
-    #: one signal, measured on this project's 2-core machines; the consistent mass's inner
-    #: solves cost about ten times more
+    #: seconds per point and Chebyshev step of the exact method's CSR operator (lumped mass), one
+    #: signal: this per point plus :attr:`exact_step_seconds_nnz` per stored entry, measured on this
+    #: project's 2-core machines (``benchmarks/bench_auto.py``); the consistent mass's inner solves
+    #: cost about ten times more
     exact_step_seconds_csr = 8e-9
+    exact_step_seconds_nnz = 0.0
 
     def exact_step_seconds(self, lumped=None) -> float:
         """Estimated seconds per point and Chebyshev step of the exact method (one signal), for ``method='auto'``."""
-        return self.exact_step_seconds_csr * (1.0 if self.resolve_lumped(lumped) else 10.0)
+        per_point = self.exact_step_seconds_csr + self.exact_step_seconds_nnz * self._entries_per_row
+        return per_point * (1.0 if self.resolve_lumped(lumped) else 10.0)
+
+    @cached_property
+    def _entries_per_row(self) -> float:
+        return self.stiffness().nnz / max(self.n_points, 1)
+
+    def exact_memory_bytes(self, lumped=None, *, n_sigmas: int = 1) -> int:
+        """Estimated bytes of the exact method on one signal: the operator (8-byte values, 4-byte
+        indices) and the recurrence's vectors (three, one sum per sigma, the result); a consistent
+        mass adds its matrix and about three times that for its factor."""
+        entries = self.stiffness().nnz
+        vectors = (4 + 2 * int(n_sigmas)) * self.n_points * 8
+        extra = 0 if self.resolve_lumped(lumped) else 4 * self.mass(False).nnz * 12
+        return int(12 * entries + vectors + extra)
 
     def heat_operator(self, bc: str, *, lumped=None, dtype=np.float64, n_columns: int = 1, prefer: str = "auto"):
         """The operator the exact (Chebyshev) method applies, for ``bc`` and the mass choice.

@@ -46,6 +46,8 @@ __all__ = [
     "repair_mesh",
     "orient_faces",
     "oriented_faces",
+    "mesh_topology",
+    "MeshTopology",
 ]
 
 logger = logging.getLogger(__name__)
@@ -257,6 +259,30 @@ def _orient(vertices, faces):
 
 
 # ------------------------------------------------------------------ check
+@dataclass(frozen=True, eq=False)
+class MeshTopology:
+    """What :func:`check_mesh` learned of a valid mesh's connectivity, for the operators built on it.
+
+    Attributes
+    ----------
+    faces : ndarray of int, shape (m, 3)
+        The faces oriented consistently per piece (as given for a
+        non-orientable mesh).
+    orientable : bool
+    twins : ndarray of int, shape (3m,) or None
+        Halfedge twins of ``faces``: halfedge ``3 f + c`` is the side of face
+        ``f`` opposite its corner ``c``; -1 on the boundary (the convention of
+        :mod:`hksmooth.fem.intrinsic`).  None for a non-orientable mesh.
+    boundary : ndarray of bool, shape (n,)
+        Vertices on a boundary edge.
+    """
+
+    faces: np.ndarray
+    orientable: bool
+    twins: np.ndarray | None
+    boundary: np.ndarray
+
+
 def check_mesh(vertices, faces, *, what: str = "mesh") -> MeshReport:
     """Validate a triangle mesh before any work is done on it.
 
@@ -282,6 +308,16 @@ def check_mesh(vertices, faces, *, what: str = "mesh") -> MeshReport:
         vertex or have zero area, duplicate faces, non-manifold edges or
         vertices, unreferenced vertices.  The message gives the count, the
         first offending index and the fix.
+    """
+    return mesh_topology(vertices, faces, what=what)[0]
+
+
+def mesh_topology(vertices, faces, *, what: str = "mesh"):
+    """:func:`check_mesh` and what it learned: ``(MeshReport, MeshTopology)``.
+
+    The operators of a surface need the same edge table, orientation and
+    boundary that the checks compute; :meth:`hksmooth.Domain.from_mesh`
+    takes them from here instead of computing them again.
     """
     try:
         v, f = trifem.validate_triangles(vertices, faces, allow_degenerate=True)
@@ -372,7 +408,34 @@ def check_mesh(vertices, faces, *, what: str = "mesh") -> MeshReport:
     if report.n_components > 1:
         logger.info("%s: %d connected components; heat does not flow between them", what, report.n_components)
     logger.debug("%s: %s", what, report.describe())
-    return report
+    boundary = np.zeros(n, dtype=bool)
+    single = uniq[counts == 1]
+    boundary[single // n] = True
+    boundary[single % n] = True
+    oriented, twins = f, None
+    if orientable:
+        oriented = f.copy()
+        oriented[flip] = oriented[flip][:, ::-1]
+        twins = _twins_of_pairs(m, h1, h2, flip)
+    return report, MeshTopology(faces=oriented, orientable=bool(orientable), twins=twins, boundary=boundary)
+
+
+def _twins_of_pairs(m, h1, h2, flip):
+    """Halfedge twins, in the convention of :mod:`hksmooth.fem.intrinsic`, of the oriented faces.
+
+    ``h1, h2`` are the edge table's halfedges (``3 f + k`` from corner ``k`` to ``k + 1`` of the face as
+    given, opposite corner ``k + 2``); reversing a face takes its corner ``j`` to ``2 - j``.
+    """
+    twins = np.full(3 * m, -1, dtype=np.int64)
+    f1, k1 = np.divmod(h1, 3)
+    f2, k2 = np.divmod(h2, 3)
+    o1, o2 = (k1 + 2) % 3, (k2 + 2) % 3
+    o1 = np.where(flip[f1], 2 - o1, o1)
+    o2 = np.where(flip[f2], 2 - o2, o2)
+    t1, t2 = 3 * f1 + o1, 3 * f2 + o2
+    twins[t1] = t2
+    twins[t2] = t1
+    return twins
 
 
 def _duplicate_faces(f, n):

@@ -11,7 +11,7 @@ import scipy.sparse as sp
 from ..errors import DomainError, InputDataError
 from ..fem import belkin, trifem
 from .base import Domain, readonly
-from .meshcheck import check_mesh
+from .meshcheck import mesh_topology
 
 __all__ = ["SurfaceDomain", "LAPLACIANS", "DEFAULT_LAPLACIAN"]
 
@@ -56,9 +56,9 @@ class SurfaceDomain(Domain):
     tfce_extent_exponent = 1.0
 
     def __init__(self, vertices, faces, stiffness, point_masses, consistent_mass, laplacian, h=None, *,
-                 element_bound=None):
+                 element_bound=None, boundary=None):
         super().__init__(
-            boundary=trifem.boundary_vertices(len(vertices), faces),
+            boundary=trifem.boundary_vertices(len(vertices), faces) if boundary is None else boundary,
             point_masses=point_masses,
             dim=2,
             consistent_mass=consistent_mass,
@@ -120,7 +120,7 @@ class SurfaceDomain(Domain):
         if h is not None and laplacian != "belkin":
             raise DomainError(f"h is the diffusion time of laplacian='belkin'; it does not apply to {laplacian!r}")
         v, f = trifem.validate_triangles(vertices, faces, allow_degenerate=True)
-        check_mesh(v, f)
+        _, topology = mesh_topology(v, f)
         consistent = None
         bound = None
         if laplacian == "cotan":
@@ -128,12 +128,12 @@ class SurfaceDomain(Domain):
             lumped = trifem.lumped_mass(v, f)
             consistent = trifem.consistent_mass(v, f)
         elif laplacian == "robust":
-            C, lumped, bound = trifem.intrinsic_delaunay_operators(v, f, return_bound=True)
+            C, lumped, bound = trifem.intrinsic_delaunay_operators(v, f, return_bound=True, topology=topology)
         else:
             h = belkin.default_h(v, f) if h is None else h
             C, lumped = belkin.belkin_operators(v, f, h)
             h = float(h)
-        dom = cls(v, f, C, lumped, consistent, laplacian, h, element_bound=bound)
+        dom = cls(v, f, C, lumped, consistent, laplacian, h, element_bound=bound, boundary=topology.boundary)
         logger.info(
             "surface domain: %d vertices, %d faces, %d boundary vertices, %s operators, assembled in %.3f s",
             len(v), len(f), int(dom.boundary.sum()), laplacian, time.perf_counter() - t0,

@@ -349,6 +349,11 @@ class VoxelDomain(Domain):
         """The matrix-free stencil: about 3e-9 s per voxel and step (1 mm MNI152 brain, float64)."""
         return 3e-9
 
+    def exact_memory_bytes(self, lumped=None, *, n_sigmas: int = 1) -> int:
+        """The stencil's padded state vectors (three, one sum per sigma, the result, the layout's
+        degree and diagonal), about 1.3 slots per voxel; no matrix."""
+        return int((6 + 2 * int(n_sigmas)) * 1.3 * self.n_points * 8)
+
     def _stencil_correction(self, bc: str):
         """What the stencil of the mask must add to be this domain's operator, ``(n, n)`` in 1 / length^2, or None.
 

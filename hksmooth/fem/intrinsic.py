@@ -145,7 +145,7 @@ def _mollify(lengths, factor):
     return lengths + eps if eps > 0 else lengths
 
 
-def intrinsic_delaunay(vertices, faces, *, mollify_factor: float = 1e-5) -> IntrinsicTriangulation:
+def intrinsic_delaunay(vertices, faces, *, mollify_factor: float = 1e-5, twins=None) -> IntrinsicTriangulation:
     """Flip the edges of a mesh intrinsically until every edge is Delaunay.
 
     Parameters
@@ -155,6 +155,10 @@ def intrinsic_delaunay(vertices, faces, *, mollify_factor: float = 1e-5) -> Intr
         A manifold, consistently oriented mesh (:func:`hksmooth.orient_faces`).
     mollify_factor : float
         Intrinsic mollification, as a fraction of the mean edge length.
+    twins : ndarray of int, shape (3m,), optional
+        The halfedge twins of ``faces`` (-1 on the boundary), where known
+        (:class:`hksmooth.domains.meshcheck.MeshTopology`); found from the
+        faces otherwise.
 
     Returns
     -------
@@ -165,7 +169,7 @@ def intrinsic_delaunay(vertices, faces, *, mollify_factor: float = 1e-5) -> Intr
     n = len(V)
     lengths = np.linalg.norm(V[F[:, [2, 0, 1]]] - V[F[:, [1, 2, 0]]], axis=2)  # side opposite corner c
     lengths = _mollify(lengths, mollify_factor)
-    twin = _twins(F, n)
+    twin = _twins(F, n) if twins is None else np.array(twins, dtype=np.int64)
     sheets = 1
     if np.any(twin < 0):
         F, lengths, twin = _tufted(F, lengths, twin)

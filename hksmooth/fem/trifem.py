@@ -220,7 +220,8 @@ def edge_adjacency(n_vertices, faces):
     return sp.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(n_vertices, n_vertices)).tocsr()
 
 
-def intrinsic_delaunay_operators(vertices, faces, *, mollify_factor=1e-5, return_bound: bool = False):
+def intrinsic_delaunay_operators(vertices, faces, *, mollify_factor=1e-5, return_bound: bool = False,
+                                 topology=None):
     """Stiffness and lumped mass of the intrinsic Delaunay triangulation.
 
     The surface is re-triangulated intrinsically (edge flips along the
@@ -244,6 +245,9 @@ def intrinsic_delaunay_operators(vertices, faces, *, mollify_factor=1e-5, return
     return_bound : bool
         Also return ``max_e lambda_max(C_e, D_e)`` over the intrinsic
         triangles (``inf`` from ``robust-laplacian``, which does not give them).
+    topology : hksmooth.domains.meshcheck.MeshTopology, optional
+        The orientation and halfedge twins of the mesh, where
+        :func:`~hksmooth.domains.meshcheck.mesh_topology` computed them.
 
     Returns
     -------
@@ -258,10 +262,14 @@ def intrinsic_delaunay_operators(vertices, faces, *, mollify_factor=1e-5, return
     from .intrinsic import intrinsic_delaunay, intrinsic_operators
 
     v = np.ascontiguousarray(vertices, dtype=np.float64)
-    oriented = oriented_faces(v, faces)
+    if topology is not None:
+        oriented, twins = (topology.faces, topology.twins) if topology.orientable else (None, None)
+    else:
+        oriented, twins = oriented_faces(v, faces), None
     if oriented is not None:
         try:
-            C, masses, bound = intrinsic_operators(intrinsic_delaunay(v, oriented, mollify_factor=mollify_factor))
+            tri = intrinsic_delaunay(v, oriented, mollify_factor=mollify_factor, twins=twins)
+            C, masses, bound = intrinsic_operators(tri)
             return (C, masses, bound) if return_bound else (C, masses)
         except DomainError as exc:  # pragma: no cover - a fold the flips cannot resolve
             logger.info("intrinsic Delaunay flips failed (%s): using robust-laplacian", exc)

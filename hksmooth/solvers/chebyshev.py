@@ -29,6 +29,7 @@ The operators that apply one step of the recurrence are in
 from __future__ import annotations
 
 import logging
+import math
 
 import numpy as np
 from scipy.special import ive
@@ -45,8 +46,19 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-#: above this Chebyshev degree the low-mode (spectral) path is used instead
-MAX_DEGREE = 2000
+#: the largest Chebyshev degree ever used (the coefficient arrays); the exact method chooses between
+#: the Chebyshev and the low-mode path by estimated cost below it (:func:`hksmooth.solvers.exact.exact_path`)
+MAX_DEGREE = 100_000
+
+
+def degree_terms(sigma, lambda_max: float, cap: int = MAX_DEGREE) -> int:
+    """Coefficients enough for any tolerance down to rounding: ``e^-a I_k(a)`` decays like
+    ``exp(-k^2 / (2a))`` for ``a = sigma lambda_max / 2``, below ``1e-16`` from ``k = 8.6 sqrt(a)``;
+    with a margin, ``13 sqrt(a) + 100``, at most ``cap``."""
+    a = 0.5 * float(np.max(sigma)) * float(lambda_max)
+    if not np.isfinite(a):
+        return int(cap)
+    return int(min(cap, math.ceil(13.0 * math.sqrt(max(a, 0.0))) + 100))
 #: at most this many scalars per state vector; more columns are done in batches
 _BATCH_SCALARS = 1 << 25
 

@@ -358,6 +358,10 @@ def eigen_solve_is_dense(n_free: int, k: int) -> bool:
     return n_free <= DENSE_MAX_POINTS or min(n_free, k + max(4, k // 10)) >= n_free - 1
 
 
+#: an eigen-solve estimated longer than this is announced with a warning before it starts
+LONG_SOLVE_SECONDS = 180.0
+
+
 def _duration(seconds: float) -> str:
     if seconds < 90:
         return f"{max(seconds, 0.1):.2g} s"
@@ -668,6 +672,11 @@ def compute_eigenbasis(
         "computing %d eigenpairs of %d unknowns (bc=%s, %s mass): about %s and %.2g GB...", k, n_free, bc,
         "lumped" if ops.lumped else "consistent", _duration(seconds), nbytes / 1e9, extra={"progress": True},
     )
+    if seconds > LONG_SOLVE_SECONDS:
+        logger.warning(
+            "the eigen-solve for %d modes of %d unknowns is estimated at %s; the exact method (method='exact', "
+            "--method exact) smooths without eigenvectors", k, n_free, _duration(seconds),
+        )
     normC = float(abs(C).sum(axis=0).max())
     normA = float(abs(A).sum(axis=0).max())
     scale = domain.stiffness_scale

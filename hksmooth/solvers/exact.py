@@ -8,10 +8,13 @@ error bound (coefficient tail, rounding and inner solves) is below ``tol``.
 The mass is the domain's default unless chosen, the same as the spectral
 method's: both smooth the same discrete heat equation ``A du/dt = -C u``.
 
-When the degree would exceed ``max_degree`` (very large ``sigma``), the few
-slow modes that survive are computed instead and the data are smoothed
-spectrally with them (``method='exact-lowmodes'``), with truncation weight
-``exp(-sigma lambda_k) < tol``.
+For very large ``sigma`` the Chebyshev degree grows like ``sqrt(sigma
+lambda_max)`` while only a few slow modes survive: where computing those
+modes is estimated to cost less than the Chebyshev steps (:func:`exact_path`;
+only above :data:`LOWMODE_MIN_DEGREE`), or the degree would exceed a
+``max_degree`` given by the caller, they are computed instead and the data
+are smoothed spectrally with them (``method='exact-lowmodes'``), with
+truncation weight ``exp(-sigma lambda_k) < tol``.
 """
 
 from __future__ import annotations
@@ -25,15 +28,46 @@ import numpy as np
 from ..domains import Domain
 from ..errors import InputDataError
 from ..validation import check_bc, check_dtype, check_lumped, check_positive_int, check_sigmas, check_tol, check_values
-from .chebyshev import MAX_DEGREE, chebyshev_apply, chebyshev_degree, chebyshev_plan, rounding_bounds
+from .chebyshev import (
+    MAX_DEGREE,
+    chebyshev_apply,
+    chebyshev_degree,
+    chebyshev_plan,
+    degree_terms,
+    rounding_bounds,
+)
 from .operators import STENCIL_MAX_COLUMNS
 
-__all__ = ["ExactInfo", "ExactHeatSmoother", "heat_apply", "MAX_DEGREE"]
+__all__ = ["ExactInfo", "ExactHeatSmoother", "heat_apply", "exact_path", "MAX_DEGREE", "LOWMODE_MIN_DEGREE"]
 
 logger = logging.getLogger(__name__)
 
 #: share of ``tol`` given to the inner mass solves of a consistent-mass run
 INNER_SHARE = 0.1
+#: up to this Chebyshev degree the exact method never considers the low modes (a few seconds of steps
+#: even on a million points, less than any eigen-solve of that size)
+LOWMODE_MIN_DEGREE = 2000
+
+
+def exact_path(domain, degree: int, sigma: float, tol: float, *, lumped=None):
+    """``(path, seconds)``: how the exact method smooths at ``sigma``, and its estimated cost.
+
+    ``'chebyshev'`` (``degree`` steps of the domain's operator,
+    :meth:`hksmooth.Domain.exact_step_seconds` each) or ``'lowmodes'`` (an
+    eigen-solve for the modes above the truncation weight ``tol``,
+    :func:`hksmooth.solvers.eigen.estimate_eigen_cost`), whichever is
+    estimated cheaper; always Chebyshev up to :data:`LOWMODE_MIN_DEGREE`.
+    ``degree < 0`` (beyond :data:`MAX_DEGREE`) leaves only the low modes.
+    """
+    from .eigen import eigen_solve_is_dense, estimate_eigen_cost, estimate_n_modes
+
+    n = domain.n_points
+    cheb = float("inf") if degree < 0 else degree * n * domain.exact_step_seconds(lumped)
+    if 0 <= degree <= LOWMODE_MIN_DEGREE:
+        return "chebyshev", cheb
+    k = estimate_n_modes(domain, sigma, tol)
+    low = estimate_eigen_cost(n, k, dense=eigen_solve_is_dense(n, k), dim=domain.dim)[0] + 4e-9 * n * k
+    return ("lowmodes", low) if low < cheb else ("chebyshev", cheb)
 OPERATORS = ("auto", "stencil", "csr")
 
 
@@ -174,16 +208,18 @@ class ExactHeatSmoother:
         op, _ = self._get(1)
         return float(op.lambda_max)
 
-    def degree(self, sigma, tol: float = 1e-8, *, max_degree: int = MAX_DEGREE):
+    def degree(self, sigma, tol: float = 1e-8, *, max_degree: int | None = None):
         """Chebyshev degrees and error bounds for ``sigma`` (see :func:`chebyshev_degree`)."""
         sigmas, _ = check_sigmas(sigma)
         op, _ = self._get(1)
+        if max_degree is None:
+            max_degree = degree_terms(sigmas, op.lambda_max)
         return chebyshev_degree(
             sigmas, op.lambda_max, check_tol(tol), dtype=self.dtype,
             terms_per_row=op.terms, rho=op.rho, max_degree=max_degree, local_error=op.local_error,
         )
 
-    def apply(self, values, sigma, *, tol: float = 1e-8, max_degree: int = MAX_DEGREE):
+    def apply(self, values, sigma, *, tol: float = 1e-8, max_degree: int | None = None):
         """Smooth values: ``expm(-sigma A^-1 C) f`` to relative accuracy ``tol``.
 
         Parameters
@@ -194,8 +230,9 @@ class ExactHeatSmoother:
             Bandwidth(s), diffusion time in length^2, positive.
         tol : float
             Bound on the relative error in the mass norm, ``||.||_A / ||f||_A``.
-        max_degree : int
-            Above this Chebyshev degree, use the low modes instead.
+        max_degree : int, optional
+            Above this Chebyshev degree, use the low modes instead.  Default:
+            the cheaper of the two by estimated cost (:func:`exact_path`).
 
         Returns
         -------
@@ -207,7 +244,8 @@ class ExactHeatSmoother:
         t0 = time.perf_counter()
         sigmas, scalar = check_sigmas(sigma)
         tol = check_tol(tol)
-        max_degree = check_positive_int(max_degree, "max_degree")
+        if max_degree is not None:
+            max_degree = check_positive_int(max_degree, "max_degree")
         f = check_values(values, self.domain.n_points, self.dtype, min_columns=1)
         return self._apply(f, sigmas, scalar, tol, max_degree, t0)
 
@@ -221,10 +259,15 @@ class ExactHeatSmoother:
         out = np.empty((n, m, s), dtype=self.dtype)
         inner = hasattr(op, "set_inner_tolerance")
         cheb_tol = tol * (1.0 - INNER_SHARE) if inner else tol
+        by_cost = max_degree is None
         degrees, bounds, c_all, tails_all = chebyshev_plan(
             sigmas, op.lambda_max, cheb_tol, dtype=self.dtype, terms_per_row=op.terms, rho=op.rho,
-            max_degree=max_degree,
+            max_degree=degree_terms(sigmas, op.lambda_max) if by_cost else max_degree,
         )
+        if by_cost:
+            for i in np.flatnonzero(degrees > LOWMODE_MIN_DEGREE):
+                if exact_path(self.domain, int(degrees[i]), float(sigmas[i]), tol, lumped=self.lumped)[0] == "lowmodes":
+                    degrees[i] = -1
         cheb = degrees >= 0
         paths = tuple("chebyshev" if c else "lowmodes" for c in cheb)
         errors = np.array(bounds, dtype=float)
@@ -290,7 +333,7 @@ class ExactHeatSmoother:
 
 
 def heat_apply(domain, values, sigma, *, bc: str = "neumann", lumped=None, tol: float = 1e-8, dtype=np.float64,
-               operator: str = "auto", max_degree: int = MAX_DEGREE):
+               operator: str = "auto", max_degree: int | None = None):
     """Exact heat-kernel smoothing ``expm(-sigma A^-1 C) f`` without eigenvectors.
 
     Parameters
@@ -312,8 +355,9 @@ def heat_apply(domain, values, sigma, *, bc: str = "neumann", lumped=None, tol: 
         Arithmetic and result type.
     operator : {'auto', 'stencil', 'csr'}
         Implementation of the operator (see :class:`ExactHeatSmoother`).
-    max_degree : int
-        Chebyshev degree above which the low-mode path runs.
+    max_degree : int, optional
+        Chebyshev degree above which the low-mode path runs (default: by
+        estimated cost, :func:`exact_path`).
 
     Returns
     -------
@@ -329,7 +373,8 @@ def heat_apply(domain, values, sigma, *, bc: str = "neumann", lumped=None, tol: 
         raise InputDataError(f"domain must be a hksmooth.Domain, got {type(domain).__name__}")
     # validate everything before any assembly
     tol = check_tol(tol)
-    max_degree = check_positive_int(max_degree, "max_degree")
+    if max_degree is not None:
+        max_degree = check_positive_int(max_degree, "max_degree")
     dt = check_dtype(dtype)
     sigmas, scalar = check_sigmas(sigma)
     f = check_values(values, domain.n_points, dt, min_columns=1)
