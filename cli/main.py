@@ -160,7 +160,7 @@ def add_method_arguments(p):
         choices=("consistent", "lumped"),
         help="mass matrix of every method (default: the operator pair's: lumped for the default surface "
         "operators (intrinsic Delaunay, whose only mass it is) and voxel graphs, consistent for "
-        "--laplacian cotan and tets)",
+        "--laplacian cotan on surfaces, --laplacian fem on tets)",
     )
 
 
@@ -332,6 +332,13 @@ def _smooth_parser() -> argparse.ArgumentParser:
         help="target tet edge length in the image's units (--domain tet; default 1.5 voxel sizes)",
     )
     p.add_argument(
+        "--laplacian",
+        choices=("monotone", "fem"),
+        help="operators of the tet mesh (--domain tet): monotone, non-negative edge weights matched to the "
+        "FEM stiffness's moments with the lumped mass (positivity and the maximum principle hold); fem, the "
+        "P1 cotan stiffness with the consistent mass (does not keep the maximum principle) (default monotone)",
+    )
+    p.add_argument(
         "--save-mesh",
         metavar="MESH.vtu",
         help="also write the tet mesh with the smoothed values as point data (.vtu or .vtk; --domain tet)",
@@ -470,6 +477,8 @@ def _stacked(img, results, sigmas, fwhms):
         "bc": rep.bc,
         "method": rep.method,
         "mass": rep.mass,
+        "operator": rep.operator,
+        "monotone": rep.monotone,
         "error_estimate": [float(r.hksmooth_report.error_estimate) for r in results],
         "n_labels": rep.n_labels,
         "n_nonfinite_excluded": int(rep.n_nonfinite_excluded),
@@ -522,6 +531,7 @@ def _run_smooth(args) -> int:
     out = outs[0]
     if args.domain != "tet":
         for flag, given in (("--edge-length", args.edge_length is not None), ("--save-mesh", bool(args.save_mesh)),
+                            ("--laplacian", args.laplacian is not None),
                             ("--cache-dir", bool(args.cache_dir) and not args.cache_basis),
                             ("--no-cache", args.no_cache)):
             if given:
@@ -545,7 +555,8 @@ def _run_smooth(args) -> int:
     if args.to_fwhm is not None and (args.method == "spectral" or args.n_eigs is not None):
         raise UsageError("hksmooth: --to-fwhm smooths by exact steps; drop --method spectral / --n-eigs")
     if args.domain == "tet":
-        tet_options.update(domain="tet", edge_length=args.edge_length, mesh_cache=not args.no_cache)
+        tet_options.update(domain="tet", edge_length=args.edge_length, mesh_cache=not args.no_cache,
+                           laplacian=args.laplacian)
     options = smoothing_options(args)
     if name is not None:
         options.update(sigma=None, fwhm=None)
@@ -591,7 +602,7 @@ def _run_smooth(args) -> int:
                 dom.tets,
                 point_data={name: vals[:, j] for j, name in enumerate(names)},
                 meta={"sigma": report.sigma, "bc": report.bc, "method": report.method, "mass": report.mass,
-                      "source": str(image)},
+                      "operator": report.operator, "monotone": report.monotone, "source": str(image)},
                 force=args.force,
             )
         if args.stack:

@@ -75,6 +75,10 @@ class SmoothingReport:
     n_labels: int | None = None
     #: voxels of the mask (or labels) left out of the domain by ``nan='exclude'``
     n_nonfinite_excluded: int = 0
+    #: the operator pair (``'voxel6+lumped'``, ``'monotone+lumped'``, ...; :meth:`hksmooth.Domain.operator_name`)
+    operator: str = ""
+    #: whether that pair is monotone, read off its matrices (:meth:`hksmooth.Domain.is_monotone`)
+    monotone: bool | None = None
     #: the domain smoothed in (its pieces are counted when first asked for)
     smoothed_domain: object = field(default=None, repr=False, compare=False)
 
@@ -102,6 +106,8 @@ class SmoothingReport:
         text += f" bc={self.bc} method={self.method} mass={self.mass}"
         if self.domain != "voxel":
             text += f" domain={self.domain}"
+        if self.monotone is not None:
+            text += f" mono={int(self.monotone)}"
         return text[:79]
 
 
@@ -281,6 +287,7 @@ def smooth_image(
     progress=None,
     labels=None,
     nan: str = "error",
+    laplacian=None,
 ):
     """Heat-kernel smoothing of a NIfTI image inside a domain.
 
@@ -357,6 +364,11 @@ def smooth_image(
     edge_length : float, optional
         Target tet edge length in the affine's units (``domain='tet'``;
         default 1.5 voxel sizes).
+    laplacian : {'monotone', 'fem'}, optional
+        Operators of the tet mesh (``domain='tet'``): ``'monotone'``
+        (default; the moment-matched non-negative weights with the lumped
+        mass) or ``'fem'`` (the P1 FEM pair, which does not keep the maximum
+        principle); see :meth:`hksmooth.Domain.from_tets`.
     mesh_cache : bool
         Read and write meshes in the on-disk cache (``domain='tet'``).
     basis_cache : bool
@@ -445,7 +457,7 @@ def smooth_image(
         m, affine=img.affine, sigma=sigma, fwhm_xyz=fwhm_xyz, bc=bc, n_eigs=n_eigs, tol=tol,
         connectivity=connectivity, memory_budget=memory_budget, method=method, lumped=lumped, dtype=dtype,
         domain=domain, edge_length=edge_length, mesh_cache=mesh_cache, basis_cache=basis_cache, cache_dir=cache_dir,
-        source=source, labels=lab,
+        source=source, labels=lab, laplacian=laplacian,
     )
     if first is not None:
         return smoother._smooth_to_fwhm(img, data, data4, target, first[1], progress, n_excluded=n_excluded)
@@ -505,7 +517,7 @@ class ImageSmoother:
         Voxel-to-world transform of an array mask (default: that of the mask
         image; the identity for an array).
     sigma, fwhm, fwhm_xyz, mask_threshold, bc, n_eigs, tol, connectivity, memory_budget, method, lumped, dtype,
-    domain, edge_length, mesh_cache, basis_cache, cache_dir
+    domain, edge_length, laplacian, mesh_cache, basis_cache, cache_dir
         As in :func:`smooth_image`; with several bandwidths :meth:`smooth`
         returns a list of images.
     source : str
@@ -529,7 +541,8 @@ class ImageSmoother:
     def __init__(self, mask, *, affine=None, sigma=None, fwhm=None, mask_threshold=None, bc: str = "neumann",
                  n_eigs=None, tol: float = 1e-6, connectivity: int = 6, memory_budget=None, method: str = "auto",
                  lumped=None, dtype=np.float64, domain: str = "voxel", edge_length=None, mesh_cache: bool = True,
-                 basis_cache: bool = False, cache_dir=None, source: str = "the mask", fwhm_xyz=None, labels=None):
+                 basis_cache: bool = False, cache_dir=None, source: str = "the mask", fwhm_xyz=None, labels=None,
+                 laplacian=None):
         import nibabel as nib
 
         if fwhm_xyz is None:
@@ -568,6 +581,8 @@ class ImageSmoother:
         self.tol = tol
         self.domain_kind = domain
         timings = {}
+        if laplacian is not None and domain != "tet":
+            raise InputDataError(f"laplacian={laplacian!r} chooses the operators of a tet mesh; it needs domain='tet'")
         if domain == "tet" and self.mask.ndim != 3:
             raise InputDataError(
                 f"domain='tet' needs a 3D image, this one is 2D {tuple(self.mask.shape)}; use domain='voxel'"
@@ -576,7 +591,8 @@ class ImageSmoother:
         try:
             if domain == "tet":
                 dom = Domain.from_mask_tetra(
-                    self.mask, affine=affine, edge_length=edge_length, cache=mesh_cache, cache_dir=cache_dir
+                    self.mask, affine=affine, edge_length=edge_length, cache=mesh_cache, cache_dir=cache_dir,
+                    **({} if laplacian is None else {"laplacian": laplacian}),
                 )
             else:
                 dom = Domain.from_mask(self.mask, affine=affine, connectivity=connectivity, conductivity=conductivity,
@@ -725,6 +741,8 @@ class ImageSmoother:
                 domain=self.domain_kind,
                 n_points=dom.n_points,
                 lumped=smoother.lumped,
+                operator=dom.operator_name(smoother.lumped),
+                monotone=dom.is_monotone(smoother.bc, lumped=smoother.lumped),
                 reason=self.reason,
                 tol=self.tol,
                 n_labels=self.n_labels,
@@ -805,6 +823,8 @@ class ImageSmoother:
             sigma=total, bc=self.smoother.bc, method="exact", n_voxels=int(m.sum()), smoothed_domain=dom,
             n_volumes=n_vol, n_eigs=None, degree=degree, error_estimate=err, timings=timings,
             domain=self.domain_kind, n_points=dom.n_points, lumped=self.smoother.lumped,
+            operator=dom.operator_name(self.smoother.lumped),
+            monotone=dom.is_monotone(self.smoother.bc, lumped=self.smoother.lumped),
             reason=f"to_fwhm {target:g}: {steps} exact step(s) of one operator", tol=self.tol,
             to_fwhm=target, to_fwhm_steps=steps, fwhm_estimate=current, n_nonfinite_excluded=int(n_excluded),
         )

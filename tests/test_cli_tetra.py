@@ -81,9 +81,10 @@ def test_tet_domain_writes_nifti_and_mesh(volume, tmp_path, capsys, default_cach
     smoothed = np.asarray(mesh.point_data["smoothed"])
     assert smoothed.shape == (mesh.n_points,) and np.all(np.isfinite(smoothed))
     assert str(mesh.field_data["sigma"][0]) == "2"
-    assert str(mesh.field_data["mass"][0]) == "consistent"
+    assert str(mesh.field_data["mass"][0]) == "lumped"
+    assert str(mesh.field_data["operator"][0]) == "monotone+lumped" and str(mesh.field_data["monotone"][0]) == "True"
     # the smoothed vertex values are expm(-sigma A^-1 C) of the interpolated data on this
-    # very mesh (dense reference, consistent mass): a wrong sigma (x 1.25) or no smoothing fails
+    # very mesh (dense reference, the default monotone pair): a wrong sigma (x 1.25) or no smoothing fails
     dom = hksmooth.Domain.from_tets(np.asarray(mesh.points), np.asarray(mesh.cells_dict[pv.CellType.TETRA]))
     affine = nib.load(str(path)).affine
     cached = hksmooth.Domain.from_mask_tetra(m, affine=affine, cache_dir=cache)

@@ -18,7 +18,7 @@ import scipy.sparse as sp
 import hksmooth as hk
 from hksmooth.domains.base import is_monotone_pair
 from hksmooth.fem import trifem
-from hksmooth.fem.intrinsic import intrinsic_delaunay, intrinsic_operators
+from hksmooth.fem.intrinsic import intrinsic_delaunay, intrinsic_delaunay_operators, intrinsic_operators
 
 
 def _obtuse_ellipsoid(icosphere, nsub=3, seed=0):
@@ -100,7 +100,8 @@ def test_a_non_orientable_mesh_uses_robust_laplacian():
         f += [[a, c, b], [b, c, d]]
     f = np.array(f)
     assert hk.domains.meshcheck.oriented_faces(v, f) is None
-    C, m = trifem.intrinsic_delaunay_operators(v, f)
+    C, m, bound = intrinsic_delaunay_operators(v, f)
+    assert bound == np.inf
     ref_C, ref_m = _reference(v, f)
     assert abs(C - ref_C).max() <= 1e-12 * abs(ref_C).max()
     np.testing.assert_allclose(m, ref_m, rtol=1e-12)

@@ -60,6 +60,7 @@ def domains(icosphere):
         "closed surface, FEM pair": hk.Domain.from_mesh(*icosphere(1.0, 2), laplacian="cotan"),
         "open surface, FEM pair": hk.Domain.from_mesh(*open_hemisphere(icosphere), laplacian="cotan"),
         "tet mesh": hk.Domain.from_tets(v, t),
+        "tet mesh, FEM pair": hk.Domain.from_tets(v, t, laplacian="fem"),
         "voxel mask": hk.Domain.from_mask(mask, spacing=(1.0, 0.8, 1.2)),
         "voxel mask, 26-connected": hk.Domain.from_mask(blob, connectivity=26),
     }
@@ -68,7 +69,7 @@ def domains(icosphere):
 CASES = [
     (name, bc, lumped)
     for name in ("closed surface", "open surface", "closed surface, FEM pair", "open surface, FEM pair", "tet mesh",
-                 "voxel mask", "voxel mask, 26-connected")
+                 "tet mesh, FEM pair", "voxel mask", "voxel mask, 26-connected")
     for bc in ("neumann", "dirichlet")
     for lumped in (False, True)
     if not (name.startswith("closed surface") and bc == "dirichlet")  # no boundary: see test_exact.py
@@ -108,11 +109,11 @@ def test_the_methods_differ_when_the_masses_differ(domains):
 
 @pytest.mark.parametrize("name, default_lumped", [
     ("closed surface", True), ("open surface", True), ("closed surface, FEM pair", False),
-    ("open surface, FEM pair", False), ("tet mesh", False), ("voxel mask", True),
+    ("open surface, FEM pair", False), ("tet mesh", True), ("tet mesh, FEM pair", False), ("voxel mask", True),
 ])
 def test_mass_defaults(domains, name, default_lumped):
-    """The default surfaces (intrinsic Delaunay) and voxel graphs have only the lumped mass; the FEM pairs
-    (cotan surfaces, tets) default to the consistent P1 mass; every method agrees."""
+    """The default surfaces (intrinsic Delaunay), tets (moment-matched) and voxel graphs have only the lumped
+    mass; the FEM pairs (cotan surfaces, FEM tets) default to the consistent P1 mass; every method agrees."""
     dom = domains[name]
     assert dom.resolve_lumped(None) is default_lumped
     f = np.random.default_rng(3).standard_normal(dom.n_points)

@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 import scipy.linalg as la
 from scipy.spatial import Delaunay
 
@@ -80,13 +81,22 @@ def balls():
     out = {}
     for R in BALL_RADII:
         mask, affine = ball_mask(R)
-        out[R] = (hk.Domain.from_mask_tetra(mask, affine=affine, cache=False, num_threads=1), mask, affine)
+        # the FEM pair: most tests here are of the P1 FEM; the default pair is built from the same meshes
+        out[R] = (hk.Domain.from_mask_tetra(mask, affine=affine, cache=False, num_threads=1, laplacian="fem"), mask,
+                  affine)
     return out
 
 
 @pytest.fixture(scope="module")
 def small_ball(balls):
     return balls[BALL_RADII[1]][0]
+
+
+@pytest.fixture(scope="module")
+def monotone_balls(balls):
+    """The default operators (moment-matched monotone stiffness, lumped mass) on the same meshes."""
+    return {R: hk.Domain.from_tets(dom.points, dom.tets, transfer=dom.transfer, quality=dom.quality)
+            for R, (dom, _, _) in balls.items()}
 
 
 # --------------------------------------------------------------- tet FEM
@@ -154,7 +164,7 @@ def test_unit_cube_spectrum_converges_at_rate_two_from_above(bc):
     sizes = (4, 6, 8, 12)
     errors, lumped_first = [], []
     for n in sizes:
-        dom = hk.Domain.from_tets(*tetmesh.box_tets((n, n, n)))
+        dom = hk.Domain.from_tets(*tetmesh.box_tets((n, n, n)), laplacian="fem")
         if bc == "dirichlet":
             assert len(dom.operators(bc).free) == (n - 1) ** 3  # boundary vertices eliminated
         lam = hk.compute_eigenbasis(dom, k, bc=bc).eigenvalues[:k]
@@ -302,7 +312,7 @@ def test_theorems_on_a_tet_domain(small_ball):
 
 def test_maximum_principle_holds_only_with_non_negative_weights_and_lumped_mass(small_ball):
     rng = np.random.default_rng(2)
-    kuhn = hk.Domain.from_tets(*tetmesh.box_tets((5, 5, 5)))
+    kuhn = hk.Domain.from_tets(*tetmesh.box_tets((5, 5, 5)), laplacian="fem")
     assert kuhn.quality.n_negative_weights == 0
     for sigma in (1e-4, 1e-2, 0.3):
         K = dense_kernel(kuhn, sigma, lumped=True)
@@ -322,6 +332,50 @@ def test_maximum_principle_holds_only_with_non_negative_weights_and_lumped_mass(
     delta = np.zeros(dom.n_points)
     delta[j] = 1.0
     assert (K @ delta).min() < 0  # smoothing a non-negative signal gives a negative value
+
+
+def test_default_pair_is_monotone_and_as_accurate_as_fem_on_the_ball(balls, monotone_balls):
+    """The default tet operators keep the maximum principle and the Dirichlet spectrum of the ball.
+
+    Measured on these meshes (two meshings each): the error of each of the first nine eigenvalues is
+    0.40-1.40x the FEM pair's (lambda_1: 4.9-6.3 %, 3.9-4.1 %, 0.65-0.77 % against the FEM's 11.4-11.8 %,
+    2.8-2.9 %, 1.6-1.7 % at radius 4, 6, 9 voxels); dropping the wrong-signed FEM weights instead is
+    4x the FEM's lambda_1 error at radius 9.
+    """
+    mean_errors = []
+    for R in BALL_RADII:
+        fem, mono = balls[R][0], monotone_balls[R]
+        assert mono.operator_name() == "monotone+lumped" and mono.is_monotone()
+        assert fem.operator_name() == "fem+consistent" and not fem.is_monotone()
+        C = mono.stiffness()
+        assert (C - sp.diags(C.diagonal())).max() <= 0.0
+        np.testing.assert_allclose(np.asarray(C.sum(axis=1)).ravel(), 0.0, atol=1e-12 * abs(C).max())
+        assert mono.n_components == 1
+        err_fem = np.abs(hk.compute_eigenbasis(fem, 9, bc="dirichlet").eigenvalues[:9] / BALL_DIRICHLET - 1)
+        err = np.abs(hk.compute_eigenbasis(mono, 9, bc="dirichlet").eigenvalues[:9] / BALL_DIRICHLET - 1)
+        assert np.all(err <= 2.0 * err_fem), (R, err / err_fem)
+        mean_errors.append(err.mean())
+        # Neumann: one zero mode, then the l = 1 cluster at j'_1 = 2.0816^2; measured mean errors of the
+        # cluster 2.3-2.6 %, 1.1-1.2 %, 0.3-0.6 % (FEM: 8.6 %, 1.0 %, 0.7 %) at radius 4, 6, 9
+        lam = hk.compute_eigenbasis(mono, 4, bc="neumann").eigenvalues
+        assert abs(lam[0]) < 1e-8 * lam[1]
+        lam_fem = hk.compute_eigenbasis(fem, 4, bc="neumann").eigenvalues
+        exact = 2.0815759778**2
+        err_neu, err_neu_fem = abs(lam[1:4].mean() / exact - 1), abs(lam_fem[1:4].mean() / exact - 1)
+        assert err_neu <= max(2.0 * err_neu_fem, 0.015), (R, err_neu, err_neu_fem)
+    assert mean_errors[0] > mean_errors[1] > mean_errors[2], mean_errors  # converges
+
+
+def test_the_default_pair_keeps_the_maximum_principle_where_fem_does_not(small_ball, monotone_balls):
+    mono = monotone_balls[BALL_RADII[1]]
+    for sigma in (1e-4, 1e-3, 1e-2, 0.3):
+        K = dense_kernel(mono, sigma, lumped=None)
+        assert K.min() >= -1e-12 * K.max()
+        np.testing.assert_allclose(K.sum(axis=1), 1.0, rtol=1e-10)  # unit row sums (Neumann)
+        f = np.random.default_rng(3).uniform(-1, 2, mono.n_points)
+        u = hk.heat_kernel_smooth(f, mono, sigma, method="exact", tol=1e-12)
+        assert u.min() >= f.min() - 1e-10 and u.max() <= f.max() + 1e-10
+    assert dense_kernel(small_ball, 1e-3, lumped=False).min() < -1e-3  # the FEM pair on the same mesh
 
 
 def test_exact_and_spectral_agree_on_a_tet_domain(small_ball):
@@ -532,20 +586,20 @@ def test_smooth_image_with_a_tet_domain(tmp_path, balls):
     assert report.domain == "tet" and report.n_voxels == int(mask.sum())
     assert report.n_points == out.hksmooth_domain.n_points
     assert out.hksmooth_vertex_values.shape == (report.n_points, 1)
-    # the vertex values are the dense heat kernel of this mesh (consistent mass, the default)
+    # the vertex values are the dense heat kernel of this mesh (the default monotone pair, lumped mass)
     # applied to the interpolated data: a sigma off by 25% or no smoothing fails
     dom = out.hksmooth_domain
     g = dom.from_volume(np.nan_to_num(data).astype(float))
-    M = dom.mass(False).toarray()
+    M = dom.mass().toarray()
     u = out.hksmooth_vertex_values[:, 0]
 
     def rel(ref):
         d = u - ref
         return np.sqrt(d @ M @ d) / np.sqrt(g @ M @ g)
 
-    assert report.lumped is False
-    assert rel(dense_kernel(dom, 0.01, lumped=False) @ g) < 1e-6
-    assert rel(dense_kernel(dom, 0.0125, lumped=False) @ g) > 1e-4 and rel(g) > 1e-3
+    assert report.lumped is True and report.operator == "monotone+lumped" and report.monotone
+    assert rel(dense_kernel(dom, 0.01, lumped=None) @ g) < 1e-6
+    assert rel(dense_kernel(dom, 0.0125, lumped=None) @ g) > 1e-4 and rel(g) > 1e-3
     assert "domain=tet" in out.header["descrip"].tobytes().decode()
     with pytest.raises(InputDataError, match="3D"):
         hk.smooth_image(nib.Nifti1Image(np.ones((6, 6), np.float32), np.eye(4)), sigma=1.0, domain="tet")

@@ -109,7 +109,10 @@ class HeatGeodesicSolver:
             C_heat, M_heat = domain.operators("neumann").stiffness, np.asarray(domain.point_masses)
         elif use == "robust":
             try:
-                C_heat, M_heat = trifem.intrinsic_delaunay_operators(v, f)
+                from ..domains.meshcheck import oriented_faces
+                from ..fem.intrinsic import intrinsic_delaunay_operators
+
+                C_heat, M_heat, _ = intrinsic_delaunay_operators(v, f, oriented=oriented_faces(v, f))
             except ImportError:
                 if heat_operator == "robust":
                     raise

@@ -10,6 +10,7 @@ import scipy.sparse as sp
 
 from ..errors import DomainError, InputDataError
 from ..fem import belkin, trifem
+from ..fem.intrinsic import intrinsic_delaunay_operators
 from .base import Domain, readonly
 from .meshcheck import mesh_topology
 
@@ -128,7 +129,8 @@ class SurfaceDomain(Domain):
             lumped = trifem.lumped_mass(v, f)
             consistent = trifem.consistent_mass(v, f)
         elif laplacian == "robust":
-            C, lumped, bound = trifem.intrinsic_delaunay_operators(v, f, return_bound=True, topology=topology)
+            C, lumped, bound = intrinsic_delaunay_operators(
+                v, f, oriented=topology.faces if topology.orientable else None, twins=topology.twins)
         else:
             h = belkin.default_h(v, f) if h is None else h
             C, lumped = belkin.belkin_operators(v, f, h)

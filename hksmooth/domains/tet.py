@@ -1,4 +1,4 @@
-"""Tetrahedral-volume domains: P1 stiffness, consistent and lumped mass."""
+"""Tetrahedral-volume domains: the moment-matched monotone stiffness (default) or the P1 FEM pair."""
 
 from __future__ import annotations
 
@@ -8,10 +8,17 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
+from ..errors import DomainError
 from ..fem import tetfem
 from .base import Domain, readonly
 
-__all__ = ["TetDomain"]
+__all__ = ["TetDomain", "TET_LAPLACIANS", "DEFAULT_TET_LAPLACIAN"]
+
+#: stiffness constructions of a tet mesh
+TET_LAPLACIANS = ("monotone", "fem")
+#: the default: non-negative edge weights matched to the FEM's moments, with the lumped mass (a
+#: monotone pair; on the unit ball its Dirichlet eigenvalues are within 1.4x the FEM pair's error)
+DEFAULT_TET_LAPLACIAN = "monotone"
 
 logger = logging.getLogger(__name__)
 
@@ -20,9 +27,15 @@ class TetDomain(Domain):
     """A tetrahedral mesh of a volume with P1 operators.
 
     Build it with :meth:`Domain.from_tets` or :meth:`Domain.from_mask_tetra`.
-    The default mass is the consistent P1 mass (lumped on request);
-    Dirichlet eliminates the vertices of the boundary surface, Neumann is
-    natural; ``measure`` is the mesh volume.
+    The default operators, ``laplacian='monotone'``, are non-negative edge
+    weights matched to the P1 stiffness's moments
+    (:func:`hksmooth.fem.monotone.moment_matched_stiffness`) with the lumped
+    mass as the only mass: a monotone pair (positivity, maximum principle,
+    L1 contraction).  ``laplacian='fem'`` is the P1 FEM pair: the cotan
+    stiffness with the consistent mass (its default) or its lumped
+    diagonal; it does not keep the maximum principle (17-19 % of the weights
+    of fTetWild meshes are negative).  Dirichlet eliminates the vertices of
+    the boundary surface, Neumann is natural; ``measure`` is the mesh volume.
 
     Attributes
     ----------
@@ -33,6 +46,8 @@ class TetDomain(Domain):
         between voxels and vertices.
     quality : hksmooth.fem.tetfem.TetQuality
         Volume and dihedral-angle figures.
+    laplacian : str
+        ``'monotone'`` or ``'fem'``.
     """
 
     provides = ("from_tets", "from_mask_tetra")
@@ -40,22 +55,29 @@ class TetDomain(Domain):
     default_lumped = False
     simplex_dim = 3
 
-    def __init__(self, vertices, tets, stiffness, quality, transfer=None):
+    def __init__(self, vertices, tets, stiffness, quality, transfer=None, *, laplacian: str = "fem",
+                 point_masses=None):
         super().__init__(
             boundary=tetfem.boundary_vertices(len(vertices), tets),
-            point_masses=tetfem.lumped_mass(vertices, tets),
+            point_masses=tetfem.lumped_mass(vertices, tets) if point_masses is None else point_masses,
             dim=3,
-            consistent_mass=tetfem.consistent_mass(vertices, tets),
+            consistent_mass=tetfem.consistent_mass(vertices, tets) if laplacian == "fem" else None,
         )
         self._points = readonly(vertices)
         self.tets = readonly(tets)
         self._stiffness = stiffness
         self.quality = quality
         self.transfer = transfer
+        self.laplacian = laplacian
+
+    @property
+    def stiffness_name(self) -> str:
+        return self.laplacian
 
     @classmethod
-    def from_tets(cls, vertices, tets, *, transfer=None, quality=None) -> "TetDomain":
-        """Tetrahedral-volume domain with P1 cotan stiffness and P1 mass.
+    def from_tets(cls, vertices, tets, *, laplacian: str = DEFAULT_TET_LAPLACIAN, transfer=None,
+                  quality=None) -> "TetDomain":
+        """Tetrahedral-volume domain: the monotone pair (default) or the P1 FEM pair.
 
         Parameters
         ----------
@@ -64,6 +86,11 @@ class TetDomain(Domain):
         tets : array_like of int, shape (m, 4)
             Tetrahedra; negatively oriented ones are re-oriented (pytetwild's
             default ordering), zero-volume ones are refused.
+        laplacian : {'monotone', 'fem'}
+            ``'monotone'``: the moment-matched non-negative edge weights with
+            the lumped mass (a monotone pair).  ``'fem'``: the P1 cotan
+            stiffness with the consistent mass (lumped on request), for
+            parity with FEM codes; it does not keep the maximum principle.
         transfer : hksmooth.meshing.transfer.TetTransfer, optional
             Image grid and interpolation weights (set by :meth:`from_mask_tetra`).
         quality : hksmooth.fem.tetfem.TetQuality, optional
@@ -74,21 +101,30 @@ class TetDomain(Domain):
         TetDomain
         """
         t0 = time.perf_counter()
+        if laplacian not in TET_LAPLACIANS:
+            raise DomainError(f"laplacian must be one of {', '.join(map(repr, TET_LAPLACIANS))} for a tet mesh, "
+                              f"got {laplacian!r}")
         v, t = tetfem.validate_tets(vertices, tets, orient=True)
         C = tetfem.cotan_stiffness(v, t)
         if quality is None:
             quality = tetfem.tet_quality(v, t, stiffness=C)
-        dom = cls(v, t, C, quality, transfer)
+        masses = tetfem.lumped_mass(v, t)
+        if laplacian == "monotone":
+            from ..fem.monotone import moment_matched_stiffness
+
+            C, _ = moment_matched_stiffness(v, C, masses)
+        dom = cls(v, t, C, quality, transfer, laplacian=laplacian, point_masses=masses)
         logger.info(
             "tet domain: %d vertices, %d tets, %d boundary vertices, volume %.6g, "
-            "dihedral angles %.2f-%.2f deg, assembled in %.3f s",
+            "dihedral angles %.2f-%.2f deg, %s operators, assembled in %.3f s",
             len(v), len(t), int(dom.boundary.sum()), dom.measure,
-            quality.min_dihedral_deg, quality.max_dihedral_deg, time.perf_counter() - t0,
+            quality.min_dihedral_deg, quality.max_dihedral_deg, laplacian, time.perf_counter() - t0,
         )
         return dom
 
     @classmethod
-    def from_mask_tetra(cls, mask, *, affine=None, spacing=None, edge_length=None, **options) -> "TetDomain":
+    def from_mask_tetra(cls, mask, *, affine=None, spacing=None, edge_length=None,
+                        laplacian: str = DEFAULT_TET_LAPLACIAN, **options) -> "TetDomain":
         """Tetrahedral domain of a 3D binary mask (marching cubes + pytetwild, P1 FEM).
 
         The boundary follows the shape of the mask instead of its voxel
@@ -107,6 +143,8 @@ class TetDomain(Domain):
         edge_length : float, optional
             Target tet edge length in physical units (default 1.5 mean voxel
             sizes, which resolves the mask).
+        laplacian : {'monotone', 'fem'}
+            The operators (see :meth:`from_tets`).
 
         Returns
         -------
@@ -122,7 +160,7 @@ class TetDomain(Domain):
         A = check_affine(affine, spacing)
         mesh = tetrahedralize_mask(m, affine=A, edge_length=edge_length, **options)
         transfer = build_transfer(mesh.vertices, mesh.tets, m, A)
-        dom = cls.from_tets(mesh.vertices, mesh.tets, transfer=transfer, quality=mesh.quality)
+        dom = cls.from_tets(mesh.vertices, mesh.tets, laplacian=laplacian, transfer=transfer, quality=mesh.quality)
         logger.info(
             "tet domain: %d vertices (%d on the boundary), %d tets, %d pieces, volume %.6g; "
             "%d of %d mask voxels inside a tet; %.2f s",

@@ -34,7 +34,7 @@ import scipy.sparse as sp
 
 from ..errors import DomainError
 
-__all__ = ["IntrinsicTriangulation", "intrinsic_delaunay", "intrinsic_operators"]
+__all__ = ["IntrinsicTriangulation", "intrinsic_delaunay", "intrinsic_operators", "intrinsic_delaunay_operators"]
 
 logger = logging.getLogger(__name__)
 
@@ -311,3 +311,42 @@ def intrinsic_operators(tri: IntrinsicTriangulation):
     lam_e = s + np.sqrt(np.maximum(s * s - 3.0 * p, 0.0))
     bound = float(np.max(3.0 * lam_e / areas))
     return C, masses, bound
+
+
+def intrinsic_delaunay_operators(vertices, faces, *, oriented=None, twins=None, mollify_factor: float = 1e-5):
+    """Stiffness, lumped mass and element bound of the intrinsic Delaunay triangulation of a mesh.
+
+    With ``oriented`` (the faces oriented consistently, and optionally their
+    halfedge ``twins``: :class:`hksmooth.domains.meshcheck.MeshTopology`),
+    hksmooth's own flips (:func:`intrinsic_delaunay`); without (a
+    non-orientable mesh), the ``robust-laplacian`` package, which builds the
+    same operators (to rounding) where both apply but no element bound
+    (``inf``).
+
+    Returns
+    -------
+    stiffness : scipy.sparse.csr_matrix, shape (n, n)
+        Symmetric positive semi-definite, non-positive off-diagonal.
+    masses : ndarray, shape (n,)
+        Lumped vertex areas of the intrinsic triangulation (total = surface area).
+    bound : float
+        ``max_e lambda_max(C_e, D_e)`` over the intrinsic triangles.
+    """
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    if oriented is not None:
+        try:
+            return intrinsic_operators(intrinsic_delaunay(v, oriented, mollify_factor=mollify_factor, twins=twins))
+        except DomainError as exc:  # pragma: no cover - a fold the flips cannot resolve
+            logger.info("intrinsic Delaunay flips failed (%s): using robust-laplacian", exc)
+    try:
+        import robust_laplacian
+    except ImportError:
+        raise ImportError(
+            "the intrinsic Delaunay operators of a non-orientable mesh need the robust-laplacian package: "
+            "pip install robust-laplacian"
+        ) from None
+    L, M = robust_laplacian.mesh_laplacian(v, np.ascontiguousarray(faces, dtype=np.int64),
+                                           mollify_factor=mollify_factor)
+    C = sp.csr_matrix(L, dtype=float)
+    C = (0.5 * (C + C.T)).tocsr()
+    return C, np.asarray(M.diagonal(), dtype=float), float("inf")

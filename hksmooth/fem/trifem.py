@@ -9,15 +9,11 @@
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
 import scipy.sparse as sp
 
 from ..errors import DomainError
 from ..validation import check_coordinate_range
-
-logger = logging.getLogger(__name__)
 
 __all__ = [
     "validate_triangles",
@@ -32,7 +28,6 @@ __all__ = [
     "boundary_vertices",
     "edge_table",
     "edge_adjacency",
-    "intrinsic_delaunay_operators",
 ]
 
 
@@ -219,70 +214,3 @@ def edge_adjacency(n_vertices, faces):
     cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
     return sp.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(n_vertices, n_vertices)).tocsr()
 
-
-def intrinsic_delaunay_operators(vertices, faces, *, mollify_factor=1e-5, return_bound: bool = False,
-                                 topology=None):
-    """Stiffness and lumped mass of the intrinsic Delaunay triangulation.
-
-    The surface is re-triangulated intrinsically (edge flips along the
-    surface, geometry unchanged) until every edge is Delaunay; its cotan
-    weights are then non-negative, so the stiffness is an M-matrix and heat
-    flow with the lumped mass obeys the maximum principle even where the input
-    has obtuse triangles (Bobenko and Springborn 2007; Sharp and Crane, "A
-    Laplacian for nonmanifold triangle meshes", 2020).  Orientable manifold
-    meshes use hksmooth's own vectorised flips
-    (:mod:`hksmooth.fem.intrinsic`, the tufted cover of Sharp and Crane on
-    meshes with boundary); others the ``robust-laplacian`` package, which
-    gives the same operators (to rounding) where both apply.
-
-    Parameters
-    ----------
-    vertices : ndarray, shape (n, 3)
-    faces : ndarray of int, shape (m, 3)
-    mollify_factor : float
-        Intrinsic mollification (edge lengths are lengthened by this fraction
-        of the mean edge length where a triangle is nearly degenerate).
-    return_bound : bool
-        Also return ``max_e lambda_max(C_e, D_e)`` over the intrinsic
-        triangles (``inf`` from ``robust-laplacian``, which does not give them).
-    topology : hksmooth.domains.meshcheck.MeshTopology, optional
-        The orientation and halfedge twins of the mesh, where
-        :func:`~hksmooth.domains.meshcheck.mesh_topology` computed them.
-
-    Returns
-    -------
-    stiffness : scipy.sparse.csr_matrix, shape (n, n)
-        Symmetric positive semi-definite, non-positive off-diagonal.
-    masses : ndarray, shape (n,)
-        Lumped vertex areas of the intrinsic triangulation (total = surface area).
-    bound : float
-        Only with ``return_bound``.
-    """
-    from ..domains.meshcheck import oriented_faces
-    from .intrinsic import intrinsic_delaunay, intrinsic_operators
-
-    v = np.ascontiguousarray(vertices, dtype=np.float64)
-    if topology is not None:
-        oriented, twins = (topology.faces, topology.twins) if topology.orientable else (None, None)
-    else:
-        oriented, twins = oriented_faces(v, faces), None
-    if oriented is not None:
-        try:
-            tri = intrinsic_delaunay(v, oriented, mollify_factor=mollify_factor, twins=twins)
-            C, masses, bound = intrinsic_operators(tri)
-            return (C, masses, bound) if return_bound else (C, masses)
-        except DomainError as exc:  # pragma: no cover - a fold the flips cannot resolve
-            logger.info("intrinsic Delaunay flips failed (%s): using robust-laplacian", exc)
-    try:
-        import robust_laplacian
-    except ImportError:
-        raise ImportError(
-            "laplacian='robust' on a non-orientable mesh needs the robust-laplacian package: "
-            "pip install robust-laplacian"
-        ) from None
-    L, M = robust_laplacian.mesh_laplacian(v, np.ascontiguousarray(faces, dtype=np.int64),
-                                           mollify_factor=mollify_factor)
-    C = sp.csr_matrix(L, dtype=float)
-    C = (0.5 * (C + C.T)).tocsr()
-    masses = np.asarray(M.diagonal(), dtype=float)
-    return (C, masses, float("inf")) if return_bound else (C, masses)
