@@ -15,7 +15,7 @@ from .errors import ConvergenceError, DomainError, InputDataError, MaskError
 from .bandwidth import check_bandwidth, resolve_bandwidths, resolve_fwhm_xyz, resolve_sigma
 from .heat import sigma_to_fwhm
 from .analysis.variance import estimate_smoothness
-from .smoothing import HeatSmoother, choose_method
+from .smoothing import HeatSmoother, choose_method, keep_maximum_principle
 from .validation import NAN_POLICIES, check_bc, check_lumped, check_method, check_nan, check_sigma, check_tol, check_values
 
 __all__ = [
@@ -686,9 +686,13 @@ class ImageSmoother:
         if smoother.basis is not None:
             f = check_values(values, self.domain.n_points, min_columns=1)
             out = smoother.basis.smooth(f, sigmas)
-            return out, "spectral", None, smoother.basis.n_eigs, np.asarray(smoother.basis.truncation_error(sigmas))
-        out, xinfo = smoother.exact.apply(values, sigmas, tol=self.tol)
-        return out, xinfo.method, int(xinfo.degree), xinfo.n_modes, np.asarray(xinfo.error_estimate, dtype=float)
+            ran = ("spectral", None, smoother.basis.n_eigs, np.asarray(smoother.basis.truncation_error(sigmas)))
+        else:
+            out, xinfo = smoother.exact.apply(values, sigmas, tol=self.tol)
+            ran = (xinfo.method, int(xinfo.degree), xinfo.n_modes, np.asarray(xinfo.error_estimate, dtype=float))
+        if self.domain.is_monotone(smoother.bc, lumped=smoother.lumped):
+            keep_maximum_principle(out, values, bc=smoother.bc)
+        return (out,) + ran
 
     def _smooth_data(self, img, data, data4, progress, n_excluded=0):
         """:meth:`smooth` on data already read and checked."""

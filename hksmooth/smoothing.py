@@ -23,7 +23,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -56,6 +56,7 @@ from .validation import (
 
 __all__ = [
     "heat_kernel_smooth",
+    "keep_maximum_principle",
     "HeatSmoother",
     "choose_method",
     "SmoothingInfo",
@@ -110,8 +111,12 @@ class SmoothingInfo:
     monotone : bool or None
         Whether that pair is monotone, read off its matrices
         (:meth:`hksmooth.Domain.is_monotone`): then the smoothing keeps
-        positivity, the maximum principle and L1 contraction (up to
-        ``error_estimate``).  None when unknown.
+        positivity and the maximum principle exactly (see
+        :func:`keep_maximum_principle`).  None when unknown.
+    bound_correction : float
+        With a monotone pair: how far :func:`keep_maximum_principle` moved
+        the furthest value, relative to the data's largest magnitude (0 when
+        nothing left the bounds; at most about ``error_estimate``).
     """
 
     method: str
@@ -126,6 +131,7 @@ class SmoothingInfo:
     inertia: int | None = None
     operator: str = ""
     monotone: bool | None = None
+    bound_correction: float = 0.0
 
     @property
     def mass(self) -> str:
@@ -343,8 +349,64 @@ def heat_kernel_smooth(
         info = _spectral_info(basis, sigmas, reason, time.perf_counter() - t0)
         _warn_truncation(basis, info.error_estimate)
         out = out[..., 0] if scalar else out
+    info = _keep_bounds(out, f, info)
     _log_info(info)
     return (out, info) if return_info else out
+
+
+def keep_maximum_principle(out, values, *, bc: str) -> float:
+    """Keep a smoothing of a monotone pair within the bounds its exact solution obeys, in place.
+
+    For a monotone pair ``exp(-sigma A^-1 C)`` is entrywise non-negative with
+    row sums 1 (Neumann) or at most 1 (Dirichlet), so each column of the exact
+    result lies in ``[min f, max f]`` (Neumann) or ``[min(f, 0), max(f, 0)]``
+    (Dirichlet): positivity (Theorem 4.5) and the maximum principle (4.7).  An
+    approximation (the Chebyshev polynomial, a truncated expansion) can leave
+    that interval by its error, about ``tol``; setting such a value to the
+    nearest bound moves it towards the exact value, never away, so every
+    error bound still holds.  Only for monotone pairs: a FEM pair's exact
+    result does leave the interval.
+
+    Parameters
+    ----------
+    out : ndarray, shape (n,), (n, m), (n, s) or (n, m, s)
+        The smoothed values (a trailing axis per sigma when ``values`` is
+        ``(n, m)`` and ``out`` has one more axis, or ``values`` is ``(n,)``
+        and ``out`` is ``(n, s)``).
+    values : ndarray, shape (n,) or (n, m)
+        The data smoothed.
+    bc : {'neumann', 'dirichlet'}
+
+    Returns
+    -------
+    float
+        The largest change, relative to ``max |values|`` (0 if none).
+    """
+    f = np.asarray(values)
+    f2 = f.reshape(f.shape[0], -1)
+    lo, hi = f2.min(axis=0), f2.max(axis=0)
+    if bc == "dirichlet":
+        lo, hi = np.minimum(lo, 0.0), np.maximum(hi, 0.0)
+    view = out.reshape(out.shape[0], f2.shape[1], -1)  # (n, m, s)
+    lo = lo.astype(out.dtype)[None, :, None]
+    hi = hi.astype(out.dtype)[None, :, None]
+    below = np.max(lo - view, initial=0.0)
+    above = np.max(view - hi, initial=0.0)
+    moved = float(max(below, above))
+    if moved > 0:
+        np.clip(view, lo, hi, out=view)
+    scale = float(np.abs(f2).max(initial=0.0))
+    return moved / scale if scale > 0 else 0.0
+
+
+def _keep_bounds(out, values, info):
+    """:func:`keep_maximum_principle` on a monotone pair's result; the info with the correction."""
+    if not info.monotone:
+        return info
+    moved = keep_maximum_principle(out, values, bc=info.bc)
+    if moved > 0:
+        logger.debug("kept the maximum principle: moved values by up to %.3g of the data's range", moved)
+    return replace(info, bound_correction=moved)
 
 
 def _operator_fields(domain, bc, lumped) -> dict:
@@ -506,4 +568,4 @@ class HeatSmoother:
         else:
             out, xinfo = self.exact.apply(values, self.sigma, tol=self.tol)
             info = _exact_info(xinfo, sigmas, self.reason, time.perf_counter() - t0, self.domain)
-        return out, info
+        return out, _keep_bounds(out, values, info)
