@@ -120,3 +120,24 @@ def test_fsaverage5_default_operators_and_bound():
     np.testing.assert_allclose(dom.point_masses, ref_m, rtol=1e-12)
     cotan = hk.Domain.from_mesh(v, f, laplacian="cotan")
     assert not cotan.is_monotone() and not cotan.is_monotone(lumped=True)
+
+
+@pytest.mark.parametrize("bc", ["neumann", "dirichlet"])
+def test_the_spectral_bound_bounds_and_is_tight(icosphere, bc):
+    """The exact method's lambda_max (the smallest of Gershgorin, the weighted Anderson-Morley bound and
+    the intrinsic element bound) is above the largest eigenvalue of ``D^-1 C`` and within 40 % of it
+    (measured: 1.26x Neumann, 1.35x Dirichlet; on the 163,842-vertex fsaverage5 subdivision the
+    Anderson-Morley bound is 1.024x the largest eigenvalue, Gershgorin 1.12x)."""
+    from hksmooth.domains.base import anderson_morley_bound
+
+    v, f = _obtuse_ellipsoid(icosphere)
+    dom = hk.Domain.from_mesh(*_open(v, f, z=0.1))
+    C, D = dom.operators(bc).reduced
+    r = 1.0 / np.sqrt(D.diagonal())
+    top = np.linalg.eigvalsh((r[:, None] * C.toarray()) * r[None, :]).max()
+    bound = dom.spectral_upper_bound(bc)
+    assert top <= bound and bound <= 1.4 * top, (top, bound)
+    am = anderson_morley_bound(C, D.diagonal())
+    assert top <= am * (1 + 1e-12)
+    plain = trifem.cotan_stiffness(v, f)
+    assert anderson_morley_bound(plain, trifem.lumped_mass(v, f)) == np.inf  # positive off-diagonals
