@@ -690,8 +690,8 @@ class ImageSmoother:
         else:
             out, xinfo = smoother.exact.apply(values, sigmas, tol=self.tol)
             ran = (xinfo.method, int(xinfo.degree), xinfo.n_modes, np.asarray(xinfo.error_estimate, dtype=float))
-        if self.domain.is_monotone(smoother.bc, lumped=smoother.lumped):
-            keep_maximum_principle(out, values, bc=smoother.bc)
+        if smoother.basis is None and self.domain.is_monotone(smoother.bc, lumped=smoother.lumped):
+            keep_maximum_principle(out, values, bc=smoother.bc)  # the exact method's (as heat_kernel_smooth)
         return (out,) + ran
 
     def _smooth_data(self, img, data, data4, progress, n_excluded=0):

@@ -357,7 +357,10 @@ def heat_kernel_smooth(
 def keep_maximum_principle(out, values, *, bc: str) -> float:
     """Keep a smoothing of a monotone pair within the bounds its exact solution obeys, in place.
 
-    For a monotone pair ``exp(-sigma A^-1 C)`` is entrywise non-negative with
+    Applied to the exact (Chebyshev) method's results of monotone pairs by
+    :func:`heat_kernel_smooth`, :class:`HeatSmoother` and
+    :func:`hksmooth.smooth_image`.  For a monotone pair ``exp(-sigma A^-1 C)``
+    is entrywise non-negative with
     row sums 1 (Neumann) or at most 1 (Dirichlet), so each column of the exact
     result lies in ``[min f, max f]`` (Neumann) or ``[min(f, 0), max(f, 0)]``
     (Dirichlet): positivity (Theorem 4.5) and the maximum principle (4.7).  An
@@ -400,8 +403,12 @@ def keep_maximum_principle(out, values, *, bc: str) -> float:
 
 
 def _keep_bounds(out, values, info):
-    """:func:`keep_maximum_principle` on a monotone pair's result; the info with the correction."""
-    if not info.monotone:
+    """:func:`keep_maximum_principle` on a monotone pair's exact-method result; the info with the correction.
+
+    Not on the spectral method's: a truncated expansion conserves the integral exactly (it keeps the
+    constant modes), which moving values would break, and it leaves the bounds only by its truncation.
+    """
+    if not info.monotone or info.method == "spectral":
         return info
     moved = keep_maximum_principle(out, values, bc=info.bc)
     if moved > 0:

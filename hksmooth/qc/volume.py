@@ -78,6 +78,7 @@ def method_rows(info, *, sigma: float, units: str, extra=()):
         (f"FWHM = 4 sqrt(sigma ln 2) ({units})", float(sigma_to_fwhm(sigma))),
         ("boundary condition", info.bc),
         ("mass", info.mass),
+        ("operators", _operator_text(info)),
         ("error bound (relative, mass norm)", f"{error:.2e}"),
     ]
     tol = getattr(info, "tol", None)
@@ -98,7 +99,17 @@ def run_facts(info, *, sigma: float, units: str, error_bound: float):
         ("bandwidth", f"sigma = {sigma:.4g} {style.power(units, 2)}, FWHM = {fwhm:.3g} {units}"),
         ("method", f"{info.method} ({getattr(info, 'reason', '') or 'requested'}), error bound {error_bound:.1e}"),
         ("boundary, mass", f"{info.bc}, {info.mass}"),
+        ("operators", _operator_text(info)),
     )
+
+
+def _operator_text(info) -> str:
+    """The operator pair and whether it keeps the maximum principle (a SmoothingReport or SmoothingInfo)."""
+    monotone = getattr(info, "monotone", None)
+    what = {True: "monotone: positivity and the maximum principle hold",
+            False: "not monotone: positivity and the maximum principle do not hold",
+            None: "monotonicity not known"}[monotone]
+    return f"{getattr(info, 'operator', '') or info.mass + ' mass'} ({what})"
 
 
 def run_lead(what: str, where: str, info, *, sigma: float, units: str) -> str:
