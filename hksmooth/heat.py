@@ -20,39 +20,139 @@ from .validation import check_sigmas
 __all__ = [
     "fwhm_to_sigma",
     "sigma_to_fwhm",
+    "gaussian_correlation",
+    "correlation_fwhm",
     "heat_kernel",
     "heat_kernel_diagonal",
     "heat_trace",
 ]
 
 
-def fwhm_to_sigma(fwhm):
-    """Diffusion time ``sigma = FWHM^2 / (16 ln 2)`` for a full width at half maximum.
+def fwhm_to_sigma(fwhm, *, spacing=None, connectivity: int = 6, convention: str = "effective"):
+    """Diffusion time for a full width at half maximum: the continuum law, or calibrated to a voxel grid.
+
+    Without ``spacing`` (flat space, or any domain without a lattice):
+    ``sigma = FWHM^2 / (16 ln 2)``, the heat kernel being a Gaussian of
+    per-axis variance ``2 sigma``.
+
+    With ``spacing`` and ``convention='effective'`` (what ``smooth_image(fwhm=)``
+    and ``hksmooth --fwhm`` use): the diffusion times whose heat kernel on
+    that grid (a voxel stencil of ``connectivity`` neighbours) has the
+    effective FWHM ``fwhm`` along every axis in the flat interior, the
+    smoothness that the lag-1 estimator of AFNI's classic ``3dFWHMx``
+    (:func:`hksmooth.estimate_fwhm`) measures on smoothed white noise, and
+    that a Gaussian of FWHM ``fwhm`` gives (see :mod:`hksmooth.fem.lattice`).
+    On a coarse grid (2-3 voxels per FWHM) they exceed the continuum law:
+    the lattice kernel is more peaked than a Gaussian.  They tend to it as
+    the spacing shrinks.  ``convention='continuum'`` is the continuum law on
+    every grid (hksmooth's mapping before the calibration).
 
     Parameters
     ----------
     fwhm : float or array_like
-        Full width at half maximum (length units).
+        Full width at half maximum (length units).  With a per-axis
+        ``spacing``: one value, or one per axis.
+    spacing : float or sequence of float, optional
+        Voxel size: one number (isotropic voxels, 3D; 2D for connectivity 4
+        or 8) or one per axis.
+    connectivity : int
+        Voxel neighbours of the grid (3D: 6, 18, 26; 2D: 4, 8).
+    convention : {'effective', 'continuum'}
 
     Returns
     -------
     float or ndarray
-        ``sigma`` in length^2.
+        ``sigma`` in length^2: like ``fwhm`` without ``spacing`` or with one
+        number; with a per-axis ``spacing`` the diffusion time per axis,
+        shape ``(d,)``.
     """
+    from .validation import check_fwhm_convention
+
+    convention = check_fwhm_convention(convention)
     f = np.asarray(fwhm, dtype=float)
     if np.any(~np.isfinite(f)) or np.any(f <= 0):
         raise InputDataError(f"fwhm must be positive and finite, got {fwhm!r}")
-    out = f**2 / (16.0 * math.log(2.0))
-    return float(out) if out.ndim == 0 else out
+    if spacing is None or convention == "continuum":
+        out = f**2 / (16.0 * math.log(2.0))
+        if spacing is not None and np.ndim(spacing) == 1:
+            out = np.broadcast_to(out, np.shape(spacing)).astype(float)
+        return float(out) if out.ndim == 0 else out
+    from .fem.lattice import calibrate_diffusion
+
+    h, isotropic = _grid_spacing(spacing, connectivity)
+    if isotropic:
+        flat = np.array([calibrate_diffusion(np.full(h.size, v), h, connectivity)[0] for v in f.ravel()])
+        return float(flat[0]) if f.ndim == 0 else flat.reshape(f.shape)
+    if f.size not in (1, h.size):
+        raise InputDataError(f"fwhm has {f.size} values for a grid of {h.size} axes; give one, or one per axis")
+    return calibrate_diffusion(np.broadcast_to(f.ravel(), h.shape), h, connectivity)
 
 
-def sigma_to_fwhm(sigma):
-    """Full width at half maximum ``4 sqrt(sigma ln 2)`` of the heat kernel at ``sigma``."""
+def sigma_to_fwhm(sigma, *, spacing=None, connectivity: int = 6):
+    """Full width at half maximum of the heat kernel at ``sigma``: continuum, or effective on a voxel grid.
+
+    Without ``spacing``: ``4 sqrt(sigma ln 2)``.  With ``spacing`` (one
+    number, or one per axis): the effective FWHM per axis of the lattice
+    heat kernel in the flat interior, as the lag-1 estimator measures it
+    (the inverse of :func:`fwhm_to_sigma` with ``convention='effective'``);
+    a float for one number, else shape ``(d,)``.
+    """
     s = np.asarray(sigma, dtype=float)
     if np.any(~np.isfinite(s)) or np.any(s <= 0):
         raise InputDataError(f"sigma must be positive and finite, got {sigma!r}")
-    out = 4.0 * np.sqrt(s * math.log(2.0))
-    return float(out) if out.ndim == 0 else out
+    if spacing is None:
+        out = 4.0 * np.sqrt(s * math.log(2.0))
+        return float(out) if out.ndim == 0 else out
+    from .fem.lattice import lattice_fwhm
+    from .fem.stencil import voxel_stencil
+
+    h, isotropic = _grid_spacing(spacing, connectivity)
+    stencil = voxel_stencil(h, connectivity)
+    if isotropic:
+        flat = np.array([lattice_fwhm(stencil, v, h)[0] for v in s.ravel()])
+        return float(flat[0]) if s.ndim == 0 else flat.reshape(s.shape)
+    if s.ndim != 0:
+        raise InputDataError("sigma_to_fwhm with a per-axis spacing takes one sigma")
+    return lattice_fwhm(stencil, float(s), h)
+
+
+def _grid_spacing(spacing, connectivity):
+    """``(spacing per axis, isotropic given as one number)``; the dimension of one number from the connectivity."""
+    h = np.asarray(spacing, dtype=float)
+    if h.ndim == 0:
+        h = np.full(2 if connectivity in (4, 8) else 3, float(h))
+        isotropic = True
+    else:
+        h = h.ravel()
+        isotropic = False
+    if h.size not in (2, 3) or not np.all(np.isfinite(h)) or np.any(h <= 0):
+        raise InputDataError(f"spacing must be one positive number or 2 or 3 (one per axis), got {spacing!r}")
+    return h, isotropic
+
+
+def gaussian_correlation(fwhm, distance):
+    """Correlation of points ``distance`` apart in white noise smoothed by a Gaussian of FWHM ``fwhm``.
+
+    The smoothed noise has a Gaussian autocorrelation of twice the kernel's
+    variance: ``rho = exp(-2 ln 2 d^2 / FWHM^2)``.  :func:`correlation_fwhm` is its inverse.
+    """
+    f = np.asarray(fwhm, dtype=float)
+    d = np.asarray(distance, dtype=float)
+    return np.exp(-2.0 * math.log(2.0) * d**2 / f**2)
+
+
+def correlation_fwhm(rho, distance, *, one_minus=None):
+    """The FWHM of a Gaussian autocorrelation with correlation ``rho`` at ``distance``.
+
+    ``FWHM = d sqrt(-2 ln 2 / ln rho)``: the lag-1 estimator of
+    :func:`hksmooth.effective_smoothness` (``lambda = -2 ln(rho) / d^2``,
+    ``FWHM = sqrt(4 ln 2 / lambda)``).  ``one_minus`` (``1 - rho``), when
+    known to full precision, is used for ``ln rho`` (correlations near 1).
+    """
+    r = np.asarray(rho, dtype=float)
+    log_rho = np.log(r) if one_minus is None else np.log1p(-np.asarray(one_minus, dtype=float))
+    with np.errstate(divide="ignore"):
+        return np.asarray(distance, dtype=float) * np.sqrt(-2.0 * math.log(2.0) / log_rho)
 
 
 def _weights(basis, sigma, allow_zero=True):

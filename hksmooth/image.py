@@ -12,11 +12,29 @@ import numpy as np
 from ._version import __version__
 from .domains import Domain
 from .errors import ConvergenceError, DomainError, InputDataError, MaskError
-from .bandwidth import check_bandwidth, resolve_bandwidths, resolve_fwhm_xyz, resolve_sigma
+from .bandwidth import (
+    check_bandwidth,
+    check_bandwidths,
+    check_fwhm_per_axis,
+    domain_bandwidth,
+    resolve_bandwidths,
+    resolve_fwhm_xyz,
+    resolve_sigma,
+)
 from .heat import sigma_to_fwhm
 from .analysis.variance import estimate_smoothness
 from .smoothing import HeatSmoother, choose_method, keep_maximum_principle
-from .validation import NAN_POLICIES, check_bc, check_lumped, check_method, check_nan, check_sigma, check_tol, check_values
+from .validation import (
+    NAN_POLICIES,
+    check_bc,
+    check_fwhm_convention,
+    check_lumped,
+    check_method,
+    check_nan,
+    check_sigma,
+    check_tol,
+    check_values,
+)
 
 __all__ = [
     "smooth_image",
@@ -79,6 +97,9 @@ class SmoothingReport:
     operator: str = ""
     #: whether that pair is monotone, read off its matrices (:meth:`hksmooth.Domain.is_monotone`)
     monotone: bool | None = None
+    #: the :class:`~hksmooth.bandwidth.Bandwidth`: the FWHM asked for and its convention, the sigma
+    #: per axis and the effective FWHM in the flat interior (None for ``to_fwhm``)
+    bandwidth: object = None
     #: the domain smoothed in (its pieces are counted when first asked for)
     smoothed_domain: object = field(default=None, repr=False, compare=False)
 
@@ -92,22 +113,68 @@ class SmoothingReport:
         """``'lumped'`` or ``'consistent'``."""
         return "lumped" if self.lumped else "consistent"
 
-    def describe(self) -> str:
-        """Short text for the NIfTI ``descrip`` field (at most 80 bytes)."""
-        text = f"hksmooth {__version__} sigma={self.sigma:.6g}"
-        if self.fwhm_xyz is not None:
-            text = f"hksmooth {__version__} fwhm_xyz={'x'.join(f'{f:.4g}' for f in self.fwhm_xyz)}"
+    def provenance(self) -> dict:
+        """What was asked for and what ran, as plain JSON-ready values (``descrip`` is its short form)."""
+        out = {
+            "hksmooth_version": __version__,
+            "sigma": float(self.sigma),
+            "bc": self.bc,
+            "method": self.method,
+            "mass": self.mass,
+            "operator": self.operator,
+            "monotone": self.monotone,
+            "error_estimate": float(self.error_estimate),
+            "tol": self.tol,
+            "domain": self.domain,
+            "n_points": self.n_points,
+            "n_volumes": int(self.n_volumes),
+            "n_eigs": self.n_eigs,
+            "chebyshev_degree": self.degree,
+            "reason": self.reason,
+            "n_labels": self.n_labels,
+            "n_nonfinite_excluded": int(self.n_nonfinite_excluded),
+        }
+        if self.bandwidth is not None:
+            out.update(self.bandwidth.as_dict())
         if self.to_fwhm is not None:
-            text += f" to_fwhm={self.to_fwhm:.4g} est={self.fwhm_estimate:.4g} steps={self.to_fwhm_steps}"
+            out.update(to_fwhm=float(self.to_fwhm), to_fwhm_steps=self.to_fwhm_steps,
+                       fwhm_estimate=float(self.fwhm_estimate))
+        return out
+
+    def describe(self) -> str:
+        """Short text for the NIfTI ``descrip`` field (at most 80 bytes).
+
+        A FWHM run says the FWHM asked for, its convention and, where the
+        80 bytes leave room, the sigma per axis (``fwhm=6 effective
+        sigma=3.844``); :meth:`provenance` has everything.
+        """
+        bw = self.bandwidth
+        if bw is not None and bw.fwhm is not None:
+            # the longest form that fits: per-axis sigmas to 4 digits, then 3, then the convention abbreviated,
+            # then without the sigmas (per axis on anisotropic voxels they rarely fit: provenance() has them)
+            forms = [dict(digits=4), dict(digits=3), dict(digits=3, short=True), dict(sigma=False)]
+            heads = [bw.describe(**f).replace("fwhm=", "fwhm_xyz=" if self.fwhm_xyz is not None else "fwhm=", 1)
+                     for f in forms]
+        elif self.fwhm_xyz is not None:
+            heads = [f"fwhm_xyz={'x'.join(f'{f:.4g}' for f in self.fwhm_xyz)}"]
+        else:
+            heads = [f"sigma={self.sigma:.6g}"]
+        tail = ""
+        if self.to_fwhm is not None:
+            tail += f" to_fwhm={self.to_fwhm:.4g} est={self.fwhm_estimate:.4g} steps={self.to_fwhm_steps}"
         if self.n_labels is not None:
-            text += f" labels={self.n_labels}"
+            tail += f" labels={self.n_labels}"
         if self.n_nonfinite_excluded:
-            text += f" nan-excluded={self.n_nonfinite_excluded}"
-        text += f" bc={self.bc} method={self.method} mass={self.mass}"
+            tail += f" nan-excluded={self.n_nonfinite_excluded}"
+        tail += f" bc={self.bc} method={self.method} mass={self.mass}"
         if self.domain != "voxel":
-            text += f" domain={self.domain}"
+            tail += f" domain={self.domain}"
         if self.monotone is not None:
-            text += f" mono={int(self.monotone)}"
+            tail += f" mono={int(self.monotone)}"
+        for head in heads:
+            text = f"hksmooth {__version__} {head}{tail}"
+            if len(text) <= 79:
+                break
         return text[:79]
 
 
@@ -288,6 +355,7 @@ def smooth_image(
     labels=None,
     nan: str = "error",
     laplacian=None,
+    fwhm_convention: str = "effective",
 ):
     """Heat-kernel smoothing of a NIfTI image inside a domain.
 
@@ -302,13 +370,17 @@ def smooth_image(
         plan (the eigenbasis of the smallest sigma, or one Chebyshev
         recurrence whose degree the largest sigma sets) and returns a list.
     fwhm : float or sequence of float, optional
-        Full width at half maximum instead of ``sigma`` (affine units).
+        Full width at half maximum instead of ``sigma`` (affine units): the
+        effective smoothness (see ``fwhm_convention``).  On a voxel grid it
+        maps to a diffusion time per axis (:meth:`hksmooth.Domain.bandwidth`):
+        on anisotropic voxels the graph gets the diagonal conductivity that
+        gives ``fwhm`` along every axis.
     fwhm_xyz : sequence of float, optional
         Anisotropic smoothing instead of ``sigma``: the FWHM along each image
-        axis (2 or 3 values, affine units), like nilearn's ``smooth_img``
-        with a vector.  The voxel graph gets the diagonal conductivity of
-        :func:`resolve_fwhm_xyz` (``du/dt = div(D grad u)``); voxel domains
-        only.
+        axis (2 or 3 values, affine units, the same convention), like
+        nilearn's ``smooth_img`` with a vector.  The voxel graph gets a
+        diagonal conductivity (``du/dt = div(D grad u)``, see
+        :func:`resolve_fwhm_xyz` for the parametrisation); voxel domains only.
     to_fwhm : float, optional
         Instead of a bandwidth, smooth until the data's estimated smoothness
         (geometric mean FWHM of :func:`estimate_fwhm`) reaches ``to_fwhm``
@@ -395,6 +467,19 @@ def smooth_image(
         pulled into their neighbours); their output keeps the input (NaN
         stays NaN).  How many is recorded (``n_nonfinite_excluded``).  The
         default domain (no mask) never holds non-finite voxels.
+    fwhm_convention : {'effective', 'continuum'}
+        What ``fwhm`` and ``fwhm_xyz`` mean.  ``'effective'`` (default): the
+        FWHM that a Gaussian of that FWHM gives in the flat interior, as the
+        lag-1 estimator of :func:`estimate_fwhm` (AFNI's classic
+        ``3dFWHMx``) measures it on smoothed white noise; the diffusion time
+        is calibrated to the voxel grid and connectivity
+        (:func:`hksmooth.fem.lattice.calibrate_diffusion`: on 2 mm voxels
+        ``fwhm=6`` is ``sigma`` 3.84, not 3.25).  ``'continuum'``: ``sigma =
+        FWHM^2 / (16 ln 2)`` on every grid (smooths less than asked on coarse
+        grids: 5.40 mm at ``fwhm=6`` on 2 mm voxels).  Tet domains have no
+        lattice calibration and use the continuum law.  The report records
+        the request, the convention, the sigma per axis and the effective
+        FWHM (:class:`SmoothingReport`, ``descrip``).
 
     Returns
     -------
@@ -417,11 +502,11 @@ def smooth_image(
         if labels is not None:
             raise InputDataError("to_fwhm estimates the smoothness of one domain; it does not take labels")
     elif fwhm_xyz is None:
-        sigmas, scalar = resolve_bandwidths(sigma, fwhm)
-        sigma, fwhm = (sigmas[0] if scalar else sigmas), None
+        check_bandwidths(sigma, fwhm)
     elif domain != "voxel":
         raise InputDataError("fwhm_xyz (anisotropic smoothing) needs domain='voxel'")
-    check_bc(bc), check_tol(tol), check_lumped(lumped)  # every option is checked before the data are read
+    check_bc(bc), check_tol(tol), check_lumped(lumped), check_fwhm_convention(fwhm_convention)
+    # every option is checked before the data are read
     _check_options(method, n_eigs, domain)
     check_nan(nan)
     if labels is not None and domain != "voxel":
@@ -454,7 +539,8 @@ def smooth_image(
         first = _first_step(data4, m, img.affine, target)
         sigma, method = first[0], "exact"
     smoother = ImageSmoother(
-        m, affine=img.affine, sigma=sigma, fwhm_xyz=fwhm_xyz, bc=bc, n_eigs=n_eigs, tol=tol,
+        m, affine=img.affine, sigma=sigma, fwhm=fwhm, fwhm_xyz=fwhm_xyz, fwhm_convention=fwhm_convention, bc=bc,
+        n_eigs=n_eigs, tol=tol,
         connectivity=connectivity, memory_budget=memory_budget, method=method, lumped=lumped, dtype=dtype,
         domain=domain, edge_length=edge_length, mesh_cache=mesh_cache, basis_cache=basis_cache, cache_dir=cache_dir,
         source=source, labels=lab, laplacian=laplacian,
@@ -516,10 +602,12 @@ class ImageSmoother:
     affine : array_like, shape (4, 4), optional
         Voxel-to-world transform of an array mask (default: that of the mask
         image; the identity for an array).
-    sigma, fwhm, fwhm_xyz, mask_threshold, bc, n_eigs, tol, connectivity, memory_budget, method, lumped, dtype,
-    domain, edge_length, laplacian, mesh_cache, basis_cache, cache_dir
+    sigma, fwhm, fwhm_xyz, fwhm_convention, mask_threshold, bc, n_eigs, tol, connectivity, memory_budget, method,
+    lumped, dtype, domain, edge_length, laplacian, mesh_cache, basis_cache, cache_dir
         As in :func:`smooth_image`; with several bandwidths :meth:`smooth`
-        returns a list of images.
+        returns a list of images (one domain and one plan for all of them,
+        except several FWHMs on anisotropic voxels, whose calibrations need
+        different conductivities: one smoother each).
     source : str
         What the mask is, for the log.
     labels : array_like or nibabel image of int, optional
@@ -533,6 +621,9 @@ class ImageSmoother:
     sigma : float or tuple of float
         The bandwidth (a tuple when several were given); ``sigmas`` is
         always a tuple.
+    bandwidths : tuple of Bandwidth
+        What each bandwidth asked for and the diffusion that gives it
+        (:meth:`hksmooth.Domain.bandwidth`).
     affine : ndarray, shape (4, 4)
     domain : Domain
     smoother : HeatSmoother
@@ -542,16 +633,17 @@ class ImageSmoother:
                  n_eigs=None, tol: float = 1e-6, connectivity: int = 6, memory_budget=None, method: str = "auto",
                  lumped=None, dtype=np.float64, domain: str = "voxel", edge_length=None, mesh_cache: bool = True,
                  basis_cache: bool = False, cache_dir=None, source: str = "the mask", fwhm_xyz=None, labels=None,
-                 laplacian=None):
+                 laplacian=None, fwhm_convention: str = "effective"):
         import nibabel as nib
 
         if fwhm_xyz is None:
-            self.sigmas, scalar = resolve_bandwidths(sigma, fwhm)
-            self.sigma = self.sigmas[0] if scalar else self.sigmas
+            name, values, scalar = check_bandwidths(sigma, fwhm)
         else:
             check_bandwidth(sigma, fwhm, fwhm_xyz, None)
             if domain != "voxel":
                 raise InputDataError("fwhm_xyz (anisotropic smoothing) needs domain='voxel'")
+            name, scalar = "fwhm", True
+        fwhm_convention = check_fwhm_convention(fwhm_convention)
         bc = check_bc(bc)
         tol = check_tol(tol)
         lumped = check_lumped(lumped)
@@ -567,11 +659,10 @@ class ImageSmoother:
             affine = np.eye(4) if affine is None else np.asarray(affine, dtype=float)
         self.affine = affine
         self.mask = _mask_array(mask, spatial, affine, threshold=mask_threshold)
-        self.fwhm_xyz = conductivity = None
+        self.fwhm_xyz = None
         if fwhm_xyz is not None:
-            self.sigma, conductivity = resolve_fwhm_xyz(fwhm_xyz, self.mask.ndim)
-            self.sigmas = (self.sigma,)
-            self.fwhm_xyz = tuple(float(f) for f in np.ravel(fwhm_xyz))
+            values = (check_fwhm_per_axis(fwhm_xyz, self.mask.ndim),)
+            self.fwhm_xyz = tuple(float(f) for f in values[0])
         lab = None
         if labels is not None:
             if domain != "voxel":
@@ -595,10 +686,28 @@ class ImageSmoother:
                     **({} if laplacian is None else {"laplacian": laplacian}),
                 )
             else:
-                dom = Domain.from_mask(self.mask, affine=affine, connectivity=connectivity, conductivity=conductivity,
-                                       labels=lab)
+                dom = Domain.from_mask(self.mask, affine=affine, connectivity=connectivity, labels=lab)
         except DomainError as exc:
             raise InputDataError(str(exc)) from None
+        # the bandwidths on this grid: an effective FWHM is calibrated to it, per axis
+        planned = [domain_bandwidth(dom, convention=fwhm_convention, **{name: v}) for v in values]
+        self.bandwidths = tuple(bw for _, bw in planned)
+        self.sigmas = tuple(bw.sigma for bw in self.bandwidths)
+        self.sigma = self.sigmas[0] if scalar else self.sigmas
+        self._parts = ()
+        if len({bw.conductivity for bw in self.bandwidths}) > 1:
+            # several FWHMs on anisotropic voxels: each calibration has its own conductivity, so its own operator
+            logger.info("%d FWHMs on anisotropic voxels need %d operators: one smoother each", len(values),
+                        len(values))
+            self._parts = tuple(ImageSmoother(
+                self.mask, affine=affine, fwhm=v, fwhm_convention=fwhm_convention, bc=bc, n_eigs=n_eigs, tol=tol,
+                connectivity=connectivity, memory_budget=memory_budget, method=method, lumped=lumped, dtype=dtype,
+                basis_cache=basis_cache, cache_dir=cache_dir, source=source, labels=lab) for v in values)
+            first = self._parts[0]
+            self.tol, self.domain_kind, self.domain, self.n_labels = tol, domain, first.domain, first.n_labels
+            self.smoother, self.reason, self.timings = first.smoother, first.reason, dict(first.timings)
+            return
+        dom = planned[0][0]
         timings["assembly"] = time.perf_counter() - t0
         self.domain = dom
         if logger.isEnabledFor(logging.INFO):  # counting the pieces is a graph search
@@ -696,6 +805,8 @@ class ImageSmoother:
 
     def _smooth_data(self, img, data, data4, progress, n_excluded=0):
         """:meth:`smooth` on data already read and checked."""
+        if self._parts:
+            return [part._smooth_data(img, data, data4, progress, n_excluded=n_excluded) for part in self._parts]
         dom, m, smoother = self.domain, self.mask, self.smoother
         timings = dict(self.timings)
         n_vol = data4.shape[-1]
@@ -752,6 +863,7 @@ class ImageSmoother:
                 n_labels=self.n_labels,
                 n_nonfinite_excluded=int(n_excluded),
                 fwhm_xyz=self.fwhm_xyz,
+                bandwidth=self.bandwidths[k],
                 smoothed_domain=dom,
             )
             result = _output_image(img, outs[k].reshape(data.shape), report)

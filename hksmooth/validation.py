@@ -29,6 +29,8 @@ __all__ = [
     "check_lumped",
     "check_coordinate_range",
     "COORDINATE_LIMIT",
+    "FWHM_CONVENTIONS",
+    "check_fwhm_convention",
 ]
 
 #: coordinates of a mesh must lie within this magnitude, and its extent above its
@@ -94,6 +96,21 @@ def check_nan(nan) -> str:
     if nan not in NAN_POLICIES:
         raise InputDataError(f"nan must be one of {', '.join(map(repr, NAN_POLICIES))}, got {nan!r}")
     return nan
+
+
+#: what a FWHM means: the effective smoothness in the flat interior of the domain's grid
+#: (what a Gaussian of that FWHM gives, as the lag-1 estimator measures it), or the
+#: continuum law ``sigma = FWHM^2 / (16 ln 2)`` whatever the grid
+FWHM_CONVENTIONS = ("effective", "continuum")
+
+
+def check_fwhm_convention(convention) -> str:
+    """A FWHM convention, one of :data:`FWHM_CONVENTIONS`."""
+    if convention not in FWHM_CONVENTIONS:
+        raise InputDataError(
+            f"fwhm_convention must be one of {', '.join(map(repr, FWHM_CONVENTIONS))}, got {convention!r}"
+        )
+    return convention
 
 
 def check_tol(tol) -> float:

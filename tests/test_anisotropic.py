@@ -98,7 +98,7 @@ def test_fwhm_xyz_is_the_exact_lattice_kernel_of_d_grad():
     shape = (32, 30, 28)
     data = np.random.default_rng(SEED).standard_normal(shape)
     out = hksmooth.smooth_image(nifti(data, spacing), mask=np.ones(shape, bool), fwhm_xyz=fwhm, method="exact",
-                                tol=1e-7)
+                                tol=1e-7, fwhm_convention="continuum")
     s = hksmooth.fwhm_to_sigma(np.array(fwhm)) / np.array(spacing) ** 2
     ref = lattice_heat(data.astype(np.float32), s)
     got = np.asarray(out.dataobj, float)
@@ -107,8 +107,16 @@ def test_fwhm_xyz_is_the_exact_lattice_kernel_of_d_grad():
     wrong = lattice_heat(data.astype(np.float32), s[[1, 0, 2]])
     assert np.linalg.norm(got - wrong) > 0.1 * np.linalg.norm(ref)
     rep = out.hksmooth_report
-    assert rep.fwhm_xyz == fwhm and "fwhm_xyz=4x7x6" in out.header["descrip"].tobytes().decode()
+    assert rep.fwhm_xyz == fwhm and "fwhm_xyz=4x7x6 continuum" in out.header["descrip"].tobytes().decode()
     assert rep.sigma == pytest.approx(resolve_fwhm_xyz(fwhm, 3)[0])
+    # the effective convention (the default): the same Bessel product at the calibrated per-axis times
+    eff = hksmooth.smooth_image(nifti(data, spacing), mask=np.ones(shape, bool), fwhm_xyz=fwhm, method="exact",
+                                tol=1e-7)
+    s_eff = hksmooth.fwhm_to_sigma(fwhm, spacing=spacing) / np.array(spacing) ** 2
+    assert np.all(s_eff > 1.05 * s)  # the lattice kernel needs more diffusion than the continuum law
+    got = np.asarray(eff.dataobj, float)
+    ref = lattice_heat(data.astype(np.float32), s_eff)
+    assert np.linalg.norm(got - ref) <= 1e-6 * np.linalg.norm(ref)
 
 
 def test_fwhm_xyz_matches_gaussian_filter_to_the_stencils_second_order_error():
@@ -129,7 +137,8 @@ def test_fwhm_xyz_matches_gaussian_filter_to_the_stencils_second_order_error():
     """
     spacing, fwhm, shape = (1.5, 1.5, 2.0), (6.0, 9.0, 12.0), (40, 36, 32)
     data = np.random.default_rng(SEED).standard_normal(shape)
-    out = hksmooth.smooth_image(nifti(data, spacing), mask=np.ones(shape, bool), fwhm_xyz=fwhm, method="exact")
+    out = hksmooth.smooth_image(nifti(data, spacing), mask=np.ones(shape, bool), fwhm_xyz=fwhm, method="exact",
+                                fwhm_convention="continuum")
     sd_vox = np.array(fwhm) / (2 * math.sqrt(2 * math.log(2))) / np.array(spacing)
     f32 = data.astype(np.float32).astype(float)
     ref = ndimage.gaussian_filter(f32, sd_vox, mode="reflect", truncate=6.0)

@@ -69,12 +69,22 @@ def test_fwhm_list_and_4d_series():
     rng = np.random.default_rng(SEED + 1)
     series = (1.0 + rng.standard_normal((10, 9, 7, 2))).astype(np.float32)
     img = nib.Nifti1Image(series, AFFINE)
+    # (1.5, 1, 2) mm voxels: each effective FWHM has its own per-axis calibration (conductivity), so each
+    # bandwidth is its own operator; the continuum convention is one sigma and one operator for both
     results = smooth_image(img, fwhm=[3.0, 5.0], method="exact", tol=1e-8)
-    for f, res in zip((3.0, 5.0), results):
+    continuum = smooth_image(img, fwhm=[3.0, 5.0], method="exact", tol=1e-8, fwhm_convention="continuum")
+    for f, res, cont in zip((3.0, 5.0), results, continuum):
         assert res.shape == series.shape
-        single = smooth_image(img, sigma=float(fwhm_to_sigma(f)), method="exact", tol=1e-8)
+        single = smooth_image(img, fwhm=f, method="exact", tol=1e-8)
         np.testing.assert_allclose(np.asanyarray(res.dataobj), np.asanyarray(single.dataobj), rtol=0,
                                    atol=_bound(series, 1e-8))
+        bw = res.hksmooth_report.bandwidth
+        np.testing.assert_allclose(bw.sigma_xyz, fwhm_to_sigma(f, spacing=(1.5, 1.0, 2.0)), rtol=1e-12)
+        assert bw.fwhm == (f, f, f) and bw.convention == "effective"
+        single = smooth_image(img, sigma=float(fwhm_to_sigma(f)), method="exact", tol=1e-8)
+        np.testing.assert_allclose(np.asanyarray(cont.dataobj), np.asanyarray(single.dataobj), rtol=0,
+                                   atol=_bound(series, 1e-8))
+        assert cont.hksmooth_domain is continuum[0].hksmooth_domain
     # one value in a list is still a list; a scalar is an image
     assert isinstance(smooth_image(img, fwhm=[3.0], method="exact"), list)
     assert isinstance(smooth_image(img, fwhm=3.0, method="exact"), nib.Nifti1Image)

@@ -25,7 +25,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from ..errors import DomainError, InputDataError
-from ..validation import check_bc, check_lumped
+from ..validation import check_bc, check_lumped, check_sigma
 
 __all__ = ["Domain", "Operators", "readonly", "is_monotone_pair"]
 
@@ -350,6 +350,54 @@ class Domain:
             logger.warning(msg)
             return "neumann"
         return bc
+
+    # ------------------------------------------------------------ bandwidth
+    def bandwidth(self, *, sigma=None, fwhm=None, convention: str = "effective"):
+        """The :class:`~hksmooth.bandwidth.Bandwidth` of ``sigma`` or ``fwhm`` on this domain.
+
+        This base (meshes, graphs) has no lattice to calibrate on: a FWHM
+        maps by the continuum law ``sigma = FWHM^2 / (16 ln 2)`` whatever
+        ``convention`` says (the recorded convention is ``'continuum'``; the
+        README gives the gap measured on fsaverage5).  Voxel domains map an
+        effective FWHM to the diffusion time their grid needs
+        (:meth:`hksmooth.domains.VoxelDomain.bandwidth`).
+
+        Parameters
+        ----------
+        sigma : float, optional
+            Diffusion time (length^2).
+        fwhm : float, optional
+            Full width at half maximum (length); give ``sigma`` or ``fwhm``.
+        convention : {'effective', 'continuum'}
+        """
+        from ..bandwidth import Bandwidth
+        from ..heat import fwhm_to_sigma
+        from ..validation import check_fwhm_convention
+
+        check_fwhm_convention(convention)
+        if (sigma is None) == (fwhm is None):
+            raise InputDataError("give the bandwidth as sigma or fwhm (one of them)")
+        if sigma is not None:
+            s = check_sigma(sigma, what="the bandwidth")
+            return Bandwidth(sigma=s, sigma_xyz=(s,))
+        f = np.unique(np.asarray(fwhm, dtype=float).ravel())
+        if f.size != 1:
+            raise InputDataError(
+                f"a FWHM per axis needs a voxel domain; the {self.description} domain takes one FWHM"
+            )
+        s = float(fwhm_to_sigma(float(f[0])))
+        if convention == "effective":
+            logger.info(
+                "the %s domain has no lattice calibration: FWHM %g maps to sigma %.4g by the continuum law",
+                self.description, float(f[0]), s,
+            )
+        return Bandwidth(sigma=s, sigma_xyz=(s,), fwhm=(float(f[0]),), convention="continuum")
+
+    def with_conductivity(self, conductivity):
+        """This domain with a diagonal conductivity (voxel graphs only; None: this domain)."""
+        if conductivity is None:
+            return self
+        raise InputDataError(f"a per-axis conductivity needs a voxel domain, not a {self.description} domain")
 
     @cached_property
     def stiffness_scale(self) -> float:

@@ -260,6 +260,60 @@ class VoxelDomain(Domain):
         )
         return dom
 
+    def with_conductivity(self, conductivity) -> "VoxelDomain":
+        """The same voxel graph (mask, spacing, labels) with another diagonal conductivity (None: none)."""
+        if conductivity is not None:
+            conductivity = tuple(float(k) for k in np.asarray(conductivity, dtype=float).ravel())
+        if conductivity == self.conductivity:
+            return self
+        stencil = voxel_stencil(self.grid.spacing, self.grid.connectivity, conductivity=conductivity)
+        grid = self.grid
+        return type(self)(grid, stencil, partial(_mask_boundary, grid.mask, stencil, grid.labels), conductivity)
+
+    def bandwidth(self, *, sigma=None, fwhm=None, convention: str = "effective"):
+        """The :class:`~hksmooth.bandwidth.Bandwidth` of ``sigma`` or ``fwhm`` on this grid.
+
+        ``fwhm`` (one number, or one per image axis) with
+        ``convention='effective'`` is the effective FWHM: the per-axis
+        diffusion times are those whose heat kernel on this grid's stencil
+        gives smoothed white noise the lag-1 correlation of a Gaussian of that
+        FWHM along every axis (:func:`hksmooth.fem.lattice.calibrate_diffusion`);
+        with ``'continuum'``, ``sigma_a = F_a^2 / (16 ln 2)``.  Unequal
+        per-axis times are a conductivity (:meth:`with_conductivity`).  The
+        effective FWHM the diffusion gives in the flat interior is recorded
+        either way (and for ``sigma``, with this domain's own conductivity).
+        """
+        from ..bandwidth import Bandwidth, check_fwhm_per_axis, per_axis_diffusion
+        from ..fem.lattice import calibrate_diffusion, lattice_fwhm
+        from ..heat import fwhm_to_sigma
+        from ..validation import check_fwhm_convention, check_sigma
+
+        check_fwhm_convention(convention)
+        if (sigma is None) == (fwhm is None):
+            raise InputDataError("give the bandwidth as sigma or fwhm (one of them)")
+        h = np.asarray(self.grid.spacing, dtype=float)
+        if sigma is not None:
+            s = check_sigma(sigma, what="the bandwidth")
+            k = np.ones(self.dim) if self.conductivity is None else np.asarray(self.conductivity)
+            return Bandwidth(sigma=s, sigma_xyz=tuple(float(v) for v in s * k), conductivity=self.conductivity,
+                             fwhm_effective=tuple(float(v) for v in lattice_fwhm(self.stencil, s, h)))
+        f = np.asarray(fwhm, dtype=float).ravel()
+        f = check_fwhm_per_axis(np.repeat(f, self.dim) if f.size == 1 else f, self.dim)
+        if convention == "effective":
+            per_axis = calibrate_diffusion(f, h, self.grid.connectivity)
+        else:
+            per_axis = np.asarray(fwhm_to_sigma(f), dtype=float)
+        s, k = per_axis_diffusion(per_axis)
+        stencil = voxel_stencil(h, self.grid.connectivity, conductivity=k)
+        effective = lattice_fwhm(stencil, s, h)
+        logger.info("FWHM %s (%s) on spacing %s, connectivity %d: sigma per axis %s, effective FWHM %s",
+                    np.array2string(f, precision=4), convention, np.array2string(h, precision=4),
+                    self.grid.connectivity, np.array2string(per_axis, precision=5),
+                    np.array2string(effective, precision=4))
+        return Bandwidth(sigma=s, sigma_xyz=tuple(float(v) for v in per_axis), conductivity=k,
+                         fwhm=tuple(float(v) for v in f), convention=convention,
+                         fwhm_effective=tuple(float(v) for v in effective))
+
     @property
     def labels(self) -> np.ndarray | None:
         """The label of every point, ``(n,)`` int64, or None (a domain without labels)."""
