@@ -29,6 +29,7 @@ from .main import (
     EXIT_USAGE,
     UsageError,
     add_basis_cache_arguments,
+    add_fwhm_convention_argument,
     add_method_arguments,
     add_report_argument,
     check_report_argument,
@@ -66,7 +67,9 @@ def build(p):
     dom.add_argument("--surface", metavar="MESH", help="triangle surface; the inputs are per-vertex data files of it")
     bw = p.add_mutually_exclusive_group(required=True)
     bw.add_argument("--sigma", type=positive_float, help="bandwidth as diffusion time (units^2)")
-    bw.add_argument("--fwhm", type=positive_float, help="bandwidth as full width at half maximum (units)")
+    bw.add_argument("--fwhm", type=positive_float, help="bandwidth as full width at half maximum (units; the "
+                    "effective FWHM on voxel masks, see --fwhm-convention; the continuum law on a surface)")
+    add_fwhm_convention_argument(p)
     p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output directory (created if missing)")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="run on a running Dask cluster (tcp://host:port from `dask scheduler` or dask-jobqueue) "

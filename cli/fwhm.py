@@ -102,6 +102,7 @@ def _image_estimate(args, path: Path) -> dict:
         "n_fields": n_fields,
         "resels": float(sm.resels),
         "n_pairs": int(sm.n_edges),
+        "resolved": [bool(r) for r in sm.resolved],
         "detrend": args.detrend if n_fields > 1 else "mean of the domain",
         "units": "mm (the affine's units)",
     }
@@ -128,6 +129,7 @@ def _surface_estimate(args, path: Path) -> dict:
         "n_fields": n_fields,
         "resels": float(sm.resels),
         "n_pairs": int(sm.n_edges),
+        "resolved": [bool(r) for r in sm.resolved],
         "detrend": args.detrend if n_fields > 1 else "area-weighted mean of the surface",
         "units": "the mesh's units",
     }

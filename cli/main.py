@@ -52,6 +52,7 @@ __all__ = [
     "check_report_argument",
     "lumped_from_args",
     "smoothing_options",
+    "add_fwhm_convention_argument",
 ]
 
 #: name -> (build_parser(subparser), run(args) -> int)
@@ -177,6 +178,22 @@ def smoothing_options(args) -> dict:
         method=args.method,
         lumped=lumped_from_args(args),
         dtype=np.float32 if args.precision == "float32" else np.float64,
+        fwhm_convention=args.fwhm_convention,
+    )
+
+
+def add_fwhm_convention_argument(p):
+    """``--fwhm-convention``: what ``--fwhm`` means on a voxel grid."""
+    from hksmooth.validation import FWHM_CONVENTIONS
+
+    p.add_argument(
+        "--fwhm-convention",
+        choices=FWHM_CONVENTIONS,
+        default="effective",
+        help="what --fwhm (and --fwhm-xyz) means: effective, the smoothness a Gaussian of that FWHM gives, as "
+        "hksmooth fwhm (AFNI 3dFWHMx) measures it, with sigma calibrated per axis to the voxel grid; or "
+        "continuum, sigma = FWHM^2 / (16 ln 2) on every grid (smooths less on coarse voxels: 5.4 mm for --fwhm "
+        "6 on 2 mm voxels) (default effective)",
     )
 
 
@@ -241,7 +258,8 @@ def _smooth_parser() -> argparse.ArgumentParser:
         description=(
             "Heat-kernel smoothing of a NIfTI image inside a domain (a mask, or the finite "
             "nonzero voxels). sigma is diffusion time in the image's units squared (mm^2); "
-            "FWHM = 4 sqrt(sigma ln 2)."
+            "--fwhm F is the effective FWHM (what a Gaussian of FWHM F gives, as hksmooth fwhm measures it): "
+            "sigma is calibrated per axis to the voxel grid (on fine grids FWHM = 4 sqrt(sigma ln 2))."
         ),
         epilog=(
             "subcommands: " + (", ".join(sorted(SUBCOMMANDS)) if SUBCOMMANDS else "(none yet)")
@@ -257,7 +275,8 @@ def _smooth_parser() -> argparse.ArgumentParser:
     )
     bw.add_argument(
         "--fwhm", type=positive_float, nargs="+", metavar="F",
-        help="bandwidth as full width at half maximum (units); several values as for --sigma",
+        help="bandwidth as full width at half maximum (units), the effective FWHM (see --fwhm-convention); "
+        "several values as for --sigma",
     )
     bw.add_argument(
         "--fwhm-xyz",
@@ -274,6 +293,7 @@ def _smooth_parser() -> argparse.ArgumentParser:
         help="smooth until the data's estimated smoothness (geometric-mean FWHM, as hksmooth fwhm reports "
         "it) is F, by exact steps (like AFNI 3dBlurToFWHM; -v shows the steps)",
     )
+    add_fwhm_convention_argument(p)
     p.add_argument("--mask", help="domain mask (0/1 NIfTI on the image grid); default: finite nonzero voxels")
     p.add_argument(
         "--labels",
@@ -395,12 +415,17 @@ def _progress_printer(enabled: bool):
     return show
 
 
-def _bandwidths(args):
+def _bandwidths(args, img):
     """``(flag name, values, sigmas, fwhms)`` of ``--sigma`` / ``--fwhm``; repeated values are refused.
 
-    ``(None, [], [], [])`` for the other bandwidth forms (``--fwhm-xyz``, ``--to-fwhm``).
+    The sigmas of ``--fwhm`` are those the library resolves on ``img``'s grid
+    (:func:`hksmooth.image.image_bandwidths`: calibrated per
+    ``--fwhm-convention``; their geometric mean on anisotropic voxels), the
+    FWHMs of ``--sigma`` the continuum law's.  ``(None, [], [], [])`` for the
+    other bandwidth forms (``--fwhm-xyz``, ``--to-fwhm``).
     """
-    from hksmooth import fwhm_to_sigma, sigma_to_fwhm
+    from hksmooth import sigma_to_fwhm
+    from hksmooth.image import image_bandwidths
 
     if args.sigma is None and args.fwhm is None:
         return None, [], [], []
@@ -412,7 +437,9 @@ def _bandwidths(args):
     if name == "sigma":
         sigmas, fwhms = values, [float(sigma_to_fwhm(v)) for v in values]
     else:
-        sigmas, fwhms = [float(fwhm_to_sigma(v)) for v in values], values
+        planned = image_bandwidths(img, fwhm=values, connectivity=args.connectivity,
+                                   fwhm_convention=args.fwhm_convention, domain=args.domain)
+        sigmas, fwhms = [bw.sigma for bw in planned], values
     return name, values, sigmas, fwhms
 
 
@@ -460,6 +487,7 @@ def _stacked(img, results, sigmas, fwhms):
     spatial = img.shape[:3] if len(img.shape) >= 3 else tuple(img.shape) + (1,)
     data = np.stack([np.asarray(r.dataobj, dtype=np.float32).reshape(spatial) for r in results], axis=3)
     rep = results[0].hksmooth_report
+    sigmas = [r.hksmooth_report.sigma for r in results]  # as smoothed (a FWHM calibrated to the grid)
     listed = ",".join(f"{s:.4g}" for s in sigmas)
     text = f"hksmooth {hksmooth.__version__} stack sigma={listed} bc={rep.bc}"
     if rep.n_labels is not None:
@@ -474,6 +502,7 @@ def _stacked(img, results, sigmas, fwhms):
         "sigma": [float(s) for s in sigmas],
         "fwhm": [float(f) for f in fwhms],
         "units": "sigma: diffusion time in the affine's units squared (mm^2); fwhm: units (mm)",
+        "bandwidths": [r.hksmooth_report.bandwidth.as_dict() for r in results],
         "bc": rep.bc,
         "method": rep.method,
         "mass": rep.mass,
@@ -489,18 +518,21 @@ def _stacked(img, results, sigmas, fwhms):
 def _run_smooth(args) -> int:
     t_start = time.perf_counter()
     image = Path(args.image)
-    name, values, sigmas, fwhms = _bandwidths(args)
-    several = len(values) > 1
+    several = len(args.sigma or args.fwhm or ()) > 1
     for flag, given in (("--report", bool(args.report)), ("--save-mesh", bool(args.save_mesh))):
         if several and given:
             raise UsageError(f"hksmooth: {flag} takes one bandwidth; run once per bandwidth for {flag}")
-    if args.stack and name is None:
+    if args.stack and args.sigma is None and args.fwhm is None:
         raise UsageError("hksmooth: --stack stacks the bandwidths of --sigma or --fwhm")
     if args.labels and args.domain == "tet":
         raise UsageError("hksmooth: --labels needs the voxel domain (drop --domain tet)")
     if args.labels and args.to_fwhm is not None:
         raise UsageError("hksmooth: --to-fwhm estimates the smoothness of one domain; it does not take --labels")
     img, _ = load_nifti(image, what="image")
+    try:
+        name, values, sigmas, fwhms = _bandwidths(args, img)
+    except HKSmoothError as exc:
+        raise HKSmoothError(f"image {image}: {exc}") from None
     if args.stack and len(img.shape) == 4 and img.shape[3] > 1:
         raise UsageError(
             f"hksmooth: --stack needs a 3D image; {image} is 4D with {img.shape[3]} volumes (the stack's 4th axis "

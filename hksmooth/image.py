@@ -43,6 +43,7 @@ __all__ = [
     "resolve_bandwidths",
     "resolve_fwhm_xyz",
     "estimate_fwhm",
+    "image_bandwidths",
     "image_domain_mask",
     "image_like",
     "SmoothingReport",
@@ -906,7 +907,7 @@ class ImageSmoother:
                 degree = max(degree, int(xinfo.degree))
             total += step_sigma
             err += step_err  # the heat operator is a contraction: the step errors add up at most
-            previous, current = current, float(estimate_smoothness(dom, values).fwhm_mean)
+            previous, current = current, float(estimate_smoothness(dom, values, warn=False).fwhm_mean)
             history.append(current)
             logger.info("to_fwhm step %d: sigma %.4g (total %.4g), estimated FWHM %.4g (target %.4g)",
                         steps, step_sigma, total, current, target)
@@ -967,7 +968,7 @@ def _first_step(data4, mask, affine, target):
         dom = Domain.from_mask(mask, affine=affine)
     except DomainError as exc:
         raise InputDataError(str(exc)) from None
-    start = float(estimate_smoothness(dom, data4[mask].reshape(dom.n_points, -1)).fwhm_mean)
+    start = float(estimate_smoothness(dom, data4[mask].reshape(dom.n_points, -1), warn=False).fwhm_mean)
     if start > target:
         raise InputDataError(
             f"the data are already smoother than to_fwhm {target:g}: their estimated FWHM is {start:.4g}; "
@@ -980,6 +981,29 @@ def _first_step(data4, mask, affine, target):
         )
     logger.info("to_fwhm %g: the data's estimated FWHM is %.4g", target, start)
     return TO_FWHM_DAMPING * (target**2 - start**2) / (16.0 * math.log(2.0)), start
+
+
+def image_bandwidths(img, *, sigma=None, fwhm=None, connectivity: int = 6, fwhm_convention: str = "effective",
+                     domain: str = "voxel"):
+    """The :class:`~hksmooth.bandwidth.Bandwidth` of each bandwidth on ``img``'s grid, as :func:`smooth_image` resolves it.
+
+    Known before any data or mask is read (it depends on the grid's spacing
+    and connectivity only): for output names and plans.  A tet domain has no
+    lattice calibration (the continuum law).
+
+    Returns
+    -------
+    list of Bandwidth
+        One per value of ``sigma`` or ``fwhm``, in the order given.
+    """
+    name, values, _ = check_bandwidths(sigma, fwhm)
+    spatial = _spatial_shape(img.shape)
+    try:
+        grid = Domain.from_mask(np.ones((2,) * len(spatial), bool), affine=img.affine, connectivity=connectivity)
+    except DomainError as exc:
+        raise InputDataError(str(exc)) from None
+    convention = "continuum" if domain == "tet" else check_fwhm_convention(fwhm_convention)
+    return [domain_bandwidth(grid, convention=convention, **{name: v})[1] for v in values]
 
 
 def estimate_fwhm(img, *, mask=None, mask_threshold=None, detrend: str = "mean"):

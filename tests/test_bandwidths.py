@@ -134,7 +134,10 @@ def test_cli_output_pattern_and_directory(image, tmp_path, capsys):
     path, _ = image
     code, out, err = run_cli([path, "--fwhm", "4", "6", "-o", "sm_fwhm{fwhm}_s{sigma}.nii.gz"], capsys)
     assert code == 0, err
-    expect = [f"sm_fwhm{f:g}_s{fwhm_to_sigma(f):g}.nii.gz" for f in (4.0, 6.0)]
+    # {sigma}: the diffusion time that smoothed (calibrated to the grid: the geometric mean of the per-axis times)
+    spacing = np.linalg.norm(AFFINE[:3, :3], axis=0)
+    expect = [f"sm_fwhm{f:g}_s{np.exp(np.mean(np.log(fwhm_to_sigma(f, spacing=spacing)))):g}.nii.gz"
+              for f in (4.0, 6.0)]
     assert out.split() == expect and all((tmp_path / e).exists() for e in expect)
     code, out, err = run_cli([path, "--sigma", "2", "-o", "one_{sigma}.nii.gz"], capsys)  # one value: the same rule
     assert code == 0 and out.split() == ["one_2.nii.gz"], err

@@ -72,7 +72,6 @@ def test_smooth_4d_series_volume_by_volume(tmp_path, capsys):
     m = _two_blocks()
     series = np.where(m[..., None], 3.0 + rng.standard_normal(m.shape + (4,)), 0.0).astype(np.float32)
     p = _write(tmp_path / "series.nii.gz", series)
-    sigma = hksmooth.fwhm_to_sigma(3.0)
     for method, stage in (("spectral", "eigenbasis"), ("exact", "Chebyshev degree")):
         target = tmp_path / f"s-{method}.nii.gz"
         code, _, err = _run([p, "--fwhm", "3", "-o", target, "-v", "--method", method], capsys)
@@ -82,7 +81,7 @@ def test_smooth_4d_series_volume_by_volume(tmp_path, capsys):
         assert f"method={method}".encode() in img.header["descrip"].tobytes()
         out = np.asanyarray(img.dataobj)
         assert out.shape == series.shape
-        one = hksmooth.smooth_image(nib.Nifti1Image(series[..., 2], _affine()), sigma=sigma, method=method)
+        one = hksmooth.smooth_image(nib.Nifti1Image(series[..., 2], _affine()), fwhm=3.0, method=method)
         np.testing.assert_allclose(out[..., 2], np.asanyarray(one.dataobj), rtol=1e-5, atol=1e-5)
     # both methods agree to their error bounds
     a = np.asanyarray(nib.load(str(tmp_path / "s-spectral.nii.gz")).dataobj)

@@ -36,8 +36,10 @@ from clihelpers import default_affine, run_cli, write_nifti
 
 
 FWHM = 4.0
-SIGMA = float(hk.fwhm_to_sigma(FWHM))
 AFFINE = default_affine(spacing=(1.5, 1.0, 2.0))
+# --fwhm 4 on this grid: the effective FWHM, calibrated per axis (tests/test_fwhm_convention.py checks it)
+_BANDWIDTH = hk.Domain.from_mask(np.ones((2, 2, 2), bool), affine=AFFINE).bandwidth(fwhm=FWHM)
+SIGMA, CONDUCTIVITY = _BANDWIDTH.sigma, _BANDWIDTH.conductivity
 TAG = "fwhm4"
 SEED = 20261215
 
@@ -83,8 +85,9 @@ def cohort(tmp_path):
 
 
 def _reference(data: np.ndarray, m: np.ndarray, sigma: float) -> np.ndarray:
-    """``expm(-sigma A^-1 C) f`` inside the mask, by scipy (dense), on the voxel domain's operators."""
-    dom = hk.Domain.from_mask(m, affine=AFFINE)
+    """``expm(-sigma A^-1 C) f`` inside the mask, by scipy (dense), on the voxel domain's operators
+    (with the conductivity of the calibrated ``--fwhm``)."""
+    dom = hk.Domain.from_mask(m, affine=AFFINE, conductivity=CONDUCTIVITY)
     ops = dom.operators("neumann")
     C = ops.stiffness.toarray()
     a = ops.mass.diagonal()
@@ -138,7 +141,7 @@ def test_manifest_rows(cohort, cluster):
     assert header[:10] == ["input", "output", "sigma", "bc", "mass", "method", "error_bound", "seconds", "status",
                            "message"]
     rows = read_manifest(summary.manifest)
-    auto, _ = hk.smoothing.choose_method(hk.Domain.from_mask(_mask(), affine=AFFINE), SIGMA)
+    auto, _ = hk.smoothing.choose_method(hk.Domain.from_mask(_mask(), affine=AFFINE, conductivity=CONDUCTIVITY), SIGMA)
     assert [r.input for r in rows] == [str(s) for s in subjects]  # glob matches in sorted order
     for row, src, res in zip(rows, subjects, _batch_outputs(d / "out", subjects)):
         assert row.output == str(res) and res.exists()

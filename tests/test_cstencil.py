@@ -164,7 +164,7 @@ def test_smooth_image_uses_the_compiled_step():
     out = hk.smooth_image(img, fwhm=4.0, method="exact")
     dom = out.hksmooth_domain
     assert dom.heat_operator("neumann").implementation == "compiled"
-    ref, _ = heat_apply(dom, dom.from_volume(data).astype(float), hk.fwhm_to_sigma(4.0), operator="csr")
+    ref, _ = heat_apply(dom, dom.from_volume(data).astype(float), out.hksmooth_report.sigma, operator="csr")
     got = dom.from_volume(np.asarray(out.dataobj))
     f = dom.from_volume(data).astype(float)
     # the exact method's bound (tol 1e-6 of the input, mass norm; unit voxels), the

@@ -239,6 +239,27 @@ def test_cli_fwhm_prints_and_writes_json(noisy_image, capsys):
     assert code == 2 and "surface" in err
 
 
+def test_cli_fwhm_warns_below_the_voxel_size(tmp_path, capsys):
+    """Raw white noise (2 mm voxels): the estimate (well below 2 mm) comes with a warning that the grid
+    does not resolve it, and the JSON says so per axis; white noise smoothed to FWHM 6 mm does not."""
+    rng = np.random.default_rng(SEED)
+    shape, spacing = (24, 24, 24), (2.0, 2.0, 2.0)
+    raw = rng.standard_normal(shape + (2,)).astype(np.float32)
+    nifti(raw, spacing).to_filename(str(tmp_path / "raw.nii.gz"))
+    nifti(gaussian_noise(shape, (6.0,) * 3, spacing, volumes=2), spacing).to_filename(str(tmp_path / "sm.nii.gz"))
+    code, out, err = run_cli(["fwhm", tmp_path / "raw.nii.gz", "--json", "raw.json"], capsys)
+    assert code == 0, err
+    assert "below the voxel size" in err and "not resolved" in err
+    res = json.loads(open("raw.json").read())
+    assert res["resolved"] == [False] * 3 and max(res["fwhm"]) < 2.0
+    code, out, err = run_cli(["fwhm", tmp_path / "sm.nii.gz", "--json", "sm.json"], capsys)
+    assert code == 0 and "below the voxel size" not in err, err
+    assert json.loads(open("sm.json").read())["resolved"] == [True] * 3
+    sm = hksmooth.estimate_fwhm(nifti(raw, spacing))
+    np.testing.assert_allclose(sm.spacing, spacing, rtol=1e-12)
+    assert not sm.resolved.any()
+
+
 def test_cli_fwhm_on_a_surface(tmp_path, capsys):
     """A flat 30 x 30 mesh (edge 0.5) with 16 fields of heat-kernel smoothed white noise (sigma 1).
 
@@ -270,6 +291,7 @@ def test_cli_to_fwhm(noisy_image, capsys, monkeypatch):
     assert code == 0, err
     assert out.strip() == f"res_hksmooth-tofwhm{target:g}.nii.gz"
     assert "to_fwhm step 1" in err and "smoothed to FWHM" in err
+    assert "nan" not in err.lower()  # the estimates assume no bandwidth: no "(nominal nan)"
     res = load_nifti(out.strip())[0]
     assert abs(hksmooth.estimate_fwhm(res, mask=mask).fwhm_mean - target) <= 0.05 * target
     code, _, err = run_cli([path, "--mask", mpath, "--to-fwhm", 3.0], capsys)

@@ -233,6 +233,11 @@ def variance_reduction_ratio(basis, sigma, *, noise: str = "iid"):
     return var / (inv if var.ndim == 1 else inv[:, None])
 
 
+#: an estimated FWHM below this many neighbour distances is not resolved by the grid (at 1, the
+#: neighbour correlation of a Gaussian autocorrelation is 1/4; white noise gives about 0)
+UNRESOLVED_FWHM = 1.0
+
+
 @dataclass(frozen=True)
 class Smoothness:
     """Effective smoothness of heat-kernel smoothed noise.
@@ -258,6 +263,10 @@ class Smoothness:
     n_points : int or None
         Number of points the pairs were drawn from (the domain's, or those
         in ``where``).
+    spacing : ndarray, shape like ``fwhm``, or None
+        Root-mean-square distance of the neighbour pairs (per axis: the voxel
+        size; on a mesh the edge length): an FWHM below it is not resolved
+        (:attr:`resolved`).
     """
 
     fwhm: np.ndarray
@@ -267,6 +276,19 @@ class Smoothness:
     nominal_fwhm: float
     n_edges: int
     n_points: int | None = None
+    spacing: np.ndarray | None = None
+
+    @property
+    def resolved(self) -> np.ndarray:
+        """Per axis: whether the FWHM is at least :data:`UNRESOLVED_FWHM` neighbour distances.
+
+        Below one voxel (neighbour correlation under 1/4: white noise gives
+        about 0) the grid does not resolve the smoothness and the estimate
+        means little.
+        """
+        if self.spacing is None:
+            return np.ones(self.fwhm.shape, bool)
+        return np.asarray(self.fwhm >= UNRESOLVED_FWHM * self.spacing)
 
 
 def _domain_edges(domain, where):
@@ -364,13 +386,15 @@ def effective_smoothness(basis, sigma, *, noise: str = "white", where=None, resi
     resels = float(domain.measure / (np.prod(fwhm) if n_axes > 1 else fwhm_mean**dim))
     nominal = math.nan if nominal_sigma is None else 4.0 * math.sqrt(nominal_sigma * math.log(2.0))
     logger.info(
-        "effective smoothness from %s: FWHM %s (nominal %.4g), %.4g resels from %d pairs",
+        "effective smoothness from %s: FWHM %s%s, %.4g resels from %d pairs",
         source,
         np.array2string(fwhm, precision=4),
-        nominal,
+        "" if nominal_sigma is None else f" (nominal {nominal:.4g})",
         resels,
         p.size,
     )
+    spacing = np.array([math.sqrt(float(dist2[ax == a].mean())) if np.any(ax == a) else math.nan
+                        for a in range(n_axes)])
     return Smoothness(
         fwhm=fwhm,
         fwhm_mean=fwhm_mean,
@@ -379,6 +403,25 @@ def effective_smoothness(basis, sigma, *, noise: str = "white", where=None, resi
         nominal_fwhm=nominal,
         n_edges=int(p.size),
         n_points=int(domain.n_points if where is None else np.count_nonzero(where)),
+        spacing=spacing if n_axes > 1 else spacing[:1],
+    )
+
+
+def _warn_unresolved(sm: Smoothness):
+    """Warn when an estimated FWHM is below the distance of the neighbours it was estimated from."""
+    low = np.flatnonzero(~sm.resolved)
+    if not low.size:
+        return
+    per_axis = sm.fwhm.size > 1
+    unit = "voxel size" if per_axis else "mean edge length"
+    where = ", ".join(
+        (f"axis {'ijk'[a]}: {sm.fwhm[a]:.3g} < {sm.spacing[a]:.3g}" if per_axis
+         else f"{sm.fwhm[a]:.3g} < {sm.spacing[a]:.3g}") for a in low
+    )
+    logger.warning(
+        "the estimated smoothness is below the %s (%s): neighbouring %s are nearly uncorrelated, as in white "
+        "noise, and a FWHM below the %s is not resolved by the grid; the estimate is not meaningful",
+        unit, where, "voxels" if per_axis else "vertices", unit,
     )
 
 
@@ -472,7 +515,7 @@ def smoothness_residuals(values, *, point_masses=None, detrend: str = "mean") ->
     return v - (X @ coef).T
 
 
-def estimate_smoothness(domain, values, *, detrend: str = "mean", where=None) -> Smoothness:
+def estimate_smoothness(domain, values, *, detrend: str = "mean", where=None, warn: bool = True) -> Smoothness:
     """Smoothness (FWHM) of data on a domain, from their spatial autocorrelation.
 
     The residuals of :func:`smoothness_residuals` (each point's mean or
@@ -490,6 +533,10 @@ def estimate_smoothness(domain, values, *, detrend: str = "mean", where=None) ->
         See :func:`smoothness_residuals`.
     where : array_like of bool, shape (n_points,), optional
         Use only neighbour pairs inside ``where``.
+    warn : bool
+        Log a warning when the FWHM is below the neighbour distance on some
+        axis (:attr:`Smoothness.resolved`: data with no spatial correlation,
+        such as raw white noise, where the number means little).
 
     Returns
     -------
@@ -501,7 +548,10 @@ def estimate_smoothness(domain, values, *, detrend: str = "mean", where=None) ->
     R = smoothness_residuals(
         check_values(values, domain.n_points), point_masses=domain.point_masses, detrend=detrend
     )
-    return effective_smoothness(domain, None, residuals=R, where=where)
+    sm = effective_smoothness(domain, None, residuals=R, where=where)
+    if warn:
+        _warn_unresolved(sm)
+    return sm
 
 
 # ------------------------------------------------------------- filtration

@@ -55,7 +55,7 @@ from ..io import (
 from ..io.cache import content_key
 from ..io.files import temporary_files
 from ..smoothing import HeatSmoother
-from ..validation import check_bc, check_dtype, check_lumped, check_method, check_tol
+from ..validation import check_bc, check_dtype, check_fwhm_convention, check_lumped, check_method, check_tol
 from .cluster import cohort_client, import_distributed
 from .manifest import MANIFEST_NAME, CohortRecord, read_manifest, records_as_dicts, write_manifest
 
@@ -382,6 +382,7 @@ def smooth_cohort(
     resume: bool = False,
     force: bool = False,
     progress=None,
+    fwhm_convention: str = "effective",
 ) -> CohortSummary:
     """Heat-kernel smoothing of many subjects on Dask, with a manifest and restarts.
 
@@ -397,7 +398,9 @@ def smooth_cohort(
         every input (:mod:`hksmooth.cohort.manifest`).
     sigma, fwhm : float
         Bandwidth: diffusion time (length^2) or full width at half maximum
-        (length); exactly one.
+        (length); exactly one.  On voxel masks ``fwhm`` is calibrated to the
+        grid per ``fwhm_convention``, as :func:`hksmooth.smooth_image` does;
+        on a surface it maps by the continuum law.
     mask : path, nibabel image, ndarray, or a list of them, optional
         The domain of every input, or one mask per input.  The domain and its
         operator or eigenbasis are built once per distinct mask (by content)
@@ -422,6 +425,8 @@ def smooth_cohort(
     n_workers : int, optional
         Size of the local cluster started (and stopped) when neither
         ``client`` nor ``scheduler`` is given (default: one worker per CPU).
+    fwhm_convention : {'effective', 'continuum'}
+        What ``fwhm`` means on voxel masks (see :func:`hksmooth.smooth_image`).
     resume : bool
         Skip the inputs whose output exists with a ``done``/``skipped`` row of
         the manifest in ``out_dir`` for the same options and input content.
@@ -447,8 +452,11 @@ def smooth_cohort(
     """
     t_start = time.perf_counter()
     # ---- options (cheap checks first)
-    sigma = resolve_sigma(sigma, fwhm)
+    sigma = resolve_sigma(sigma, fwhm)  # the continuum law: surfaces, and the rows before a run
     tag = f"fwhm{fwhm:g}" if fwhm is not None else f"sigma{sigma:g}"
+    # images get the bandwidth as asked: a FWHM is calibrated to each mask's grid (smooth_image, ImageSmoother)
+    image_bandwidth = {"sigma": sigma} if fwhm is None else {
+        "fwhm": float(fwhm), "fwhm_convention": check_fwhm_convention(fwhm_convention)}
     bc = check_bc(bc)
     tol = check_tol(tol)
     lumped = check_lumped(lumped)
@@ -500,13 +508,15 @@ def smooth_cohort(
                              connectivity=connectivity, dtype=dtype, domain=domain, edge_length=edge_length)
         volume_opts = dict(common, connectivity=connectivity, precision=dtype.name, domain=domain,
                            edge_length=edge_length, mask_threshold=mask_threshold)
+        if fwhm is not None:
+            volume_opts["fwhm_convention"] = fwhm_convention
         masks = _per_input_masks(mask, len(paths))
         failed_groups, keys_of = {}, {}  # keys_of: a mask object or path -> its key, so each is read once
         for m in masks:
             if m is None:
                 key = "own"
                 if key not in works:
-                    works[key] = _VolumeWork(options=dict(image_options, sigma=sigma))
+                    works[key] = _VolumeWork(options=dict(image_options, **image_bandwidth))
                     options[key] = _options_text(**volume_opts, mask="own")
                 groups.append(key)
                 continue
@@ -520,7 +530,7 @@ def smooth_cohort(
             key, obj = keys_of[ident]
             if key not in works and key not in failed_groups:
                 try:
-                    smoother = ImageSmoother(obj, sigma=sigma, mask_threshold=mask_threshold, basis_cache=basis_cache,
+                    smoother = ImageSmoother(obj, **image_bandwidth, mask_threshold=mask_threshold, basis_cache=basis_cache,
                                              cache_dir=cache_dir, source=f"mask {m}" if isinstance(m, (str, os.PathLike)) else "the mask",
                                              **image_options)
                 except HKSmoothError as exc:

@@ -117,10 +117,12 @@ def noise_correlation(stencil: VoxelStencil, sigma: float) -> np.ndarray:
     # exp(-T lambda) <= exp(-4 T w_a omega_a^2 / pi^2) along every axis (the face term alone,
     # 1 - cos x >= 2 x^2 / pi^2 on [-pi, pi]): negligible beyond |omega_a| = L_a
     half = np.minimum(math.pi, 0.5 * math.pi * np.sqrt(_TAIL / (T * faces)))
+    # the offsets are closed under flipping the sign of any axis (the weights depend on which axes an
+    # offset moves along), so the integrand is even in every omega_a: the nodes of the positive half
     n = MIDPOINT_NODES
-    axes = [(-h + (np.arange(n) + 0.5) * (2.0 * h / n)) for h in half]
+    axes = [(np.arange(n // 2) + 0.5) * (2.0 * h / n) for h in half]
     grids = np.meshgrid(*axes, indexing="ij", sparse=True)
-    lam = np.zeros((n,) * ndim)
+    lam = np.zeros((n // 2,) * ndim)
     for o, w in zip(stencil.offsets, stencil.weights):
         phase = sum(int(c) * g for c, g in zip(o, grids) if c)
         lam = lam + 2.0 * w * (1.0 - np.cos(phase))
@@ -190,6 +192,15 @@ def calibrate_diffusion(fwhm, spacing, connectivity: int) -> np.ndarray:
             x = optimize.brentq(g, lo, hi, xtol=1e-14, rtol=1e-14, maxiter=200)
             out[a] = math.exp(x) * h[a] ** 2
         return out
+
+    if np.all(h == h[0]) and np.all(f == f[0]):
+        # isotropic voxels and FWHM: the solution is isotropic (no conductivity), one monotone root
+        def g(x):
+            return float(np.log(noise_correlation(first, math.exp(x))[0])) - log_target[0]
+
+        x = optimize.brentq(g, math.log(1e-12 * h[0] ** 2), math.log(1e14 * h[0] ** 2), xtol=1e-14, rtol=1e-14,
+                            maxiter=200)
+        return np.full(f.size, math.exp(x))
 
     def residual(x):
         sig = np.exp(x)
