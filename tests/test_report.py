@@ -87,6 +87,10 @@ def test_volume_report_has_every_section_and_the_provenance_of_the_run(vessel_ru
     assert float(method["error bound (relative, mass norm)"]) == pytest.approx(rep.error_estimate, rel=0.01)
     assert int(method["connected pieces"]) == 7 and int(method["mask voxels"]) == 5712
     assert float(method["FWHM = 4 sqrt(sigma ln 2) (mm)"]) == pytest.approx(hk.sigma_to_fwhm(4.0), rel=1e-3)
+    # on this 1 mm grid the kernel's effective FWHM (what the estimate should find in the flat interior) is less
+    effective = rep.bandwidth.fwhm_effective
+    assert float(method["effective FWHM per axis in the flat interior (mm)"]) == pytest.approx(effective[0], rel=1e-3)
+    assert effective[0] < 0.99 * hk.sigma_to_fwhm(4.0)  # 6.55 against 6.66
     stages = [row[0] for row in page.table("timings-table")[1:]]
     # the run's stages in pipeline order (the exact method's operator, when built, before the
     # smoothing), then the report's own
@@ -97,7 +101,8 @@ def test_volume_report_has_every_section_and_the_provenance_of_the_run(vessel_ru
     # the smoothness table compares the estimate with the request, per image axis
     header, *rows = page.table("smoothness-table")
     assert header[1:4] == ["FWHM along i (mm)", "FWHM along j (mm)", "FWHM along k (mm)"]
-    assert rows[-1][0] == "requested (flat space)" and float(rows[-1][1]) == pytest.approx(6.66, abs=0.01)
+    assert rows[-1][0] == "expected on this grid (flat interior)"
+    assert float(rows[-1][1]) == pytest.approx(effective[0], rel=1e-3)
     # stdout lists the outputs: the image, then the report
     assert out.exists()
 
@@ -183,7 +188,7 @@ def test_report_of_a_2d_image_and_a_4d_series(tmp_path, capsys):
     rows = ReportPage((tmp_path / "s.html").read_text()).table("smoothness-table")
     assert rows[0][1] == "FWHM along i (units)"  # no spatial unit in this header
     assert [r[0] for r in rows[1:]] == ["smoothed white noise (16 fields)", "residuals of the output (4 volumes)",
-                                        "requested (flat space)"]
+                                        "requested (effective FWHM)"]
 
 
 def test_components_report_counts_match_scipy(tmp_path, capsys):

@@ -252,7 +252,7 @@ def histogram(series, *, xlabel: str, ylabel: str, title: str, bins: int = 80):
     return fig
 
 
-def smoothness_bars(axis_names, estimates, nominal, *, units: str, title: str):
+def smoothness_bars(axis_names, estimates, nominal, *, units: str, title: str, nominal_label=None):
     """Estimated FWHM per axis (one bar group per estimate) against the requested FWHM (a line).
 
     ``estimates`` is a list of ``(label, fwhm per axis)``.
@@ -268,7 +268,8 @@ def smoothness_bars(axis_names, estimates, nominal, *, units: str, title: str):
         bars = ax.bar(x + (k - (n - 1) / 2) * width, fwhm, width, label=label)
         ax.bar_label(bars, fmt="%.3g", padding=2)
         top = max(top, float(np.nanmax(fwhm)))
-    ax.axhline(nominal, color="k", ls="--", lw=1.5, label=f"requested: 4 sqrt(sigma ln 2) = {nominal:.3g} {units}")
+    label = nominal_label or f"requested: 4 sqrt(sigma ln 2) = {nominal:.3g} {units}"
+    ax.axhline(nominal, color="k", ls="--", lw=1.5, label=label)
     ax.set_xticks(x, axis_names)
     ax.set_ylabel(f"FWHM ({units})")
     ax.set_ylim(0, 1.25 * top)

@@ -68,14 +68,34 @@ def crop_box(mask, margin, *, around=None):
     return tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
 
 
+def _axes_text(values, digits: int = 4) -> str:
+    values = [float(v) for v in values]
+    if max(values) - min(values) <= 1e-9 * max(values):
+        return f"{values[0]:.{digits}g}"
+    return " / ".join(f"{v:.{digits}g}" for v in values)
+
+
 def method_rows(info, *, sigma: float, units: str, extra=()):
-    """Rows (quantity, value) that describe how a run smoothed (a SmoothingReport or SmoothingInfo)."""
+    """Rows (quantity, value) that describe how a run smoothed (a SmoothingReport or SmoothingInfo).
+
+    A run with a :class:`~hksmooth.bandwidth.Bandwidth` (``info.bandwidth``) also shows the FWHM asked
+    for and its convention, the sigma per axis and the effective FWHM in the flat interior.
+    """
     error = float(np.max(getattr(info, "error_estimate", np.nan)))
+    bw = getattr(info, "bandwidth", None)
     rows = [
         ("method", info.method),
         ("why", getattr(info, "reason", "") or "requested"),
         (f"sigma (diffusion time, {style.power(units, 2)})", float(sigma)),
-        (f"FWHM = 4 sqrt(sigma ln 2) ({units})", float(sigma_to_fwhm(sigma))),
+    ]
+    if bw is not None and bw.fwhm is not None:
+        rows.append((f"FWHM asked for ({units}), convention", f"{_axes_text(bw.fwhm)}, {bw.convention}"))
+    if bw is not None and len(bw.sigma_xyz) > 1:
+        rows.append((f"sigma per axis ({style.power(units, 2)})", _axes_text(bw.sigma_xyz)))
+    rows.append((f"FWHM = 4 sqrt(sigma ln 2) ({units})", float(sigma_to_fwhm(sigma))))
+    if bw is not None and bw.fwhm_effective is not None:
+        rows.append((f"effective FWHM per axis in the flat interior ({units})", _axes_text(bw.fwhm_effective)))
+    rows += [
         ("boundary condition", info.bc),
         ("mass", info.mass),
         ("error bound (relative, mass norm)", f"{error:.2e}"),
@@ -91,11 +111,33 @@ def method_rows(info, *, sigma: float, units: str, extra=()):
     return rows
 
 
+def expected_fwhm(info, sigma: float):
+    """``(FWHM, words)``: the smoothness a run should give in the flat interior, and what it is.
+
+    The effective FWHM of the run's grid (:attr:`Bandwidth.fwhm_effective`: the request itself under the
+    effective convention) where the domain has a grid, else the continuum law ``4 sqrt(sigma ln 2)``.
+    """
+    bw = getattr(info, "bandwidth", None)
+    if bw is not None and bw.fwhm_effective is not None:
+        if bw.fwhm is not None and bw.convention == "effective":
+            return np.asarray(bw.fwhm, dtype=float), "requested (effective FWHM)"
+        return np.asarray(bw.fwhm_effective, dtype=float), "expected on this grid (flat interior)"
+    if bw is not None and bw.fwhm is not None:
+        return np.asarray(bw.fwhm[:1], dtype=float), f"requested ({bw.convention} law)"
+    return np.array([float(sigma_to_fwhm(sigma))]), "requested: 4 sqrt(sigma ln 2)"
+
+
 def run_facts(info, *, sigma: float, units: str, error_bound: float):
     """The key facts every smoothing report shows first: bandwidth, method and why, boundary and mass."""
-    fwhm = float(sigma_to_fwhm(sigma))
+    bw = getattr(info, "bandwidth", None)
+    if bw is not None and bw.fwhm is not None:
+        band = (f"FWHM {_axes_text(bw.fwhm, 3)} {units} ({bw.convention}), sigma = "
+                f"{_axes_text(bw.sigma_xyz)} {style.power(units, 2)}")
+    else:
+        fwhm, _ = expected_fwhm(info, sigma)
+        band = f"sigma = {sigma:.4g} {style.power(units, 2)}, FWHM = {_axes_text(fwhm, 3)} {units}"
     return (
-        ("bandwidth", f"sigma = {sigma:.4g} {style.power(units, 2)}, FWHM = {fwhm:.3g} {units}"),
+        ("bandwidth", band),
         ("method", f"{info.method} ({getattr(info, 'reason', '') or 'requested'}), error bound {error_bound:.1e}"),
         ("boundary, mass", f"{info.bc}, {info.mass}"),
     )
@@ -103,8 +145,9 @@ def run_facts(info, *, sigma: float, units: str, error_bound: float):
 
 def run_lead(what: str, where: str, info, *, sigma: float, units: str) -> str:
     """The sentence under a smoothing report's title."""
+    fwhm, _ = expected_fwhm(info, sigma)
     return (f"Heat-kernel smoothing of {what} {where} at sigma = {sigma:.4g} {style.power(units, 2)} "
-            f"(FWHM {float(sigma_to_fwhm(sigma)):.3g} {units}), {info.bc} boundary condition, {info.method} method.")
+            f"(FWHM {_axes_text(fwhm, 3)} {units}), {info.bc} boundary condition, {info.method} method.")
 
 
 def figure_section(key: str, title: str, fig, *, alt: str, caption: str) -> Section:
@@ -123,22 +166,26 @@ def timing_rows(timings: dict):
     return [(labels.get(k, k), float(v)) for k, v in timings.items()]
 
 
-def smoothness_section(estimates, sigma: float, *, units: str, axis_names, note: str) -> Section:
-    """The effective-smoothness section: estimated FWHM per axis against the requested one."""
-    nominal = float(sigma_to_fwhm(sigma))
+def smoothness_section(estimates, sigma: float, *, units: str, axis_names, note: str, info=None) -> Section:
+    """The effective-smoothness section: estimated FWHM per axis against the expected one (:func:`expected_fwhm`)."""
+    expected, words = expected_fwhm(info, sigma)
+    per_axis = np.broadcast_to(expected, (len(axis_names),)) if expected.size in (1, len(axis_names)) else \
+        np.full(len(axis_names), float(np.exp(np.mean(np.log(expected)))))
+    nominal = float(np.exp(np.mean(np.log(per_axis))))
     fig = figures.smoothness_bars(
         axis_names, [(label, sm.fwhm) for label, sm in estimates], nominal, units=units,
-        title=f"Effective smoothness: FWHM estimated per axis vs requested ({nominal:.3g} {units})",
+        title=f"Effective smoothness: FWHM estimated per axis vs {words.split(' (')[0]} ({nominal:.3g} {units})",
+        nominal_label=f"{words} = {nominal:.3g} {units}",
     )
     if len(axis_names) == 1:
-        header = ["estimate", f"FWHM ({units})", "mean / requested", "resels"]
+        header = ["estimate", f"FWHM ({units})", "mean / expected", "resels"]
     else:
-        header = ["estimate"] + [f"FWHM along {a} ({units})" for a in axis_names] + ["mean / requested", "resels"]
+        header = ["estimate"] + [f"FWHM along {a} ({units})" for a in axis_names] + ["mean / expected", "resels"]
     rows = [
         [label] + [float(v) for v in sm.fwhm] + [float(sm.fwhm_mean / nominal), float(sm.resels)]
         for label, sm in estimates
     ]
-    rows.append(["requested (flat space)"] + [nominal] * len(axis_names) + [1.0, ""])
+    rows.append([words] + [float(v) for v in per_axis] + [1.0, ""])
     body = figure_html(figures.png_bytes(fig), alt="bar chart of the estimated FWHM per axis",
                        caption=note) + table_html(header, rows, table_id="smoothness-table")
     return Section("smoothness", "Effective smoothness", body)
@@ -199,7 +246,6 @@ def volume_report(smoothed, original, *, provenance=None, n_noise_fields=None, s
     units = image_units(original)
     spacing = _spacing(original.affine, ndim)
     sigma = float(rep.sigma)
-    fwhm = float(sigma_to_fwhm(sigma))
     name = Path(original.get_filename()).name if original.get_filename() else "the image"
     vol_note = f" (volume 0 of {n_vol})" if n_vol > 1 else ""
     inp, out = vin[..., 0], vout[..., 0]
@@ -313,7 +359,8 @@ def volume_report(smoothed, original, *, provenance=None, n_noise_fields=None, s
         "The smoothness the run's output noise has: white noise smoothed as the data were (exact method, same "
         "bc and mass), measured by hksmooth.effective_smoothness from the correlation of neighbouring voxels "
         "(FWHM = sqrt(4 ln 2 / lambda), lambda = -2 ln(rho) / d^2), per image axis. In a large domain it matches "
-        "the requested 4 sqrt(sigma ln 2); in a thin one (a vessel) the domain confines the kernel and the "
+        "the effective FWHM of the grid's kernel (the request, for --fwhm; 4 sqrt(sigma ln 2) only on fine "
+        "grids); in a thin one (a vessel) the domain confines the kernel and the "
         "estimate across it exceeds the request. Sampling error about 1/sqrt(resels x fields)."
     )
     if rep.bc == "dirichlet":
@@ -321,7 +368,7 @@ def volume_report(smoothed, original, *, provenance=None, n_noise_fields=None, s
                  "are less correlated, so in a thin domain the estimate can fall below the request.")
     if n_vol >= 3:
         note += " The residuals of the output are its deviations from its own mean over the volumes."
-    sections.append(smoothness_section(estimates, sigma, units=units, axis_names=axis_names, note=note))
+    sections.append(smoothness_section(estimates, sigma, units=units, axis_names=axis_names, note=note, info=rep))
 
     # ---------------------------------------------------------- method
     extra = [
@@ -344,7 +391,8 @@ def volume_report(smoothed, original, *, provenance=None, n_noise_fields=None, s
         ("input", name),
         *run_facts(rep, sigma=sigma, units=units, error_bound=rep.error_estimate),
         ("domain", f"{rep.n_voxels} voxels in {rep.n_components} connected piece(s), {rep.domain} domain"),
-        ("effective FWHM", f"{sm.fwhm_mean:.3g} {units} (geometric mean over axes; requested {fwhm:.3g})"),
+        ("effective FWHM", f"{sm.fwhm_mean:.3g} {units} (geometric mean over axes; "
+                           f"{expected_fwhm(rep, sigma)[1]} {_axes_text(expected_fwhm(rep, sigma)[0], 3)})"),
         ("boundary kernel",
          f"{100 * heat_integral:.1f}% inside the domain; box Gaussian {100 * gauss_outside:.1f}% outside"),
     )
