@@ -24,7 +24,15 @@ from hksmooth.io.cifti import cifti_output_name, cifti_suffix, load_cifti, save_
 
 from hksmooth.validation import NAN_POLICIES
 
-from .main import EXIT_OK, UsageError, add_method_arguments, lumped_from_args, positive_float, register_subcommand
+from .main import (
+    EXIT_OK,
+    UsageError,
+    add_fwhm_convention_argument,
+    add_method_arguments,
+    lumped_from_args,
+    positive_float,
+    register_subcommand,
+)
 from .surface import build_domain
 
 __all__ = ["build", "run"]
@@ -46,7 +54,9 @@ def build(p):
     p.add_argument("cifti", help="dense CIFTI-2 input: .dscalar.nii or .dtseries.nii")
     bw = p.add_mutually_exclusive_group(required=True)
     bw.add_argument("--sigma", type=positive_float, help="bandwidth as diffusion time (mm^2)")
-    bw.add_argument("--fwhm", type=positive_float, help="bandwidth as full width at half maximum (mm)")
+    bw.add_argument("--fwhm", type=positive_float, help="bandwidth as full width at half maximum (mm; on the "
+                    "volume structures the effective FWHM, see --fwhm-convention; on the surfaces the continuum law)")
+    add_fwhm_convention_argument(p)
     p.add_argument("--left", metavar="MESH", help="surface of CORTEX_LEFT (e.g. L.midthickness.32k_fs_LR.surf.gii)")
     p.add_argument("--right", metavar="MESH", help="surface of CORTEX_RIGHT (e.g. R.midthickness.32k_fs_LR.surf.gii)")
     p.add_argument(
@@ -101,7 +111,8 @@ def run(args) -> int:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # also logged, and shown once by the CLI handler
             result, infos = smooth_cifti(
-                img, surfaces, sigma, unsmoothed=args.unsmoothed, method=args.method, bc=args.bc,
+                img, surfaces, **({"sigma": sigma} if args.fwhm is None else {"fwhm": args.fwhm}),
+                fwhm_convention=args.fwhm_convention, unsmoothed=args.unsmoothed, method=args.method, bc=args.bc,
                 lumped=lumped_from_args(args), tol=args.tol, n_eigs=args.n_eigs, laplacian=args.laplacian,
                 connectivity=args.connectivity, nan=args.nan, return_info=True,
             )

@@ -99,7 +99,7 @@ def run(args) -> int:
              subjects.unit, sigma)
 
     # ---- smooth, fit, permute
-    smoothed, method = smooth_subjects(args, subjects, sigma)
+    smoothed, method, sigma = smooth_subjects(args, subjects, sigma)  # sigma as calibrated to the grid
     t0 = time.perf_counter()
     with permutation_client(args) as client:
         result = permutation_test(

@@ -39,7 +39,15 @@ from hksmooth.io import (
     write_all_or_none,
 )
 
-from .main import UsageError, add_method_arguments, lumped_from_args, positive_float, positive_int, tolerance
+from .main import (
+    UsageError,
+    add_fwhm_convention_argument,
+    add_method_arguments,
+    lumped_from_args,
+    positive_float,
+    positive_int,
+    tolerance,
+)
 from .surface import build_domain, smooth_values
 
 __all__ = [
@@ -89,7 +97,9 @@ def add_domain_arguments(p):
     dom.add_argument("--surface", metavar="MESH", help="triangle surface; subjects are per-vertex data files of it")
     bw = p.add_mutually_exclusive_group(required=True)
     bw.add_argument("--sigma", type=positive_float, help="bandwidth as diffusion time (units^2)")
-    bw.add_argument("--fwhm", type=positive_float, help="bandwidth as full width at half maximum (units)")
+    bw.add_argument("--fwhm", type=positive_float, help="bandwidth as full width at half maximum (units; the "
+                    "effective FWHM on a voxel mask, see --fwhm-convention; the continuum law on a surface)")
+    add_fwhm_convention_argument(p)
     p.add_argument("-o", "--output", required=True, metavar="OUT_PREFIX", help="prefix of the output maps")
     p.add_argument("--bc", choices=("neumann", "dirichlet"), default="neumann", help="boundary condition (default neumann)")
     add_method_arguments(p)
@@ -325,16 +335,26 @@ def load_subjects(command: str, args, subjects, outputs, intents) -> Subjects:
 
 # ------------------------------------------------------------ work
 def smooth_subjects(args, subjects: Subjects, sigma: float):
-    """Every subject smoothed with one operator: ``(smoothed (n, N), method in words)``."""
+    """Every subject smoothed with one operator: ``(smoothed (n, N), method in words, sigma)``.
+
+    ``--fwhm`` on a voxel mask is calibrated to its grid (:func:`hksmooth.bandwidth.domain_bandwidth`,
+    ``--fwhm-convention``): the sigma returned is the one that smoothed (``sigma``, the continuum law's, on
+    a surface).
+    """
+    from hksmooth.bandwidth import domain_bandwidth
+
     log = logging.getLogger("hksmooth")
     t0 = time.perf_counter()
+    request = {"sigma": sigma} if args.fwhm is None else {"fwhm": args.fwhm}
+    domain, bw = domain_bandwidth(subjects.domain, convention=args.fwhm_convention, **request)
     smoothed, info = smooth_values(
-        subjects.domain, subjects.values, sigma, method=args.method, bc=args.bc, lumped=lumped_from_args(args),
+        domain, subjects.values, bw.sigma, method=args.method, bc=args.bc, lumped=lumped_from_args(args),
         n_eigs=args.n_eigs, tol=args.tol,
     )
     method = info["method"] + (f" ({info['n_eigs']} modes)" if "n_eigs" in info else "")
-    log.info("smoothing (%s, error bound %.2e): %.2f s", method, info["error_bound"], time.perf_counter() - t0)
-    return smoothed, method
+    log.info("smoothing (%s, sigma per axis %s, error bound %.2e): %.2f s", method,
+             ", ".join(f"{v:.4g}" for v in bw.sigma_xyz), info["error_bound"], time.perf_counter() - t0)
+    return smoothed, method, bw.sigma
 
 
 def tfce_from_args(args, domain) -> TFCE | None:

@@ -58,7 +58,8 @@ logger = logging.getLogger("hksmooth")
 def build(p):
     p.description = (
         "Heat-kernel smoothing of per-vertex data on a triangle surface (cotan or intrinsic-Delaunay "
-        "operators). sigma is diffusion time in the mesh units squared (mm^2); FWHM = 4 sqrt(sigma ln 2). "
+        "operators). sigma is diffusion time in the mesh units squared (mm^2); --fwhm maps by the continuum law "
+        "FWHM = 4 sqrt(sigma ln 2) (on coarse meshes the effective FWHM differs: see the README). "
         "--data coords smooths the surface itself."
     )
     p.epilog = (
@@ -293,6 +294,7 @@ def run(args) -> int:
         "hksmooth_version": hksmooth.__version__,
         "sigma": sigma,
         "fwhm": float(hksmooth.sigma_to_fwhm(sigma)),
+        **({} if args.fwhm is None else {"fwhm_requested": float(args.fwhm), "fwhm_convention": "continuum"}),
         "laplacian": args.laplacian,
         **meta,  # method, bc actually used (a closed surface has no Dirichlet boundary), error bound
         "mesh": mesh_path.name,

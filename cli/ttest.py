@@ -126,7 +126,7 @@ def run(args) -> int:
              domain.n_components, sigma)
 
     # ---- smooth every subject with one operator, test
-    smoothed, method = smooth_subjects(args, subjects, sigma)
+    smoothed, method, sigma = smooth_subjects(args, subjects, sigma)  # sigma as calibrated to the grid
     t0 = time.perf_counter()
     test = paired_test if args.paired else two_sample_test
     with permutation_client(args) as client:

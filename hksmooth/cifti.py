@@ -25,11 +25,11 @@ import numpy as np
 from .domains.surface import DEFAULT_LAPLACIAN
 from .domains import Domain
 from .errors import InputDataError
-from .bandwidth import resolve_sigma
+from .bandwidth import domain_bandwidth, resolve_sigma
 from .io.cifti import cifti_like
 from .smoothing import SmoothingInfo, heat_kernel_smooth
 from .surface import smooth_surface
-from .validation import check_nan
+from .validation import check_fwhm_convention, check_nan
 
 __all__ = ["smooth_cifti", "StructureSmoothing", "cifti_structure_name"]
 
@@ -112,7 +112,7 @@ def _voxel_box(ijk, affine):
     return mask, local, np.asarray(affine, dtype=float) @ shift
 
 
-def _smooth_volume_structures(volume_structures, data, affine, sigma, *, connectivity, **options):
+def _smooth_volume_structures(volume_structures, data, affine, sigma, *, connectivity, bandwidth=None, **options):
     """Every volume structure in one voxel domain cut into labels (one label per structure:
     a block-diagonal operator, one solve, nothing crosses between touching structures).
 
@@ -139,6 +139,9 @@ def _smooth_volume_structures(volume_structures, data, affine, sigma, *, connect
         logger.warning("nan='exclude': %d NaN/Inf voxels of the volume structures left out of the domain", n_bad)
     mask = labels > 0
     domain = Domain.from_mask(mask, affine=box_affine, connectivity=connectivity, labels=labels)
+    if bandwidth is not None:  # a FWHM calibrated to the voxel grid (a conductivity on anisotropic voxels)
+        domain, bw = domain_bandwidth(domain, **bandwidth)
+        sigma = bw.sigma
     smoothed, info = heat_kernel_smooth(domain.from_volume(volume), domain, sigma, return_info=True, **options)
     volume[mask] = domain.to_mask_values(smoothed)
     out, start = {}, 0
@@ -152,7 +155,8 @@ def _smooth_volume_structures(volume_structures, data, affine, sigma, *, connect
 
 def smooth_cifti(img, surfaces=None, sigma=None, *, fwhm=None, unsmoothed=(), method: str = "auto",
                  bc: str = "neumann", lumped=None, tol: float = 1e-6, n_eigs=None, laplacian: str = DEFAULT_LAPLACIAN,
-                 connectivity: int = 6, nan: str = "error", return_info: bool = False):
+                 connectivity: int = 6, nan: str = "error", return_info: bool = False,
+                 fwhm_convention: str = "effective"):
     """Heat-kernel smoothing of a dense CIFTI-2 image, each brain structure on its own domain.
 
     Parameters
@@ -174,7 +178,12 @@ def smooth_cifti(img, surfaces=None, sigma=None, *, fwhm=None, unsmoothed=(), me
         Bandwidth, diffusion time in mm^2 (the mesh units and the volume
         affine's units squared).
     fwhm : float, optional
-        Bandwidth as a full width at half maximum, ``4 sqrt(sigma ln 2)``.
+        Bandwidth as a full width at half maximum: on the volume structures
+        the effective FWHM calibrated to their voxel grid (``fwhm_convention``,
+        as in :func:`hksmooth.smooth_image`), on the surfaces the continuum
+        law ``4 sqrt(sigma ln 2)``.
+    fwhm_convention : {'effective', 'continuum'}
+        What ``fwhm`` means on the volume structures.
     unsmoothed : iterable of str
         Structures copied unchanged (a surface without a mesh must be listed
         here, else it is an error).
@@ -253,7 +262,8 @@ def smooth_cifti(img, surfaces=None, sigma=None, *, fwhm=None, unsmoothed=(), me
     volume_smoothed = _smooth_volume_structures(
         [(name, slc, sub) for name, slc, sub in structures if name not in skip and name not in surface_names],
         data, models.affine, sigma, method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs,
-        connectivity=connectivity,
+        connectivity=connectivity, bandwidth={"sigma": sigma} if fwhm is None else {
+            "fwhm": fwhm, "convention": check_fwhm_convention(fwhm_convention)},
     )
     infos = []
     for name, slc, sub in structures:

@@ -60,6 +60,11 @@ class SurfaceSmoothingInfo:
         vertices in the ROI, and those where the ROI's triangles meet only
         at the vertex (a non-manifold "bow tie").  They are not part of the
         sub-surface and keep their input values.
+    bandwidth : Bandwidth or None
+        The FWHM asked for (if any) and the convention that mapped it to
+        ``sigma``: on a mesh the continuum law, ``sigma = FWHM^2 / (16 ln 2)``
+        (:meth:`hksmooth.Domain.bandwidth`; the README gives the gap between
+        it and the effective FWHM on fsaverage5).
     """
 
     smoothing: SmoothingInfo
@@ -69,6 +74,7 @@ class SurfaceSmoothingInfo:
     n_roi: int
     n_nonfinite: int
     n_dropped: int
+    bandwidth: object = None
 
     @property
     def n_smoothed(self) -> int:
@@ -201,8 +207,10 @@ def smooth_surface(values, domain, sigma=None, *, fwhm=None, roi=None, nan: str 
     sigma : float, optional
         Bandwidth, diffusion time in the mesh units squared (mm^2).
     fwhm : float, optional
-        Bandwidth as a full width at half maximum, ``4 sqrt(sigma ln 2)``
-        (give ``sigma`` or ``fwhm``).
+        Bandwidth as a full width at half maximum (give ``sigma`` or
+        ``fwhm``).  A mesh has no lattice calibration: ``sigma = FWHM^2 /
+        (16 ln 2)``, the continuum law (the effective FWHM it gives can be
+        lower on coarse meshes: see the README).
     roi : array_like of bool or int, or 'nonzero', optional
         The vertices to smooth: a boolean mask ``(n,)`` (or 0/1), vertex
         indices, or ``'nonzero'`` (the vertices where the data are nonzero in
@@ -243,6 +251,7 @@ def smooth_surface(values, domain, sigma=None, *, fwhm=None, roi=None, nan: str 
     check_nan(nan)
     if not isinstance(domain, Domain):
         raise InputDataError(f"domain must be a hksmooth.Domain, got {type(domain).__name__}")
+    bandwidth = domain.bandwidth(sigma=sigma) if fwhm is None else domain.bandwidth(fwhm=fwhm)
     n = domain.n_points
     if roi is None and nan == "error":
         # the whole surface: heat_kernel_smooth as it is (it refuses NaN / Inf), without copies of the values
@@ -251,7 +260,7 @@ def smooth_surface(values, domain, sigma=None, *, fwhm=None, roi=None, nan: str 
         if not return_info:
             return smoothed
         return smoothed, SurfaceSmoothingInfo(smoothing=info, domain=domain, index=np.arange(n), n_vertices=n,
-                                              n_roi=n, n_nonfinite=0, n_dropped=0)
+                                              n_roi=n, n_nonfinite=0, n_dropped=0, bandwidth=bandwidth)
     f = np.asarray(values)
     if f.dtype.kind not in "biuf" or f.ndim not in (1, 2):
         raise InputDataError(f"values must be real numbers of shape (n,) or (n, m), got {f.dtype} {f.shape}")
@@ -311,5 +320,5 @@ def smooth_surface(values, domain, sigma=None, *, fwhm=None, roi=None, nan: str 
         return result
     return result, SurfaceSmoothingInfo(
         smoothing=info, domain=sub, index=index, n_vertices=n, n_roi=n_roi, n_nonfinite=n_nonfinite,
-        n_dropped=n_dropped,
+        n_dropped=n_dropped, bandwidth=bandwidth,
     )

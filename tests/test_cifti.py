@@ -72,9 +72,10 @@ def _parts(img):
     return {name: (slc, sub) for name, slc, sub in img.header.get_axis(1).iter_structures()}
 
 
-def _smooth_parts_alone(img, v, f, bad=None):
+def _smooth_parts_alone(img, v, f, bad=None, fwhm=None):
     """Reference: each structure smoothed alone by the existing surface and volume functions
-    (``bad``: grayordinates left out of their structure's domain, kept as they are)."""
+    (``bad``: grayordinates left out of their structure's domain, kept as they are; ``fwhm``: the
+    bandwidth as ``--fwhm`` gives it, calibrated to the voxel grid in the volume, SIGMA on the surfaces)."""
     data = np.asarray(img.get_fdata())
     ref = data.copy()
     bad = np.zeros(data.shape[1], dtype=bool) if bad is None else bad
@@ -94,8 +95,9 @@ def _smooth_parts_alone(img, v, f, bad=None):
             vol[tuple(sub.voxel[keep].T)] = data[:, slc][:, keep].T
             mask = np.zeros(GRID, dtype=np.uint8)
             mask[tuple(sub.voxel[keep].T)] = 1
+            band = {"sigma": SIGMA} if fwhm is None else {"fwhm": fwhm}
             out = hksmooth.smooth_image(nib.Nifti1Image(vol, AFFINE), mask=nib.Nifti1Image(mask, AFFINE),
-                                        sigma=SIGMA, method="exact", tol=1e-9)
+                                        method="exact", tol=1e-9, **band)
             ref[:, slc.start + np.flatnonzero(keep)] = np.asarray(out.dataobj)[tuple(sub.voxel[keep].T)].T
     return ref
 
@@ -114,7 +116,7 @@ def test_cli_round_trip_and_each_part_equals_smoothing_it_alone(cifti, tmp_path,
     assert res.header.get_axis(1) == src.header.get_axis(1)
     assert res.nifti_header.get_intent()[0] == "ConnDenseScalar"
     got = np.asarray(res.get_fdata())
-    np.testing.assert_allclose(got, _smooth_parts_alone(src, v, f), rtol=0, atol=ATOL)
+    np.testing.assert_allclose(got, _smooth_parts_alone(src, v, f, fwhm=FWHM), rtol=0, atol=ATOL)
     assert np.max(np.abs(got - src.get_fdata())) > 0.1  # it was smoothed
 
 
@@ -268,7 +270,7 @@ def test_nan_exclude_leaves_nonfinite_grayordinates_out_of_their_structure(cifti
     assert code == 0, err
     got = np.asarray(nib.load(str(out)).get_fdata())
     np.testing.assert_array_equal(got[:, bad], data[:, bad])  # NaN stays NaN, Inf stays Inf
-    ref = _smooth_parts_alone(nib.load(str(hpath)), v, f, bad=bad)
+    ref = _smooth_parts_alone(nib.load(str(hpath)), v, f, bad=bad, fwhm=FWHM)
     np.testing.assert_allclose(got[:, ~bad], ref[:, ~bad], rtol=0, atol=ATOL)
     assert np.isfinite(got[:, ~bad]).all()
     # the holes matter: smoothing with the non-finite values as zeros gives other numbers next to them

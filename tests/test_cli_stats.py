@@ -10,6 +10,7 @@ import pytest
 from scipy import ndimage
 
 import hksmooth
+from hksmooth.bandwidth import domain_bandwidth
 from hksmooth.analysis.inference import two_sample_t
 from clihelpers import in_tmp_cwd  # noqa: F401 (autouse: outputs stay in tmp_path)
 from clihelpers import list_files as _files
@@ -135,8 +136,9 @@ def test_ttest_writes_the_four_maps(study, capsys, method):
         assert np.all(np.isnan(data[~mask])) and np.all(np.isfinite(data[mask]))
         maps[key] = data
     # the t-map is the two-sample t of the smoothed subjects
-    domain = hksmooth.Domain.from_mask(mask, affine=_affine())
-    sigma = hksmooth.fwhm_to_sigma(3.0)
+    # --fwhm 3 is the effective FWHM on this grid: the calibrated domain (a conductivity) and sigma
+    domain, bw = domain_bandwidth(hksmooth.Domain.from_mask(mask, affine=_affine()), fwhm=3.0)
+    sigma = bw.sigma
     vals = np.column_stack([domain.from_volume(np.asanyarray(nib.load(str(p)).dataobj)) for p in paths["A"] + paths["B"]])
     basis = hksmooth.compute_eigenbasis(domain, domain.n_points)
     sm = hksmooth.heat_kernel_smooth(vals, basis, sigma)

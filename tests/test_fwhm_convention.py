@@ -254,3 +254,19 @@ def test_cli_fwhm_convention(tmp_path, capsys):
     np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
     code, _, err = run_cli([path, "--fwhm", 6, "--fwhm-convention", "nominal"], capsys)
     assert code == 2 and "--fwhm-convention" in err
+
+
+def test_meshes_record_the_continuum_law():
+    """A surface has no lattice calibration: ``fwhm`` maps by the continuum law, and the record says so."""
+    from conftest import _rectangle_mesh
+
+    v, f = _rectangle_mesh(20.0, 20.0, 20, 20)
+    d = hksmooth.Domain.from_mesh(v, f)
+    x = np.random.default_rng(SEED).standard_normal(d.n_points)
+    out, info = hksmooth.smooth_surface(x, d, fwhm=6.0, return_info=True, method="exact")
+    bw = info.bandwidth
+    assert bw.convention == "continuum" and bw.fwhm == (6.0,) and bw.fwhm_effective is None
+    assert bw.sigma == pytest.approx(hksmooth.fwhm_to_sigma(6.0), rel=1e-15)
+    np.testing.assert_allclose(out, hksmooth.smooth_surface(x, d, hksmooth.fwhm_to_sigma(6.0), method="exact"))
+    with pytest.raises(InputDataError, match="voxel domain"):
+        d.bandwidth(fwhm=(6.0, 8.0))

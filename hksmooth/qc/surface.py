@@ -191,7 +191,10 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
     t_smooth = time.perf_counter() - t1
     note = ("White noise smoothed as the data were (exact method, same bc and mass), measured by "
             "hksmooth.effective_smoothness from the correlation of the mesh's neighbouring vertices "
-            "(FWHM = sqrt(4 ln 2 / lambda), lambda = -2 ln(rho) / d^2, pooled over all edges).")
+            "(FWHM = sqrt(4 ln 2 / lambda), lambda = -2 ln(rho) / d^2, pooled over all edges). On a mesh the "
+            "FWHM maps to sigma by the continuum law 4 sqrt(sigma ln 2), with no calibration to the mesh: on a "
+            "coarse mesh (2 edges per FWHM) the measured value can differ from the request by 20 % (lower with "
+            "the lumped mass, higher with the consistent one; see the README).")
     sections.append(smoothness_section([(f"smoothed white noise ({n_fields} fields)", sm)], sigma,
                                        units=units, axis_names=["all edges"], note=note))
 
