@@ -23,7 +23,9 @@ Prints, for white noise in a box (one run, one process, fixed seeds):
    Delaunay stiffness with the lumped mass (``robust+lumped``) and the cotan
    stiffness with the consistent mass (``cotan+consistent``); the noise is
    iid per vertex (as per-vertex data) and, in parentheses, continuum white
-   noise (variance ``1 / m_i``, what the QC report uses).
+   noise (variance ``1 / m_i``, what the QC report uses); the last column is
+   what a regular triangular lattice of the mesh's rms edge length predicts
+   for the lumped mass (a candidate calibration rule, not applied).
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/bench_fwhm.py [--n 96] [--surfaces] [--json out.json]
 """
@@ -137,6 +139,21 @@ def stencil_table(n, seed):
     return rows
 
 
+def hex_lattice_fwhm(sigma, edge, n=256):
+    """Effective FWHM on a regular triangular lattice of edge ``edge`` (cotan = intrinsic Delaunay, lumped mass).
+
+    Each vertex has 6 neighbours of weight ``2 / (3 e^2)`` (``cot 60 / area``); the neighbour correlation of
+    smoothed white noise is ``int exp(-2 sigma lambda) cos k1 / int exp(-2 sigma lambda)`` over the Brillouin
+    zone, ``lambda = (4 / 3 e^2) sum (1 - cos k)`` over the phases ``k1, k2, k2 - k1``.
+    """
+    k = (np.arange(n) + 0.5) * 2 * np.pi / n - np.pi
+    k1, k2 = np.meshgrid(k, k, indexing="ij")
+    lam = 4.0 / (3.0 * edge**2) * ((1 - np.cos(k1)) + (1 - np.cos(k2)) + (1 - np.cos(k2 - k1)))
+    w = np.exp(-2.0 * sigma * lam)
+    rho = float((w * np.cos(k1)).sum() / w.sum())
+    return edge * math.sqrt(-2.0 * LN2 / math.log(rho))
+
+
 def subdivide_linear(v, f):
     """1-to-4 midpoint subdivision: the same piecewise-flat surface with 4x the triangles."""
     edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
@@ -177,7 +194,8 @@ def surface_table(seed, n_fields):
                     est[kind] = float(hk.estimate_smoothness(dom, out, warn=False).fwhm_mean)
                 rows.append({"mesh": name, "vertices": dom.n_points, "rms_edge": edge,
                              "operator": f"{laplacian}+{'lumped' if lumped else 'consistent'}", "fwhm": fwhm,
-                             "effective_iid": est["iid"], "effective_white": est["white"]})
+                             "effective_iid": est["iid"], "effective_white": est["white"],
+                             "hex_lattice": hex_lattice_fwhm(hk.fwhm_to_sigma(fwhm), edge) if lumped else None})
     return rows
 
 
@@ -223,12 +241,14 @@ def main():
         urows = results["surfaces"] = surface_table(args.seed, args.fields)
         print(f"\nSurfaces: effective FWHM of smooth_surface(fwhm=F) ({args.fields} noise fields, lag-1 over the edges); "
               "iid per-vertex noise (continuum white noise, variance 1/m_i):")
-        print("| mesh | vertices | rms edge (mm) | operator | --fwhm | effective FWHM (mm) | ratio |")
-        print("|---|---|---|---|---|---|---|")
+        print("| mesh | vertices | rms edge (mm) | operator | --fwhm | effective FWHM (mm) | ratio "
+              "| triangular lattice of the rms edge |")
+        print("|---|---|---|---|---|---|---|---|")
         for r in urows:
+            hexl = "" if r["hex_lattice"] is None else f"{r['hex_lattice']:.2f}"
             print(f"| {r['mesh']} | {r['vertices']} | {r['rms_edge']:.2f} | {r['operator']} | {r['fwhm']:g} | "
                   f"{r['effective_iid']:.2f} ({r['effective_white']:.2f}) | {r['effective_iid'] / r['fwhm']:.2f} "
-                  f"({r['effective_white'] / r['fwhm']:.2f}) |")
+                  f"({r['effective_white'] / r['fwhm']:.2f}) | {hexl} |")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(results, fh, indent=2)
