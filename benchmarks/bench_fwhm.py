@@ -35,29 +35,19 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
+from pathlib import Path
 
 import nibabel as nib
 import numpy as np
 
 import hksmooth as hk
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from fwhmhelpers import classic_fwhm  # noqa: E402  (AFNI's classic formula, apart from hksmooth's estimator)
+
 LN2 = math.log(2.0)
-
-
-def classic_fwhm(vol, spacing, inner):
-    """AFNI's classic per-axis estimate: ``rho = 1 - Var(r_p - r_q) / (2 Var r)`` over ``inner`` (numpy)."""
-    r = vol - vol[inner].mean(axis=0)
-    out = []
-    for a, h in enumerate(spacing):
-        lo = [slice(None)] * 3
-        hi = [slice(None)] * 3
-        lo[a], hi[a] = slice(0, -1), slice(1, None)
-        both = inner[tuple(lo)] & inner[tuple(hi)]
-        d = (r[tuple(hi)] - r[tuple(lo)])[both]
-        rho = 1.0 - np.mean(d**2) / (2.0 * np.mean(r[inner] ** 2))
-        out.append(h * math.sqrt(-2.0 * LN2 / math.log(rho)))
-    return np.array(out)
 
 
 def box_mask(shape, margin):

@@ -32,6 +32,7 @@ from hksmooth.fem.stencil import voxel_stencil
 from hksmooth.io import load_nifti
 from clihelpers import in_tmp_cwd  # noqa: F401 (autouse: outputs stay in tmp_path)
 from clihelpers import run_cli
+from fwhmhelpers import classic_fwhm
 
 SEED = 20260722
 LN2 = math.log(2.0)
@@ -39,21 +40,6 @@ LN2 = math.log(2.0)
 
 def nifti(data, spacing):
     return nib.Nifti1Image(np.asarray(data, np.float32), np.diag(list(spacing) + [1.0]))
-
-
-def classic_fwhm(volumes, spacing, inner):
-    """AFNI 3dFWHMx's classic estimate per axis, in numpy: ``rho = 1 - Var(diff) / (2 Var)`` over ``inner``."""
-    r = volumes - volumes[inner].mean(axis=0)
-    out = []
-    for a, h in enumerate(spacing):
-        lo = [slice(None)] * 3
-        hi = [slice(None)] * 3
-        lo[a], hi[a] = slice(0, -1), slice(1, None)
-        both = inner[tuple(lo)] & inner[tuple(hi)]
-        d = (r[tuple(hi)] - r[tuple(lo)])[both]
-        rho = 1.0 - np.mean(d**2) / (2.0 * np.mean(r[inner] ** 2))
-        out.append(h * math.sqrt(-2.0 * LN2 / math.log(rho)))
-    return np.array(out)
 
 
 def impulse_correlation(dom, sigma):
