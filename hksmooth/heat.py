@@ -20,8 +20,6 @@ from .validation import check_sigmas
 __all__ = [
     "fwhm_to_sigma",
     "sigma_to_fwhm",
-    "gaussian_correlation",
-    "correlation_fwhm",
     "heat_kernel",
     "heat_kernel_diagonal",
     "heat_trace",
@@ -128,31 +126,6 @@ def _grid_spacing(spacing, connectivity):
     if h.size not in (2, 3) or not np.all(np.isfinite(h)) or np.any(h <= 0):
         raise InputDataError(f"spacing must be one positive number or 2 or 3 (one per axis), got {spacing!r}")
     return h, isotropic
-
-
-def gaussian_correlation(fwhm, distance):
-    """Correlation of points ``distance`` apart in white noise smoothed by a Gaussian of FWHM ``fwhm``.
-
-    The smoothed noise has a Gaussian autocorrelation of twice the kernel's
-    variance: ``rho = exp(-2 ln 2 d^2 / FWHM^2)``.  :func:`correlation_fwhm` is its inverse.
-    """
-    f = np.asarray(fwhm, dtype=float)
-    d = np.asarray(distance, dtype=float)
-    return np.exp(-2.0 * math.log(2.0) * d**2 / f**2)
-
-
-def correlation_fwhm(rho, distance, *, one_minus=None):
-    """The FWHM of a Gaussian autocorrelation with correlation ``rho`` at ``distance``.
-
-    ``FWHM = d sqrt(-2 ln 2 / ln rho)``: the lag-1 estimator of
-    :func:`hksmooth.effective_smoothness` (``lambda = -2 ln(rho) / d^2``,
-    ``FWHM = sqrt(4 ln 2 / lambda)``).  ``one_minus`` (``1 - rho``), when
-    known to full precision, is used for ``ln rho`` (correlations near 1).
-    """
-    r = np.asarray(rho, dtype=float)
-    log_rho = np.log(r) if one_minus is None else np.log1p(-np.asarray(one_minus, dtype=float))
-    with np.errstate(divide="ignore"):
-        return np.asarray(distance, dtype=float) * np.sqrt(-2.0 * math.log(2.0) / log_rho)
 
 
 def _weights(basis, sigma, allow_zero=True):

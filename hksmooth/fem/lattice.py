@@ -14,7 +14,7 @@ K_{2 sigma}`` (semigroup), so the correlation of face neighbours along axis
 ``a`` is ``rho_a = K_{2 sigma}(e_a) / K_{2 sigma}(0)``: what the lag-1
 estimator of AFNI's classic ``3dFWHMx`` (:func:`hksmooth.estimate_smoothness`)
 turns into the FWHM ``h_a sqrt(-2 ln 2 / ln rho_a)``
-(:func:`hksmooth.heat.correlation_fwhm`).  For a Gaussian of FWHM ``F`` the
+(:func:`correlation_fwhm`).  For a Gaussian of FWHM ``F`` the
 same estimator gives ``F`` exactly (``rho = exp(-2 ln 2 h^2 / F^2)``).
 
 * :func:`noise_correlation`: ``1 - rho_a`` of a stencil at ``sigma``.  A
@@ -41,13 +41,39 @@ from scipy import optimize, special
 from ..errors import ConvergenceError, InputDataError
 from .stencil import VoxelStencil, voxel_stencil
 
-__all__ = ["noise_correlation", "lattice_fwhm", "calibrate_diffusion", "MIDPOINT_NODES"]
+__all__ = ["noise_correlation", "lattice_fwhm", "calibrate_diffusion", "gaussian_correlation", "correlation_fwhm",
+           "MIDPOINT_NODES"]
 
 #: midpoint-rule nodes per axis of the Fourier integrals of non-separable stencils
 #: (relative error of ``1 - rho`` below 1e-10 at every diffusion time, see the module notes)
 MIDPOINT_NODES = 48
 #: the box of the integrals ends where ``exp(-2 sigma lambda)`` is below ``exp(-_TAIL)``
 _TAIL = 46.0
+
+
+def gaussian_correlation(fwhm, distance):
+    """Correlation of points ``distance`` apart in white noise smoothed by a Gaussian of FWHM ``fwhm``.
+
+    The smoothed noise has a Gaussian autocorrelation of twice the kernel's
+    variance: ``rho = exp(-2 ln 2 d^2 / FWHM^2)``.  :func:`correlation_fwhm` is its inverse.
+    """
+    f = np.asarray(fwhm, dtype=float)
+    d = np.asarray(distance, dtype=float)
+    return np.exp(-2.0 * math.log(2.0) * d**2 / f**2)
+
+
+def correlation_fwhm(rho, distance, *, one_minus=None):
+    """The FWHM of a Gaussian autocorrelation with correlation ``rho`` at ``distance``.
+
+    ``FWHM = d sqrt(-2 ln 2 / ln rho)``: the lag-1 estimator of
+    :func:`hksmooth.effective_smoothness` (``lambda = -2 ln(rho) / d^2``,
+    ``FWHM = sqrt(4 ln 2 / lambda)``).  ``one_minus`` (``1 - rho``), when
+    known to full precision, is used for ``ln rho`` (correlations near 1).
+    """
+    r = np.asarray(rho, dtype=float)
+    log_rho = np.log(r) if one_minus is None else np.log1p(-np.asarray(one_minus, dtype=float))
+    with np.errstate(divide="ignore"):
+        return np.asarray(distance, dtype=float) * np.sqrt(-2.0 * math.log(2.0) / log_rho)
 
 
 def _separable(stencil: VoxelStencil) -> bool:
@@ -140,8 +166,6 @@ def lattice_fwhm(stencil: VoxelStencil, sigma: float, spacing) -> np.ndarray:
     In the flat interior of the grid of ``stencil`` (``spacing`` per axis);
     the continuum law ``4 sqrt(sigma ln 2)`` is its limit for ``h -> 0``.
     """
-    from ..heat import correlation_fwhm
-
     m = noise_correlation(stencil, sigma)
     return correlation_fwhm(1.0 - m, np.asarray(spacing, dtype=float), one_minus=m)
 
@@ -170,8 +194,6 @@ def calibrate_diffusion(fwhm, spacing, connectivity: int) -> np.ndarray:
     ndarray, shape (d,)
         ``sigma_a`` (length^2).
     """
-    from ..heat import fwhm_to_sigma, gaussian_correlation
-
     f = np.asarray(fwhm, dtype=float).ravel()
     h = np.asarray(spacing, dtype=float).ravel()
     if f.shape != h.shape:
@@ -217,6 +239,4 @@ def calibrate_diffusion(fwhm, spacing, connectivity: int) -> np.ndarray:
             f"the lattice calibration of FWHM {f.tolist()} on spacing {h.tolist()} (connectivity {connectivity}) "
             f"did not converge (residual {np.abs(res).max():.2e}); use fwhm_convention='continuum' or sigma"
         )
-    if not np.all(np.isfinite(sol.x)):  # pragma: no cover - guarded by the residual
-        return fwhm_to_sigma(f)
     return np.exp(sol.x)
