@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import nibabel as nib
 import numpy as np
@@ -202,8 +203,13 @@ def test_outputs_record_the_request_the_convention_and_the_sigma_per_axis():
     rng = np.random.default_rng(SEED)
     data = rng.standard_normal((12, 11, 10)).astype(np.float32) + 3.0
     out = hksmooth.smooth_image(nifti(data, (2.0, 2.0, 2.0)), fwhm=6.0, method="exact")
-    descrip = out.header["descrip"].tobytes().decode()
-    assert "fwhm=6 effective sigma=3.844 " in descrip and "mass=lumped" in descrip
+    # descrip: the request and its convention always, the sigma to as many digits as 80 bytes leave, the run's
+    # bc / method / mass whole
+    descrip = out.header["descrip"].tobytes().decode().rstrip("\x00")
+    assert re.search(r" fwhm=6 (effective|eff) (sigma=3\.84\d* )?bc=neumann method=exact mass=lumped", descrip), descrip
+    assert "sigma=3.84" in descrip  # on isotropic voxels one sigma fits
+    assert len(descrip) <= 79
+    assert "fwhm=6 effective sigma=3.844" in out.hksmooth_report.bandwidth.describe()
     prov = out.hksmooth_report.provenance()
     assert prov["fwhm_requested"] == [6.0] * 3 and prov["fwhm_convention"] == "effective"
     np.testing.assert_allclose(prov["sigma_xyz"], hksmooth.fwhm_to_sigma(6.0, spacing=2.0), rtol=1e-12)
@@ -216,7 +222,7 @@ def test_outputs_record_the_request_the_convention_and_the_sigma_per_axis():
     cont = hksmooth.smooth_image(nifti(data, (2.0, 2.0, 3.0)), fwhm=6.0, method="exact", fwhm_convention="continuum")
     assert cont.hksmooth_domain.conductivity is None
     assert cont.hksmooth_report.sigma == pytest.approx(hksmooth.fwhm_to_sigma(6.0), rel=1e-14)
-    assert "fwhm=6 continuum sigma=3.246" in cont.header["descrip"].tobytes().decode()
+    assert re.search(r" fwhm=6 (continuum|cont) (sigma=3\.2\d* )?bc=", cont.header["descrip"].tobytes().decode())
     sig = hksmooth.smooth_image(nifti(data, (2.0, 2.0, 2.0)), sigma=3.0, method="exact").hksmooth_report
     assert sig.bandwidth.fwhm is None and sig.provenance()["fwhm_effective"][0] < hksmooth.sigma_to_fwhm(3.0)
     with pytest.raises(InputDataError, match="fwhm_convention"):
@@ -230,8 +236,7 @@ def test_cli_fwhm_convention(tmp_path, capsys):
     code, out, err = run_cli([path, "--fwhm", 6, "-o", "eff.nii.gz"], capsys)
     assert code == 0, err
     img = load_nifti("eff.nii.gz")[0]
-    assert img.header["descrip"].tobytes().startswith(b"hksmooth ") and b"fwhm=6 effective" in \
-        img.header["descrip"].tobytes()
+    assert re.search(rb"^hksmooth \S+ fwhm=6 (effective|eff) ", img.header["descrip"].tobytes())
     code, out, err = run_cli([path, "--fwhm", 6, "--fwhm-convention", "continuum", "-o", "c.nii.gz"], capsys)
     assert code == 0, err
     code, out, err = run_cli([path, "--sigma", hksmooth.fwhm_to_sigma(6.0), "-o", "s.nii.gz"], capsys)
