@@ -69,12 +69,22 @@ def test_fwhm_list_and_4d_series():
     rng = np.random.default_rng(SEED + 1)
     series = (1.0 + rng.standard_normal((10, 9, 7, 2))).astype(np.float32)
     img = nib.Nifti1Image(series, AFFINE)
+    # (1.5, 1, 2) mm voxels: each effective FWHM has its own per-axis calibration (conductivity), so each
+    # bandwidth is its own operator; the continuum convention is one sigma and one operator for both
     results = smooth_image(img, fwhm=[3.0, 5.0], method="exact", tol=1e-8)
-    for f, res in zip((3.0, 5.0), results):
+    continuum = smooth_image(img, fwhm=[3.0, 5.0], method="exact", tol=1e-8, fwhm_convention="continuum")
+    for f, res, cont in zip((3.0, 5.0), results, continuum):
         assert res.shape == series.shape
-        single = smooth_image(img, sigma=float(fwhm_to_sigma(f)), method="exact", tol=1e-8)
+        single = smooth_image(img, fwhm=f, method="exact", tol=1e-8)
         np.testing.assert_allclose(np.asanyarray(res.dataobj), np.asanyarray(single.dataobj), rtol=0,
                                    atol=_bound(series, 1e-8))
+        bw = res.hksmooth_report.bandwidth
+        np.testing.assert_allclose(bw.sigma_xyz, fwhm_to_sigma(f, spacing=(1.5, 1.0, 2.0)), rtol=1e-12)
+        assert bw.fwhm == (f, f, f) and bw.convention == "effective"
+        single = smooth_image(img, sigma=float(fwhm_to_sigma(f)), method="exact", tol=1e-8)
+        np.testing.assert_allclose(np.asanyarray(cont.dataobj), np.asanyarray(single.dataobj), rtol=0,
+                                   atol=_bound(series, 1e-8))
+        assert cont.hksmooth_domain is continuum[0].hksmooth_domain
     # one value in a list is still a list; a scalar is an image
     assert isinstance(smooth_image(img, fwhm=[3.0], method="exact"), list)
     assert isinstance(smooth_image(img, fwhm=3.0, method="exact"), nib.Nifti1Image)
@@ -124,7 +134,10 @@ def test_cli_output_pattern_and_directory(image, tmp_path, capsys):
     path, _ = image
     code, out, err = run_cli([path, "--fwhm", "4", "6", "-o", "sm_fwhm{fwhm}_s{sigma}.nii.gz"], capsys)
     assert code == 0, err
-    expect = [f"sm_fwhm{f:g}_s{fwhm_to_sigma(f):g}.nii.gz" for f in (4.0, 6.0)]
+    # {sigma}: the diffusion time that smoothed (calibrated to the grid: the geometric mean of the per-axis times)
+    spacing = np.linalg.norm(AFFINE[:3, :3], axis=0)
+    expect = [f"sm_fwhm{f:g}_s{np.exp(np.mean(np.log(fwhm_to_sigma(f, spacing=spacing)))):g}.nii.gz"
+              for f in (4.0, 6.0)]
     assert out.split() == expect and all((tmp_path / e).exists() for e in expect)
     code, out, err = run_cli([path, "--sigma", "2", "-o", "one_{sigma}.nii.gz"], capsys)  # one value: the same rule
     assert code == 0 and out.split() == ["one_2.nii.gz"], err
