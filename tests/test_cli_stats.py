@@ -185,6 +185,32 @@ def test_ttest_surface_per_vertex(tmp_path, capsys, icosphere):
     assert code == 2 and "short.npy" in err
 
 
+@pytest.mark.parametrize("method", ["exact", "spectral"])
+def test_ttest_identical_subjects_gives_t_zero_and_p_one(tmp_path, capsys, method):
+    """Issue 24 item 8: sixteen byte-identical files (5 + 11) have zero variance everywhere:
+    t 0 and every p 1 (the old code found 51 significant voxels, peak t -9.3)."""
+    rng = np.random.default_rng(SEED + 5)
+    shape = (12, 11, 6)
+    mask = np.zeros(shape, np.uint8)
+    mask[1:11, 1:10, 1:5] = 1
+    d = (rng.standard_normal(shape) * 0.3 + 1.0).astype(np.float32)
+    d[mask == 0] = 0
+    _save(tmp_path / "mask.nii.gz", mask)
+    files = [_save(tmp_path / f"s{i}.nii.gz", d) for i in range(16)]
+    (tmp_path / "out").mkdir()
+    argv = _ttest_args(tmp_path, {"A": files[:5], "B": files[5:]}, "--fwhm", "4", "--n-perm", "99",
+                       "--method", method)
+    code, stdout, err = _run(argv, capsys)
+    assert code == 0, err
+    inside = mask.astype(bool)
+    maps = {k: np.asanyarray(nib.load(str(tmp_path / "out" / f"g_{k}.nii.gz")).dataobj)[inside]
+            for k in ("t", "p", "pfwer", "pfdr")}
+    assert np.all(maps["t"] == 0)
+    for k in ("p", "pfwer", "pfdr"):
+        assert np.all(maps[k] == 1), k
+    assert "0 significant voxels" in stdout
+
+
 def _bad_run(study, capsys, argv):
     tmp_path = study[0]
     code, stdout, err = _run(argv, capsys)

@@ -290,6 +290,41 @@ def test_glm_contrast_matches_least_squares():
     np.testing.assert_allclose(perm.t, res.t, rtol=1e-10)
 
 
+@pytest.mark.parametrize("n_a, n_b", [(5, 11), (3, 13), (3, 3)])
+def test_identical_subjects_give_t_zero_and_p_one(n_a, n_b):
+    """Issue 24 item 8: byte-identical subjects have zero variance: t 0 and p 1 in
+    every test and tail (rounding divided by rounding gave |t| 9.3, p 2e-7).
+
+    The first 40 points are identical across subjects; the other 20 carry real
+    noise (relative SD 1e-9, far above rounding), whose t must still be scipy's.
+    (3, 3) has 20 labellings: the exact path, with its probe columns.
+    """
+    rng = np.random.default_rng(SEED + 30)
+    N = n_a + n_b
+    y = (rng.standard_normal(60) * 0.3 + 1.0) * 1e3  # no dyadic values: the means round
+    Y = np.tile(y, (N, 1))
+    Y[:, 40:] *= 1.0 + 1e-9 * rng.standard_normal((N, 20))
+    flat = np.arange(60) < 40
+    a, b = Y[:n_a], Y[n_a:]
+    ref = stats.ttest_ind(a[:, 40:], b[:, 40:], axis=0, equal_var=True)
+    t, _ = two_sample_t(a, b)
+    assert np.all(t[flat] == 0)
+    np.testing.assert_allclose(t[~flat], ref.statistic, atol=1e-5)  # rounding of 1e3 at SD 1e-6
+    X = np.column_stack([np.ones(N), np.linspace(20, 60, N)])  # a covariate: a GLM slope
+    for res in (glm_contrast(Y, X, [0, 1]),):
+        assert np.all(res.t[flat] == 0) and np.all(res.se[flat] == 0)
+    for tail in ("two-sided", "greater", "less"):
+        for res in (two_sample_test(a, b, n_perm=49, seed=1, tail=tail),
+                    permutation_test(Y, X, [0, 1], n_perm=49, seed=1, tail=tail),
+                    hksmooth.paired_test(Y, Y * (1 + 1e-16), n_perm=49, seed=1, tail=tail)):
+            assert np.all(res.t[flat] == 0), tail
+            assert np.all(res.p_uncorrected[flat] == 1) and np.all(res.p_fwer[flat] == 1), tail
+            assert not res.significant[flat].any()
+    res = two_sample_test(a, b, n_perm=49, seed=1)
+    np.testing.assert_allclose(res.t[~flat], ref.statistic, atol=1e-5)
+    np.testing.assert_allclose(res.p_uncorrected[~flat], ref.pvalue, atol=1e-5)
+
+
 def test_fwer_under_the_null_is_nominal(vbasis):
     """200 seeded simulated studies with no effect: the FWER is 0.05 within binomial error.
 

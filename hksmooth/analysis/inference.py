@@ -47,6 +47,12 @@ _BLOCK_BYTES = 32 * 1024**2
 #: at most this many permutations per block: the unit of work sent to a worker
 #: with ``client=`` (the blocks, hence the results, are the same without one)
 PERMUTATION_BLOCK = 128
+#: A point's residual variance is zero when the residual RMS is below this
+#: fraction of the data's RMS there: the fit of identical subjects leaves
+#: rounding residuals of at most ~20 eps (measured up to 200 subjects and
+#: 5 regressors), and a t of rounding divided by rounding is noise, not
+#: evidence (16 identical subjects gave |t| = 9.3, p = 2e-7).
+ZERO_VARIANCE_RTOL = 1024 * np.finfo(float).eps
 
 
 # ------------------------------------------------------------ group tests
@@ -85,7 +91,8 @@ def two_sample_t(a, b):
     -------
     t : ndarray, shape (n,)
         ``(mean_a - mean_b) / (s_p sqrt(1/N_a + 1/N_b))`` (positive where A is
-        larger); 0 where both groups are constant and equal.
+        larger); 0 where the pooled variance is zero (both groups constant, up
+        to rounding: :data:`ZERO_VARIANCE_RTOL`).
     df : int
         ``N_a + N_b - 2``.
     """
@@ -97,8 +104,7 @@ def two_sample_t(a, b):
     df = na + nb - 2
     diff = A.mean(axis=0) - B.mean(axis=0)
     ss = ((A - A.mean(axis=0)) ** 2).sum(axis=0) + ((B - B.mean(axis=0)) ** 2).sum(axis=0)
-    se = np.sqrt(ss / df * (1.0 / na + 1.0 / nb))
-    t = np.divide(diff, se, out=np.zeros_like(diff), where=se > 0)
+    t, _ = _t_from(diff, ss, df, 1.0 / na + 1.0 / nb, floor=_rss_floor(A, B))
     return t, df
 
 
@@ -109,7 +115,7 @@ def _check_pairs(a, b):
         raise InputDataError(
             f"paired data need the same subjects and points in both conditions: got shapes {A.shape} and {B.shape}"
         )
-    return A - B
+    return A, B, A - B
 
 
 def paired_t(a, b):
@@ -124,15 +130,16 @@ def paired_t(a, b):
     -------
     t : ndarray, shape (n,)
         ``mean(d) / (sd(d) / sqrt(N))`` with ``d = a - b`` (``scipy.stats.ttest_rel``);
-        0 where the differences are constant.
+        0 where the differences are constant (up to the rounding of ``a`` and
+        ``b``: :data:`ZERO_VARIANCE_RTOL`).
     df : int
         ``N - 1``.
     """
-    D = _check_pairs(a, b)
+    A, B, D = _check_pairs(a, b)
     N = D.shape[0]
     mean = D.mean(axis=0)
-    se = np.sqrt(((D - mean) ** 2).sum(axis=0) / (N - 1) / N)
-    return np.divide(mean, se, out=np.zeros_like(mean), where=se > 0), N - 1
+    t, _ = _t_from(mean, ((D - mean) ** 2).sum(axis=0), N - 1, 1.0 / N, floor=_rss_floor(A, B))
+    return t, N - 1
 
 
 @dataclass(frozen=True)
@@ -142,7 +149,8 @@ class GLMContrast:
     Attributes
     ----------
     t : ndarray, shape (n,)
-        ``c.T beta / se``; 0 where the residual variance is 0.
+        ``c.T beta / se``; 0 where the residual variance is 0 (up to rounding:
+        :data:`ZERO_VARIANCE_RTOL`).
     df : int
         Residual degrees of freedom ``N - rank(X)``.
     effect : ndarray, shape (n,)
@@ -210,9 +218,18 @@ def check_design(design, contrast, *, n_subjects: int) -> int:
     return _check_design(design, contrast, int(n_subjects))[3]
 
 
-def _t_from(effect, rss, df, q):
-    se = np.sqrt(np.maximum(rss, 0.0) / df * q)
-    t = np.divide(effect, se, out=np.zeros_like(effect), where=se > 0)
+def _rss_floor(*data):
+    """Per point, the residual sum of squares that is rounding of the data's own size
+    (:data:`ZERO_VARIANCE_RTOL`): ``(rtol RMS)^2`` summed over the subjects."""
+    return ZERO_VARIANCE_RTOL**2 * sum(np.einsum("ij,ij->j", Y, Y) for Y in data)
+
+
+def _t_from(effect, rss, df, q, *, floor):
+    """``effect / se`` with ``se = sqrt(rss / df q)``; 0 (and ``se`` 0) where ``rss <= floor``."""
+    rss = np.maximum(rss, 0.0)
+    zero = rss <= floor
+    se = np.where(zero, 0.0, np.sqrt(rss / df * q))
+    t = np.divide(effect, se, out=np.zeros_like(effect), where=~zero)
     return t, se
 
 
@@ -239,7 +256,7 @@ def glm_contrast(data, design, contrast) -> GLMContrast:
     rss = np.einsum("ij,ij->j", resid, resid)
     u = c @ pinv
     effect = u @ Y
-    t, se = _t_from(effect, rss, df, float(u @ u))
+    t, se = _t_from(effect, rss, df, float(u @ u), floor=_rss_floor(Y))
     return GLMContrast(t=t, df=df, effect=effect, se=se, beta=beta)
 
 
@@ -254,7 +271,9 @@ class PermutationResult:
     df : int
         Residual degrees of freedom.
     p_uncorrected : ndarray, shape (n,)
-        Parametric p-value of the t distribution with ``df`` degrees of freedom.
+        Parametric p-value of the t distribution with ``df`` degrees of freedom;
+        1 (as is ``p_fwer``) where the residual variance is zero, e.g. identical
+        subjects (``t`` is 0 there, up to rounding: :data:`ZERO_VARIANCE_RTOL`).
     p_fwer : ndarray, shape (n,)
         Family-wise error corrected p-value from the permutation distribution
         of the maximum statistic: ``(1 + #{b : max_b >= stat(p)}) / (n_perm + 1)``.
@@ -593,15 +612,18 @@ _PROBE_SEED = 20240917
 
 
 def _run_permutations(Y, X, c, pinv, df, plan, *, seed, tail, alpha, group_sizes=None, client=None,
-                      sign_flips=False, tfce=None) -> PermutationResult:
+                      sign_flips=False, tfce=None, floor=None) -> PermutationResult:
     N, n = Y.shape
     t0 = time.perf_counter()
+    floor = _rss_floor(Y) if floor is None else floor  # rounding of the data (see ZERO_VARIANCE_RTOL)
     if plan.exact:
         # Two columns of generic (random) data ride along: a labelling whose
         # statistics equal the observed ones on them gives the observed
         # statistic for every data set (the functions differ elsewhere on a
         # set of measure zero), which bounds the smallest attainable p.
-        Y = np.hstack([Y, np.random.default_rng(_PROBE_SEED).standard_normal((N, 2))])
+        probes = np.random.default_rng(_PROBE_SEED).standard_normal((N, 2))
+        Y = np.hstack([Y, probes])
+        floor = np.concatenate([floor, _rss_floor(probes)])
     u = c @ pinv  # effect = u @ Y
     q = float(u @ u)  # c.T (X.T X)^+ c
     Ux, sx, _ = np.linalg.svd(X, full_matrices=False)
@@ -616,7 +638,7 @@ def _run_permutations(Y, X, c, pinv, df, plan, *, seed, tail, alpha, group_sizes
     total = np.einsum("ij,ij->j", Rz, Rz)
 
     resid = Y - Q @ (Q.T @ Y)
-    t_all, _ = _t_from(u @ Y, np.einsum("ij,ij->j", resid, resid), df, q)
+    t_all, se_all = _t_from(u @ Y, np.einsum("ij,ij->j", resid, resid), df, q, floor=floor)
     stat_all = _stat(t_all, tail)
     t_obs, stat_obs, stat_probe = t_all[:n], stat_all[:n], stat_all[n:]
 
@@ -630,7 +652,7 @@ def _run_permutations(Y, X, c, pinv, df, plan, *, seed, tail, alpha, group_sizes
     n_cols = Y.shape[1]
     n_null = plan.n_null
     model = NullModel(W=W, Rz=Rz, base_effect=base_effect, total=total, df=df, q=q, tail=tail, n_points=n,
-                      sign_flips=sign_flips, tfce=tfce)
+                      sign_flips=sign_flips, tfce=tfce, floor=floor)
     rng = np.random.default_rng(seed)
     # the same blocks with or without a client: the result does not depend on where they run
     batch = int(max(1, min(max(n_null, 1), _BLOCK_BYTES // (8 * r1 * n_cols), PERMUTATION_BLOCK)))
@@ -648,6 +670,13 @@ def _run_permutations(Y, X, c, pinv, df, plan, *, seed, tail, alpha, group_sizes
     n_equivalent = 1 + sum(p[1] for p in parts)  # the observed labelling and those equivalent to it
     p_fwer, threshold = _max_statistic_p(stat_obs, max_null, alpha)
     p_unc = _t_pvalue(t_obs, df, tail)
+    # no residual variance: no evidence either way, whatever the tail (t is 0 there)
+    flat = se_all[:n] == 0
+    p_unc[flat] = 1.0
+    p_fwer[flat] = 1.0
+    if flat.any():
+        logger.info("%d of %d points have zero residual variance (identical subjects up to rounding): t 0, p 1",
+                    int(flat.sum()), n)
     p_fdr = fdr_bh(p_unc)
     p_min = n_equivalent / (n_null + 1.0)
     extra = {}
@@ -741,6 +770,9 @@ class NullModel:
         (``P`` is the diagonal sign flip), not permutations.
     tfce : TFCE or None
         Also the maximum TFCE score of every permuted t-map.
+    floor : ndarray, shape (n_cols,) or None
+        Residual sums of squares at or below this are zero (the rounding of the
+        data, :data:`ZERO_VARIANCE_RTOL`): t is 0 there.  None: exactly 0.
     """
 
     W: np.ndarray
@@ -753,6 +785,7 @@ class NullModel:
     n_points: int = -1
     sign_flips: bool = False
     tfce: TFCE | None = None
+    floor: np.ndarray | None = None
 
 
 def null_maxima(perms, model: NullModel, *, probe=None):
@@ -791,7 +824,7 @@ def null_maxima(perms, model: NullModel, *, probe=None):
     eff = prod[:, 0] + model.base_effect  # (b, n_cols)
     fitted = prod[:, 1:]
     rss = np.maximum(model.total - np.einsum("brj,brj->bj", fitted, fitted), 0.0)
-    t_b, _ = _t_from(eff, rss, model.df, model.q)
+    t_b, _ = _t_from(eff, rss, model.df, model.q, floor=0.0 if model.floor is None else model.floor)
     s_b = _stat(t_b, model.tail)
     n_equivalent = 0
     if probe is not None:
@@ -870,12 +903,12 @@ def paired_test(a, b, *, n_perm: int = 1000, seed: int = 0, tail: str = "two-sid
         ``n_labellings`` is ``2**N``.
     """
     n_perm, seed, alpha = _check_perm_args(n_perm, seed, tail, alpha)
-    D = _check_pairs(a, b)
+    A, B, D = _check_pairs(a, b)
     N = D.shape[0]
     X, c, pinv, df = _check_design(np.ones((N, 1)), [1.0], N)
     plan = plan_permutations(n_perm, n_subjects=N, sign_flips=True)
     return _run_permutations(D, X, c, pinv, df, plan, seed=seed, tail=tail, alpha=alpha, client=client,
-                             sign_flips=True, tfce=_resolve_tfce(tfce, D.shape[1]))
+                             sign_flips=True, tfce=_resolve_tfce(tfce, D.shape[1]), floor=_rss_floor(A, B))
 
 
 def fdr_bh(p_values) -> np.ndarray:
