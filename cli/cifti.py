@@ -115,6 +115,7 @@ def run(args) -> int:
                 fwhm_convention=args.fwhm_convention, unsmoothed=args.unsmoothed, method=args.method, bc=args.bc,
                 lumped=lumped_from_args(args), tol=args.tol, n_eigs=args.n_eigs, laplacian=args.laplacian,
                 connectivity=args.connectivity, nan=args.nan, return_info=True,
+                allow_truncation=args.allow_truncation,
             )
     except HKSmoothError as exc:
         msg = str(exc)

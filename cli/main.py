@@ -136,7 +136,7 @@ def tolerance(text: str) -> float:
 
 
 def add_method_arguments(p):
-    """``--method``, ``--n-eigs`` and ``--tol``: the same for every smoothing command."""
+    """``--method``, ``--n-eigs``, ``--allow-truncation`` and ``--tol``: the same for every smoothing command."""
     from hksmooth.smoothing import METHODS
 
     p.add_argument(
@@ -148,7 +148,13 @@ def add_method_arguments(p):
         "degree; a cached basis is free; -v says why) (default auto)",
     )
     p.add_argument(
-        "--n-eigs", type=positive_int, help="eigenmodes of the spectral method (default: from sigma and --tol)"
+        "--n-eigs", type=positive_int, help="eigenmodes of the spectral method (default: from sigma and --tol); "
+        "too few for sigma (error bound exp(-sigma lambda_k) above --tol) is refused without --allow-truncation"
+    )
+    p.add_argument(
+        "--allow-truncation", action="store_true",
+        help="accept a spectral result whose error bound exceeds --tol (--n-eigs too small); the bound is "
+        "recorded in the output's metadata and the report",
     )
     p.add_argument(
         "--tol",
@@ -173,6 +179,7 @@ def smoothing_options(args) -> dict:
         mask_threshold=args.mask_threshold,
         bc=args.bc,
         n_eigs=args.n_eigs,
+        allow_truncation=args.allow_truncation,
         tol=args.tol,
         connectivity=args.connectivity,
         method=args.method,

@@ -349,7 +349,7 @@ def smooth_subjects(args, subjects: Subjects, sigma: float):
     domain, bw = domain_bandwidth(subjects.domain, convention=args.fwhm_convention, **request)
     smoothed, info = smooth_values(
         domain, subjects.values, bw.sigma, method=args.method, bc=args.bc, lumped=lumped_from_args(args),
-        n_eigs=args.n_eigs, tol=args.tol,
+        n_eigs=args.n_eigs, tol=args.tol, allow_truncation=args.allow_truncation,
     )
     method = info["method"] + (f" ({info['n_eigs']} modes)" if "n_eigs" in info else "")
     log.info("smoothing (%s, sigma per axis %s, error bound %.2e): %.2f s", method,

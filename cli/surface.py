@@ -170,7 +170,7 @@ def build_domain(vertices, faces, path: Path, *, repair: bool, laplacian: str):
 
 
 def smooth_values(domain, values, sigma, *, method, bc, lumped=None, n_eigs=None, tol=1e-6, cache=False,
-                  cache_dir=None, roi=None, nan="error", return_info=False):
+                  cache_dir=None, roi=None, nan="error", return_info=False, allow_truncation=False):
     """Smooth with the chosen method; returns ``(result, meta)`` (meta: method, n_eigs, error bound).
 
     The work is :func:`hksmooth.smooth_surface` (``roi``, ``nan``: there);
@@ -180,7 +180,7 @@ def smooth_values(domain, values, sigma, *, method, bc, lumped=None, n_eigs=None
     """
     result, sinfo = smooth_surface(
         values, domain, sigma, roi=roi, nan=nan, method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs,
-        return_info=True, cache=cache, cache_dir=cache_dir,
+        return_info=True, cache=cache, cache_dir=cache_dir, allow_truncation=allow_truncation,
     )
     info = sinfo.smoothing
     meta = {"method": info.method, "bc": info.bc, "mass": info.mass, "operator": info.operator,
@@ -273,7 +273,7 @@ def run(args) -> int:
             warnings.simplefilter("ignore", UserWarning)  # also logged, and shown once by the CLI handler
             result, meta, sinfo = smooth_values(
                 domain, values, sigma, method=args.method, bc=args.bc, lumped=lumped_from_args(args),
-                n_eigs=args.n_eigs, tol=args.tol, roi=roi, nan=args.nan,
+                n_eigs=args.n_eigs, tol=args.tol, roi=roi, nan=args.nan, allow_truncation=args.allow_truncation,
                 cache=args.cache_basis, cache_dir=args.cache_dir, return_info=True,
             )
     except (HKSmoothError, InputDataError) as exc:

@@ -156,7 +156,7 @@ def _smooth_volume_structures(volume_structures, data, affine, sigma, *, connect
 def smooth_cifti(img, surfaces=None, sigma=None, *, fwhm=None, unsmoothed=(), method: str = "auto",
                  bc: str = "neumann", lumped=None, tol: float = 1e-6, n_eigs=None, laplacian: str = DEFAULT_LAPLACIAN,
                  connectivity: int = 6, nan: str = "error", return_info: bool = False,
-                 fwhm_convention: str = "effective"):
+                 fwhm_convention: str = "effective", allow_truncation: bool = False):
     """Heat-kernel smoothing of a dense CIFTI-2 image, each brain structure on its own domain.
 
     Parameters
@@ -187,7 +187,7 @@ def smooth_cifti(img, surfaces=None, sigma=None, *, fwhm=None, unsmoothed=(), me
     unsmoothed : iterable of str
         Structures copied unchanged (a surface without a mesh must be listed
         here, else it is an error).
-    method, bc, lumped, tol, n_eigs
+    method, bc, lumped, tol, n_eigs, allow_truncation
         As in :func:`hksmooth.heat_kernel_smooth`, for every structure.
     laplacian : {'robust', 'cotan', 'belkin'}
         Operators of the surfaces given as ``(vertices, faces)`` (default
@@ -262,8 +262,8 @@ def smooth_cifti(img, surfaces=None, sigma=None, *, fwhm=None, unsmoothed=(), me
     volume_smoothed = _smooth_volume_structures(
         [(name, slc, sub) for name, slc, sub in structures if name not in skip and name not in surface_names],
         data, models.affine, sigma, method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs,
-        connectivity=connectivity, bandwidth={"sigma": sigma} if fwhm is None else {
-            "fwhm": fwhm, "convention": check_fwhm_convention(fwhm_convention)},
+        connectivity=connectivity, allow_truncation=allow_truncation,
+        bandwidth={"sigma": sigma} if fwhm is None else {"fwhm": fwhm, "convention": check_fwhm_convention(fwhm_convention)},
     )
     infos = []
     for name, slc, sub in structures:
@@ -279,7 +279,8 @@ def smooth_cifti(img, surfaces=None, sigma=None, *, fwhm=None, unsmoothed=(), me
             full = np.zeros((domain.n_points, values.shape[1]))
             full[vertex] = values
             result, sinfo = smooth_surface(full, domain, sigma, roi=vertex, nan=nan, method=method, bc=bc,
-                                           lumped=lumped, tol=tol, n_eigs=n_eigs, return_info=True)
+                                           lumped=lumped, tol=tol, n_eigs=n_eigs, return_info=True,
+                                           allow_truncation=allow_truncation)
             out[:, slc] = result[vertex].T
             infos.append(StructureSmoothing(name, "surface", n_cols, sinfo.n_smoothed, sinfo.smoothing))
         else:

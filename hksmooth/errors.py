@@ -14,6 +14,7 @@ __all__ = [
     "MaskError",
     "MemoryBudgetError",
     "ConvergenceError",
+    "TruncationError",
 ]
 
 
@@ -62,6 +63,34 @@ class MaskError(InputDataError):
 
 def _rebuild_mask_error(cls, problem, remedy, parameter):
     return cls(problem, remedy, parameter=parameter)
+
+
+class TruncationError(InputDataError):
+    """A truncated eigenbasis would smooth with an error bound above ``tol``.
+
+    Raised where the mode count was given (``n_eigs``, ``--n-eigs``) and the
+    bound ``exp(-sigma lambda_k)`` exceeds the tolerance; accepted by name
+    with ``allow_truncation=True`` (``--allow-truncation``).
+
+    Attributes
+    ----------
+    bound : float
+        The relative error bound the result would have.
+    tol : float
+        The tolerance asked for.
+    """
+
+    def __init__(self, message: str, *, bound: float = float("nan"), tol: float = float("nan")):
+        super().__init__(message)
+        self.bound = bound
+        self.tol = tol
+
+    def __reduce__(self):  # keep the numbers when pickled (e.g. sent back by a worker process)
+        return (_rebuild_truncation_error, (type(self), str(self), self.bound, self.tol))
+
+
+def _rebuild_truncation_error(cls, message, bound, tol):
+    return cls(message, bound=bound, tol=tol)
 
 
 class MemoryBudgetError(HKSmoothError):

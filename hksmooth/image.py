@@ -142,6 +142,11 @@ class SmoothingReport:
                        fwhm_estimate=float(self.fwhm_estimate))
         return out
 
+    @property
+    def truncated(self) -> bool:
+        """Whether the error bound exceeds the tolerance asked for (a truncation accepted by name)."""
+        return self.tol is not None and self.error_estimate > self.tol
+
     def describe(self) -> str:
         """Short text for the NIfTI ``descrip`` field (at most 80 bytes).
 
@@ -163,6 +168,8 @@ class SmoothingReport:
         tail = ""
         if self.to_fwhm is not None:
             tail += f" to_fwhm={self.to_fwhm:.4g} est={self.fwhm_estimate:.4g} steps={self.to_fwhm_steps}"
+        if self.truncated:  # accepted by name (allow_truncation): early in the tail, where 80 bytes never cut it
+            tail += f" bound={self.error_estimate:.2g}"
         if self.n_labels is not None:
             tail += f" labels={self.n_labels}"
         if self.n_nonfinite_excluded:
@@ -357,6 +364,7 @@ def smooth_image(
     nan: str = "error",
     laplacian=None,
     fwhm_convention: str = "effective",
+    allow_truncation: bool = False,
 ):
     """Heat-kernel smoothing of a NIfTI image inside a domain.
 
@@ -407,7 +415,13 @@ def smooth_image(
         without it the mask must be binary.
     bc : {'neumann', 'dirichlet'}
     n_eigs : int, optional
-        Number of modes; default from ``sigma`` and ``tol``.
+        Number of modes; default from ``sigma`` and ``tol``.  Too few for
+        ``sigma`` (error bound ``exp(-sigma lambda_k)`` above ``tol``) is
+        refused (:class:`~hksmooth.errors.TruncationError`) unless
+        ``allow_truncation``.
+    allow_truncation : bool
+        Accept, by name, a spectral result whose error bound exceeds ``tol``;
+        the bound is in the report (``error_estimate``) and in ``descrip``.
     tol : float
         Truncation weight ``exp(-sigma lambda_k)`` for the mode count
         (spectral) or bound on the relative error (exact).
@@ -544,7 +558,7 @@ def smooth_image(
         n_eigs=n_eigs, tol=tol,
         connectivity=connectivity, memory_budget=memory_budget, method=method, lumped=lumped, dtype=dtype,
         domain=domain, edge_length=edge_length, mesh_cache=mesh_cache, basis_cache=basis_cache, cache_dir=cache_dir,
-        source=source, labels=lab, laplacian=laplacian,
+        source=source, labels=lab, laplacian=laplacian, allow_truncation=allow_truncation,
     )
     if first is not None:
         return smoother._smooth_to_fwhm(img, data, data4, target, first[1], progress, n_excluded=n_excluded)
@@ -604,7 +618,7 @@ class ImageSmoother:
         Voxel-to-world transform of an array mask (default: that of the mask
         image; the identity for an array).
     sigma, fwhm, fwhm_xyz, fwhm_convention, mask_threshold, bc, n_eigs, tol, connectivity, memory_budget, method,
-    lumped, dtype, domain, edge_length, laplacian, mesh_cache, basis_cache, cache_dir
+    lumped, dtype, domain, edge_length, laplacian, mesh_cache, basis_cache, cache_dir, allow_truncation
         As in :func:`smooth_image`; with several bandwidths :meth:`smooth`
         returns a list of images (one domain and one plan for all of them,
         except several FWHMs on anisotropic voxels, whose calibrations need
@@ -634,7 +648,7 @@ class ImageSmoother:
                  n_eigs=None, tol: float = 1e-6, connectivity: int = 6, memory_budget=None, method: str = "auto",
                  lumped=None, dtype=np.float64, domain: str = "voxel", edge_length=None, mesh_cache: bool = True,
                  basis_cache: bool = False, cache_dir=None, source: str = "the mask", fwhm_xyz=None, labels=None,
-                 laplacian=None, fwhm_convention: str = "effective"):
+                 laplacian=None, fwhm_convention: str = "effective", allow_truncation: bool = False):
         import nibabel as nib
 
         if fwhm_xyz is None:
@@ -727,7 +741,7 @@ class ImageSmoother:
             )
         self.smoother = HeatSmoother(
             dom, min(self.sigmas), method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs, dtype=dtype,
-            memory_budget=memory_budget, cache=basis_cache, cache_dir=cache_dir,
+            memory_budget=memory_budget, cache=basis_cache, cache_dir=cache_dir, allow_truncation=allow_truncation,
         )
         self.reason = reason or self.smoother.reason
         logger.info("method %s (%s)", self.smoother.method, self.reason)

@@ -28,7 +28,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .domains import Domain
-from .errors import InputDataError
+from .errors import InputDataError, TruncationError
 from .solvers.chebyshev import chebyshev_degree, degree_terms
 from .solvers.eigen import (
     DENSE_MAX_POINTS,
@@ -63,6 +63,7 @@ __all__ = [
     "AUTO_MAX_MODES",
     "METHODS",
     "estimate_method_costs",
+    "check_truncation",
 ]
 
 logger = logging.getLogger(__name__)
@@ -260,6 +261,7 @@ def heat_kernel_smooth(
     return_info: bool = False,
     cache: bool = False,
     cache_dir=None,
+    allow_truncation: bool = False,
 ):
     """Smooth values with the heat kernel of a domain.
 
@@ -290,12 +292,20 @@ def heat_kernel_smooth(
         Truncation weight for the automatic mode count (spectral) or error
         bound (exact), relative, in the mass norm.
     n_eigs : int, optional
-        Modes of the spectral basis computed for a domain.
+        Modes of the spectral basis computed for a domain.  When their error
+        bound ``exp(-sigma lambda_k)`` exceeds ``tol`` the smoothing is refused
+        (:class:`~hksmooth.errors.TruncationError`) unless ``allow_truncation``.
     return_info : bool
         Also return a :class:`SmoothingInfo`.
     cache, cache_dir
         Read and write the eigenbasis computed for a domain in the on-disk
         cache (see :func:`hksmooth.compute_eigenbasis`).
+    allow_truncation : bool
+        Accept, by name, a basis of ``n_eigs`` modes whose error bound exceeds
+        ``tol`` (a warning is logged and ``info.error_estimate`` holds the
+        bound).  An :class:`~hksmooth.Eigenbasis` given as ``basis`` is the
+        caller's own truncation (the weighted Fourier series of the papers):
+        it is never refused, and a bound above ``1e-2`` is logged as a warning.
 
     Returns
     -------
@@ -345,9 +355,11 @@ def heat_kernel_smooth(
                 domain, n_eigs, bc=bc, lumped=lumped, sigma=None if n_eigs is not None else float(positive.min()),
                 tol=tol, cache=cache, cache_dir=cache_dir,
             )
+            check_truncation(basis, sigmas[sigmas > 0], tol, allow_truncation=allow_truncation)
+        else:
+            _warn_truncation(basis, basis.truncation_error(sigmas))
         out = basis.smooth(f, sigmas)
         info = _spectral_info(basis, sigmas, reason, time.perf_counter() - t0)
-        _warn_truncation(basis, info.error_estimate)
         out = out[..., 0] if scalar else out
     info = _keep_bounds(out, f, info)
     _log_info(info)
@@ -440,6 +452,51 @@ def _spectral_info(basis, sigmas, reason, elapsed) -> SmoothingInfo:
     )
 
 
+def check_truncation(basis, sigmas, tol: float, *, allow_truncation: bool = False) -> np.ndarray:
+    """The error bound of spectral smoothing with ``basis`` at ``sigmas``; refused above ``tol``.
+
+    Parameters
+    ----------
+    basis : Eigenbasis
+    sigmas : array_like of float
+        Bandwidths (length^2).
+    tol : float
+        Tolerance on the relative error bound ``exp(-sigma lambda_k)`` (mass norm).
+    allow_truncation : bool
+        Accept a bound above ``tol`` (logged as a warning) instead of raising.
+
+    Returns
+    -------
+    ndarray
+        :meth:`Eigenbasis.truncation_error <hksmooth.Eigenbasis.truncation_error>` at ``sigmas``.
+
+    Raises
+    ------
+    TruncationError
+        The bound exceeds ``tol`` and ``allow_truncation`` is false.
+    """
+    sigmas = np.atleast_1d(np.asarray(sigmas, dtype=float))
+    err = basis.truncation_error(sigmas) if sigmas.size else np.zeros(0)
+    if not err.size or float(err.max()) <= tol:
+        return err
+    i = int(np.argmax(err))
+    bound, sigma = float(err[i]), float(sigmas[i])
+    text = (f"{basis.n_eigs} modes (lambda_k = {float(basis.eigenvalues[-1]):.4g}) leave a truncation error bound "
+            f"exp(-sigma lambda_k) = {bound:.3g} at sigma {sigma:.6g}, above tol {tol:g}")
+    if allow_truncation:
+        logger.warning("truncated basis accepted (allow_truncation): %s", text)
+        return err
+    more = ""
+    domain = basis.domain
+    if domain is not None and domain.dim in (2, 3):
+        more = f" (about {estimate_n_modes(domain, sigma, tol)} by Weyl's law)"
+    raise TruncationError(
+        f"{text}: give more modes{more}, leave n_eigs out (the count then follows from sigma and tol), use the "
+        "exact method, or accept the truncated result by name (allow_truncation=True, --allow-truncation)",
+        bound=bound, tol=tol,
+    )
+
+
 def _warn_truncation(basis, err):
     if basis.eigenvalues.size and not basis.complete and np.any(err > 1e-2):
         logger.warning(
@@ -508,6 +565,10 @@ class HeatSmoother:
         Bytes allowed for the eigenfunctions.
     cache, cache_dir
         On-disk cache of the eigenbasis (see :func:`hksmooth.compute_eigenbasis`).
+    allow_truncation : bool
+        Accept a basis whose error bound ``exp(-sigma lambda_k)`` exceeds ``tol``
+        (``n_eigs`` too small for ``sigma``); without it
+        :class:`~hksmooth.errors.TruncationError` is raised (see :func:`check_truncation`).
 
     Attributes
     ----------
@@ -522,7 +583,8 @@ class HeatSmoother:
     """
 
     def __init__(self, domain, sigma, *, method: str = "auto", bc: str = "neumann", lumped=None, tol: float = 1e-6,
-                 n_eigs=None, dtype=np.float64, memory_budget=None, cache: bool = False, cache_dir=None):
+                 n_eigs=None, dtype=np.float64, memory_budget=None, cache: bool = False, cache_dir=None,
+                 allow_truncation: bool = False):
         if not isinstance(domain, Domain):
             raise InputDataError(f"domain must be a hksmooth.Domain, got {type(domain).__name__}")
         self.sigma = check_sigma(sigma, what="HeatSmoother")
@@ -542,7 +604,7 @@ class HeatSmoother:
                 memory_budget=memory_budget, cache=cache, cache_dir=cache_dir,
             )
             self.timings["eigenbasis"] = time.perf_counter() - t0
-            _warn_truncation(self.basis, self.basis.truncation_error(self.sigma))
+            check_truncation(self.basis, self.sigma, self.tol, allow_truncation=allow_truncation)
         else:
             self.exact = ExactHeatSmoother(domain, bc=self.bc, lumped=self.lumped, dtype=self.dtype)
             self.exact.lambda_max  # builds the single-signal operator now, not on the first subject

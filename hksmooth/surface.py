@@ -183,7 +183,7 @@ def _without_bow_ties(faces, mask):
 
 def smooth_surface(values, domain, sigma=None, *, fwhm=None, roi=None, nan: str = "error", method: str = "auto",
                    bc: str = "neumann", lumped=None, tol: float = 1e-6, n_eigs=None, cache: bool = False,
-                   cache_dir=None, return_info: bool = False):
+                   cache_dir=None, return_info: bool = False, allow_truncation: bool = False):
     """Heat-kernel smoothing of per-vertex data on a surface, in a region of interest.
 
     Without ``roi`` and with finite values this is
@@ -222,7 +222,7 @@ def smooth_surface(values, domain, sigma=None, *, fwhm=None, roi=None, nan: str 
         of the domain (an ROI of the finite vertices, intersected with
         ``roi``); they stay NaN / Inf in the output.  Non-finite values
         outside ``roi`` are always allowed.
-    method, bc, lumped, tol, n_eigs, cache, cache_dir
+    method, bc, lumped, tol, n_eigs, cache, cache_dir, allow_truncation
         As in :func:`hksmooth.heat_kernel_smooth`.
     return_info : bool
         Also return a :class:`SurfaceSmoothingInfo`.
@@ -256,7 +256,8 @@ def smooth_surface(values, domain, sigma=None, *, fwhm=None, roi=None, nan: str 
     if roi is None and nan == "error":
         # the whole surface: heat_kernel_smooth as it is (it refuses NaN / Inf), without copies of the values
         smoothed, info = heat_kernel_smooth(values, domain, sigma, method=method, bc=bc, lumped=lumped, tol=tol,
-                                            n_eigs=n_eigs, return_info=True, cache=cache, cache_dir=cache_dir)
+                                            n_eigs=n_eigs, return_info=True, cache=cache, cache_dir=cache_dir,
+                                            allow_truncation=allow_truncation)
         if not return_info:
             return smoothed
         return smoothed, SurfaceSmoothingInfo(smoothing=info, domain=domain, index=np.arange(n), n_vertices=n,
@@ -312,7 +313,7 @@ def smooth_surface(values, domain, sigma=None, *, fwhm=None, roi=None, nan: str 
                     index.size, n, n - index.size)
     smoothed, info = heat_kernel_smooth(
         f[index], sub, sigma, method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs, return_info=True,
-        cache=cache, cache_dir=cache_dir,
+        cache=cache, cache_dir=cache_dir, allow_truncation=allow_truncation,
     )
     result = f.copy()
     result[index] = smoothed

@@ -287,6 +287,44 @@ def test_n_eigs_above_voxel_count(volume, tmp_path, capsys):
     _assert_fails([path, "--sigma", "1", "--n-eigs", str(int(m.sum()) + 1)], capsys, tmp_path, "exceeds")
 
 
+def test_too_few_modes_refused_unless_truncation_is_allowed(volume, tmp_path, capsys):
+    """Issue 24 item 9: --n-eigs too small for sigma (bound exp(-sigma lambda_k) above --tol) is
+    refused, naming --allow-truncation; accepted by name, the bound is in descrip and the report."""
+    from reportparse import ReportPage
+
+    path, data, m = volume
+    argv = [path, "--fwhm", "4", "--method", "spectral", "--n-eigs", "40"]
+    err = _assert_fails(argv, capsys, tmp_path, "--allow-truncation")
+    assert "above tol 1e-06" in err
+    code, _, err = _run(argv + ["--allow-truncation", "--report", tmp_path / "r.html"], capsys)
+    assert code == 0, err
+    img = nib.load(str(tmp_path / "vol_hksmooth-fwhm4.nii.gz"))
+    # the same run in the library: its bound, independently of the CLI's words
+    ref = hksmooth.smooth_image(nib.load(str(path)), fwhm=4.0, method="spectral", n_eigs=40,
+                                allow_truncation=True).hksmooth_report
+    assert ref.error_estimate > 1e-3
+    assert f"bound={ref.error_estimate:.2g}".encode() in img.header["descrip"].tobytes()
+    method = dict(ReportPage((tmp_path / "r.html").read_text()).table("method-table")[1:])
+    assert float(method["error bound (relative, mass norm)"]) == pytest.approx(ref.error_estimate, rel=1e-2)
+    assert "--allow-truncation" in method["truncation"]
+
+
+def test_huge_sigma_spectral_writes_the_mean_without_a_truncation_warning(tmp_path, capsys):
+    """Issue 24 item 15: --sigma 1e300 --method spectral is the mean, exactly; no 'truncated
+    basis' warning and no bound in the metadata (the old code recorded 1 and warned)."""
+    m = np.ones((12, 12, 12), bool)  # 1728 voxels: the sparse solver, whose zero eigenvalue is ~1e-17
+    rng = np.random.default_rng(RNG_SEED + 9)
+    data = rng.standard_normal(m.shape).astype(np.float32) + 3
+    path = _write(tmp_path / "cube.nii.gz", data, _affine((1.0, 1.0, 1.0)))
+    code, _, err = _run([path, "--sigma", "1e300", "--method", "spectral", "-v"], capsys)
+    assert code == 0, err
+    assert "truncat" not in err and "error <= 0.00e+00" in err
+    img = nib.load(str(tmp_path / "cube_hksmooth-sigma1e+300.nii.gz"))
+    assert b"bound=" not in img.header["descrip"].tobytes()
+    out = np.asanyarray(img.dataobj)
+    np.testing.assert_allclose(out, data.astype(np.float64).mean(), rtol=1e-6)
+
+
 def test_output_equal_to_input(volume, tmp_path, capsys):
     path, _, _ = volume
     _assert_fails([path, "--sigma", "1", "-o", path, "--force"], capsys, tmp_path, "is the input")

@@ -383,6 +383,7 @@ def smooth_cohort(
     force: bool = False,
     progress=None,
     fwhm_convention: str = "effective",
+    allow_truncation: bool = False,
 ) -> CohortSummary:
     """Heat-kernel smoothing of many subjects on Dask, with a manifest and restarts.
 
@@ -415,7 +416,7 @@ def smooth_cohort(
     laplacian : {'robust', 'cotan'}
         Surface operators (default ``'robust'``, the monotone intrinsic-Delaunay
         pair; see :meth:`hksmooth.Domain.from_mesh`).
-    bc, method, n_eigs, tol, lumped, connectivity, dtype, domain, edge_length, basis_cache, cache_dir
+    bc, method, n_eigs, tol, lumped, connectivity, dtype, domain, edge_length, basis_cache, cache_dir, allow_truncation
         As in :func:`hksmooth.smooth_image` (``dtype`` is the exact method's
         arithmetic; ``domain='tet'`` meshes each mask once).
     client : distributed.Client, optional
@@ -499,13 +500,14 @@ def smooth_cohort(
         except HKSmoothError as exc:
             raise type(exc)(f"mesh {surface}: {exc}") from None
         heat = HeatSmoother(dom, sigma, method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs, dtype=dtype,
-                            cache=basis_cache, cache_dir=cache_dir)
+                            cache=basis_cache, cache_dir=cache_dir, allow_truncation=allow_truncation)
         works[key] = _SurfaceWork(heat, vertices, faces, str(surface), laplacian)
         options[key] = opts
         groups = [key] * len(paths)
     else:
         image_options = dict(bc=bc, method=method, n_eigs=n_eigs, tol=tol, lumped=lumped,
-                             connectivity=connectivity, dtype=dtype, domain=domain, edge_length=edge_length)
+                             connectivity=connectivity, dtype=dtype, domain=domain, edge_length=edge_length,
+                             allow_truncation=allow_truncation)
         volume_opts = dict(common, connectivity=connectivity, precision=dtype.name, domain=domain,
                            edge_length=edge_length, mask_threshold=mask_threshold)
         if fwhm is not None:

@@ -104,6 +104,9 @@ def method_rows(info, *, sigma: float, units: str, extra=()):
     tol = getattr(info, "tol", None)
     if tol is not None:
         rows.append(("tolerance asked (--tol)", f"{tol:.1e}"))
+        if error > tol:
+            rows.append(("truncation", f"accepted by name (--allow-truncation): the error bound {error:.2e} "
+                                       f"exceeds the tolerance {tol:.1e}"))
     if info.method == "spectral":
         rows.append(("eigenmodes", int(info.n_eigs)))
     else:

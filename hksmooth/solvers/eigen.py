@@ -192,7 +192,8 @@ class Eigenbasis:
         ndarray, shape (n_points, s) or (n_points, m, s)
         """
         coef = self.project(values)  # (k,) or (k, m)
-        weights = np.exp(-np.outer(self.eigenvalues, sigmas))  # (k, s); underflows to 0, never overflows
+        with np.errstate(over="ignore"):  # sigma lambda beyond the float range is inf: its weight is 0
+            weights = np.exp(-np.outer(self.eigenvalues, sigmas))  # (k, s); underflows to 0, never overflows
         if coef.ndim == 1:
             return self.eigenfunctions @ (coef[:, None] * weights)
         return np.einsum("nk,kms->nms", self.eigenfunctions, coef[:, :, None] * weights[:, None, :], optimize=True)
@@ -206,7 +207,8 @@ class Eigenbasis:
         sigmas, _ = check_sigmas(sigma, allow_zero=True)
         if self.complete:
             return np.zeros_like(sigmas)
-        return np.exp(-sigmas * self.eigenvalues[-1])
+        with np.errstate(over="ignore"):  # sigma lambda_k beyond the float range: the weight is 0
+            return np.exp(-sigmas * self.eigenvalues[-1])
 
     def truncate(self, n_eigs: int) -> "Eigenbasis":
         """The first ``n_eigs`` modes, extended to the end of a repeated-eigenvalue cluster."""
@@ -689,8 +691,11 @@ def compute_eigenbasis(
         # to the end of a cluster; lam.size where the cut falls at the end of what was computed
         k_keep = cluster_end(lam, min(k, lam.size))
         if auto and k_keep < n_free:
+            # a zero eigenvalue computed as 1e-17 is zero (as in the basis returned): with a huge sigma,
+            # sigma * 1e-17 would pass the cut-off and the basis stop at the constants, bound exp(0) = 1
+            zero = np.abs(lam) <= ZERO_RTOL * scale
             with np.errstate(over="ignore"):  # sigma lambda may overflow to inf: far above the cut-off
-                above = np.flatnonzero(sigma * np.maximum(lam, 0.0) > math.log(1.0 / tol))
+                above = np.flatnonzero(~zero & (sigma * np.maximum(lam, 0.0) > math.log(1.0 / tol)))
             if above.size:
                 k_keep = cluster_end(lam, max(int(above[0]) + 1, domain.n_components))
             else:
