@@ -138,3 +138,90 @@ def test_bad_input(lbasis):
         select_degree(y, lbasis, criterion="aic")
     with pytest.raises(InputDataError, match="one signal"):
         select_degree(np.zeros((lbasis.n_points, 2)), lbasis)
+
+
+# ------------------------------------------------- Dirichlet: the true minimiser (issue 24 item 10)
+def _dense_objective(domain, bc="dirichlet", lumped=True):
+    """``J(f) = sum_p m_p sum_q E_pq (Y_q - f_p)^2`` with ``E = expm(-sigma A^-1 C)`` (dense, independent of
+    any eigenbasis; ``E_pq = K(p, q) m_q``, the discrete double integral of the regression objective)
+    as a least-squares system in ``f``'s coefficients: returns ``solve(sigma, y, Psi) -> (beta, J)``."""
+    import scipy.linalg as la
+
+    ops = domain.operators(bc, lumped=lumped)
+    C, A = (M.toarray() for M in ops.reduced)
+    free = ops.free
+    mass = np.diag(A)
+
+    def solve(sigma, y, Psi):
+        E = la.expm(-sigma * (C / mass[:, None]))
+        assert E.min() > -1e-12  # an M-matrix pencil: the kernel is non-negative
+        W = np.sqrt(mass[:, None] * np.maximum(E, 0.0))  # row p, column q
+        P = Psi[free]
+        yf = y[free]
+        rows = (W[:, :, None] * P[:, None, :]).reshape(-1, P.shape[1])
+        rhs = (W * yf[None, :]).ravel()
+        beta = np.linalg.lstsq(rows, rhs, rcond=None)[0]
+
+        def J(b):
+            return float(np.sum((W * (yf[None, :] - (P @ b)[:, None])) ** 2))
+
+        return beta, J
+
+    return solve
+
+
+@pytest.fixture(scope="module")
+def dbasis():
+    """Complete Dirichlet basis of a 2D L-shaped voxel domain (the mirror-ghost boundary)."""
+    m = np.ones((12, 10), bool)
+    m[6:, 5:] = False
+    domain = hksmooth.Domain.from_mask(m, spacing=(0.5, 0.4))
+    return hksmooth.compute_eigenbasis(domain, domain.n_points, bc="dirichlet")
+
+
+@pytest.mark.parametrize("sigma, k", [(0.1, 20), (0.5, 8), (0.5, 60)])
+def test_dirichlet_regression_is_the_least_squares_minimiser(dbasis, sigma, k):
+    """The coefficients minimise the heat-kernel weighted error, checked by a direct least-squares
+    minimisation of the double sum with the dense ``expm`` kernel; the weighted Fourier coefficients
+    (the old answer, heat-kernel smoothing) are well above the minimum, because the Dirichlet kernel
+    integrates to less than 1."""
+    rng = np.random.default_rng(SEED + 20)
+    y = rng.standard_normal(dbasis.n_points) + 2.0
+    solve = _dense_objective(dbasis.domain)
+    beta, J = solve(sigma, y, dbasis.eigenfunctions[:, :k])
+    fit = heat_kernel_regression(y, dbasis, sigma, n_eigs=k)
+    assert fit.n_eigs == k
+    np.testing.assert_allclose(fit.coefficients, beta, rtol=1e-7, atol=1e-9 * np.abs(beta).max())
+    np.testing.assert_allclose(fit.fitted, dbasis.eigenfunctions[:, :k] @ beta, atol=1e-8)
+    smoothing = np.exp(-sigma * dbasis.eigenvalues[:k]) * fit.fourier_coefficients
+    assert J(smoothing) > 1.02 * J(fit.coefficients)
+    # the same minimiser from a truncated basis (its kernel integral then from the exact method)
+    small = hksmooth.compute_eigenbasis(dbasis.domain, 70, bc="dirichlet")
+    np.testing.assert_allclose(heat_kernel_regression(y, small, sigma, n_eigs=k).fitted,
+                               dbasis.eigenfunctions[:, :k] @ beta, atol=1e-7)  # fits: signs of modes may differ
+
+
+def test_dirichlet_regression_on_a_surface_with_boundary(rectangle_mesh):
+    """The same on a triangulated rectangle (robust operator, lumped mass, boundary vertices eliminated)."""
+    v, f = rectangle_mesh(2.0, 1.0, 12, 6)
+    dom = hksmooth.Domain.from_mesh(v, f, laplacian="robust")
+    basis = hksmooth.compute_eigenbasis(dom, 40, bc="dirichlet", lumped=True)
+    y = np.sin(3 * v[:, 0]) + np.random.default_rng(SEED + 21).standard_normal(len(v)) * 0.3
+    beta, J = _dense_objective(dom, lumped=True)(0.05, y, basis.eigenfunctions[:, :15])
+    fit = heat_kernel_regression(y, basis, 0.05, n_eigs=15)
+    np.testing.assert_allclose(fit.coefficients, beta, rtol=1e-6, atol=1e-8 * np.abs(beta).max())
+
+
+def test_dirichlet_gcv_uses_the_minimisers_smoother(dbasis):
+    """GCV of the Dirichlet minimiser: the RSS of its fit and the trace of its smoother matrix,
+    the matrix built column by column from fits of the unit vectors (the fit is linear in Y)."""
+    rng = np.random.default_rng(SEED + 22)
+    y = dbasis.eigenfunctions[:, :4] @ np.array([3.0, 2, 1, 1]) + 0.3 * rng.standard_normal(dbasis.n_points)
+    sel = select_degree(y, dbasis, sigma=0.05, criterion="gcv", max_degree=40)
+    for k in (sel.degree, int(sel.degrees[3])):
+        fit = heat_kernel_regression(y, dbasis, 0.05, n_eigs=k)
+        S = heat_kernel_regression(np.eye(dbasis.n_points), dbasis, 0.05, n_eigs=k).fitted
+        gcv = _mass_norm2(dbasis, fit.residuals) / dbasis.domain.measure / (1 - np.trace(S) / dbasis.n_points) ** 2
+        i = list(sel.degrees).index(k)
+        assert sel.curve[i] == pytest.approx(gcv, rel=1e-9)
+        assert sel.rss[i] == pytest.approx(_mass_norm2(dbasis, fit.residuals), rel=1e-9)

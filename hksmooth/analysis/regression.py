@@ -5,12 +5,30 @@ a domain is
 
     ``Y_hat = sum_j exp(-lambda_j sigma) <Y, psi_j> psi_j``,
 
-the minimiser of the heat-kernel weighted squared error (Theorem 5.2), with
-mass-weighted inner products ``<Y, psi_j> = psi_j.T A Y``.  At ``sigma = 0``
-it is the least-squares Fourier fit in the mass-weighted norm; with a
-complete basis and ``sigma = 0`` it reproduces ``Y`` exactly.  Because the
-basis is mass-orthonormal, the residual norms of all truncations follow from
-the coefficients alone, which makes the degree-selection curves cheap.
+the minimiser of the heat-kernel weighted squared error (Theorem 5.2)
+
+    ``J(beta) = int int K_sigma(p, q) |Y(q) - sum_j beta_j psi_j(p)|^2 dmu(q) dmu(p)``
+
+with mass-weighted inner products ``<Y, psi_j> = psi_j.T A Y``, *when the
+kernel integrates to 1* (``int K_sigma(p, q) dmu(q) = 1``: Neumann
+conditions).  At ``sigma = 0`` it is the least-squares Fourier fit in the
+mass-weighted norm; with a complete basis and ``sigma = 0`` it reproduces
+``Y`` exactly.  Because the basis is mass-orthonormal, the residual norms of
+all truncations follow from the coefficients alone, which makes the
+degree-selection curves cheap.
+
+Under Dirichlet conditions heat leaves through the boundary: the kernel's
+integral ``kappa(p) = (K_sigma * 1)(p)`` is below 1 and the weighted Fourier
+coefficients are not the minimiser of ``J`` (up to 44 % above its minimum,
+and more for large ``sigma``).  :func:`heat_kernel_regression` returns the
+minimiser of ``J`` on every basis: ``beta = G^-1 (exp(-lambda sigma) <Y, psi>)``
+with ``G = Psi.T A diag(kappa) Psi`` (``G = I`` under Neumann conditions,
+where nothing changes).  ``kappa`` is the exact heat of the constant 1 on
+the basis's domain (:func:`hksmooth.solvers.exact.heat_apply`, relative error
+below ``1e-10``), or the basis's own kernel for a complete basis (or one
+without a domain).  The weighted Fourier coefficients, the spectral heat-kernel
+smoothing ``K_sigma * Y`` of the data, are ``exp(-lambda sigma) *
+fourier_coefficients``.
 
 Degree selection (:func:`select_degree`) offers two documented criteria:
 
@@ -43,6 +61,7 @@ from ..validation import check_sigma, check_values
 __all__ = [
     "RegressionFit",
     "heat_kernel_regression",
+    "kernel_integral",
     "DegreeSelection",
     "select_degree",
 ]
@@ -59,7 +78,10 @@ class RegressionFit:
     Attributes
     ----------
     coefficients : ndarray, shape (k,) or (k, m)
-        ``exp(-lambda_j sigma) <Y, psi_j>`` (data units times measure^(1/2)).
+        The minimiser of the regression objective (see the module docstring):
+        ``exp(-lambda_j sigma) <Y, psi_j>`` under Neumann conditions (or
+        ``sigma = 0``), ``G^-1`` of those under Dirichlet conditions (data
+        units times measure^(1/2)).
     fourier_coefficients : ndarray, shape (k,) or (k, m)
         ``<Y, psi_j> = psi_j.T A Y``.
     fitted : ndarray, shape (n,) or (n, m)
@@ -101,8 +123,67 @@ def _mass_norm2(basis, r):
     return np.einsum("i...,i...->...", r, Ar)
 
 
+#: ``sigma lambda_0`` above which the Dirichlet kernel integral is taken from the basis's modes:
+#: ``exp(-sigma lambda_0)`` of the exact method would underflow (the minimiser is scaled by it)
+_EXACT_KAPPA_MAX_DECAY = 600.0
+
+
+def kernel_integral(basis, sigma) -> np.ndarray:
+    """``kappa(p) = int K_sigma(p, q) dmu(q)`` on the basis's domain, scaled by ``exp(sigma lambda_0)``.
+
+    The heat of the constant 1: 1 under Neumann conditions, below 1 under
+    Dirichlet conditions (heat leaves through the boundary).  From a complete
+    basis (or one without a domain) its own modes; otherwise the exact method
+    on the domain (relative error below ``1e-10``), unless
+    ``sigma lambda_0 > 600``, where ``exp(-sigma lambda_0)`` underflows and the
+    basis's modes give it to a relative ``exp(-sigma (lambda_k - lambda_0))``.
+
+    Returns
+    -------
+    ndarray, shape (n_points,)
+        ``exp(sigma lambda_0) kappa`` (``lambda_0`` the basis's first eigenvalue).
+    """
+    s = check_sigma(sigma, allow_zero=True, what="the kernel integral")
+    lam = basis.eigenvalues
+    lam0 = float(lam[0])
+    ones = np.ones(basis.n_points)
+    domain = basis.domain
+    if basis.complete or domain is None or s * lam0 > _EXACT_KAPPA_MAX_DECAY:
+        w = np.exp(-s * (lam - lam0))
+        if not basis.complete:
+            logger.info("kernel integral from the basis's %d modes (relative error below "
+                        "exp(-sigma (lambda_k - lambda_0)) = %.2e)", lam.size, float(w[-1]))
+        return basis.expand(w * basis.project(ones))
+    from ..solvers.exact import heat_apply
+
+    kappa, _ = heat_apply(domain, ones, s, bc=basis.bc, lumped=basis.lumped, tol=1e-10)
+    return kappa * np.exp(s * lam0)
+
+
+def _kernel_gram(full, basis, s):
+    """``(G, w)`` of the regression objective on ``basis`` (the first modes of ``full``), both scaled by
+    ``exp(sigma lambda_0)``: ``G = Psi.T A diag(kappa) Psi`` and ``w = exp(-sigma (lambda - lambda_0))``.
+    ``G`` is None where the kernel integrates to 1 (Neumann, ``sigma = 0``); ``w`` is then unscaled and the
+    minimiser is ``w <Y, psi>``."""
+    lam = basis.eigenvalues
+    if basis.bc != "dirichlet" or s == 0.0:
+        return None, np.exp(-s * lam)
+    kappa = kernel_integral(full, s)
+    Psi = basis.eigenfunctions
+    G = Psi.T @ (basis.mass @ (kappa[:, None] * Psi))
+    return 0.5 * (G + G.T), np.exp(-s * (lam - float(lam[0])))
+
+
 def heat_kernel_regression(values, basis, sigma, *, n_eigs=None) -> RegressionFit:
     """Heat-kernel (weighted Fourier) regression of values on an eigenbasis.
+
+    The minimiser of the heat-kernel weighted squared error over the span of
+    the first ``n_eigs`` eigenfunctions (Chung and Wang, Theorem 5.2): the
+    weighted Fourier series ``sum_j exp(-lambda_j sigma) <Y, psi_j> psi_j``
+    under Neumann conditions; under Dirichlet conditions, where the heat
+    kernel integrates to less than 1, the minimiser ``G^-1`` of those
+    coefficients (see the module docstring), which differs from heat-kernel
+    smoothing.
 
     Parameters
     ----------
@@ -124,13 +205,18 @@ def heat_kernel_regression(values, basis, sigma, *, n_eigs=None) -> RegressionFi
     s = check_sigma(sigma, allow_zero=True, what="heat-kernel regression")
     k = _check_n_eigs(n_eigs, basis)
     k = cluster_end(basis.eigenvalues, k)
+    full = basis
     if k < basis.n_eigs:
         basis = basis.truncate(k)
     Y = check_values(values, basis.n_points)
     lam = basis.eigenvalues
     fourier = basis.project(Y)
-    w = np.exp(-s * lam)
+    G, w = _kernel_gram(full, basis, s)
     coef = fourier * (w if fourier.ndim == 1 else w[:, None])
+    if G is not None:
+        import scipy.linalg as la
+
+        coef = la.solve(G, coef, assume_a="pos")
     fitted = basis.expand(coef)
     resid = Y - fitted
     masses = np.asarray(basis.mass.sum(axis=1)).ravel()  # lumped masses (row sums)
@@ -160,6 +246,28 @@ def heat_kernel_regression(values, basis, sigma, *, n_eigs=None) -> RegressionFi
         n_eigs=k,
         eigenvalues=lam,
     )
+
+
+def _gcv_terms(G, w, c, degrees, total):
+    """RSS and ``trace S_k`` of the minimiser ``beta_k = G_k^-1 (w c)_k`` for every candidate ``k``.
+
+    ``G_k`` is the leading block of ``G``, so one Cholesky factor serves all:
+    with ``M = L^-1``, ``G_k^-1 = M_k.T M_k``, ``beta_k = M_k.T (M w c)_k``,
+    ``trace S_k = trace(G_k^-1 W_k)`` the cumulative row sums of ``w_j M_ij^2``,
+    and ``RSS_k = ||Y||_A^2 - 2 beta_k.c_k + |beta_k|^2`` (mass-orthonormal modes).
+    """
+    import scipy.linalg as la
+
+    K = int(degrees[-1])
+    L = la.cholesky(G[:K, :K], lower=True)
+    M = la.solve_triangular(L, np.eye(K), lower=True)
+    z = M @ (w[:K] * c[:K])
+    trace = np.cumsum((M**2 * w[None, :K]).sum(axis=1))[degrees - 1]
+    rss = np.empty(degrees.size)
+    for i, k in enumerate(degrees):
+        beta = M[:k, :k].T @ z[:k]
+        rss[i] = total - 2.0 * float(beta @ c[:k]) + float(beta @ beta)
+    return np.maximum(rss, 0.0), trace
 
 
 @dataclass(frozen=True)
@@ -246,10 +354,13 @@ def select_degree(values, basis, *, sigma=0.0, criterion: str = "gcv", max_degre
     c = basis.project(Y)
     total = float(_mass_norm2(basis, Y))
     if criterion == "gcv":
-        w = np.exp(-s * lam)
-        reduction = np.cumsum((2.0 * w - w**2) * c**2)
-        rss = np.maximum(total - reduction[degrees - 1], 0.0)
-        trace = np.cumsum(w)[degrees - 1]
+        G, w = _kernel_gram(basis, basis, s)
+        if G is None:  # the fit is w <Y, psi>
+            reduction = np.cumsum((2.0 * w - w**2) * c**2)
+            rss = np.maximum(total - reduction[degrees - 1], 0.0)
+            trace = np.cumsum(w)[degrees - 1]
+        else:
+            rss, trace = _gcv_terms(G, w, c, degrees, total)
         denom = (1.0 - trace / n) ** 2
         curve = (rss / float(basis.mass.sum())) / denom
         degree = int(degrees[int(np.argmin(curve))])
