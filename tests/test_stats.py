@@ -157,6 +157,52 @@ def test_variance_reduction_ratio_white_with_consistent_mass(sbasis):
     assert np.all(ratio[:, 1] < 1)
 
 
+def _every_basis_kind(rectangle_mesh):
+    """One small domain of every kind the library builds, with every stiffness of the kind."""
+    from hksmooth.fem.tetfem import box_tets
+
+    v, f = rectangle_mesh(1.0, 0.8, 8, 6)
+    m = np.ones((8, 7), bool)
+    m[4:, 4:] = False
+    W = np.zeros((6, 6))
+    for i, j, w in [(0, 1, 1.0), (1, 2, 2.0), (2, 3, 0.5), (3, 4, 1.0), (4, 5, 3.0)]:
+        W[i, j] = W[j, i] = w
+    doms = {f"surface {lap}": hksmooth.Domain.from_mesh(v, f, laplacian=lap) for lap in ("cotan", "robust", "belkin")}
+    doms["voxel"] = hksmooth.Domain.from_mask(m, spacing=(0.5, 0.7))
+    doms["tet"] = hksmooth.Domain.from_tets(*box_tets((3, 3, 2)))
+    doms["graph"] = hksmooth.Domain.from_graph(W)
+    return doms
+
+
+@pytest.mark.parametrize("bc", ["neumann", "dirichlet"])
+@pytest.mark.parametrize("lumped", [True, False])
+def test_white_noise_ratio_on_every_basis_the_library_builds(rectangle_mesh, bc, lumped):
+    """Issue 24 item 11: noise='white' on a Dirichlet basis with the consistent mass raised
+    'Factor is exactly singular' (the mass's boundary rows are zero).  On every kind, stiffness,
+    mass and bc: the ratio is diag(Psi W^2 Psi.T) / diag(A_ff^-1) on the unknowns (dense inverse of
+    the unknowns' block), 1 at sigma 0 for a complete basis, below 1 after smoothing, 0 at the
+    eliminated boundary points."""
+    import warnings
+
+    for name, dom in _every_basis_kind(rectangle_mesh).items():
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", "the graph domain has no boundary", UserWarning)
+            ops = dom.operators(bc, lumped=lumped)
+            free = np.zeros(dom.n_points, bool)
+            free[ops.free] = True
+            basis = hksmooth.compute_eigenbasis(dom, free.sum(), bc=bc, lumped=lumped)
+        ratio = variance_reduction_ratio(basis, [0.0, 0.05], noise="white")
+        A_ff = ops.reduced[1].toarray()
+        inv_diag = np.diag(np.linalg.inv(A_ff))
+        Psi = basis.eigenfunctions[free]
+        for j, sigma in enumerate((0.0, 0.05)):
+            w = np.exp(-sigma * basis.eigenvalues)
+            np.testing.assert_allclose(ratio[free, j], (Psi**2 @ w**2) / inv_diag, rtol=1e-9, err_msg=name)
+        np.testing.assert_allclose(ratio[free, 0], 1.0, rtol=1e-9, err_msg=name)
+        assert np.all(ratio[free, 1] < 1), name
+        assert np.all(ratio[~free] == 0), name
+
+
 def test_effective_fwhm_on_a_large_grid():
     """Smoothed white noise on a 30 x 30 voxel grid, measured away from the boundary.
 

@@ -130,7 +130,29 @@ def _variance_of(basis, weights, G, scale):
 
 
 def _inverse_mass_diagonal(mass) -> np.ndarray:
-    """``diag(A^-1)``: exact, by block solves for a non-diagonal mass."""
+    """``diag(A^-1)`` on the unknowns: exact, by block solves for a non-diagonal mass.
+
+    The mass of a Dirichlet basis has zero rows and columns at the eliminated
+    boundary points (their values are 0, not unknowns): ``A^-1`` is that of the
+    unknowns' block, and ``inf`` at the eliminated points, where the noise has
+    no finite variance to compare with (the variance reduction ratio is 0
+    there: the smoothed field is 0).
+    """
+    m = sp.csr_matrix(mass)
+    m.eliminate_zeros()
+    eliminated = np.diff(m.indptr) == 0
+    out = np.full(m.shape[0], np.inf)
+    if eliminated.any():
+        free = np.flatnonzero(~eliminated)
+        m = m[free][:, free]
+    else:
+        free = slice(None)
+    out[free] = _inverse_diagonal(m)
+    return out
+
+
+def _inverse_diagonal(mass) -> np.ndarray:
+    """``diag(A^-1)`` of a symmetric positive definite mass."""
     d = _diagonal_mass(mass)
     if d is not None:
         return 1.0 / d
@@ -214,7 +236,10 @@ def variance_reduction_ratio(basis, sigma, *, noise: str = "iid"):
 
     ``V[e](p)`` is ``s^2`` for i.i.d. noise and ``s^2 (A^-1)_pp`` for white
     noise (``s^2 / a_p`` with a diagonal mass), so the ratio does not depend
-    on ``s^2``.  Values below 1 are a variance reduction (Theorem 5.1).
+    on ``s^2``.  Values below 1 are a variance reduction (Theorem 5.1).  On a
+    Dirichlet basis ``A^-1`` is that of the unknowns (the boundary points
+    eliminated), and the ratio is 0 at the eliminated points: the smoothed
+    field is 0 there.
 
     Parameters
     ----------
