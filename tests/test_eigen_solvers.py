@@ -277,31 +277,31 @@ def test_block_solver_stops_once_the_inertia_count_verifies_the_cut(bc, subspace
     assert block.inertia == block.n_eigs
 
 
-def test_the_early_stop_needs_a_finished_count_that_matches_inside_the_gap():
-    """``_InertiaAhead.verified``: a count not finished, failed, of another value, or at a ``mu`` outside the
-    middle half of the converged gap never lets the solver stop early."""
+def test_the_early_stop_waits_for_a_running_count_and_a_missing_copy():
+    """``_InertiaAhead.confirms``: a count still running, or one that finished inside the middle half of the
+    gap with another value (a copy of a multiple eigenvalue is missing), keeps the solver going; a count that
+    agrees lets it stop, and so does one that cannot tell (failed, ``mu`` outside the gap, never started:
+    the eigen-solve counts again at the end)."""
     from concurrent.futures import Future
 
     from hksmooth.solvers import eigen
 
-    lam = np.array([0.0, 1.0, 2.0, 3.0, 5.0, 5.5])  # cut after 4 values: the gap (3, 5)
     ahead = eigen._InertiaAhead(None, None, 0.1, lambda x: min(4, x.size) if x.size > 4 else x.size)
 
-    def with_count(value, mu=4.0, done=True):
+    def with_count(value, mu=4.0, done=True):  # the cut after 4 values: the gap (3, 5)
         fut = Future()
         if done:
             fut.set_exception(value) if isinstance(value, Exception) else fut.set_result(value)
         ahead._future, ahead.mu = fut, mu
-        return ahead.verified(lam)
+        return ahead.confirms(4, 3.0, 5.0)
 
     assert with_count(4) is True
     assert with_count(5) is False  # one more eigenvalue below mu than found: a copy is still missing
     assert with_count(4, done=False) is False  # never waited for
-    assert with_count(RuntimeError("singular")) is False
-    assert with_count(4, mu=3.4) is False and with_count(4, mu=4.6) is False  # outside the middle half
-    assert ahead.verified(lam[:4]) is False  # the value past the cut has not converged
+    assert with_count(RuntimeError("singular")) is True
+    assert with_count(5, mu=3.4) is True and with_count(5, mu=4.6) is True  # outside the middle half
     ahead._future = None
-    assert ahead.verified(lam) is False  # no count started
+    assert ahead.confirms(4, 3.0, 5.0) is True  # no count started
 
 
 def test_the_count_and_a_pardiso_solver_share_mkls_threads(monkeypatch):
@@ -380,3 +380,88 @@ def test_inertia_count_on_fewer_mkl_threads_counts_the_same_and_restores_them(mo
     seen.clear()
     assert inertia_count(C, A, mu, backend="pardiso", threads=10 * before) == expected
     assert seen[0] == before  # never more than MKL's own setting
+
+
+# --------------------------------------- cuts through repeated eigenvalues (issue 24 item 12)
+def _sphere_clusters_match(lam, n_l, rtol):
+    """Eigenvalues of the first ``n_l`` complete clusters are ``l (l + 1)`` (unit sphere) with multiplicity
+    ``2 l + 1``, to the mesh's accuracy ``rtol``, and the clusters are apart by far more than that."""
+    assert lam.size == n_l**2
+    for l in range(n_l):
+        g = lam[l * l:(l + 1) ** 2]
+        np.testing.assert_allclose(g, l * (l + 1), rtol=rtol, atol=1e-12)
+
+
+@pytest.mark.parametrize("laplacian, lumped", [("cotan", False), ("robust", True)])
+def test_default_solver_at_the_end_of_a_cluster_on_a_10k_sphere(icosphere, laplacian, lumped, monkeypatch):
+    """49 modes end exactly at the 13-fold l = 6 cluster; the 4 pairs computed past the cut fall in the next
+    (15-fold) one, where they converge only as fast as its tiny splitting allows.  The old default (block
+    Krylov-Schur) raised 'did not converge 53 eigenpairs in 200 restarts' with either operator."""
+    from hksmooth.solvers import eigen
+
+    # one CPU (no count in a second thread: the stop rests on the Ritz values, the count comes at the end)
+    # with one operator, two CPUs with the other
+    monkeypatch.setattr(eigen, "usable_cpus", lambda: 1 if laplacian == "cotan" else 2)
+    v, f = icosphere(1.0, 5)  # 10,242 vertices
+    dom = Domain.from_mesh(v, f, laplacian=laplacian)
+    basis = compute_eigenbasis(dom, 49, lumped=lumped)
+    # every pair passed the residual guard (backward error 1e-8) and the inertia counts no eigenvalue
+    # below the cut that the basis lacks: with the analytic multiplicities, the eigenspaces are the sphere's
+    _sphere_clusters_match(basis.eigenvalues, 7, rtol=5e-3)  # 0.4 % measured at l = 6
+    assert basis.inertia == 49
+
+
+@pytest.mark.parametrize("laplacian, lumped, k", [("cotan", False, 49), ("cotan", False, 55), ("robust", True, 64),
+                                                  ("robust", True, 70)])
+def test_default_solver_at_and_inside_clusters_on_a_2k_sphere(icosphere, laplacian, lumped, k, subspace_distance,
+                                                            clusters):
+    """Cuts at the end of the l = 6 and l = 7 clusters (49, 64) and inside the l = 7 and l = 8 ones
+    (55, 70): the default solver's basis is the reference's (ARPACK), the cut extended to the same end of a
+    cluster, with no eigenvalue below it missed (inertia)."""
+    v, f = icosphere(1.0, 4)  # 2,562 vertices
+    dom = Domain.from_mesh(v, f, laplacian=laplacian)
+    basis = compute_eigenbasis(dom, k, lumped=lumped)
+    ref = compute_eigenbasis(dom, k, lumped=lumped, solver="lanczos")
+    _agree(basis, ref, subspace_distance, clusters)
+    assert basis.n_eigs >= k and basis.inertia == basis.n_eigs
+    if k in (49, 64):
+        _sphere_clusters_match(basis.eigenvalues, int(round(np.sqrt(k))), rtol=0.03)
+
+
+def test_a_failed_default_solve_falls_back_to_the_reference_solver(icosphere, monkeypatch, caplog):
+    """Whatever makes the block solver fail, the default (solver='auto') computes the basis with ARPACK and
+    says so under -v (INFO); solver='block', asked for by name, still raises."""
+    import logging
+
+    from hksmooth.solvers import eigen
+
+    def failing(*args, **kwargs):
+        raise ConvergenceError("the block Krylov-Schur solver did not converge (simulated)")
+
+    v, f = icosphere(1.0, 4)
+    dom = Domain.from_mesh(v, f, laplacian="robust")
+    ref = compute_eigenbasis(dom, 49, lumped=True, solver="lanczos")
+    monkeypatch.setattr(eigen, "block_krylov_schur", failing)
+    with caplog.at_level(logging.INFO, logger="hksmooth.solvers.eigen"):
+        basis = compute_eigenbasis(dom, 49, lumped=True)
+    assert "reference solver (ARPACK Lanczos) instead" in caplog.text
+    assert "lanczos/" in caplog.text.split("eigenbasis: ")[-1]
+    np.testing.assert_array_equal(basis.eigenvalues, ref.eigenvalues)
+    with pytest.raises(ConvergenceError, match="simulated"):
+        compute_eigenbasis(dom, 49, lumped=True, solver="block")
+
+
+def test_an_extended_solve_keeps_the_modes_asked_for():
+    """n_eigs = 41 on a 12^3 voxel cube falls in a 6-fold cluster that the first solve (45 pairs) ends in:
+    the solve is extended, and the basis still ends at that cluster's end (45 modes, the analytic count of
+    the sums of three path spectra), not at the cluster the extended solve size falls in (the old code
+    returned 63 modes, 47 gave 72)."""
+    n = 12
+    path = 2.0 - 2.0 * np.cos(np.pi * np.arange(n) / n)  # the Neumann voxel path's eigenvalues (unit spacing)
+    lam = np.sort((path[:, None, None] + path[None, :, None] + path[None, None, :]).ravel())
+    dom = Domain.from_mask(np.ones((n, n, n), bool))
+    for k in (41, 47):
+        expected = int(np.sum(lam <= lam[k - 1] * (1 + 1e-9)))
+        basis = compute_eigenbasis(dom, k)
+        assert basis.n_eigs == expected, (k, basis.n_eigs, expected)
+        np.testing.assert_allclose(basis.eigenvalues, lam[:expected], rtol=1e-9, atol=1e-12)

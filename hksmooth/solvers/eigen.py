@@ -481,8 +481,10 @@ SOLVERS = ("auto", "block", "lanczos")
 BLOCK_MIN_MODES = 48
 
 
-def _solve_sparse(C, A, k, *, shift, backend, timings, solver="lanczos", lumped=False, ahead=None, dim=None):
-    """``ahead``: an :class:`_InertiaAhead` that the block solver reports to, and that may stop it."""
+def _solve_sparse(C, A, k, *, shift, backend, timings, solver="lanczos", lumped=False, ahead=None, dim=None,
+                  enough=None):
+    """``ahead``: an :class:`_InertiaAhead` that the block solver reports to; ``enough``: the block solver's
+    early stop (see :func:`~hksmooth.solvers.krylov.block_krylov_schur`)."""
     n = C.shape[0]
     t0 = time.perf_counter()
     M = (C + shift * A).tocsr()
@@ -496,12 +498,12 @@ def _solve_sparse(C, A, k, *, shift, backend, timings, solver="lanczos", lumped=
         if ahead is not None:
             ahead.share_cores(used)
         try:
-            # the block solver may stop before the pairs past the cut have converged once the count in
-            # the second thread has verified the cut (they then only served to speed up the wanted ones)
+            # the block solver may stop before the pairs past the cut have converged once the cut is
+            # placed (they then only served to speed up the wanted ones and to show the gap)
             lam, V, n_solves = block_krylov_schur(C, A, k, solve=solve, shift=shift, timings=parts,
                                                   a_diag=A.diagonal() if lumped else None, monitor=ahead,
                                                   basis_factor=BASIS_FACTOR_3D if dim == 3 else BASIS_FACTOR,
-                                                  enough=ahead.verified if ahead is not None else None)
+                                                  enough=enough)
         finally:
             if ahead is not None:
                 ahead.release_cores()
@@ -595,7 +597,12 @@ def compute_eigenbasis(
         faster than ARPACK for hundreds of modes), or ``'lanczos'``, ARPACK's
         shift-invert Lanczos (:func:`scipy.sparse.linalg.eigsh`, the
         reference).  ``'auto'``: block from :data:`BLOCK_MIN_MODES` computed
-        pairs on.  Both feed the same residual guard and inertia check;
+        pairs on, and ARPACK where the block solver does not converge (said
+        at INFO level, ``-v``).  The block solver stops once the pairs up to
+        the cut have converged and the value past it is placed: the pairs
+        computed past a cut, which may fall inside a cluster of
+        (near-)repeated eigenvalues, need not converge.  Both feed the same
+        residual guard and inertia check;
         ARPACK's vectors get a Rayleigh-Ritz step first, the block solver's
         (A-orthonormal Ritz vectors already) their Rayleigh quotients.
 
@@ -686,10 +693,12 @@ def compute_eigenbasis(
     timings = {}
     backend = "dense"
 
-    def keep_count(lam, k):
-        # the modes kept of the ascending computed eigenvalues lam: k (or the sigma cut-off), extended
-        # to the end of a cluster; lam.size where the cut falls at the end of what was computed
-        k_keep = cluster_end(lam, min(k, lam.size))
+    target = k  # the modes asked for (or Weyl's estimate for sigma); the solve may grow past it
+
+    def keep_count(lam):
+        # the modes kept of the ascending computed eigenvalues lam: the target (or the sigma cut-off),
+        # extended to the end of a cluster; lam.size where the cut falls at the end of what was computed
+        k_keep = cluster_end(lam, min(target, lam.size))
         if auto and k_keep < n_free:
             # a zero eigenvalue computed as 1e-17 is zero (as in the basis returned): with a huge sigma,
             # sigma * 1e-17 would pass the cut-off and the basis stop at the constants, bound exp(0) = 1
@@ -704,7 +713,26 @@ def compute_eigenbasis(
 
     ahead = None
     if verify and not low_modes and INERTIA_AHEAD and usable_cpus() >= 2:
-        ahead = _InertiaAhead(C, A, shift, lambda lam: keep_count(lam, k))
+        ahead = _InertiaAhead(C, A, shift, keep_count)
+    early = {}  # an early stop of the block solver that found the cut past its wanted pairs: {"extend": k_keep}
+
+    def enough(lam, rel_res, n_conv, k_wanted):
+        """The block solver may stop: the cut is placed by the Ritz values (the one past it loosely
+        converged and well apart), every kept pair has converged, and the count in the second thread,
+        where there is one, does not contradict it; or the cut lies past the wanted pairs."""
+        k_cut, n_loose, apart = placed_cut(lam, rel_res, keep_count, shift)
+        if k_cut >= n_loose:  # not placed by the values found so far
+            if n_loose >= k_wanted:  # ... and past every wanted pair: a larger solve is needed
+                early["extend"] = k_cut
+                return True
+            return False
+        if k_cut > k_wanted:
+            early["extend"] = k_cut
+            return True
+        if n_conv < k_cut or not apart:
+            return False
+        return ahead is None or ahead.confirms(k_cut, float(lam[k_cut - 1]), float(lam[k_cut]))
+
     while True:
         k_solve = solve_size(k)
         use_dense = dense_for(k)
@@ -727,8 +755,21 @@ def compute_eigenbasis(
             kind = solver if solver != "auto" else ("block" if k_solve >= BLOCK_MIN_MODES else "lanczos")
             if kind == "block" and not block_fits(k_solve, n_free):
                 kind = "lanczos"  # the block basis would not fit: ARPACK handles k close to n
-            lam, V, backend = _solve_sparse(C, A, k_solve, shift=shift, backend=factorization, timings=timings,
-                                            solver=kind, lumped=ops.lumped, ahead=ahead, dim=domain.dim)
+            early.clear()
+            try:
+                lam, V, backend = _solve_sparse(C, A, k_solve, shift=shift, backend=factorization, timings=timings,
+                                                solver=kind, lumped=ops.lumped, ahead=ahead, dim=domain.dim,
+                                                enough=enough if not low_modes else None)
+            except ConvergenceError as exc:
+                if kind != "block" or solver == "block":
+                    raise
+                # the default solver failed: the reference solver, said under -v
+                logger.info("%s; computing the %d pairs with the reference solver (ARPACK Lanczos) instead",
+                            exc, k_solve)
+                kind = "lanczos"
+                early.clear()
+                lam, V, backend = _solve_sparse(C, A, k_solve, shift=shift, backend=factorization, timings=timings,
+                                                solver=kind, lumped=ops.lumped, ahead=ahead, dim=domain.dim)
             backend = f"{kind}/{backend}"
         res = None
         if kind == "block":
@@ -746,9 +787,12 @@ def compute_eigenbasis(
         if low_modes:
             k_keep = lam.size
             break
-        k_keep = keep_count(lam, k)
-        if k_keep < lam.size or lam.size >= n_free:
-            break
+        if early.get("extend") is not None:  # the block solver stopped: the cut lies past its wanted pairs
+            k_keep = max(int(early["extend"]), k_solve)
+        else:
+            k_keep = keep_count(lam)
+            if k_keep < lam.size or lam.size >= n_free:
+                break
         # a cluster (or the cut-off) reaches the end of what was computed
         k = min(n_free, max(k_keep + 1, int(math.ceil(1.5 * k))))
         check_memory(n, k, budget, sigma=sigma if auto else None, dense_unknowns=n_free if dense_for(k) else 0)
@@ -851,6 +895,24 @@ INERTIA_AHEAD = True
 _AHEAD_RTOL = 1e-4
 
 
+def placed_cut(lam, rel_res, keep_count, shift):
+    """The cut of the loosely converged Ritz values (relative residual at most :data:`_AHEAD_RTOL`).
+
+    Returns ``(k_cut, n_loose, apart)``: ``keep_count`` of the ``n_loose``
+    leading loose values (``n_loose`` or more: not placed by them), and whether
+    the cut and the value past it are loose and a hundred times their error
+    bounds ``rel_res (lam + shift)`` apart, so that the gap between them is
+    known (an inertia count in its middle verifies the cut).
+    """
+    n_loose = converged_prefix(rel_res <= _AHEAD_RTOL)
+    k_cut = keep_count(lam[:n_loose])
+    if not 0 < k_cut < n_loose:
+        return k_cut, n_loose, False
+    bound = rel_res[:n_loose] * np.abs(lam[:n_loose] + shift)
+    gap = float(lam[k_cut]) - float(lam[k_cut - 1])
+    return k_cut, n_loose, gap > 100.0 * (bound[k_cut - 1] + bound[k_cut])
+
+
 class _InertiaAhead:
     """The inertia count of ``C - mu A``, started in a second thread once the cut-off is known.
 
@@ -895,20 +957,12 @@ class _InertiaAhead:
             if self._future.done():
                 self.release_cores()
             return
-        n_loose = converged_prefix(rel_res <= _AHEAD_RTOL)
-        if n_loose < 2:
-            return
-        lam = lam[:n_loose]
-        k_keep = self._keep_count(lam)
-        if not 0 < k_keep < n_loose:
-            return  # the cut, or the first value past it, has not converged yet
-        bound = rel_res[:n_loose] * np.abs(lam + self._shift)
-        lo, hi = float(lam[k_keep - 1]), float(lam[k_keep])
-        if hi - lo <= 100.0 * (bound[k_keep - 1] + bound[k_keep]):
-            return
+        k_keep, _, apart = placed_cut(lam, rel_res, self._keep_count, self._shift)
+        if not apart:
+            return  # the cut, or the first value past it, has not converged yet, or they are not apart
         from concurrent.futures import ThreadPoolExecutor
 
-        self.mu = 0.5 * (lo + hi)
+        self.mu = 0.5 * (float(lam[k_keep - 1]) + float(lam[k_keep]))
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hksmooth-inertia")
         self._future = self._pool.submit(inertia_count, self._C, self._A, self.mu,
                                          threads=max(1, usable_cpus() - 1))
@@ -916,22 +970,19 @@ class _InertiaAhead:
             self._main_threads = mkl_local_threads(1)
         logger.info("counting the eigenvalues below %.6g in a second thread while the solver converges", self.mu)
 
-    def verified(self, lam_conv):
-        """Whether the finished count verifies the cut of the converged eigenvalues ``lam_conv`` (ascending).
-
-        True where the count has finished (never waited for), the cut of
-        ``lam_conv`` and the value past it have converged, ``mu`` lies in the
-        middle half of the gap between them, and the count equals the modes
-        kept: no eigenvalue below the cut is missing, so the pairs past it
-        need not converge.  A copy of a multiple eigenvalue that the solver
-        has not found yet makes the count larger: it goes on (a stop on a
-        wrong count would only end in :func:`_check_inertia`'s error)."""
-        if self._future is None or not self._future.done() or self._future.exception() is not None:
+    def confirms(self, k_keep, top, nxt) -> bool:
+        """Whether the block solver may stop with the cut ``k_keep`` in the gap ``(top, nxt)``, as far as the
+        count is concerned: False while it runs, or where it finished inside the middle half of the gap with
+        another count (a copy of a multiple eigenvalue is still missing: the solver goes on); True where it
+        agrees, and where it cannot tell (not started, failed, ``mu`` outside the gap: the eigen-solve then
+        counts again at the end, :func:`_check_inertia`)."""
+        if self._future is None:
+            return True
+        if not self._future.done():
             return False
-        k_keep = self._keep_count(lam_conv)
-        if not 0 < k_keep < lam_conv.size:
-            return False
-        return self._inside(float(lam_conv[k_keep - 1]), float(lam_conv[k_keep])) and self._future.result() == k_keep
+        if self._future.exception() is not None or not self._inside(top, nxt):
+            return True
+        return self._future.result() == k_keep
 
     def _inside(self, top, nxt) -> bool:
         """Whether ``mu`` lies in the middle half of the gap ``(top, nxt)``."""

@@ -314,12 +314,14 @@ class _Ritz:
         self.n_conv = converged_prefix((self.res <= rtol * np.abs(self.theta))[self.order])
 
     def done(self, k, enough, shift):
-        """Whether the iteration may stop: ``k`` pairs converged, or ``enough`` of the converged ones."""
+        """Whether the iteration may stop: ``k`` pairs converged, or ``enough`` says the converged ones do."""
         if self.n_conv >= k:
             return True
         if enough is None or self.n_conv == 0:
             return False
-        return bool(enough(1.0 / self.theta[self.order[:self.n_conv]] - shift))
+        th = self.theta[self.order]
+        with np.errstate(divide="ignore"):
+            return bool(enough(1.0 / th - shift, self.res[self.order] / np.abs(th), self.n_conv, k))
 
     def report(self, monitor, shift):
         if monitor is None:
@@ -399,11 +401,17 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
         eigenvalue).  Lets the caller start work that needs the
         eigenvalues' approximate positions before they have converged.
     enough : callable, optional
-        ``enough(lam)`` at every convergence check, with the ascending
-        eigenvalues ``1 / theta - s`` of the converged leading pairs: True
-        ends the iteration before all ``k`` pairs have converged, and the
-        rest are returned as they are (Ritz pairs of the basis, not
-        converged).  The caller must know that nothing it keeps is missing
+        ``enough(lam, rel_res, n_conv, k)`` at every convergence check, with
+        the ascending Ritz values ``lam`` (``1 / theta - s``) of the basis,
+        their relative residuals (as for ``monitor``) and ``n_conv``, the
+        number of leading ones converged to ``rtol``: True ends the iteration
+        before all ``k`` pairs have converged, and the rest are returned as
+        they are (Ritz pairs of the basis, not converged).  The pairs past a
+        cut through a cluster of (near-)repeated eigenvalues converge one by
+        one only as fast as the cluster's tiny gaps allow (a 10,242-vertex
+        sphere, 53 wanted pairs, 4 of a cluster of 15: not in 200 restarts):
+        the caller, which needs them only to place its cut, says when it
+        has what it needs.  It must know that nothing it keeps is missing
         (:func:`hksmooth.solvers.eigen.compute_eigenbasis`: an inertia count
         that matches the converged pairs below the cut).
 
