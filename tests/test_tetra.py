@@ -157,6 +157,59 @@ def test_orientation_and_validation():
     assert dom.quality.max_dihedral_deg <= 90 + 1e-9 and dom.quality.n_negative_weights == 0
 
 
+def _last_in_its_boundary_faces(tets, v, boundary_faces):
+    """``tets`` with each tet holding ``v`` reordered (an even permutation: the orientation is kept) so that
+    ``v`` is the last vertex of the tet and its boundary face through ``v`` is the one opposite the first:
+    ``v`` then comes third in every boundary face the library lists for it."""
+    out = tets.copy()
+    for i, t in enumerate(tets.tolist()):
+        if v not in t:
+            continue
+        others = [w for w in t if w != v]
+        opposite = [w for w in others if tuple(sorted(set(t) - {w})) in boundary_faces]
+        assert len(opposite) <= 1  # a vertex in the middle of a box face: one boundary face per tet at most
+        first = opposite[0] if opposite else others[0]
+        a, b = [w for w in others if w != first]
+        for order in ([first, a, b, v], [first, b, a, v]):
+            perm = [t.index(w) for w in order]
+            inversions = sum(perm[x] > perm[y] for x in range(4) for y in range(x + 1, 4))
+            if inversions % 2 == 0:
+                out[i] = order
+                break
+    return out
+
+
+def test_tet_boundary_is_every_vertex_of_a_face_used_by_one_tet():
+    """Issue 24: a mutant that marked only the first two vertices of each boundary face passed the suite.
+    The vertex in the middle of a box face is put last in its boundary faces (the tets reordered by even
+    permutations) and the boundary is compared, as a set, with an independent count of the faces; then the
+    same on a random, non-convex Delaunay mesh."""
+    from collections import Counter
+
+    def by_face_count(tets):  # vertices of the faces used by exactly one tet
+        count = Counter(tuple(sorted(set(t) - {w})) for t in tets.tolist() for w in t)
+        return {face for face, c in count.items() if c == 1}
+
+    v, t = tetmesh.box_tets((2, 2, 2))
+    centre = int(np.flatnonzero(np.all(np.isclose(v, [0.5, 0.5, 0.0]), axis=1))[0])
+    t = _last_in_its_boundary_faces(t, centre, by_face_count(t))
+    rng = np.random.default_rng(3)
+    pts = rng.standard_normal((120, 3))
+    pts /= np.maximum(1.0, np.linalg.norm(pts, axis=1))[:, None]
+    tets = Delaunay(pts).simplices
+    tets = tets[pts[tets].mean(axis=1)[:, 0] < 0.3]  # a non-convex cut: new boundary faces inside the hull
+    used = np.unique(tets)
+    remap = np.full(len(pts), -1)
+    remap[used] = np.arange(used.size)
+    for verts, cells in ((v, t), (pts[used], remap[tets])):
+        dom = hk.Domain.from_tets(verts, cells)
+        expected = {w for face in by_face_count(dom.tets) for w in face}
+        assert set(np.flatnonzero(dom.boundary).tolist()) == expected
+        assert 0 < len(expected) < dom.n_points
+        assert set(dom.operators("dirichlet").free.tolist()) == set(range(dom.n_points)) - expected
+    assert np.array_equal(hk.Domain.from_tets(v, t).tets, t)  # the order chosen above was kept
+
+
 @pytest.mark.parametrize("bc", ["dirichlet", "neumann"])
 def test_unit_cube_spectrum_converges_at_rate_two_from_above(bc):
     k = 7
