@@ -231,6 +231,29 @@ def test_effective_fwhm_on_a_large_grid():
     assert effective_smoothness(basis, 4.0).resels < effective_smoothness(basis, 2.0).resels
 
 
+def test_effective_fwhm_per_axis_on_an_anisotropic_3d_grid():
+    """Issue 24: a mutant that ignored the voxel size of axis 0 or 2 in the exact roughness passed the suite
+    (every test grid had one spacing).  On a 10 x 9 x 6 grid of 0.8 x 1.0 x 1.5 voxels each axis has its
+    own lattice value: the lattice kernel is a product of 1D ones, the neighbour correlation along axis a is
+    I_1(4 sigma / h_a^2) / I_0(4 sigma / h_a^2), and FWHM_a = sqrt(4 ln 2 h_a^2 / (-2 ln rho_a)).  Pairs at
+    least 3, 3 and 2 voxels from the boundary (the mirror images change rho by below 4e-5)."""
+    shape, spacing, sigma = (10, 9, 6), np.array([0.8, 1.0, 1.5]), 0.25
+    m = np.ones(shape, bool)
+    d = hksmooth.Domain.from_mask(m, spacing=tuple(spacing))
+    basis = hksmooth.compute_eigenbasis(d, d.n_points)
+    ijk = np.argwhere(m)
+    interior = np.all((ijk >= [3, 3, 2]) & (ijk < np.array(shape) - [3, 3, 2]), axis=1)
+    x = 4 * sigma / spacing**2
+    rho = special.ive(1, x) / special.ive(0, x)
+    lattice = np.sqrt(4 * math.log(2) * spacing**2 / (-2 * np.log(rho)))
+    # the kernel is nearly isotropic in length units: a roughness that took the pair
+    # distance in voxels on an axis would be off there by the factor h_a (0.8 or 1.5)
+    for noise in ("white", "iid"):
+        sm = effective_smoothness(basis, sigma, noise=noise, where=interior)
+        np.testing.assert_allclose(sm.fwhm, lattice, rtol=2e-4)
+        assert sm.resels == pytest.approx(d.measure / np.prod(lattice), rel=1e-3)
+
+
 def test_effective_fwhm_from_residuals_matches_the_lattice_kernel():
     """Smoothness estimated from smoothed white-noise fields, without an eigenbasis.
 
