@@ -225,3 +225,33 @@ def test_dirichlet_gcv_uses_the_minimisers_smoother(dbasis):
         i = list(sel.degrees).index(k)
         assert sel.curve[i] == pytest.approx(gcv, rel=1e-9)
         assert sel.rss[i] == pytest.approx(_mass_norm2(dbasis, fit.residuals), rel=1e-9)
+
+
+def test_ftest_curve_is_the_nested_ols_f_test():
+    """Issue 24: a mutant with ``n - k0`` for ``n - k1`` in the F denominator passed the suite.  On a
+    40-point domain, where the two differ by up to 1/(n - k1) = 10 %, every p-value of the curve equals that
+    of an independent nested least-squares F-test (``lstsq`` fits of the first k0 and k1 modes in the
+    mass-weighted norm, ``scipy.stats.f``)."""
+    from scipy import stats
+
+    m = np.ones((8, 6), bool)
+    m[5:, 4:] = False  # an L-shape less two corners: 40 voxels
+    m[0, 0] = m[7, 0] = False
+    dom = hksmooth.Domain.from_mask(m, spacing=(0.5, 0.4))
+    basis = hksmooth.compute_eigenbasis(dom, dom.n_points)
+    n = dom.n_points
+    rng = np.random.default_rng(SEED + 30)
+    y = basis.eigenfunctions[:, :6] @ np.array([3.0, 2, -2, 1.5, 1, 0.8]) + 0.4 * rng.standard_normal(n)
+    sel = select_degree(y, basis, criterion="ftest", max_degree=n - 10)
+    w = np.sqrt(dom.point_masses)
+    rss = []
+    for k in sel.degrees:
+        X = w[:, None] * basis.eigenfunctions[:, :k]
+        beta = np.linalg.lstsq(X, w * y, rcond=None)[0]
+        rss.append(float(np.sum((w * y - X @ beta) ** 2)))
+    np.testing.assert_allclose(sel.rss, rss, rtol=1e-9)
+    for i in range(1, sel.degrees.size):
+        k0, k1 = int(sel.degrees[i - 1]), int(sel.degrees[i])
+        F = ((rss[i - 1] - rss[i]) / (k1 - k0)) / (rss[i] / (n - k1))
+        assert sel.curve[i] == pytest.approx(stats.f.sf(F, k1 - k0, n - k1), rel=1e-8, abs=1e-300), i
+    assert sel.degrees[-1] >= n - 12  # large k: n - k0 and n - k1 differ by 10 % there
