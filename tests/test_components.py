@@ -178,3 +178,38 @@ def test_exact_smoothing_path(vessels):
 
 def test_canonical_labels():
     np.testing.assert_array_equal(canonical_labels([5, 5, 2, 9, 2]), [0, 0, 1, 2, 1])
+
+
+# ------------------------------------- weakly linked graphs (issue 24: the zero thresholds)
+@pytest.mark.parametrize("m, c", [(3, 5e-8), (5, 5e-8), (3, 1e-8), (10, 2e-8), (50, 5e-8)])
+@pytest.mark.parametrize("zero_modes", ["shift-invert", "coarse"])
+def test_weakly_linked_paths_are_one_piece_or_refused(m, c, zero_modes):
+    """Two paths of m unit edges joined by one edge of weight c (1e-8 to 5e-8) times the stiffness scale:
+    one connected piece whose lambda_1 (about 2 c scale / m, here from a dense eigvalsh) is far below every
+    other eigenvalue.  Above NONZERO_RTOL times the scale it must be counted as one piece; between
+    ZERO_RTOL and NONZERO_RTOL it cannot be told from 0 and must be refused with ConvergenceError, never
+    counted as two.  Mutants that multiplied a zero threshold by 100 (the components' zero_tol, the coarse
+    count's, eigen.ZERO_RTOL) counted two zero eigenvalues and raised a mismatch (or the coarse kernel's
+    residual check) instead."""
+    from hksmooth.errors import ConvergenceError
+
+    n = 2 * m
+    W = np.zeros((n, n))
+    idx = np.arange(m - 1)
+    for off in (0, m):
+        W[off + idx, off + idx + 1] = W[off + idx + 1, off + idx] = 1.0
+    scale0 = float(np.mean(W.sum(axis=1)))  # the stiffness scale before the weak edge (the mean degree)
+    W[m - 1, m] = W[m, m - 1] = c * scale0
+    dom = hksmooth.Domain.from_graph(W, points=np.column_stack([np.arange(n, dtype=float), np.zeros(n)]))
+    scale = dom.stiffness_scale
+    lam1 = float(np.linalg.eigvalsh(dom.stiffness().toarray())[1]) / scale
+    # the documented thresholds (ZERO_RTOL 1e-10, NONZERO_RTOL 1e-8), written out: a test that read the
+    # constants would move with a mutated one
+    assert 2e-10 < lam1 and not 0.8e-8 < lam1 < 1.25e-8  # well inside one of the two regimes
+    if lam1 > 1e-8:
+        res = find_components(dom, zero_modes=zero_modes)
+        assert res.n_components == 1 and res.n_zero_eigenvalues == 1
+        np.testing.assert_array_equal(res.labels, 0)
+    else:
+        with pytest.raises(ConvergenceError, match="too close to 0"):
+            find_components(dom, zero_modes=zero_modes)
