@@ -69,6 +69,41 @@ def test_compiled_chebyshev_equals_numpy(shape, connectivity, bc, dtype):
     assert np.abs(outs[1][:, 0, 1] - f[:, 0]).max() > 0.5
 
 
+@pytest.mark.parametrize("block", [8, 13, 32])
+@pytest.mark.parametrize("shape,connectivity", [((23, 26, 21), 26), ((19, 22, 17), 6), ((37, 41), 8)])
+@pytest.mark.parametrize("bc", ["neumann", "dirichlet"])
+def test_compiled_scalar_rows_equal_numpy(block, shape, connectivity, bc, monkeypatch):
+    """Issue 24: the compiled step has vector rows for blocks of 16 voxels (the default layout) and scalar
+    rows for every other block size (and for compilers without GCC's vector extensions); only the 16-voxel
+    rows were ever run.  Blocks of 8, 13 and 32 run the scalar rows, in single steps and in sweeps of
+    several steps, against the NumPy step of the default layout: a whole Chebyshev run to rounding
+    (relative 1e-12 in float64, 1e-5 in float32)."""
+    spacing = (1.0, 1.3, 0.9)[: len(shape)]
+    dom = hk.Domain.from_mask(_mask(shape, 5), spacing=spacing, connectivity=connectivity)
+    extra = dom._reflected / dom.voxel_volume if bc == "neumann" and dom._reflects else None  # noqa: SLF001
+    for dtype, tol in ((np.float64, 1e-12), (np.float32, 1e-5)):
+        fast = VoxelStencilHeatOperator(dom.grid.mask, dom.stencil, bc, dtype, extra=extra, block=block)
+        ref = VoxelStencilHeatOperator(dom.grid.mask, dom.stencil, bc, dtype, extra=extra, use_compiled=False)
+        assert fast.implementation == "compiled" and fast.B == block and ref.B == 16
+        assert fast.lambda_max == pytest.approx(ref.lambda_max, rel=1e-12)
+        f = np.random.default_rng(6).standard_normal((dom.n_points, 1)).astype(dtype)
+        coefs, _ = coefficient_tails(np.array([0.7, 2.0]), ref.lambda_max, 31)
+        out = np.zeros((dom.n_points, 1, 2), dtype=dtype)
+        chebyshev_apply(ref, f, coefs, out, [0, 1])
+        expected = out.astype(np.float64)
+        scale = np.abs(expected).max()
+        assert scale > 0.1 and np.abs(expected[:, 0, 1] - f[:, 0]).max() > 0.5  # not zeros, not the input
+        sweeps = fast.sweep_steps
+        assert sweeps >= 2 or fast._extra is not None  # noqa: SLF001 - a correction runs in single steps
+        for run in ("sweeps", "steps"):
+            if run == "steps":
+                monkeypatch.setattr(VoxelStencilHeatOperator, "sweep_steps", property(lambda self: 0))
+            out = np.zeros((dom.n_points, 1, 2), dtype=dtype)
+            chebyshev_apply(fast, f, coefs, out, [0, 1])
+            assert np.abs(out.astype(np.float64) - expected).max() <= tol * scale, (dtype, run)
+        monkeypatch.undo()
+
+
 @pytest.mark.parametrize("connectivity", [6, 26])
 def test_pair_equals_two_steps(connectivity):
     """``step_sweep`` with two steps gives exactly the vectors and sums of two ``step`` calls (same

@@ -104,17 +104,20 @@ class VoxelStencilHeatOperator:
     #: no faster per column than one column at a time (it is supported, though)
     max_batch_columns = 1
 
-    def __init__(self, mask, stencil, bc: str, dtype, *, extra=None, use_compiled: bool = True):
+    def __init__(self, mask, stencil, bc: str, dtype, *, extra=None, use_compiled: bool = True, block: int = 16):
         """``extra``: a symmetric sparse matrix on the mask voxels (1 / length^2) added to the
         stencil's operator: the reflected ghost edges of off-axis stencils (Neumann), and the
         cuts between the labels of a labelled domain (both bcs).  The sum must keep the
         Gershgorin bounds used here: a graph Laplacian with non-negative weights (Neumann),
         diagonal plus in-domain weights equal to the full stencil's weight (Dirichlet).
         ``use_compiled``: the fused C step where it is built (``False``: the NumPy step,
-        the reference it is tested against)."""
+        the reference it is tested against).  ``block``: voxels per block of the layout
+        (:func:`~hksmooth.fem.stencil.voxel_block_layout`; 16, the default, runs the C step's
+        vector rows, any other size its scalar rows, which compilers without GCC's vector
+        extensions build for every size)."""
         self.dtype = np.dtype(dtype)
         self.bc = bc
-        lay: VoxelBlockLayout = voxel_block_layout(mask, stencil)
+        lay: VoxelBlockLayout = voxel_block_layout(mask, stencil, block=block)
         self.layout = lay
         self.n_points = lay.n_points
         dt = self.dtype
