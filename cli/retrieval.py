@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from hksmooth.analysis.retrieval import (
+    BOF_PRESETS,
     METRICS,
     knn_classify,
     plot_precision_recall,
@@ -67,17 +68,23 @@ def build(p):
     p.add_argument("--laplacian", choices=LAPLACIANS, default=DEFAULT_LAPLACIAN,
                    help=f"surface operators (default {DEFAULT_LAPLACIAN}: intrinsic Delaunay, monotone)")
     p.add_argument("--lumped", action="store_true", help="lumped (diagonal) mass matrix")
-    p.add_argument("--t0", type=positive_float, default=10.0, help="first descriptor time (units^2, default 10)")
-    p.add_argument("--alpha", type=positive_float, default=1.32, help="ratio of successive times (default 1.32)")
-    p.add_argument("--n-times", type=positive_int, default=6, help="descriptor times (default 6)")
+    p.add_argument(
+        "--preset", choices=tuple(BOF_PRESETS), default="hksmooth",
+        help="defaults of the bag of features: hksmooth (32 words, times scaled by the mesh's area, bags that "
+        "sum to 1, one k-means run) or seed (the seed's: 10 words, t0 10, alpha 1.32, no area normalisation of "
+        "the times or the bags, 10 k-means restarts); the options below override it (default hksmooth)",
+    )
+    p.add_argument("--t0", type=positive_float, help="first descriptor time (units^2, default 10)")
+    p.add_argument("--alpha", type=positive_float, help="ratio of successive times (default 1.32)")
+    p.add_argument("--n-times", type=positive_int, help="descriptor times (default 6)")
     p.add_argument(
         "--reference-area",
         type=positive_float,
-        default=1000.0,
-        help="the times are for a mesh of this area; a mesh of area A uses t * A / reference (default 1000)",
+        help="the times are for a mesh of this area; a mesh of area A uses t * A / reference (default 1000; "
+        "none with --preset seed)",
     )
     p.add_argument("--no-area-scaling", action="store_true", help="use the times as given for every mesh")
-    p.add_argument("--n-words", type=positive_int, default=32, help="vocabulary size (default 32)")
+    p.add_argument("--n-words", type=positive_int, help="vocabulary size (default 32, 10 with --preset seed)")
     p.add_argument("--k", type=positive_int, default=11, help="neighbours of the k-NN classifier (default 11)")
     p.add_argument("--metric", choices=tuple(METRICS), default="l1", help="distance between bags (default l1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the k-means vocabulary (default 0)")
@@ -138,6 +145,12 @@ def run(args) -> int:
         raise UsageError("hksmooth retrieval: need at least 3 meshes and a class with two of them")
     if args.k > len(paths) - 1:
         raise UsageError(f"hksmooth retrieval: --k {args.k} needs at least {args.k + 1} meshes, got {len(paths)}")
+    preset = BOF_PRESETS[args.preset]
+    for name in ("t0", "alpha", "n_times", "n_words"):
+        if getattr(args, name) is None:
+            setattr(args, name, preset[name])
+    if args.reference_area is not None and args.no_area_scaling:
+        raise UsageError("hksmooth retrieval: --reference-area and --no-area-scaling contradict each other")
     if args.alpha <= 1:
         raise UsageError("hksmooth retrieval: --alpha must be greater than 1")
     out = Path(args.output)
@@ -168,8 +181,10 @@ def run(args) -> int:
         except HKSmoothError as exc:
             raise type(exc)(f"mesh {q}: {exc}") from None
     times = shape_google_times(args.n_times, t0=args.t0, alpha=args.alpha)
-    reference = None if args.no_area_scaling else args.reference_area
-    bags, _ = shape_bags(bases, times, n_words=args.n_words, reference_area=reference, seed=args.seed)
+    reference = None if args.no_area_scaling else (
+        args.reference_area if args.reference_area is not None else preset["reference_area"])
+    bags, _ = shape_bags(bases, times, preset=args.preset, n_words=args.n_words, reference_area=reference,
+                         seed=args.seed)
     curves = retrieval_precision_recall(bags, labels, metric=args.metric)
     predicted = knn_classify(bags, labels, k=args.k, metric=args.metric)
     accuracy = float(np.mean(predicted == labels))

@@ -111,3 +111,26 @@ def test_bad_usage_writes_nothing(shape_folder, tmp_path, capsys, change, messag
     assert code == 2, err
     assert message in err
     assert set(list_files(tmp_path)) == before
+
+
+def test_the_seed_preset_and_overrides(shape_folder, tmp_path, capsys):
+    """``--preset seed``: the library's shape_bags(preset='seed'); an option given with it wins; a reference
+    area with --no-area-scaling is refused."""
+    paths = sorted(shape_folder.glob("*.ply"))
+    bases = [hk.compute_eigenbasis(hk.Domain.from_mesh(*load_surface(q)), 40) for q in paths]
+    labels = np.array([CLASSES[i // 3] for i in range(9)])
+    base = ["retrieval", shape_folder, "--labels", shape_folder / "labels.csv", "--k", "3", "--n-eigs", "40",
+            "--no-png", "--preset", "seed", "-v"]
+    for extra, options in (([], {}), (["--n-words", "4"], {"n_words": 4})):
+        out = tmp_path / f"pr{len(extra)}.csv"
+        code, stdout, err = run_cli(base + extra + ["-o", out], capsys)
+        assert code == 0, err
+        bags, words = hk.shape_bags(bases, preset="seed", seed=0, **options)
+        assert words.shape[0] == options.get("n_words", 10)
+        curves = hk.retrieval_precision_recall(bags, labels)
+        assert f"mean average precision {curves.mean_average_precision:.4f}" in stdout
+        n_words = options.get("n_words", 10)
+        assert (f"bags of features (preset seed): 9 shapes, {n_words} words, 6 times, reference area None, "
+                "area-integral bags, 10 k-means start(s)") in err
+    code, _, err = run_cli(base + ["--reference-area", "500", "--no-area-scaling", "-o", tmp_path / "x.csv"], capsys)
+    assert code == 2 and "contradict" in err

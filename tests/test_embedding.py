@@ -167,3 +167,34 @@ def test_varadhan_on_two_pieces_is_infinite_across(icosphere):
     assert np.all(np.isfinite(d[: len(a)]))
     # the kernel across the pieces is 0 up to rounding: inf, or NaN where rounding made it negative
     assert not np.any(np.isfinite(d[len(a):]) & (d[len(a):] < 5.0))
+
+
+def test_heat_series_distance_is_the_path_length_in_edges():
+    """Issue 24: Xiao and Hancock's graph geodesic from the heat kernel series.  On a random weighted graph
+    of two pieces it is scipy's unweighted shortest path (breadth-first, an independent implementation),
+    inf between the pieces; and it is the limit of ln h_t / ln t: with the dense expm at t = 1e-4, rounding
+    ln h_t / ln t gives the same path length wherever it is at most 2 (h_t ~ t^d is still far above the
+    float64 rounding of expm there)."""
+    import scipy.linalg as la
+    from scipy.sparse.csgraph import shortest_path
+
+    from hksmooth.analysis.embedding import heat_series_distance
+
+    rng = np.random.default_rng(20261225)
+    n = 40
+    W = np.triu((rng.random((n, n)) < 0.08) * rng.uniform(0.1, 5.0, (n, n)), 1)
+    W[:, 30:] = 0.0  # nodes 30.. form a second piece
+    W[30:, 30:] = np.triu((rng.random((10, 10)) < 0.4) * rng.uniform(0.1, 5.0, (10, 10)), 1)
+    W = W + W.T
+    dom = hk.Domain.from_graph(W)
+    d = heat_series_distance(dom)
+    ref = shortest_path(W > 0, unweighted=True, directed=False)
+    np.testing.assert_array_equal(d, ref)
+    assert np.isinf(d[0, 35]) and d.max(where=np.isfinite(d), initial=0) >= 4
+    np.testing.assert_array_equal(heat_series_distance(dom, 3), ref[:, 3])
+    np.testing.assert_array_equal(heat_series_distance(dom, [3, 31]), ref[:, [3, 31]])
+    L = np.diag(W.sum(axis=1)) - W
+    t = 1e-4
+    H = la.expm(-t * L)
+    near = np.isfinite(ref) & (ref <= 2) & (ref > 0)
+    np.testing.assert_array_equal(np.rint(np.log(np.abs(H[near])) / np.log(t)), ref[near])

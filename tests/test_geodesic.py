@@ -155,3 +155,74 @@ def test_bad_inputs(icosphere, lshape_mask):
     for bad in (-1, dom.n_points, [0.5], []):
         with pytest.raises(InputDataError, match="sources"):
             solver.distance(bad)
+
+
+# -------------------- surfaces with a boundary: Crane et al.'s averaged heat step (issue 24)
+def _flat_disc(n_rings):
+    """A planar unit disc: rings of 6 r points, Delaunay triangles (1,261 vertices for 20 rings)."""
+    from scipy.spatial import Delaunay
+
+    pts = [np.zeros(2)]
+    for r in range(1, n_rings + 1):
+        th = 2 * np.pi * np.arange(6 * r) / (6 * r) + (r % 2) * np.pi / (6 * r)
+        pts.extend(np.column_stack([np.cos(th), np.sin(th)]) * r / n_rings)
+    pts = np.array(pts)
+    return np.column_stack([pts, np.zeros(len(pts))]), Delaunay(pts).simplices
+
+
+@pytest.mark.parametrize("laplacian", ["cotan", "robust"])
+def test_averaged_boundary_condition_on_a_flat_disc(laplacian):
+    """On a flat (convex) disc the geodesic distance is the Euclidean one.  From sources off the centre the
+    mean of the Neumann and Dirichlet heat steps is closer to it than the Neumann step alone, most near the
+    boundary and at the longer times the method is run with on rough meshes (measured on 1,261 vertices,
+    source at r = 0.7: 1.50 % against 1.74 % at t = h^2, 0.69 % against 4.9 % at t = 4 h^2).  From the
+    centre both steps are nearly radial: nearly the same unit gradient, the same error."""
+    v, f = _flat_disc(20)
+    dom = Domain.from_mesh(v, f, laplacian=laplacian)
+    h = mean_edge_length(v, f)
+    centre = int(np.argmin(np.linalg.norm(v, axis=1)))
+    exact = np.linalg.norm(v - v[centre], axis=1)
+    errors = [_mean_relative_error(geodesic_distance(dom, centre, boundary=b), exact) for b in ("neumann", "average")]
+    assert max(errors) < 0.012 and abs(errors[1] - errors[0]) < 0.05 * errors[0]  # 1.02 % both, measured
+    for x, t_mult in (((0.7, 0.0), 1.0), ((0.7, 0.0), 4.0), ((0.0, -0.95), 4.0)):
+        s = int(np.argmin(np.linalg.norm(v[:, :2] - x, axis=1)))
+        exact = np.linalg.norm(v - v[s], axis=1)
+        neumann = _mean_relative_error(geodesic_distance(dom, s, t=t_mult * h * h), exact)
+        solver = HeatGeodesicSolver(dom, t=t_mult * h * h, boundary="average")
+        assert solver.boundary == "average"
+        average = _mean_relative_error(solver.distance(s), exact)
+        assert average < 0.02 and average < 0.9 * neumann, (x, t_mult, average, neumann)
+
+
+def test_averaged_boundary_condition_around_a_reentrant_corner(rectangle_mesh):
+    """An L-shaped plane (2 x 2 less its upper-right quadrant): the exact geodesic is the straight segment
+    where the source sees the point and the path through the reentrant corner (1, 1) elsewhere."""
+    v, f = rectangle_mesh(2.0, 2.0, 40, 40)
+    c = v[f].mean(axis=1)
+    f = f[~((c[:, 0] > 1) & (c[:, 1] > 1))]
+    used = np.unique(f)
+    remap = np.full(len(v), -1)
+    remap[used] = np.arange(used.size)
+    v, f = v[used], remap[f]
+    dom = Domain.from_mesh(v, f, laplacian="robust")
+    s = int(np.argmin(np.linalg.norm(v[:, :2] - [1.5, 0.5], axis=1)))
+    corner = np.array([1.0, 1.0, 0.0])
+    t = np.linspace(0.0, 1.0, 101)[:, None, None]
+    seg = v[s] + (v[None] - v[s]) * t  # (101, n, 3) points of the segments from the source
+    hidden = np.any((seg[..., 0] > 1 + 1e-9) & (seg[..., 1] > 1 + 1e-9), axis=0)
+    exact = np.where(hidden, np.linalg.norm(corner - v[s]) + np.linalg.norm(v - corner, axis=1),
+                     np.linalg.norm(v - v[s], axis=1))
+    assert hidden.sum() > 100  # the corner matters
+    for boundary in ("neumann", "average"):
+        d = geodesic_distance(dom, s, boundary=boundary)
+        assert _mean_relative_error(d, exact) < 0.03, boundary
+        assert _mean_relative_error(d[hidden], exact[hidden]) < 0.03, boundary
+
+
+def test_averaged_boundary_condition_on_a_closed_surface_is_neumann(sphere4):
+    v, f, solver = sphere4
+    avg = HeatGeodesicSolver(Domain.from_mesh(v, f), boundary="average")
+    assert avg.boundary == "neumann"  # no boundary: nothing to average
+    np.testing.assert_allclose(avg.distance(5), solver.distance(5), rtol=1e-12)
+    with pytest.raises(InputDataError, match="boundary"):
+        HeatGeodesicSolver(Domain.from_mesh(v, f), boundary="dirichlet")

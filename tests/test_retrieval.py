@@ -213,3 +213,37 @@ def test_adjusted_rand_index_matches_scikit_learn():
     assert hk.adjusted_rand_index(a, noisy) == pytest.approx(adjusted_rand_score(a, noisy), abs=1e-12)
     with pytest.raises(InputDataError):
         hk.adjusted_rand_index([0, 1], [0, 1, 1])
+
+
+def test_the_seed_preset_of_the_bag_of_features(shape_set):
+    """Issue 24: the seed's bag of features, preset='seed': 10 words, times 10 * 1.32^(i-1) as given (no
+    area scaling), bags that are area integrals (no normalisation: each sums to its shape's area) and a
+    vocabulary from 10 k-means restarts, the best of which has the least within-cluster sum of squares
+    (checked against scikit-learn's KMeans from the same number of starts).  The bags are exactly those of
+    shape_bags with the same options spelled out."""
+    from sklearn.cluster import KMeans
+
+    from hksmooth.analysis.retrieval import BOF_PRESETS
+
+    shapes, bases = shape_set
+    bags, vocabulary = hk.shape_bags(bases, preset="seed", seed=3)
+    assert BOF_PRESETS["seed"] == {"n_words": 10, "t0": 10.0, "alpha": 1.32, "n_times": 6, "reference_area": None,
+                                   "normalize": False, "n_init": 10}
+    assert vocabulary.shape == (10, 6) and bags.shape == (len(bases), 10)
+    areas = np.array([b.domain.measure for b in bases])
+    np.testing.assert_allclose(bags.sum(axis=1), areas, rtol=1e-12)  # area integrals, not normalised
+    times = 10.0 * 1.32 ** np.arange(6)
+    spelled, voc2 = hk.shape_bags(bases, times, n_words=10, reference_area=None, normalize=False, n_init=10, seed=3)
+    np.testing.assert_array_equal(spelled, bags)
+    X = np.vstack([hk.hks_descriptors(b, times) for b in bases])  # the times as given: no area scaling
+    inertia = float(((X[:, None, :] - vocabulary[None]) ** 2).sum(-1).min(axis=1).sum())
+    one = hk.bof_vocabulary(X, 10, seed=3)
+    inertia_one = float(((X[:, None, :] - one[None]) ** 2).sum(-1).min(axis=1).sum())
+    assert inertia <= inertia_one + 1e-9
+    ref = KMeans(10, n_init=10, random_state=0).fit(X)
+    assert inertia <= 1.02 * ref.inertia_  # as good as scikit-learn's best of 10
+    # the default preset differs where documented: 32 words, area-scaled times, bags summing to 1
+    default, _ = hk.shape_bags(bases, seed=3)
+    assert default.shape[1] == 32 and np.allclose(default.sum(axis=1), 1.0)
+    with pytest.raises(InputDataError, match="preset"):
+        hk.shape_bags(bases, preset="shape-google")

@@ -245,3 +245,46 @@ def test_classical_mds_recovers_a_planar_configuration():
 def test_public_names():
     for name in ("hks", "scaled_hks", "hks_distance", "scale_invariant_hks", "bag_of_features", "classical_mds"):
         assert name in hk.__all__
+
+
+def test_metric_mds_lowers_the_stress_and_is_smacof():
+    """Issue 24: metric MDS (SMACOF) beside classical MDS.  Great-circle distances of 30 points on a
+    sphere cannot be drawn in the plane: SMACOF started from the classical embedding lowers Kruskal's
+    stress-1 (0.192 -> 0.166, measured), matches scikit-learn's SMACOF from the same start, and the stress is
+    that of an independent computation (scipy's pdist); Euclidean distances embed with zero stress either
+    way."""
+    from scipy.spatial.distance import pdist, squareform
+    from sklearn.manifold import smacof
+
+    from hksmooth.analysis.signature import mds_stress, metric_mds
+
+    rng = np.random.default_rng(SEED_MDS)
+    P = rng.standard_normal((30, 3))
+    P /= np.linalg.norm(P, axis=1, keepdims=True)
+    D = np.arccos(np.clip(P @ P.T, -1.0, 1.0))
+    np.fill_diagonal(D, 0.0)
+    Xc, _ = classical_mds(D, 2)
+    X, stress = metric_mds(D, 2)
+
+    def stress1(Y):  # independent: scipy's condensed distances
+        d, delta = pdist(Y), squareform(D, checks=False)
+        return float(np.sqrt(np.sum((d - delta) ** 2) / np.sum(delta**2)))
+
+    assert stress == pytest.approx(stress1(X), rel=1e-12) and mds_stress(D, Xc) == pytest.approx(stress1(Xc), rel=1e-12)
+    assert stress < 0.9 * stress1(Xc)
+    Xs, _ = smacof(D, n_components=2, init=Xc - Xc.mean(axis=0), n_init=1, max_iter=5000, eps=1e-13,
+                   normalized_stress=False)
+    assert stress == pytest.approx(stress1(Xs), rel=1e-6)
+    np.testing.assert_allclose(X, Xs, atol=1e-3 * np.abs(Xs).max())
+    # more starts never end higher; Euclidean distances: zero stress
+    assert metric_mds(D, 2, n_init=4, seed=1)[1] <= stress + 1e-12
+    Q = rng.standard_normal((12, 2)) * [3.0, 1.0]
+    E = np.linalg.norm(Q[:, None] - Q[None], axis=-1)
+    assert metric_mds(E, 2)[1] < 1e-8 and mds_stress(E, classical_mds(E, 2)[0]) < 1e-10
+    with pytest.raises(InputDataError, match="symmetric"):
+        metric_mds(D + np.triu(np.ones_like(D)), 2)
+    with pytest.raises(InputDataError, match="init"):
+        metric_mds(D, 2, init=np.zeros((3, 2)))
+
+
+SEED_MDS = 20261224

@@ -18,6 +18,11 @@ measure (1 / length^2 on a surface, 1 per node on a graph).
 * :func:`varadhan_distance`: ``d(x, y) = lim_{t -> 0} sqrt(-4 t log k_t(x, y))``
   (Varadhan 1967), the bridge from the heat kernel to geodesic distance on a
   manifold.
+* :func:`heat_series_distance` (Xiao and Hancock): the geodesic distance of
+  a graph from the series of its heat kernel, ``d_G(u, v) = floor(lim_{t -> 0}
+  ln h_t(u, v) / ln t)``: the number of edges of a shortest path.  Varadhan's
+  limit is the manifold's distance; on a graph the heat kernel decays like a
+  power of ``t``, not ``exp(-d^2 / 4t)``, and the power is the path length.
 
 With a truncated basis every quantity is that of the truncated kernel: exact
 for ``t`` large against ``1 / lambda_max``, and for small ``t`` dominated by
@@ -34,8 +39,10 @@ from ..errors import InputDataError
 from ..heat import heat_kernel, heat_kernel_diagonal
 from ..solvers.eigen import check_basis
 from ..validation import check_positive_int, check_sigmas
+from .kmeans import kmeans
 
-__all__ = ["heat_kernel_embedding", "heat_kernel_clusters", "heat_kernel_distance", "varadhan_distance"]
+__all__ = ["heat_kernel_embedding", "heat_kernel_clusters", "heat_kernel_distance", "varadhan_distance",
+           "heat_series_distance"]
 
 logger = logging.getLogger(__name__)
 
@@ -115,21 +122,11 @@ def heat_kernel_clusters(basis, t, n_clusters: int, *, n_components: int | None 
     ndarray of int, shape (n_points,)
         Cluster of every point, ``0 .. n_clusters - 1``.
     """
-    from scipy.cluster.vq import kmeans2
-
     n_clusters = check_positive_int(n_clusters, "n_clusters")
-    n_init = check_positive_int(n_init, "n_init")
     Y = heat_kernel_embedding(basis, t, n_components)
     if n_clusters > Y.shape[0]:
         raise InputDataError(f"n_clusters = {n_clusters} exceeds the {Y.shape[0]} points")
-    rng = np.random.default_rng(seed)
-    best, best_labels = np.inf, None
-    for _ in range(n_init):
-        centres, labels = kmeans2(Y, n_clusters, minit="++", seed=rng)
-        inertia = float(((Y - centres[labels]) ** 2).sum())
-        if inertia < best:
-            best, best_labels = inertia, labels
-    return best_labels.astype(np.int64)
+    return kmeans(Y, n_clusters, n_init=n_init, seed=seed, n_iter=10)[1]
 
 
 def heat_kernel_distance(basis, t, rows=None) -> np.ndarray:
@@ -237,4 +234,57 @@ def varadhan_distance(basis, sources, t, *, normalize: bool = True) -> np.ndarra
             t, bad, K.size, 2.0 * t * np.sqrt(max(float(basis.eigenvalues[-1]), 0.0)),
         )
     out = out.T
+    return out[:, 0] if single else out
+
+
+def heat_series_distance(domain, sources=None) -> np.ndarray:
+    """Geodesic distance of a graph from the heat kernel's series (Xiao and Hancock): edges on a shortest path.
+
+    The heat kernel of the graph Laplacian ``L`` is the series
+    ``h_t = exp(-t L) = sum_k (-t)^k L^k / k!``.  ``(L^k)_uv`` is 0 for ``k``
+    below the number of edges ``d_G(u, v)`` of a shortest path from ``u`` to
+    ``v`` and, at ``k = d_G``, ``(-1)^k`` times the sum over the shortest
+    paths of their products of weights, which is not 0.  So the lowest power
+    of ``t`` in ``h_t(u, v)`` is ``d_G``: ``h_t(u, v) ~ c t^d_G`` and
+    ``d_G(u, v) = floor(lim_{t -> 0} ln h_t(u, v) / ln t)``.  The limit is
+    computed exactly, from the series: the power at which a term first
+    reaches ``v``, by the sparsity of ``L^k e_u`` (no floating point: no
+    rounding, no underflow of ``t^d``), which is a breadth-first search of
+    the graph.  The edge weights set the coefficients, not the powers: the
+    distance counts edges.
+
+    Parameters
+    ----------
+    domain : Domain
+        A graph (``Domain.from_graph``; any domain works, with its neighbour
+        graph :meth:`~hksmooth.Domain.adjacency`: voxel neighbours, mesh edges).
+    sources : int or array_like of int, optional
+        Nodes ``u``; default all (an ``n x n`` array).
+
+    Returns
+    -------
+    ndarray, shape (n,) for one source or (n, s)
+        Path lengths in edges (float: ``inf`` between pieces, 0 at the source).
+    """
+    graph = domain.adjacency()
+    n = graph.shape[0]
+    if sources is None:
+        src, single = np.arange(n), False
+    else:
+        src, single = _check_points(sources, n, "sources")
+    out = np.full((n, src.size), np.inf)
+    reached = np.zeros((n, src.size), dtype=bool)
+    reached[src, np.arange(src.size)] = True
+    front = reached.copy()
+    out[reached] = 0.0
+    k = 0
+    while front.any():
+        k += 1
+        # the term L^k e_u reaches the neighbours of the nodes the term of order k - 1 reached first
+        front = (graph @ front.astype(np.float64)) > 0
+        front &= ~reached
+        reached |= front
+        out[front] = k
+    logger.info("heat-series (Xiao-Hancock) distance: %d sources, %d nodes, longest path %d edges", src.size, n,
+                int(np.max(out[np.isfinite(out)], initial=0)))
     return out[:, 0] if single else out

@@ -17,9 +17,15 @@ heat step then uses the intrinsic-Delaunay operators (Sharp and Crane 2020),
 whose solution stays positive.  Both matrices are factorised once (sparse
 Cholesky) and reused for every source, so a field costs two triangle solves.  The default time is the mean
 edge length squared, ``t = h^2``; the error then decreases like ``h`` as the
-mesh is refined.  Heat diffuses under Neumann conditions on surfaces with a
-boundary (the distance is then slightly too large near the boundary).
-Points on a connected piece without a source are at infinite distance.
+mesh is refined.  Points on a connected piece without a source are at
+infinite distance.
+
+On a surface with a boundary the heat step needs a boundary condition.
+``boundary='neumann'`` (the default) diffuses with no flux through it, and
+the distance comes out slightly too large near the boundary;
+``boundary='average'`` is Crane et al.'s recommendation (section 3.2.1): the
+mean ``(u_N + u_D) / 2`` of the Neumann and the Dirichlet (``u = 0`` on the
+boundary) heat steps, whose errors near the boundary largely cancel.
 """
 
 from __future__ import annotations
@@ -36,7 +42,10 @@ from ..fem import trifem
 from ..fem.trifem import mean_edge_length
 from ..solvers.factor import factorize
 
-__all__ = ["HeatGeodesicSolver", "geodesic_distance", "mean_edge_length"]
+__all__ = ["HeatGeodesicSolver", "geodesic_distance", "mean_edge_length", "BOUNDARY_CONDITIONS"]
+
+#: the heat step's condition on a surface's boundary (see the module docstring)
+BOUNDARY_CONDITIONS = ("neumann", "average")
 
 logger = logging.getLogger(__name__)
 
@@ -62,12 +71,19 @@ class HeatGeodesicSolver:
         operators (non-negative weights, ``u > 0``) when the mesh has a
         negative cotan weight or the domain is ``laplacian='robust'``, the
         cotan ones otherwise.
+    boundary : {'neumann', 'average'}
+        The heat step's condition on the surface's boundary: no flux
+        (``'neumann'``), or the mean of the Neumann and the Dirichlet heat
+        steps (``'average'``, Crane et al.'s recommendation: more accurate
+        near the boundary).  Irrelevant on a closed surface.
 
     Attributes
     ----------
     t : float
     heat_operator : str
         ``'cotan'`` or ``'robust'``, the heat-step operator in use.
+    boundary : str
+        The boundary condition of the heat step (``'neumann'`` on a closed surface).
 
     Examples
     --------
@@ -76,7 +92,8 @@ class HeatGeodesicSolver:
     >>> near = solver.distance_to_set([0, 10, 20])   # (n,), distance to the nearest
     """
 
-    def __init__(self, domain: SurfaceDomain, *, t: float | None = None, heat_operator: str = "auto"):
+    def __init__(self, domain: SurfaceDomain, *, t: float | None = None, heat_operator: str = "auto",
+                 boundary: str = "neumann"):
         if not isinstance(domain, SurfaceDomain):
             raise DomainError("geodesic distances need a triangle-surface domain (Domain.from_mesh)")
         t0 = time.perf_counter()
@@ -97,6 +114,8 @@ class HeatGeodesicSolver:
         self.n_points = len(v)
         if heat_operator not in ("auto", "cotan", "robust"):
             raise InputDataError(f"heat_operator must be 'auto', 'cotan' or 'robust', got {heat_operator!r}")
+        if boundary not in BOUNDARY_CONDITIONS:
+            raise InputDataError(f"boundary must be one of {', '.join(map(repr, BOUNDARY_CONDITIONS))}, got {boundary!r}")
         C = domain.operators("neumann").stiffness if domain.laplacian in (None, "cotan") else trifem.cotan_stiffness(v, f)
         M = trifem.lumped_mass(v, f)
         self._mass = M
@@ -125,7 +144,16 @@ class HeatGeodesicSolver:
         else:
             C_heat, M_heat = C, M
         self.heat_operator = use
-        self._heat_solve, backend = factorize((sp.diags(M_heat) + t * C_heat).tocsr(), "auto", dim=domain.dim)
+        H = (sp.diags(M_heat) + t * C_heat).tocsr()
+        self._heat_solve, backend = factorize(H, "auto", dim=domain.dim)
+        # the Dirichlet heat step of boundary='average': u = 0 on the boundary, the interior's block solved
+        self.boundary = boundary if domain.has_boundary else "neumann"
+        self._interior = self._dirichlet_solve = None
+        if self.boundary == "average":
+            interior = np.flatnonzero(~np.asarray(domain.boundary))
+            if interior.size:
+                self._interior = interior
+                self._dirichlet_solve, _ = factorize(H[interior][:, interior].tocsr(), "auto", dim=domain.dim)
         # C is singular (constants); a tiny mass shift makes it definite and
         # changes the compatible right-hand sides by a relative O(eps / lambda_1)
         eps = 1e-11 * float(np.mean(C.diagonal() / M))
@@ -142,11 +170,13 @@ class HeatGeodesicSolver:
         self._opp = np.stack([p2 - p1, p0 - p2, p1 - p0], axis=1)  # (m, 3, 3)
         self._cot = trifem.cotangents(v, f)  # (m, 3), angle at corner k
         logger.info(
-            "heat-method geodesics: %d vertices, t = %.4g (mean edge %.4g), %s heat step, factorised with %s in %.3f s",
+            "heat-method geodesics: %d vertices, t = %.4g (mean edge %.4g), %s heat step (%s boundary), factorised "
+            "with %s in %.3f s",
             len(v),
             t,
             h,
             use,
+            self.boundary,
             backend,
             time.perf_counter() - t0,
         )
@@ -168,6 +198,12 @@ class HeatGeodesicSolver:
         u = self._heat_solve(rhs)
         if u.ndim == 1:
             u = u[:, None]
+        if self.boundary == "average":  # Crane et al. 3.2.1: the mean of the Neumann and Dirichlet steps
+            u_d = np.zeros_like(u)
+            if self._interior is not None:
+                sol = self._dirichlet_solve(np.ascontiguousarray(rhs[self._interior]))
+                u_d[self._interior] = sol if sol.ndim == 2 else sol[:, None]
+            u = 0.5 * (u + u_d)
         k = u.shape[1]
         # grad u on every face: (1 / 2A) sum_c u_c N x e_c     -> (m, k, 3)
         ne = np.cross(self._normal[:, None, :], self._opp)  # (m, 3, 3): N x e_c
@@ -247,7 +283,8 @@ class HeatGeodesicSolver:
         return self._finish(phi, u, phi[src, 0].min())[:, 0]
 
 
-def geodesic_distance(domain: SurfaceDomain, sources, *, t: float | None = None, heat_operator: str = "auto") -> np.ndarray:
+def geodesic_distance(domain: SurfaceDomain, sources, *, t: float | None = None, heat_operator: str = "auto",
+                      boundary: str = "neumann") -> np.ndarray:
     """Heat-method geodesic distance on a triangle surface.
 
     Parameters
@@ -260,6 +297,8 @@ def geodesic_distance(domain: SurfaceDomain, sources, *, t: float | None = None,
         Diffusion time (length^2); default the mean edge length squared.
     heat_operator : {'auto', 'cotan', 'robust'}
         See :class:`HeatGeodesicSolver`.
+    boundary : {'neumann', 'average'}
+        The heat step's condition on a boundary (see :class:`HeatGeodesicSolver`).
 
     Returns
     -------
@@ -268,4 +307,4 @@ def geodesic_distance(domain: SurfaceDomain, sources, *, t: float | None = None,
         once and reused for every source; keep a :class:`HeatGeodesicSolver`
         to reuse them across calls.
     """
-    return HeatGeodesicSolver(domain, t=t, heat_operator=heat_operator).distance(sources)
+    return HeatGeodesicSolver(domain, t=t, heat_operator=heat_operator, boundary=boundary).distance(sources)

@@ -10,7 +10,16 @@ Sun, Ovsjanikov and Guibas 2009 for the HKS):
 3. soft assignment ``theta_i(x) ~ exp(-|p(x) - P_i|^2 / (2 s^2))``, unit
    1-norm, integrated over the area (:func:`hksmooth.bag_of_features`);
 
-:func:`shape_bags` runs the three for a collection of shapes.  Then
+:func:`shape_bags` runs the three for a collection of shapes, with
+hksmooth's defaults or a preset (:data:`BOF_PRESETS`).  ``preset='seed'``
+has the seed's parameters: ``K = 10`` words, ``t0 = 10``, ``alpha = 1.32``,
+no area normalisation (the times as given for every shape, and each bag the
+area integral ``f = int theta dmu``, not divided by the shape's area) and a
+k-means vocabulary from 10 restarts.  hksmooth's defaults differ in three
+ways, each a choice of its own: 32 words, the times scaled by the shape's
+area over ``reference_area = 1000`` and bags that sum to 1 (both make the bags
+of a scaled shape equal, so shapes of any size compare), and one k-means run.
+Then
 
 * :func:`knn_classify`: the majority class of the ``k`` nearest training bags
   (``k = 11``, L1 distance by default), or leave-one-out on the training set;
@@ -42,6 +51,7 @@ from .signature import bag_of_features, bof_vocabulary, hks_descriptors
 
 __all__ = [
     "METRICS",
+    "BOF_PRESETS",
     "shape_google_times",
     "shape_bags",
     "bag_distances",
@@ -72,8 +82,19 @@ def shape_google_times(n_times: int = 6, *, t0: float = 10.0, alpha: float = 1.3
     return float(t0) * float(alpha) ** np.arange(n_times)
 
 
-def shape_bags(bases, times, *, n_words: int = 32, reference_area: float | None = 1000.0, softness=None,
-               seed: int = 0, vocabulary=None):
+#: bag-of-features parameters of :func:`shape_bags`: hksmooth's defaults and the seed's (see the module
+#: docstring); descriptor times ``shape_google_times(n_times, t0=t0, alpha=alpha)``
+BOF_PRESETS = {
+    "hksmooth": {"n_words": 32, "t0": 10.0, "alpha": 1.32, "n_times": 6, "reference_area": 1000.0,
+                 "normalize": True, "n_init": 1},
+    "seed": {"n_words": 10, "t0": 10.0, "alpha": 1.32, "n_times": 6, "reference_area": None,
+             "normalize": False, "n_init": 10},
+}
+_PRESET = object()  # a keyword left to the preset
+
+
+def shape_bags(bases, times=None, *, preset: str = "hksmooth", n_words=_PRESET, reference_area=_PRESET,
+               softness=None, seed: int = 0, vocabulary=None, normalize=_PRESET, n_init=_PRESET):
     """Bag-of-features vectors of a collection of shapes, with one shared vocabulary.
 
     Parameters
@@ -82,8 +103,12 @@ def shape_bags(bases, times, *, n_words: int = 32, reference_area: float | None 
         One eigenbasis per shape (with its ``domain``, for the vertex areas).
         Enough modes that ``exp(-t_min lambda_max)`` is small at the shortest
         (rescaled) time.
-    times : array_like, shape (T,)
-        Descriptor times (length^2), e.g. :func:`shape_google_times`.
+    times : array_like, shape (T,), optional
+        Descriptor times (length^2); default the preset's
+        :func:`shape_google_times`.
+    preset : {'hksmooth', 'seed'}
+        The defaults of the other parameters (:data:`BOF_PRESETS`); a
+        parameter given here wins.
     n_words : int
         Vocabulary size ``V`` (k-means on the descriptors of all shapes,
         without labels).  Ignored when ``vocabulary`` is given.
@@ -97,13 +122,28 @@ def shape_bags(bases, times, *, n_words: int = 32, reference_area: float | None 
         Seed of the k-means.
     vocabulary : array_like, shape (V, T), optional
         A vocabulary learned before (e.g. on a training set).
+    normalize : bool
+        Divide each bag by its shape's area (rows sum to 1); False: the area
+        integral of the soft assignments (length^2).
+    n_init : int
+        k-means restarts of the vocabulary (the least within-cluster sum of
+        squares is kept).
 
     Returns
     -------
     bags : ndarray, shape (N, V)
-        One row per shape, normalised by its area (rows sum to 1).
+        One row per shape.
     vocabulary : ndarray, shape (V, T)
     """
+    if preset not in BOF_PRESETS:
+        raise InputDataError(f"preset must be one of {', '.join(map(repr, BOF_PRESETS))}, got {preset!r}")
+    chosen = BOF_PRESETS[preset]
+    n_words = chosen["n_words"] if n_words is _PRESET else n_words
+    reference_area = chosen["reference_area"] if reference_area is _PRESET else reference_area
+    normalize = chosen["normalize"] if normalize is _PRESET else bool(normalize)
+    n_init = chosen["n_init"] if n_init is _PRESET else n_init
+    if times is None:
+        times = shape_google_times(chosen["n_times"], t0=chosen["t0"], alpha=chosen["alpha"])
     bases = list(bases)
     if not bases:
         raise InputDataError("shape_bags needs at least one eigenbasis")
@@ -119,10 +159,13 @@ def shape_bags(bases, times, *, n_words: int = 32, reference_area: float | None 
         descriptors.append(hks_descriptors(basis, t * scale))
         weights.append(np.asarray(domain.point_masses))
     if vocabulary is None:
-        vocabulary = bof_vocabulary(np.vstack(descriptors), n_words, seed=seed)
+        vocabulary = bof_vocabulary(np.vstack(descriptors), n_words, seed=seed, n_init=n_init)
     vocabulary = np.asarray(vocabulary, dtype=float)
-    bags = np.vstack([bag_of_features(x, vocabulary, w, sigma=softness, normalize=True)
+    bags = np.vstack([bag_of_features(x, vocabulary, w, sigma=softness, normalize=normalize)
                       for x, w in zip(descriptors, weights)])
+    logger.info("bags of features (preset %s): %d shapes, %d words, %d times, reference area %s, %s bags, "
+                "%d k-means start(s)", preset, len(bases), vocabulary.shape[0], t.size, reference_area,
+                "area-normalised" if normalize else "area-integral", n_init)
     return bags, vocabulary
 
 

@@ -21,7 +21,11 @@ heat trace ``Z(t) = sum_j exp(-lambda_j t)`` (exactly with a lumped mass).
   build the "Shape Google" bag of features (Bronstein, Bronstein, Guibas and
   Ovsjanikov 2011): HKS vectors normalised to unit length, a vocabulary by
   k-means, soft assignment and an area-weighted integral over the shape;
-  :func:`classical_mds` embeds a matrix of shape distances in the plane.
+  :func:`classical_mds` embeds a matrix of shape distances in the plane,
+  and :func:`metric_mds` does so by minimising the stress (SMACOF), which the
+  seeds' shape maps use: classical MDS fits the double-centred squared
+  distances, so non-Euclidean distances (between shapes, along a surface)
+  come out with more stress than needed (:func:`mds_stress`).
 
 Time sampling: :func:`default_times` gives log-spaced times between
 ``4 ln 10 / lambda_max`` and ``4 ln 10 / lambda_1`` (Sun et al.), so that
@@ -39,7 +43,8 @@ import numpy as np
 from ..solvers.eigen import check_basis
 from ..errors import InputDataError
 from ..heat import heat_kernel_diagonal, heat_trace
-from ..validation import check_sigmas
+from ..validation import check_positive_int, check_sigmas
+from .kmeans import kmeans
 
 __all__ = [
     "hks",
@@ -52,6 +57,8 @@ __all__ = [
     "bof_vocabulary",
     "bag_of_features",
     "classical_mds",
+    "metric_mds",
+    "mds_stress",
 ]
 
 logger = logging.getLogger(__name__)
@@ -289,7 +296,8 @@ def hks_descriptors(basis, times) -> np.ndarray:
     return np.divide(h, norm, out=np.zeros_like(h), where=norm > 0)
 
 
-def bof_vocabulary(descriptors, n_words: int, *, seed: int = 0, n_iter: int = 50, max_samples: int | None = 200_000):
+def bof_vocabulary(descriptors, n_words: int, *, seed: int = 0, n_iter: int = 50, max_samples: int | None = 200_000,
+                   n_init: int = 1):
     """Vocabulary of geometric words: k-means centres of point descriptors.
 
     Parameters
@@ -306,14 +314,15 @@ def bof_vocabulary(descriptors, n_words: int, *, seed: int = 0, n_iter: int = 50
         Lloyd iterations.
     max_samples : int or None
         Cluster a random subset of at most this many rows (None: all).
+    n_init : int
+        k-means runs from different seedings; the one with the smallest
+        within-cluster sum of squares is kept (:func:`hksmooth.analysis.kmeans.kmeans`).
 
     Returns
     -------
     ndarray, shape (V, T)
         The words (cluster centres).
     """
-    from scipy.cluster.vq import kmeans2
-
     X = np.asarray(descriptors, dtype=float)
     if X.ndim != 2 or X.shape[0] == 0:
         raise InputDataError(f"descriptors must have shape (N, T), got {X.shape}")
@@ -324,8 +333,7 @@ def bof_vocabulary(descriptors, n_words: int, *, seed: int = 0, n_iter: int = 50
     rng = np.random.default_rng(seed)
     if max_samples is not None and X.shape[0] > max_samples:
         X = X[rng.choice(X.shape[0], int(max_samples), replace=False)]
-    centres, _ = kmeans2(X, int(n_words), iter=int(n_iter), minit="++", seed=rng)
-    return centres
+    return kmeans(X, int(n_words), n_init=n_init, seed=rng, n_iter=n_iter)[0]
 
 
 def bag_of_features(descriptors, vocabulary, weights, *, sigma: float | None = None, normalize: bool = False):
@@ -403,14 +411,7 @@ def classical_mds(distances, n_components: int = 2):
         The kept eigenvalues (negative ones, a sign of non-Euclidean
         distances, are set to zero).
     """
-    D = np.asarray(distances, dtype=float)
-    if D.ndim != 2 or D.shape[0] != D.shape[1] or D.shape[0] < 2:
-        raise InputDataError(f"distances must be a square matrix of size >= 2, got {D.shape}")
-    if not np.all(np.isfinite(D)) or D.min() < 0:
-        raise InputDataError("distances must be finite and non-negative")
-    scale = max(float(D.max()), 1e-300)
-    if np.abs(D - D.T).max() > 1e-8 * scale or np.abs(np.diag(D)).max() > 1e-8 * scale:
-        raise InputDataError("distances must be symmetric with a zero diagonal")
+    D = _check_distances(distances)
     N = D.shape[0]
     if int(n_components) != n_components or not 1 <= n_components <= N:
         raise InputDataError(f"n_components must be an integer in [1, {N}], got {n_components!r}")
@@ -423,3 +424,117 @@ def classical_mds(distances, n_components: int = 2):
     idx = np.argmax(np.abs(V), axis=0)  # deterministic signs
     V = V * np.sign(V[idx, np.arange(V.shape[1])])
     return V * np.sqrt(lam), lam
+
+
+def _check_distances(distances) -> np.ndarray:
+    D = np.asarray(distances, dtype=float)
+    if D.ndim != 2 or D.shape[0] != D.shape[1] or D.shape[0] < 2:
+        raise InputDataError(f"distances must be a square matrix of size >= 2, got {D.shape}")
+    if not np.all(np.isfinite(D)) or D.min() < 0:
+        raise InputDataError("distances must be finite and non-negative")
+    scale = max(float(D.max()), 1e-300)
+    if np.abs(D - D.T).max() > 1e-8 * scale or np.abs(np.diag(D)).max() > 1e-8 * scale:
+        raise InputDataError("distances must be symmetric with a zero diagonal")
+    return D
+
+
+def mds_stress(distances, coordinates) -> float:
+    """Kruskal's stress-1 of an embedding: ``sqrt(sum (|x_i - x_j| - D_ij)^2 / sum D_ij^2)`` over ``i < j``.
+
+    Parameters
+    ----------
+    distances : array_like, shape (N, N)
+        Symmetric, zero diagonal, non-negative.
+    coordinates : array_like, shape (N, d)
+
+    Returns
+    -------
+    float
+        Dimensionless; 0 for an exact embedding.
+    """
+    D = _check_distances(distances)
+    X = np.asarray(coordinates, dtype=float)
+    if X.ndim != 2 or X.shape[0] != D.shape[0]:
+        raise InputDataError(f"coordinates must have shape ({D.shape[0]}, d), got {X.shape}")
+    iu = np.triu_indices(D.shape[0], 1)
+    d = np.linalg.norm(X[:, None, :] - X[None, :, :], axis=-1)[iu]
+    total = float(np.sum(D[iu] ** 2))
+    return float(np.sqrt(np.sum((d - D[iu]) ** 2) / total)) if total > 0 else 0.0
+
+
+def metric_mds(distances, n_components: int = 2, *, init=None, n_init: int = 1, max_iter: int = 1000,
+               tol: float = 1e-10, seed: int = 0):
+    """Metric multidimensional scaling by SMACOF: the embedding of least stress.
+
+    Minimises the raw stress ``sum_{i<j} (|x_i - x_j| - D_ij)^2`` by Guttman
+    transforms ``X <- B(X) X / N`` (de Leeuw's majorisation, each step
+    lowers the stress), from the classical (Torgerson) embedding, which
+    makes the result deterministic, and from ``n_init - 1`` random starts
+    drawn from ``seed``; the embedding of least stress is kept.  For
+    Euclidean distances classical MDS is already exact; for others (shape
+    distances, geodesics) SMACOF fits the distances themselves, not their
+    double-centred squares, and its stress is the lower.
+
+    Parameters
+    ----------
+    distances : array_like, shape (N, N)
+        Symmetric, zero diagonal, non-negative.
+    n_components : int
+        Embedding dimension.
+    init : array_like, shape (N, n_components), optional
+        The first start instead of the classical embedding.
+    n_init : int
+        Starts; the first is ``init`` or the classical embedding, the others
+        random (normal, scaled to the distances).
+    max_iter : int
+        Guttman transforms per start at most.
+    tol : float
+        Stop when a transform lowers the raw stress by less than ``tol``
+        times it.
+    seed : int
+        Seed of the random starts.
+
+    Returns
+    -------
+    coordinates : ndarray, shape (N, n_components)
+        Centred (SMACOF keeps the centroid of its start, here 0).
+    stress : float
+        Kruskal's stress-1 of the result (:func:`mds_stress`).
+    """
+    D = _check_distances(distances)
+    N = D.shape[0]
+    if int(n_components) != n_components or not 1 <= n_components <= N:
+        raise InputDataError(f"n_components must be an integer in [1, {N}], got {n_components!r}")
+    n_init = check_positive_int(n_init, "n_init")
+    max_iter = check_positive_int(max_iter, "max_iter")
+    if not (np.isfinite(tol) and tol > 0):
+        raise InputDataError(f"tol must be positive, got {tol!r}")
+    if init is None:
+        first = classical_mds(D, int(n_components))[0]
+    else:
+        first = np.asarray(init, dtype=float)
+        if first.shape != (N, int(n_components)) or not np.all(np.isfinite(first)):
+            raise InputDataError(f"init must be finite of shape ({N}, {int(n_components)}), got {first.shape}")
+    rng = np.random.default_rng(seed)
+    iu = np.triu_indices(N, 1)
+    spread = float(np.sqrt(np.mean(D[iu] ** 2)))
+    best = None
+    for start in range(n_init):
+        X = first - first.mean(axis=0) if start == 0 else rng.standard_normal((N, int(n_components))) * spread
+        raw_prev = np.inf
+        for it in range(max_iter):
+            d = np.linalg.norm(X[:, None, :] - X[None, :, :], axis=-1)
+            raw = 0.5 * float(np.sum((d - D) ** 2))
+            if np.isfinite(raw_prev) and raw_prev - raw <= tol * raw_prev:
+                break
+            raw_prev = raw
+            with np.errstate(divide="ignore", invalid="ignore"):
+                B = -np.where(d > 0, D / d, 0.0)
+            np.fill_diagonal(B, 0.0)
+            np.fill_diagonal(B, -B.sum(axis=1))
+            X = B @ X / N
+        stress = mds_stress(D, X)
+        logger.info("SMACOF start %d: stress-1 %.4g after %d transforms", start, stress, it)
+        if best is None or stress < best[1]:
+            best = (X, stress)
+    return best
