@@ -411,14 +411,12 @@ def classical_mds(distances, n_components: int = 2):
         The kept eigenvalues (negative ones, a sign of non-Euclidean
         distances, are set to zero).
     """
-    D = _check_distances(distances)
+    D, n_components = _check_mds(distances, n_components)
     N = D.shape[0]
-    if int(n_components) != n_components or not 1 <= n_components <= N:
-        raise InputDataError(f"n_components must be an integer in [1, {N}], got {n_components!r}")
     J = np.eye(N) - 1.0 / N
     B = -0.5 * J @ (D**2) @ J
     lam, V = np.linalg.eigh(0.5 * (B + B.T))
-    order = np.argsort(lam)[::-1][: int(n_components)]
+    order = np.argsort(lam)[::-1][:n_components]
     lam = np.maximum(lam[order], 0.0)
     V = V[:, order]
     idx = np.argmax(np.abs(V), axis=0)  # deterministic signs
@@ -436,6 +434,15 @@ def _check_distances(distances) -> np.ndarray:
     if np.abs(D - D.T).max() > 1e-8 * scale or np.abs(np.diag(D)).max() > 1e-8 * scale:
         raise InputDataError("distances must be symmetric with a zero diagonal")
     return D
+
+
+def _check_mds(distances, n_components):
+    """The checked distance matrix and embedding dimension of an MDS."""
+    D = _check_distances(distances)
+    N = D.shape[0]
+    if int(n_components) != n_components or not 1 <= n_components <= N:
+        raise InputDataError(f"n_components must be an integer in [1, {N}], got {n_components!r}")
+    return D, int(n_components)
 
 
 def mds_stress(distances, coordinates) -> float:
@@ -501,26 +508,24 @@ def metric_mds(distances, n_components: int = 2, *, init=None, n_init: int = 1, 
     stress : float
         Kruskal's stress-1 of the result (:func:`mds_stress`).
     """
-    D = _check_distances(distances)
+    D, n_components = _check_mds(distances, n_components)
     N = D.shape[0]
-    if int(n_components) != n_components or not 1 <= n_components <= N:
-        raise InputDataError(f"n_components must be an integer in [1, {N}], got {n_components!r}")
     n_init = check_positive_int(n_init, "n_init")
     max_iter = check_positive_int(max_iter, "max_iter")
     if not (np.isfinite(tol) and tol > 0):
         raise InputDataError(f"tol must be positive, got {tol!r}")
     if init is None:
-        first = classical_mds(D, int(n_components))[0]
+        first = classical_mds(D, n_components)[0]
     else:
         first = np.asarray(init, dtype=float)
-        if first.shape != (N, int(n_components)) or not np.all(np.isfinite(first)):
-            raise InputDataError(f"init must be finite of shape ({N}, {int(n_components)}), got {first.shape}")
+        if first.shape != (N, n_components) or not np.all(np.isfinite(first)):
+            raise InputDataError(f"init must be finite of shape ({N}, {n_components}), got {first.shape}")
     rng = np.random.default_rng(seed)
     iu = np.triu_indices(N, 1)
     spread = float(np.sqrt(np.mean(D[iu] ** 2)))
     best = None
     for start in range(n_init):
-        X = first - first.mean(axis=0) if start == 0 else rng.standard_normal((N, int(n_components))) * spread
+        X = first - first.mean(axis=0) if start == 0 else rng.standard_normal((N, n_components)) * spread
         raw_prev = np.inf
         for it in range(max_iter):
             d = np.linalg.norm(X[:, None, :] - X[None, :, :], axis=-1)
