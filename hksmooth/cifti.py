@@ -262,8 +262,8 @@ def smooth_cifti(img, surfaces=None, sigma=None, *, fwhm=None, unsmoothed=(), me
     volume_smoothed = _smooth_volume_structures(
         [(name, slc, sub) for name, slc, sub in structures if name not in skip and name not in surface_names],
         data, models.affine, sigma, method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs,
-        connectivity=connectivity, allow_truncation=allow_truncation,
-        bandwidth={"sigma": sigma} if fwhm is None else {"fwhm": fwhm, "convention": check_fwhm_convention(fwhm_convention)},
+        connectivity=connectivity, allow_truncation=allow_truncation, bandwidth={"sigma": sigma} if fwhm is None
+        else {"fwhm": fwhm, "convention": check_fwhm_convention(fwhm_convention)},
     )
     infos = []
     for name, slc, sub in structures:

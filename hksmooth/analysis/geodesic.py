@@ -115,7 +115,8 @@ class HeatGeodesicSolver:
         if heat_operator not in ("auto", "cotan", "robust"):
             raise InputDataError(f"heat_operator must be 'auto', 'cotan' or 'robust', got {heat_operator!r}")
         if boundary not in BOUNDARY_CONDITIONS:
-            raise InputDataError(f"boundary must be one of {', '.join(map(repr, BOUNDARY_CONDITIONS))}, got {boundary!r}")
+            raise InputDataError(
+                f"boundary must be one of {', '.join(map(repr, BOUNDARY_CONDITIONS))}, got {boundary!r}")
         C = domain.operators("neumann").stiffness if domain.laplacian in (None, "cotan") else trifem.cotan_stiffness(v, f)
         M = trifem.lumped_mass(v, f)
         self._mass = M
