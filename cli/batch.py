@@ -15,20 +15,22 @@ from __future__ import annotations
 
 import logging
 import math
-import signal
 import sys
 import time
 from pathlib import Path
 
 
 from hksmooth.domains.surface import DEFAULT_LAPLACIAN
-from hksmooth.cohort import MANIFEST_NAME, read_input_list, smooth_cohort
+from hksmooth.cohort import MANIFEST_NAME, expand_inputs, read_input_list, smooth_cohort
 
 from .main import (
     EXIT_OK,
     EXIT_USAGE,
+    Terminated,
     UsageError,
+    interrupted_exit_code,
     add_basis_cache_arguments,
+    add_dtype_argument,
     add_fwhm_convention_argument,
     add_method_arguments,
     add_report_argument,
@@ -41,7 +43,6 @@ from .main import (
 
 __all__ = ["build", "run"]
 
-EXIT_INTERRUPTED = 130
 
 
 def build(p):
@@ -54,7 +55,8 @@ def build(p):
         "Examples: hksmooth batch 'sub-*/anat/*_T1w.nii.gz' --mask mask.nii.gz --fwhm 6 -o smoothed; "
         "hksmooth batch --list subjects.txt --fwhm 6 --mask mask.nii.gz -o smoothed --scheduler tcp://node1:8786; "
         "hksmooth batch --surface lh.white --data s1.thickness s2.thickness --fwhm 10 -o thick10. "
-        "Exit codes: 0 all done, 2 bad usage or some inputs failed (see the manifest), 130 interrupted."
+        "Exit codes: 0 all done, 2 bad usage or some inputs failed (see the manifest), 130 interrupted "
+        "(SIGINT), 143 terminated (SIGTERM, e.g. a batch system's time limit)."
     )
     p.add_argument("inputs", nargs="*", metavar="INPUT", help="input files or glob patterns (quote patterns)")
     p.add_argument("--list", dest="input_list", metavar="FILE",
@@ -84,6 +86,7 @@ def build(p):
     add_method_arguments(p)
     p.add_argument("--precision", choices=("float64", "float32"), default="float64",
                    help="arithmetic of the exact method (as for hksmooth; default float64)")
+    add_dtype_argument(p)
     p.add_argument("--connectivity", type=int, choices=(4, 6, 8, 18, 26), default=6,
                    help="voxel neighbours (3D: 6/18/26, 2D: 4/8)")
     p.add_argument("--domain", choices=("voxel", "tet"), default="voxel",
@@ -150,27 +153,27 @@ def _duration(seconds: float) -> str:
     return f"{seconds // 3600} h {seconds % 3600 // 60:02d} min"
 
 
-def _terminate(signum, frame):  # a batch scheduler's SIGTERM (walltime) stops the run like Ctrl-C
-    raise KeyboardInterrupt
-
-
 def run(args) -> int:
     if args.mask_threshold is not None and not args.mask and not args.input_list:
         raise UsageError("hksmooth batch: --mask-threshold needs --mask")
     if args.surface and args.domain != "voxel":
         raise UsageError("hksmooth batch: --domain applies to NIfTI inputs, not to --surface")
+    if args.surface and args.dtype != "auto":
+        raise UsageError("hksmooth batch: --dtype applies to NIfTI outputs, not to --surface")
     if args.edge_length is not None and args.domain != "tet":
         raise UsageError("hksmooth batch: --edge-length needs --domain tet")
     if args.scheduler and args.workers:
         raise UsageError("hksmooth batch: --workers sizes the local cluster; a --scheduler has its own workers")
     inputs, mask = _inputs(args)
     out_dir = Path(args.output)
-    report_out = check_report_argument(args)
-    previous = signal.getsignal(signal.SIGTERM)
-    try:
-        signal.signal(signal.SIGTERM, _terminate)
-    except ValueError:  # not the main thread (an embedding application)
-        previous = None
+    # the files the batch reads: no output, manifest or report may replace one of them, even with --force
+    masks = mask if isinstance(mask, list) else [mask]
+    read = [*expand_inputs(inputs), *(m for m in masks if m is not None)]
+    read += [Path(p) for p in (args.input_list, args.surface) if p]
+    report_out = check_report_argument(args, inputs=read)
+    protect = [("input list", args.input_list), ("report", report_out)]
+    # SIGTERM (a batch system's time limit) and Ctrl-C stop the run in order: main() turns them into
+    # Terminated / KeyboardInterrupt in this thread, the batch cancels its tasks and writes the manifest
     try:
         summary = smooth_cohort(
             inputs,
@@ -188,15 +191,14 @@ def run(args) -> int:
             resume=args.resume,
             force=args.force,
             progress=_progress_printer(args.verbose > 0, sys.stderr.isatty()),
+            protect=[(role, path) for role, path in protect if path is not None],
         )
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         manifest = out_dir / MANIFEST_NAME
         where = f"; {manifest} lists what was done (continue with --resume)" if manifest.exists() else ""
-        print(f"hksmooth batch: interrupted; the cluster is stopped{where}", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+        what = "terminated" if isinstance(exc, Terminated) else "interrupted"
+        print(f"hksmooth batch: {what}; the cluster is stopped{where}", file=sys.stderr)
+        return interrupted_exit_code(exc)
     print(f"hksmooth batch: {summary.describe()}")
     if report_out is not None:
         _write_report(summary, report_out, args, surface=bool(args.surface))

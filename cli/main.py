@@ -44,11 +44,13 @@ __all__ = [
     "error_line",
     "mask_message",
     "Terminated",
+    "interrupted_exit_code",
     "SUBCOMMANDS",
     "register_subcommand",
     "add_method_arguments",
     "add_basis_cache_arguments",
     "add_report_argument",
+    "add_dtype_argument",
     "check_report_argument",
     "lumped_from_args",
     "smoothing_options",
@@ -186,6 +188,7 @@ def smoothing_options(args) -> dict:
         lumped=lumped_from_args(args),
         dtype=np.float32 if args.precision == "float32" else np.float64,
         fwhm_convention=args.fwhm_convention,
+        output_dtype=None if args.dtype == "auto" else args.dtype,
     )
 
 
@@ -201,6 +204,18 @@ def add_fwhm_convention_argument(p):
         "hksmooth fwhm (AFNI 3dFWHMx) measures it, with sigma calibrated per axis to the voxel grid; or "
         "continuum, sigma = FWHM^2 / (16 ln 2) on every grid (smooths less on coarse voxels: 5.4 mm for --fwhm "
         "6 on 2 mm voxels) (default effective)",
+    )
+
+
+def add_dtype_argument(p):
+    """``--dtype auto|float32|float64``: the type of the output images."""
+    p.add_argument(
+        "--dtype",
+        choices=("auto", "float32", "float64"),
+        default="auto",
+        help="type of the output data: auto keeps the input's precision (float64 for float64 input, so that "
+        "outside the domain the output is the input bit for bit; float32 for float32; integers as float32 when "
+        "every value is exactly a float32, else float64) (default auto)",
     )
 
 
@@ -345,6 +360,7 @@ def _smooth_parser() -> argparse.ArgumentParser:
         help="arithmetic of the exact method: float32 is about 3x faster, with a rounding bound near "
         "1e-4 relative that is part of its reported error (use with --tol 1e-4) (default float64)",
     )
+    add_dtype_argument(p)
     p.add_argument("--connectivity", type=int, choices=(4, 6, 8, 18, 26), default=6, help="voxel neighbours (3D: 6/18/26, 2D: 4/8)")
     p.add_argument(
         "--domain",
@@ -492,7 +508,8 @@ def _stacked(img, results, sigmas, fwhms):
     from hksmooth.image import image_like
 
     spatial = img.shape[:3] if len(img.shape) >= 3 else tuple(img.shape) + (1,)
-    data = np.stack([np.asarray(r.dataobj, dtype=np.float32).reshape(spatial) for r in results], axis=3)
+    dtype = np.asanyarray(results[0].dataobj).dtype  # the input's precision (output_dtype_for), as each result has
+    data = np.stack([np.asarray(r.dataobj, dtype=dtype).reshape(spatial) for r in results], axis=3)
     rep = results[0].hksmooth_report
     sigmas = [r.hksmooth_report.sigma for r in results]  # as smoothed (a FWHM calibrated to the grid)
     listed = ",".join(f"{s:.4g}" for s in sigmas)
@@ -502,7 +519,7 @@ def _stacked(img, results, sigmas, fwhms):
     if rep.n_nonfinite_excluded:
         text += f" nan-excluded={rep.n_nonfinite_excluded}"
     text += f" method={rep.method}"
-    stacked = image_like(img, data, descrip=text)
+    stacked = image_like(img, data, dtype=dtype, descrip=text)
     sidecar = {
         "hksmooth_version": hksmooth.__version__,
         "axis": 3,
@@ -699,8 +716,42 @@ def _load_subcommands():
         importlib.import_module(f"hksmooth_cli.{name}")
 
 
-def _raise_terminated(signum, frame):
-    raise Terminated()
+class _StopSignals:
+    """SIGINT and SIGTERM while :func:`main` runs (main thread only).
+
+    The first stops the run: ``KeyboardInterrupt`` (SIGINT) or
+    :class:`Terminated` (SIGTERM) is raised where the run is, so that its
+    cleanup runs (temporary files removed, a batch's tasks cancelled and its
+    manifest written).  Every later one, such as a second Ctrl-C while that
+    cleanup runs, is ignored until :func:`main` returns: no traceback, no
+    death by the signal, nothing left half-removed.
+    """
+
+    def __init__(self):
+        self.stopping = False
+        self.previous = {}
+
+    def __call__(self, signum, frame):
+        if self.stopping:
+            return
+        self.stopping = True
+        raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+
+    def install(self):
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self.previous[sig] = signal.signal(sig, self)
+        return self
+
+    def restore(self):
+        for sig, handler in self.previous.items():
+            if handler is None:  # installed outside Python, which cannot be put back: Python's default
+                handler = signal.default_int_handler if sig == signal.SIGINT else signal.SIG_DFL
+            signal.signal(sig, handler)
+
+
+def interrupted_exit_code(exc: KeyboardInterrupt) -> int:
+    """143 for SIGTERM (:class:`Terminated`), 130 for SIGINT: 128 + the signal's number, as shells report it."""
+    return 143 if isinstance(exc, Terminated) else 130
 
 
 def _interrupted(exc: KeyboardInterrupt, written) -> int:
@@ -708,14 +759,15 @@ def _interrupted(exc: KeyboardInterrupt, written) -> int:
     # outputs appear whole or not at all: what was moved into place is complete, nothing else is left
     left = f"already written: {', '.join(str(p) for p in written)}" if written else "no output written"
     print(error_line(f"{what}; {left}"), file=sys.stderr)
-    return 143 if isinstance(exc, Terminated) else 130
+    return interrupted_exit_code(exc)
 
 
 def main(argv=None) -> int:
     """Run the command line; returns the exit code (also used by the console script).
 
     SIGTERM is handled like SIGINT while it runs (in the main thread): the
-    temporary files of unfinished outputs are removed before it returns.
+    temporary files of unfinished outputs are removed before it returns, and
+    a second signal during that cleanup waits for it (:class:`_StopSignals`).
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     _load_subcommands()
@@ -723,7 +775,7 @@ def main(argv=None) -> int:
     verbose += argv.count("--verbose")
     handler = setup_logging(verbose)
     in_main_thread = threading.current_thread() is threading.main_thread()  # signals can be handled there only
-    previous_sigterm = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
+    stop = _StopSignals().install() if in_main_thread else None
     try:
         with record_outputs() as written:
             try:
@@ -755,8 +807,8 @@ def main(argv=None) -> int:
     except Exception as exc:  # internal failure
         return _internal_error(exc)
     finally:
-        if in_main_thread:  # None: a handler installed outside Python, which cannot be put back; use the default
-            signal.signal(signal.SIGTERM, signal.SIG_DFL if previous_sigterm is None else previous_sigterm)
+        if stop is not None:
+            stop.restore()
         logging.getLogger("hksmooth").removeHandler(handler)
 
 

@@ -46,6 +46,8 @@ __all__ = [
     "image_bandwidths",
     "image_domain_mask",
     "image_like",
+    "output_dtype_for",
+    "OUTPUT_DTYPES",
     "SmoothingReport",
     "TO_FWHM_RTOL",
     "TO_FWHM_DAMPING",
@@ -54,6 +56,9 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
+
+#: what ``output_dtype=`` accepts (``None``: keep the input's precision, :func:`output_dtype_for`)
+OUTPUT_DTYPES = (None, "float32", "float64")
 
 #: ``to_fwhm``: stop when the estimated FWHM is within this fraction of the target
 TO_FWHM_RTOL = 0.05
@@ -232,6 +237,47 @@ def _exclude_nonfinite(data4, m, nan, what="the mask"):
     return m, n_bad
 
 
+def _exact_in_float32(values: np.ndarray) -> bool:
+    """Whether every integer (or boolean) value is exactly a float32 (all of them up to 2^24 are)."""
+    if values.dtype.kind == "b" or values.dtype.itemsize <= 2:
+        return True
+    big = values[(values > 2**24) | (values < -(2**24))]
+    if big.size == 0:
+        return True
+    f = big.astype(np.float32)
+    if values.dtype.itemsize <= 4:  # 32-bit integers are exact in float64
+        return bool(np.array_equal(f.astype(np.float64), big.astype(np.float64)))
+    limit = 2.0**64 if values.dtype.kind == "u" else 2.0**63  # 64-bit integers: compare as integers
+    if not np.all(np.abs(f.astype(np.float64)) < limit):
+        return False
+    return bool(np.array_equal(f.astype(values.dtype), big))
+
+
+def output_dtype_for(data, requested=None) -> np.dtype:
+    """The type an output of these input data is written in: the input's precision.
+
+    float64 data are written as float64 (so that outside the domain the
+    output is the input, bit for bit), float32 and float16 as float32;
+    integers and booleans as float32 when every value is exactly a float32,
+    else float64 (an int32 of 1,073,743,655 is not).  Scaled integers
+    (``scl_slope``) are read as float64 and so written as float64.
+
+    Parameters
+    ----------
+    data : ndarray
+        The input image's data as read (``np.asanyarray(img.dataobj)``).
+    requested : {None, 'float32', 'float64'}
+        ``None``: the rule above; otherwise that type (``--dtype``).
+    """
+    if requested not in OUTPUT_DTYPES:
+        raise InputDataError(f"output_dtype must be None, 'float32' or 'float64', got {requested!r}")
+    if requested is not None:
+        return np.dtype(requested)
+    if data.dtype.kind == "f":
+        return np.dtype(np.float64 if data.dtype.itemsize >= 8 else np.float32)
+    return np.dtype(np.float32 if _exact_in_float32(np.asarray(data)) else np.float64)
+
+
 def _spatial_view(data: np.ndarray):
     """Split image data into a spatial part (2D or 3D) and a volume axis.
 
@@ -365,6 +411,7 @@ def smooth_image(
     laplacian=None,
     fwhm_convention: str = "effective",
     allow_truncation: bool = False,
+    output_dtype=None,
 ):
     """Heat-kernel smoothing of a NIfTI image inside a domain.
 
@@ -495,12 +542,18 @@ def smooth_image(
         lattice calibration and use the continuum law.  The report records
         the request, the convention, the sigma per axis and the effective
         FWHM (:class:`SmoothingReport`, ``descrip``).
+    output_dtype : {None, 'float32', 'float64'}
+        Type of the output data.  ``None`` keeps the input's precision
+        (:func:`output_dtype_for`): float64 for float64 input, float32 for
+        float32, and for integers float32 only where every value is exactly
+        a float32, else float64.
 
     Returns
     -------
     nibabel image, or list of them (one per bandwidth, in the order given) when ``sigma`` or ``fwhm`` is a sequence
-        Same class, affine and header (qform/sform codes kept), float32 data.
-        Outside the domain the data equal the input (NaN stays NaN).  The
+        Same class, affine and header (qform/sform codes kept), data of the
+        input's precision (``output_dtype``).  Outside the domain the data
+        equal the input, bit for bit when the type is kept (NaN stays NaN).  The
         attribute ``hksmooth_report`` holds a :class:`SmoothingReport`,
         ``hksmooth_domain`` the :class:`~hksmooth.Domain`, and for a tet
         domain ``hksmooth_vertex_values`` the smoothed values at the mesh
@@ -524,6 +577,7 @@ def smooth_image(
     # every option is checked before the data are read
     _check_options(method, n_eigs, domain)
     check_nan(nan)
+    output_dtype_for(np.zeros(0), output_dtype)  # checked before the data are read
     if labels is not None and domain != "voxel":
         raise InputDataError("labels need the voxel domain (domain='voxel')")
     data = np.asanyarray(img.dataobj)
@@ -558,7 +612,7 @@ def smooth_image(
         n_eigs=n_eigs, tol=tol,
         connectivity=connectivity, memory_budget=memory_budget, method=method, lumped=lumped, dtype=dtype,
         domain=domain, edge_length=edge_length, mesh_cache=mesh_cache, basis_cache=basis_cache, cache_dir=cache_dir,
-        source=source, labels=lab, laplacian=laplacian, allow_truncation=allow_truncation,
+        source=source, labels=lab, laplacian=laplacian, allow_truncation=allow_truncation, output_dtype=output_dtype,
     )
     if first is not None:
         return smoother._smooth_to_fwhm(img, data, data4, target, first[1], progress, n_excluded=n_excluded)
@@ -618,7 +672,7 @@ class ImageSmoother:
         Voxel-to-world transform of an array mask (default: that of the mask
         image; the identity for an array).
     sigma, fwhm, fwhm_xyz, fwhm_convention, mask_threshold, bc, n_eigs, tol, connectivity, memory_budget, method,
-    lumped, dtype, domain, edge_length, laplacian, mesh_cache, basis_cache, cache_dir, allow_truncation
+    lumped, dtype, domain, edge_length, laplacian, mesh_cache, basis_cache, cache_dir, allow_truncation, output_dtype
         As in :func:`smooth_image`; with several bandwidths :meth:`smooth`
         returns a list of images (one domain and one plan for all of them,
         except several FWHMs on anisotropic voxels, whose calibrations need
@@ -648,8 +702,12 @@ class ImageSmoother:
                  n_eigs=None, tol: float = 1e-6, connectivity: int = 6, memory_budget=None, method: str = "auto",
                  lumped=None, dtype=np.float64, domain: str = "voxel", edge_length=None, mesh_cache: bool = True,
                  basis_cache: bool = False, cache_dir=None, source: str = "the mask", fwhm_xyz=None, labels=None,
-                 laplacian=None, fwhm_convention: str = "effective", allow_truncation: bool = False):
+                 laplacian=None, fwhm_convention: str = "effective", allow_truncation: bool = False,
+                 output_dtype=None):
         import nibabel as nib
+
+        output_dtype_for(np.zeros(0), output_dtype)  # checked first
+        self.output_dtype = output_dtype
 
         if fwhm_xyz is None:
             name, values, scalar = check_bandwidths(sigma, fwhm)
@@ -717,7 +775,8 @@ class ImageSmoother:
             self._parts = tuple(ImageSmoother(
                 self.mask, affine=affine, fwhm=v, fwhm_convention=fwhm_convention, bc=bc, n_eigs=n_eigs, tol=tol,
                 connectivity=connectivity, memory_budget=memory_budget, method=method, lumped=lumped, dtype=dtype,
-                basis_cache=basis_cache, cache_dir=cache_dir, source=source, labels=lab) for v in values)
+                basis_cache=basis_cache, cache_dir=cache_dir, source=source, labels=lab,
+                allow_truncation=allow_truncation, output_dtype=output_dtype) for v in values)
             first = self._parts[0]
             self.tol, self.domain_kind, self.domain, self.n_labels = tol, domain, first.domain, first.n_labels
             self.smoother, self.reason, self.timings = first.smoother, first.reason, dict(first.timings)
@@ -828,7 +887,8 @@ class ImageSmoother:
         n_sig = len(self.sigmas)
         values = dom.from_volume(data4).reshape(dom.n_points, -1)  # (n_points, T)
         point_values = [np.empty(values.shape) for _ in range(n_sig)] if self.domain_kind == "tet" else None
-        outs = [np.array(data4, dtype=np.float32) for _ in range(n_sig)]
+        kept = output_dtype_for(data, self.output_dtype)  # outside the domain: the input, in its own precision
+        outs = [np.array(data4, dtype=kept) for _ in range(n_sig)]
         if smoother.method == "spectral":
             chunk = max(1, min(n_vol, int(2**27 // max(1, dom.n_points * n_sig))))
         else:
@@ -948,7 +1008,7 @@ class ImageSmoother:
         timings["smoothing"] = time.perf_counter() - t0
         if progress is not None:
             progress(n_vol, n_vol)
-        out = np.array(data4, dtype=np.float32)
+        out = np.array(data4, dtype=output_dtype_for(data, self.output_dtype))
         _put_inside(out, m, dom.to_mask_values(values))
         report = SmoothingReport(
             sigma=total, bc=self.smoother.bc, method="exact", n_voxels=int(m.sum()), smoothed_domain=dom,
@@ -1092,7 +1152,7 @@ def image_like(template, data, *, dtype=np.float32, descrip: str = ""):
 
 
 def _output_image(img, data, report):
-    """A float32 copy of ``img`` with new data, header and codes kept."""
-    new = image_like(img, data, dtype=np.float32, descrip=report.describe())
+    """A copy of ``img`` with new data (stored in their type), header and codes kept."""
+    new = image_like(img, data, dtype=data.dtype, descrip=report.describe())
     new.hksmooth_report = report
     return new

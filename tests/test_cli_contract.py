@@ -496,3 +496,91 @@ def test_main_puts_the_previous_sigterm_handler_back(capsys):
     before = signal.getsignal(signal.SIGTERM)
     code, _, _ = _run(["--version"], capsys)
     assert code == 0 and signal.getsignal(signal.SIGTERM) is before
+
+
+# ------------------------- issue 24 item 4: both signals, the whole --stack write
+#: a child ``hksmooth`` that signals itself at chosen points of its write (argv: first signal, where it
+#: comes, second signal, where it comes, CLI args...).  ``mkstemp``: right after the temporary file is
+#: created; ``write``: once the temporary NIfTI is written; ``cleanup``: while a temporary file is being
+#: removed; ``message``: while the "interrupted" line is being made.
+_SELF_SIGNALLING = textwrap.dedent(
+    """
+    import os, signal, sys, tempfile
+    import nibabel as nib
+    import hksmooth.io.files as files
+    import hksmooth_cli.main as cli
+
+    first, first_at, second, second_at = sys.argv[1:5]
+    sent = []
+
+    def send(where):
+        if not sent and where == first_at:
+            sent.append(first)
+            os.kill(os.getpid(), getattr(signal, first))
+        elif len(sent) == 1 and where == second_at:
+            sent.append(second)
+            os.kill(os.getpid(), getattr(signal, second))
+
+    real_mkstemp = tempfile.mkstemp
+
+    def mkstemp(*args, **kwargs):
+        made = real_mkstemp(*args, **kwargs)
+        if not kwargs.get("prefix", "").startswith(".hksmooth-probe"):
+            send("mkstemp")
+        return made
+
+    tempfile.mkstemp = mkstemp
+    real_write = nib.Nifti1Image.to_filename
+
+    def to_filename(self, filename, **kwargs):
+        real_write(self, filename, **kwargs)
+        send("write")
+
+    nib.Nifti1Image.to_filename = to_filename
+    real_remove = files._remove
+
+    def remove(path):
+        send("cleanup")
+        real_remove(path)
+
+    files._remove = remove
+    real_line = cli.error_line
+
+    def error_line(message):
+        send("message")
+        return real_line(message)
+
+    cli.error_line = error_line
+    code = cli.main(sys.argv[5:])
+    print("signals sent:", " ".join(sent))
+    sys.exit(code)
+    """
+)
+
+
+@pytest.mark.parametrize("first, first_at, second, second_at, code, word", [
+    ("SIGINT", "mkstemp", "SIGINT", "never", 130, "interrupted"),
+    ("SIGINT", "write", "SIGINT", "cleanup", 130, "interrupted"),
+    ("SIGTERM", "write", "SIGTERM", "message", 143, "terminated"),
+    ("SIGTERM", "write", "SIGINT", "cleanup", 143, "terminated"),
+])
+def test_a_second_signal_during_the_stack_write_changes_nothing(volume, tmp_path, first, first_at, second, second_at,
+                                                                code, word):
+    """A signal right after the temporary file was created left it behind (0 bytes); a second Ctrl-C while
+    the first one's cleanup ran left the temporary file, or printed a KeyboardInterrupt traceback and
+    killed the process by the signal.  Now: one line, the signal's exit code, and nothing left."""
+    path, _, _ = volume
+    outdir = tmp_path / "out"
+    outdir.mkdir()
+    script = tmp_path / "self_signalling.py"
+    script.write_text(_SELF_SIGNALLING)
+    proc = subprocess.run(
+        [sys.executable, str(script), first, first_at, second, second_at, str(path), "--sigma", "1", "2", "--stack",
+         "-o", str(outdir / "stack.nii.gz")],
+        capture_output=True, text=True, timeout=120, env=dict(os.environ, OPENBLAS_NUM_THREADS="1"),
+    )
+    sent = [first] if second_at == "never" else [first, second]
+    assert proc.stdout.strip() == "signals sent: " + " ".join(sent), (proc.stdout, proc.stderr)
+    assert proc.returncode == code, proc.stderr
+    assert f"{word}; no output written" in _one_error_line(proc.stderr)
+    assert _files(outdir) == []  # no output, no sidecar, no hidden temporary file

@@ -559,3 +559,252 @@ def test_ctrl_c_stops_the_cluster_and_leaves_the_manifest(cohort):
         if Path(r.output).exists():
             assert np.asanyarray(nib.load(r.output).dataobj).shape == _mask().shape
     assert not [p for p in (d / "out").iterdir() if p.name.startswith(".")]
+
+
+# ------------------------------------------------ issue 24, items 1-5: nothing lost
+def test_force_never_overwrites_an_input_a_mask_or_the_list(cohort, cluster, capsys):
+    """Item 1: an output named like another input (``x`` and ``x_hksmooth-fwhm4`` smoothed into their own
+    folder) used to replace that input with --force, which was then smoothed again."""
+    d, mask, subjects = cohort
+    inside = d / "in"
+    inside.mkdir()
+    x = inside / "x.nii.gz"
+    x.write_bytes(subjects[0].read_bytes())
+    x_out = inside / f"x_hksmooth-{TAG}.nii.gz"  # x's default output name, but another subject
+    x_out.write_bytes(subjects[1].read_bytes())
+    before = {p: p.read_bytes() for p in (x, x_out, mask)}
+    address = cluster.scheduler.address
+    code, _, err = run_cli(["batch", x, x_out, "--mask", mask, "--fwhm", FWHM, "-o", inside, "--force",
+                            "--scheduler", address], capsys)
+    assert code == 2 and f"output {x_out} (of input {x}) is also the input {x_out}" in err, err
+    assert {p: p.read_bytes() for p in before} == before
+    assert not (inside / MANIFEST_NAME).exists()
+    # a mask named like an output, in the output directory
+    m_out = d / f"sub-00_hksmooth-{TAG}.nii.gz"
+    m_out.write_bytes(mask.read_bytes())
+    code, _, err = run_cli(["batch", subjects[0], "--mask", m_out, "--fwhm", FWHM, "-o", d, "--force",
+                            "--scheduler", address], capsys)
+    assert code == 2 and "is also the mask" in err and m_out.read_bytes() == mask.read_bytes(), err
+    # --report over the --list file, and a --list file where the manifest goes
+    listing = d / "list.html"
+    listing.write_text("\n".join(s.name for s in subjects[:2]) + "\n")
+    text = listing.read_text()
+    code, _, err = run_cli(["batch", "--list", listing, "--mask", mask, "--fwhm", FWHM, "-o", d / "o1",
+                            "--report", listing, "--force", "--scheduler", address], capsys)
+    assert code == 2 and "is the input file" in err and listing.read_text() == text, err
+    (d / "o2").mkdir()
+    in_out_dir = d / "o2" / MANIFEST_NAME
+    in_out_dir.write_text("\n".join(f"../{s.name}" for s in subjects[:2]) + "\n")
+    code, _, err = run_cli(["batch", "--list", in_out_dir, "--mask", mask, "--fwhm", FWHM, "-o", d / "o2",
+                            "--force", "--scheduler", address], capsys)
+    assert code == 2 and f"the manifest {in_out_dir} is also the input list" in err, err
+    assert in_out_dir.read_text().startswith("../sub-00")
+
+
+def _manifest_rows(summary):
+    return read_manifest(summary.manifest)
+
+
+def test_resume_redoes_an_output_that_no_longer_matches_the_manifest(cohort, cluster):
+    """Item 2: an output cut to a third of its size used to be kept as done (``skipped``) by --resume."""
+    d, mask, subjects = cohort
+    out_dir = d / "out"
+    first = hk.smooth_cohort(subjects[:3], out_dir, fwhm=FWHM, mask=mask, client=cluster)
+    outputs = _batch_outputs(out_dir, subjects[:3])
+    for row, res in zip(_manifest_rows(first), outputs):  # the output's size and hash are recorded
+        assert row.output_bytes == res.stat().st_size
+        assert row.output_sha256 == hashlib.sha256(res.read_bytes()).hexdigest()
+    good = [res.read_bytes() for res in outputs]
+    outputs[0].write_bytes(good[0][: len(good[0]) // 3])  # truncated
+    flipped = bytearray(good[1])
+    flipped[-5] ^= 0xFF  # same size, other content (the gzip trailer)
+    outputs[1].write_bytes(bytes(flipped))
+    again = hk.smooth_cohort(subjects[:3], out_dir, fwhm=FWHM, mask=mask, client=cluster, resume=True)
+    assert [r.status for r in again] == ["done", "done", "skipped"]
+    assert again[0].message == f"redone: the output had {len(good[0]) // 3} bytes, the earlier run wrote " \
+                               f"{len(good[0])}"
+    assert again[1].message == "redone: the output's content changed since the earlier run"
+    assert [len(r) for r in (again.redone,)] == [2]
+    m = _mask()
+    for src, res in zip(subjects[:2], outputs[:2]):
+        data = np.asanyarray(nib.load(str(src)).dataobj).astype(float)
+        got = np.asanyarray(nib.load(str(res)).dataobj)  # readable again, and the smoothing
+        np.testing.assert_allclose(got[m], _reference(data, m, SIGMA), rtol=0, atol=2e-6 * np.abs(data[m]).max())
+    # the summary's counts are the manifest's rows
+    rows = _manifest_rows(again)
+    assert len(rows) == len(again) == again.count("done") + again.count("skipped")
+    assert again.describe().startswith("3 inputs: 2 done (2 redone: input or output changed), 1 skipped")
+    # a third run finds everything as recorded
+    third = hk.smooth_cohort(subjects[:3], out_dir, fwhm=FWHM, mask=mask, client=cluster, resume=True)
+    assert [r.status for r in third] == ["skipped"] * 3
+
+
+def test_resume_retries_a_failed_subject_and_never_skips_it(cohort, cluster):
+    """Item 2: a failed row is smoothed again on resume: failed again while the input is bad, done once fixed."""
+    d, mask, subjects = cohort
+    m = _mask()
+    bad = np.ones(m.shape, np.float32)
+    bad[tuple(np.argwhere(m)[3])] = np.nan
+    sick = write_nifti(d / "sub-50.nii.gz", bad, AFFINE)
+    first = hk.smooth_cohort([subjects[0], sick], d / "out", fwhm=FWHM, mask=mask, client=cluster)
+    assert [r.status for r in first] == ["done", "failed"] and "NaN" in first[1].message
+    again = hk.smooth_cohort([subjects[0], sick], d / "out", fwhm=FWHM, mask=mask, client=cluster, resume=True)
+    assert [r.status for r in again] == ["skipped", "failed"] and "NaN" in again[1].message
+    assert again[1].seconds != first[1].seconds  # run again, not the earlier row
+    bad[~np.isfinite(bad)] = 2.0
+    write_nifti(sick, bad, AFFINE)
+    fixed = hk.smooth_cohort([subjects[0], sick], d / "out", fwhm=FWHM, mask=mask, client=cluster, resume=True)
+    assert [r.status for r in fixed] == ["skipped", "done"]
+    np.testing.assert_allclose(np.asanyarray(nib.load(fixed[1].output).dataobj)[m],
+                               _reference(bad.astype(float), m, SIGMA), atol=2e-6 * 2)
+
+
+def test_input_hash_covers_the_whole_file(tmp_path, cluster):
+    """Item 2: a byte changed past the first MiB of an (uncompressed) input makes resume redo it."""
+    shape = (64, 64, 72)  # 1.18 MB of float32
+    m = np.zeros(shape, bool)
+    m[2:8, 2:8, 2:8] = True
+    mask = write_nifti(tmp_path / "mask.nii", m.astype(np.uint8), AFFINE)
+    data = np.random.default_rng(SEED).normal(size=shape).astype(np.float32)
+    src = write_nifti(tmp_path / "big.nii", data, AFFINE)
+    first = hk.smooth_cohort([src], tmp_path / "out", sigma=1.0, mask=mask, client=cluster)
+    assert first.ok
+    raw = bytearray(src.read_bytes())
+    offset = len(raw) - 4 * 1000  # a voxel in the last 4 kB: past the first MiB, outside the mask
+    assert offset > 2**20
+    voxel = np.unravel_index((offset - 352) // 4, shape, order="F")
+    assert not m[voxel]
+    raw[offset: offset + 4] = np.float32(123.5).tobytes()
+    src.write_bytes(bytes(raw))
+    again = hk.smooth_cohort([src], tmp_path / "out", sigma=1.0, mask=mask, client=cluster, resume=True)
+    assert again[0].status == "done" and again[0].message == "redone: the input changed since the earlier run"
+    assert np.asanyarray(nib.load(again[0].output).dataobj)[voxel] == np.float32(123.5)
+
+
+def test_resume_reports_the_rows_of_inputs_not_given_now(cohort, cluster):
+    """Item 2: the manifest keeps the rows of an earlier batch's other inputs; the summary says so and
+    its counts add up to the manifest's rows."""
+    d, mask, subjects = cohort
+    hk.smooth_cohort(subjects[:4], d / "out", fwhm=FWHM, mask=mask, client=cluster)
+    fewer = hk.smooth_cohort(subjects[:2], d / "out", fwhm=FWHM, mask=mask, client=cluster, resume=True)
+    assert [r.status for r in fewer] == ["skipped", "skipped"]
+    assert [r.input for r in fewer.earlier] == [str(s) for s in subjects[2:4]]
+    rows = read_manifest(fewer.manifest)
+    assert len(rows) == len(fewer) + len(fewer.earlier) == 4
+    assert "2 inputs: 2 skipped" in fewer.describe()
+    assert "2 more rows of an earlier batch for inputs not given now" in fewer.describe()
+
+
+def test_manifest_round_trips_every_file_name(tmp_path, cluster):
+    """Item 3: names with two spaces, a tab, a newline, a quote or bytes that are not UTF-8 used to be
+    written as other names, so that --resume refused the outputs as "already exists"."""
+    m = _mask()
+    mask = write_nifti(tmp_path / "mask.nii.gz", m.astype(np.uint8), AFFINE)
+    rng = np.random.default_rng(SEED)
+    names = ["two  spaces.nii.gz", "a\ttab.nii.gz", "a\nnewline.nii.gz", 'a "quote" .nii.gz', " lead.nii.gz",
+             os.fsdecode(b"latin-\xe9.nii.gz"), "cr\r.nii.gz"]
+    subjects = [write_nifti(tmp_path / n, rng.normal(size=m.shape).astype(np.float32), AFFINE) for n in names]
+    first = hk.smooth_cohort(subjects, tmp_path / "out", fwhm=FWHM, mask=mask, client=cluster)
+    assert first.ok
+    rows = read_manifest(first.manifest)
+    assert [r.input for r in rows] == [str(s) for s in subjects]
+    assert [r.output for r in rows] == [str(p) for p in _batch_outputs(tmp_path / "out", subjects)]
+    assert all(Path(r.output).exists() for r in rows)
+    again = hk.smooth_cohort(subjects, tmp_path / "out", fwhm=FWHM, mask=mask, client=cluster, resume=True)
+    assert [r.status for r in again] == ["skipped"] * len(names)
+    import pandas as pd  # another TSV reader gets the same names back
+
+    frame = pd.read_csv(first.manifest, sep="\t", keep_default_na=False, encoding="utf-8",
+                        encoding_errors="surrogateescape")
+    assert list(frame["input"]) == [str(s) for s in subjects]
+
+
+def test_input_list_keeps_spaces_at_the_ends_of_names(tmp_path):
+    """Item 3: --list took ``"a.nii.gz "`` for ``a.nii.gz`` (another file, or a missing one)."""
+    listing = tmp_path / "subjects.txt"
+    listing.write_text("two  spaces.nii.gz\ntrailing.nii.gz \n lead.nii.gz\tmask .nii.gz\n# note\n\n")
+    inputs, masks = hk.cohort.read_input_list(listing)
+    assert [p.name for p in inputs] == ["two  spaces.nii.gz", "trailing.nii.gz ", " lead.nii.gz"]
+    assert [m if m is None else m.name for m in masks] == [None, None, "mask .nii.gz"]
+
+
+def test_sigterm_stops_the_batch_with_exit_143(cohort, cluster, capsys, monkeypatch):
+    """Item 4: SIGTERM (a batch system's time limit) used to end ``hksmooth batch`` with 130, Ctrl-C's code."""
+    import signal
+
+    import hksmooth_cli.batch as cli_batch
+
+    d, mask, subjects = cohort
+
+    def terminate_on_first(progress):
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(cli_batch, "_progress_printer", lambda verbose, terminal: terminate_on_first)
+    code, _, err = run_cli(["batch", *subjects, "--mask", mask, "--fwhm", FWHM, "-o", d / "out", "--scheduler",
+                            cluster.scheduler.address], capsys)
+    assert code == 143, err
+    assert "hksmooth batch: terminated; the cluster is stopped" in err and "--resume" in err
+    rows = read_manifest(d / "out" / MANIFEST_NAME)
+    assert {r.status for r in rows} <= {"done", "pending"} and "done" in {r.status for r in rows}
+
+
+def _readme_cohort_snippet() -> str:
+    """The README's first Python block of the Cohorts section, as a user copies it into a script."""
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    section = readme[readme.index("\n## Cohorts\n"):]
+    start = section.index("```python\n") + len("```python\n")
+    return section[start: section.index("```\n", start)]
+
+
+def test_readme_cohort_snippet_runs_as_a_script_and_without_its_guard_says_why(tmp_path):
+    """Item 5: the snippet copied into a script failed with "Nanny failed to start" (no main guard), and
+    left a manifest of pending rows that refused the next run.  Now: the snippet runs as copied; without
+    its guard the error says what the guard is for, and nothing is left that blocks the guarded rerun."""
+    import textwrap
+
+    snippet = _readme_cohort_snippet()
+    assert 'if __name__ == "__main__":' in snippet
+    m = _mask()
+    write_nifti(tmp_path / "mask.nii.gz", m.astype(np.uint8), AFFINE)
+    rng = np.random.default_rng(SEED)
+    for i in (1, 2):
+        (tmp_path / f"sub-{i:02d}" / "anat").mkdir(parents=True)
+        write_nifti(tmp_path / f"sub-{i:02d}" / "anat" / f"sub-{i:02d}_T1w.nii.gz",
+                    np.where(m, rng.normal(size=m.shape), 0).astype(np.float32), AFFINE)
+    # as copied, but one worker instead of 4: each worker is a process importing hksmooth (15 s on 2 cores)
+    assert snippet.count("n_workers=4") == 1
+    snippet = snippet.replace("n_workers=4", "n_workers=1")
+    head, body = snippet.split('if __name__ == "__main__":', 1)
+    body = body.split("\n", 1)[1]  # the guarded lines, without the guard's comment
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+
+    def run(code):
+        (tmp_path / "script.py").write_text(code)
+        return subprocess.run([sys.executable, "script.py"], cwd=tmp_path, capture_output=True, text=True,
+                              timeout=240, env=env)
+
+    unguarded = run(head + textwrap.dedent(body))
+    assert unguarded.returncode != 0
+    assert 'under `if __name__ == "__main__":`' in unguarded.stderr, unguarded.stderr[-3000:]
+    assert "imports the main script again" in unguarded.stderr
+    assert not (tmp_path / "smoothed" / MANIFEST_NAME).exists()  # nothing that refuses the next run
+    guarded = run(snippet)
+    assert guarded.returncode == 0, guarded.stderr[-3000:]
+    assert guarded.stdout.startswith("2 inputs: 2 done in "), guarded.stdout
+    assert len(read_manifest(tmp_path / "smoothed" / MANIFEST_NAME)) == 2
+
+
+def test_a_manifest_of_a_batch_that_did_nothing_blocks_nothing(cohort, cluster):
+    """Item 5: a batch killed before any subject finished leaves only pending rows; a new run (no --resume)
+    takes the directory instead of refusing it."""
+    d, mask, subjects = cohort
+    from hksmooth.cohort import CohortRecord, write_manifest
+
+    (d / "out").mkdir()
+    write_manifest(d / "out" / MANIFEST_NAME, [CohortRecord(input=str(s), output="", sigma=SIGMA, bc="neumann")
+                                               for s in subjects[:2]])
+    summary = hk.smooth_cohort(subjects[:2], d / "out", fwhm=FWHM, mask=mask, client=cluster)
+    assert summary.count("done") == 2
+    # a manifest with a finished row still refuses
+    with pytest.raises(hk.HKSmoothError, match="manifest of an earlier batch"):
+        hk.smooth_cohort(subjects[:2], d / "out", fwhm=FWHM, mask=mask, client=cluster)

@@ -53,10 +53,10 @@ from ..io import (
     vertex_output_name,
 )
 from ..io.cache import content_key
-from ..io.files import temporary_files
+from ..io.files import ProtectedFiles, temporary_files
 from ..smoothing import HeatSmoother
 from ..validation import check_bc, check_dtype, check_fwhm_convention, check_lumped, check_method, check_tol
-from .cluster import cohort_client, import_distributed
+from .cluster import check_not_starting_a_worker, cohort_client, import_distributed
 from .manifest import MANIFEST_NAME, CohortRecord, read_manifest, records_as_dicts, write_manifest
 
 __all__ = ["smooth_cohort", "CohortSummary", "CohortProgress", "expand_inputs", "read_input_list"]
@@ -108,7 +108,8 @@ def read_input_list(path):
     """Inputs of a list file: one path per line, optionally ``PATH<TAB>MASK``.
 
     Blank lines and lines starting with ``#`` are skipped; relative paths are
-    relative to the list file's directory.
+    relative to the list file's directory.  Names are taken exactly as
+    written between the tabs: spaces inside or at either end belong to them.
 
     Returns
     -------
@@ -127,7 +128,7 @@ def read_input_list(path):
     for line in text.splitlines():
         if not line.strip() or line.lstrip().startswith("#"):
             continue
-        parts = [s.strip() for s in line.split("\t")]
+        parts = line.split("\t")  # a file name may end in a space: nothing is stripped
         if len(parts) > 2 or not parts[0]:
             raise InputFileError(f"input list {p}: line {line!r} must be PATH or PATH<TAB>MASK")
         inputs.append(p.parent / parts[0])
@@ -149,11 +150,30 @@ def _output_paths(inputs, out_dir: Path, tag: str, surface: bool):
         key = os.path.abspath(out)
         if key in seen:
             raise InputDataError(f"inputs {seen[key]} and {p} would both be written to {out}; rename one of them")
-        if key == os.path.abspath(p):
-            raise InputDataError(f"input {p} would be overwritten by its output; choose another output directory")
         seen[key] = p
         outs.append(out)
     return outs
+
+
+def _refuse_protected(paths, outputs, manifest_path, protected: ProtectedFiles):
+    """No output (nor the manifest) may be a file the batch reads: an input, a mask, a list, a report.
+
+    ``--force`` replaces earlier outputs, never these: one input's output named like another
+    input (``x.nii.gz`` and ``x_hksmooth-fwhm4.nii.gz`` smoothed into their own directory)
+    would otherwise be overwritten and then smoothed again.
+    """
+    for src, out in [*zip(paths, outputs), (None, manifest_path)]:
+        hit = protected.role_of(out)
+        if hit is None:
+            continue
+        role, path = hit
+        what = f"output {out} (of input {src})" if src is not None else f"the manifest {out}"
+        same = "is that input itself" if src is not None and role == "input" and str(path) == str(src) else \
+            f"is also the {role} {path}"
+        raise OutputFileError(
+            f"{what} {same}; an input, a mask, an input list or a report is never overwritten, even with "
+            "--force: choose another output directory"
+        )
 
 
 # ---------------------------------------------------------- shared objects
@@ -227,19 +247,53 @@ def _report_fields(report) -> dict:
 class _Job:
     input: str
     output: str
-    expected_sha256: str = ""  # resume: skip when the input still has this hash and the output exists
+    #: resume: the earlier row's record of the input and of the output it wrote; the job is skipped
+    #: only when the input still has this hash and the output still has this size and hash
+    expected_sha256: str = ""
+    expected_output_bytes: int | None = None
+    expected_output_sha256: str = ""
+
+    @property
+    def resumed(self) -> bool:
+        return bool(self.expected_sha256)
+
+
+def _stale(job: _Job, digest: str) -> str:
+    """Why the earlier output of a resumed job cannot be kept (empty: it can)."""
+    if digest != job.expected_sha256:
+        return "redone: the input changed since the earlier run"
+    if not job.expected_output_sha256 or job.expected_output_bytes is None:
+        return "redone: the earlier manifest recorded no size and hash of the output"
+    try:
+        size = os.path.getsize(job.output)
+    except OSError:
+        return "redone: the output was missing"
+    if size != job.expected_output_bytes:
+        return f"redone: the output had {size} bytes, the earlier run wrote {job.expected_output_bytes}"
+    if file_sha256(job.output, what="output") != job.expected_output_sha256:
+        return "redone: the output's content changed since the earlier run"
+    return ""
 
 
 def run_job(job: _Job, work) -> dict:
-    """Run one input on a worker: hash, (skip,) read, smooth, write.  Never raises for a bad input."""
+    """Run one input on a worker: hash, (skip,) read, smooth, write.  Never raises for a bad input.
+
+    A resumed job is skipped only when its input and its output are still
+    what the earlier run recorded (the whole input's SHA-256, the output's
+    size and SHA-256); otherwise it is smoothed again and its row says why.
+    """
     t0 = time.perf_counter()
     digest = ""
     try:
         digest = file_sha256(job.input, what="input")
-        if job.expected_sha256 and digest == job.expected_sha256 and os.path.exists(job.output):
+        why = _stale(job, digest) if job.resumed else ""
+        if job.resumed and not why:
             return {"status": "skipped", "input_sha256": digest}
         fields = work.smooth_file(Path(job.input), Path(job.output))
-        return {"status": "done", "input_sha256": digest, "seconds": time.perf_counter() - t0, **fields}
+        written = {"output_bytes": os.path.getsize(job.output),
+                   "output_sha256": file_sha256(job.output, what="output")}
+        return {"status": "done", "input_sha256": digest, "seconds": time.perf_counter() - t0, "message": why,
+                **fields, **written}
     except HKSmoothError as exc:
         message = str(exc)
     except MemoryError:
@@ -280,11 +334,16 @@ class CohortSummary:
         The manifest written in the output directory.
     elapsed : float
         Wall-clock seconds of the batch.
+    earlier : tuple of CohortRecord
+        Rows of an earlier batch (``resume``) for inputs not given now: the
+        manifest keeps them after :attr:`records`, so that it lists
+        ``len(records) + len(earlier)`` rows.
     """
 
     records: tuple
     manifest: Path
     elapsed: float = 0.0
+    earlier: tuple = ()
 
     def __len__(self):
         return len(self.records)
@@ -309,10 +368,23 @@ class CohortSummary:
         """Whether every input has its output (done now or skipped as already done)."""
         return all(r.ok for r in self.records)
 
+    @property
+    def redone(self) -> list:
+        """The records of resumed inputs smoothed again (their input or output changed; ``message`` says which)."""
+        return [r for r in self.records if r.status == "done" and r.message.startswith("redone:")]
+
     def describe(self) -> str:
-        """One line: counts by status and where the manifest is."""
-        parts = [f"{self.count(s)} {s}" for s in ("done", "skipped", "failed", "pending") if self.count(s)]
-        return f"{len(self)} inputs: {', '.join(parts) or 'none'} in {self.elapsed:.1f} s (manifest {self.manifest})"
+        """One line: counts by status (they add up to the rows of the manifest) and where the manifest is."""
+        parts = []
+        for s in ("done", "skipped", "failed", "pending"):
+            if self.count(s):
+                redone = len(self.redone) if s == "done" else 0
+                parts.append(f"{self.count(s)} {s}" + (f" ({redone} redone: input or output changed)" if redone
+                                                         else ""))
+        text = f"{len(self)} inputs: {', '.join(parts) or 'none'} in {self.elapsed:.1f} s"
+        if self.earlier:
+            text += f"; {len(self.earlier)} more rows of an earlier batch for inputs not given now"
+        return text + f" (manifest {self.manifest})"
 
     def to_frame(self):
         """The records as a ``pandas.DataFrame`` (pandas is not a dependency of hksmooth)."""
@@ -347,6 +419,33 @@ def _mask_key(mask, threshold):
     return key, obj
 
 
+def _earlier_rows(manifest_path: Path, out_dir: Path, *, resume: bool, force: bool) -> dict:
+    """The rows of an earlier batch's manifest by input (``resume``), or ``{}``.
+
+    Without ``resume`` or ``force`` an earlier manifest is refused, unless
+    it records nothing done (every row ``pending``: a batch that died before
+    finishing any subject), which blocks nothing.
+    """
+    if not manifest_path.exists():
+        return {}
+    if resume:
+        return {os.path.abspath(r.input): r for r in read_manifest(manifest_path)}
+    if force:
+        return {}
+    try:
+        rows = read_manifest(manifest_path)
+    except InputFileError:
+        rows = None
+    if rows is not None and all(r.status == "pending" for r in rows):
+        logger.info("cohort: %s records no finished subject (an earlier batch that did nothing); replacing it",
+                    manifest_path)
+        return {}
+    raise OutputFileError(
+        f"output directory {out_dir}: holds the manifest of an earlier batch; use --resume (resume=True) "
+        "to continue it, --force to start again, or another directory"
+    )
+
+
 def _per_input_masks(mask, n):
     if isinstance(mask, (list, tuple)):
         if len(mask) != n:
@@ -372,6 +471,7 @@ def smooth_cohort(
     lumped=None,
     connectivity: int = 6,
     dtype=np.float64,
+    output_dtype=None,
     domain: str = "voxel",
     edge_length=None,
     basis_cache: bool = False,
@@ -384,6 +484,7 @@ def smooth_cohort(
     progress=None,
     fwhm_convention: str = "effective",
     allow_truncation: bool = False,
+    protect=(),
 ) -> CohortSummary:
     """Heat-kernel smoothing of many subjects on Dask, with a manifest and restarts.
 
@@ -416,9 +517,11 @@ def smooth_cohort(
     laplacian : {'robust', 'cotan'}
         Surface operators (default ``'robust'``, the monotone intrinsic-Delaunay
         pair; see :meth:`hksmooth.Domain.from_mesh`).
-    bc, method, n_eigs, tol, lumped, connectivity, dtype, domain, edge_length, basis_cache, cache_dir, allow_truncation
+    bc, method, n_eigs, tol, lumped, connectivity, dtype, output_dtype, domain, edge_length, basis_cache, cache_dir,
+    allow_truncation
         As in :func:`hksmooth.smooth_image` (``dtype`` is the exact method's
-        arithmetic; ``domain='tet'`` meshes each mask once).
+        arithmetic, ``output_dtype`` the type of the output images, by
+        default the input's precision; ``domain='tet'`` meshes each mask once).
     client : distributed.Client, optional
         Run on this client's cluster (left open).
     scheduler : str, optional
@@ -432,9 +535,14 @@ def smooth_cohort(
         Skip the inputs whose output exists with a ``done``/``skipped`` row of
         the manifest in ``out_dir`` for the same options and input content.
     force : bool
-        Overwrite existing outputs and start a new manifest.
+        Overwrite existing outputs and start a new manifest.  An output (or
+        the manifest) that is an input, a mask, the surface or a file in
+        ``protect`` is refused even so.
     progress : callable, optional
         ``progress(CohortProgress)`` called as inputs finish.
+    protect : iterable of (role, path)
+        Other files that no output may replace (``('input list',
+        'subjects.txt')``, ``('report', 'batch.html')``).
 
     Returns
     -------
@@ -452,6 +560,7 @@ def smooth_cohort(
         manifest (unfinished rows ``pending``).
     """
     t_start = time.perf_counter()
+    check_not_starting_a_worker()
     # ---- options (cheap checks first)
     sigma = resolve_sigma(sigma, fwhm)  # the continuum law: surfaces, and the rows before a run
     tag = f"fwhm{fwhm:g}" if fwhm is not None else f"sigma{sigma:g}"
@@ -467,6 +576,8 @@ def smooth_cohort(
         raise InputDataError("n_eigs applies to the spectral method only (the exact method uses no modes)")
     if surface is not None and mask is not None:
         raise InputDataError("give mask (NIfTI inputs) or surface (per-vertex data inputs), not both")
+    if surface is not None and output_dtype is not None:
+        raise InputDataError("output_dtype is the type of NIfTI outputs; surface data have their own formats")
     if laplacian not in ("cotan", "robust"):
         raise InputDataError(f"laplacian must be 'cotan' or 'robust', got {laplacian!r}")
     paths = expand_inputs(inputs)
@@ -475,17 +586,17 @@ def smooth_cohort(
         raise OutputFileError(f"output directory {out_dir}: is a file; give a directory")
     outputs = _output_paths(paths, out_dir, tag, surface is not None)
     manifest_path = out_dir / MANIFEST_NAME
+    protected = ProtectedFiles(("input", p) for p in paths)
+    for m in (mask if isinstance(mask, (list, tuple)) else [mask]):
+        if isinstance(m, (str, os.PathLike)):
+            protected.add("mask", m)
+    protected.add("surface", surface)
+    for role, path in protect:
+        protected.add(role, path)
+    _refuse_protected(paths, outputs, manifest_path, protected)
 
     # ---- what an earlier run left
-    earlier = {}
-    if manifest_path.exists():
-        if resume:
-            earlier = {os.path.abspath(r.input): r for r in read_manifest(manifest_path)}
-        elif not force:
-            raise OutputFileError(
-                f"output directory {out_dir}: holds the manifest of an earlier batch; use --resume (resume=True) "
-                "to continue it, --force to start again, or another directory"
-            )
+    earlier = _earlier_rows(manifest_path, out_dir, resume=resume, force=force)
     common = {"sigma": sigma, "bc": bc, "method": method, "tol": tol, "n_eigs": n_eigs,
               "mass": {None: "default", True: "lumped", False: "consistent"}[lumped]}
 
@@ -507,11 +618,13 @@ def smooth_cohort(
     else:
         image_options = dict(bc=bc, method=method, n_eigs=n_eigs, tol=tol, lumped=lumped,
                              connectivity=connectivity, dtype=dtype, domain=domain, edge_length=edge_length,
-                             allow_truncation=allow_truncation)
+                             allow_truncation=allow_truncation, output_dtype=output_dtype)
         volume_opts = dict(common, connectivity=connectivity, precision=dtype.name, domain=domain,
                            edge_length=edge_length, mask_threshold=mask_threshold)
         if fwhm is not None:
             volume_opts["fwhm_convention"] = fwhm_convention
+        if output_dtype is not None:  # an option that changes the output (absent: as before, for resume)
+            volume_opts["output_dtype"] = output_dtype
         masks = _per_input_masks(mask, len(paths))
         failed_groups, keys_of = {}, {}  # keys_of: a mask object or path -> its key, so each is read once
         for m in masks:
@@ -553,9 +666,11 @@ def smooth_cohort(
             continue
         old = earlier.get(os.path.abspath(src))
         if old is not None and old.ok and old.options == base.options and os.path.abspath(old.output) == \
-                os.path.abspath(out) and out.exists() and old.input_sha256:
+                os.path.abspath(out) and old.input_sha256:
+            # checked on the worker: skipped only if the input and the output are still as recorded
             records.append(old.updated(input=str(src), output=str(out)))
-            jobs[i] = _Job(str(src), str(out), expected_sha256=old.input_sha256)
+            jobs[i] = _Job(str(src), str(out), expected_sha256=old.input_sha256,
+                           expected_output_bytes=old.output_bytes, expected_output_sha256=old.output_sha256)
             continue
         if out.exists() and not force and not (old is not None and os.path.abspath(old.output) == os.path.abspath(out)):
             in_the_way.append(out)
@@ -573,23 +688,28 @@ def smooth_cohort(
     check_output_path(manifest_path, force=True)
     this = {os.path.abspath(p) for p in paths}
     kept = [r for k, r in earlier.items() if k not in this]  # rows of an earlier batch's other inputs
+    if kept:
+        logger.warning(
+            "cohort: the manifest keeps %d row(s) of an earlier batch for inputs not given now (first: %s)",
+            len(kept), kept[0].input,
+        )
 
     def save():
         write_manifest(manifest_path, records + kept)
 
-    save()
-    n_skip = sum(1 for j in jobs.values() if j.expected_sha256)
+    n_skip = sum(1 for j in jobs.values() if j.resumed)
     logger.info(
         "cohort: %d inputs in %d group(s), %d to smooth, %d to check for resume, %d failed before starting; "
         "sigma %g, outputs in %s",
         len(paths), len(works), len(jobs) - n_skip, n_skip, sum(r.status == "failed" for r in records),
         sigma, out_dir,
     )
-    if jobs:
+    if jobs:  # the manifest is first written once the cluster is up: a batch that never started leaves none
         _run(jobs, groups, works, records, save, progress, client, scheduler, n_workers, t_start)
     save()
     _remove_stale_temporaries(outputs)
-    summary = CohortSummary(records=tuple(records), manifest=manifest_path, elapsed=time.perf_counter() - t_start)
+    summary = CohortSummary(records=tuple(records), manifest=manifest_path, elapsed=time.perf_counter() - t_start,
+                            earlier=tuple(kept))
     logger.info("cohort: %s", summary.describe())
     return summary
 
@@ -601,6 +721,7 @@ def _run(jobs, groups, works, records, save, progress, client, scheduler, n_work
     counts["failed"] = sum(r.status == "failed" for r in records)
     total = len(records)
     with cohort_client(client, scheduler=scheduler, n_workers=n_workers) as c:
+        save()  # before the first task: an interrupted batch leaves the rows of what it did
         t_run = time.perf_counter()
         shared = {}
         for key in sorted({groups[i] for i in jobs}):
@@ -668,7 +789,9 @@ def _merge(record: CohortRecord, res: dict) -> CohortRecord:
     if status == "skipped":  # the earlier run's row, still valid
         return record.updated(status="skipped", message="", input_sha256=res["input_sha256"])
     changes = {k: res[k] for k in ("sigma", "bc", "mass", "method", "error_bound", "seconds") if k in res}
+    # a failed row names no output: whatever an earlier run wrote there is not this row's
     return record.updated(status=status, message=res.get("message", ""), input_sha256=res.get("input_sha256", ""),
+                          output_bytes=res.get("output_bytes"), output_sha256=res.get("output_sha256", ""),
                           **changes)
 
 

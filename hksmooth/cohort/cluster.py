@@ -16,7 +16,8 @@ import re
 from .._cpu import usable_cpus
 from ..errors import InputDataError
 
-__all__ = ["cohort_client", "default_n_workers", "dashboard_address", "import_distributed", "DASK_INSTALL_HINT"]
+__all__ = ["cohort_client", "default_n_workers", "dashboard_address", "import_distributed", "DASK_INSTALL_HINT",
+           "check_not_starting_a_worker", "MAIN_GUARD_HINT"]
 
 logger = logging.getLogger(__name__)
 
@@ -24,6 +25,13 @@ DASK_INSTALL_HINT = "the cohort tools need Dask: pip install dask distributed"
 
 #: seconds to wait for a scheduler to answer and for its first worker
 CONNECT_TIMEOUT = 30.0
+
+#: why a script that starts a local cluster needs the main guard (said when a cluster fails to start)
+MAIN_GUARD_HINT = (
+    'in a script, put the call that starts the batch under `if __name__ == "__main__":` -- each worker of a '
+    "local Dask cluster is a new Python process that imports the main script again, and without the guard "
+    "that import runs the batch (and starts a cluster) again instead of starting the worker"
+)
 
 _ADDRESS = re.compile(r"^([a-z][a-z0-9+.-]*://)?[^\s/:]+(:\d+)?$|^[a-z][a-z0-9+.-]*://\[[0-9a-fA-F:]+\](:\d+)?$")
 
@@ -35,6 +43,21 @@ def import_distributed():
     except ImportError as exc:  # pragma: no cover - a declared dependency
         raise ImportError(DASK_INSTALL_HINT) from exc
     return distributed
+
+
+def check_not_starting_a_worker(what: str = "smooth_cohort") -> None:
+    """Refuse to start cohort work while this process is a new worker importing the main script.
+
+    A script without the ``if __name__ == "__main__":`` guard is imported
+    again by every process that :mod:`multiprocessing` starts for a local
+    cluster (Dask's nannies spawn their workers); the call at its top level
+    would then run in each of them.
+    """
+    import multiprocessing
+
+    if getattr(multiprocessing.current_process(), "_inheriting", False):  # multiprocessing's own test
+        raise InputDataError(f"{what} was called while a new Dask worker process imported the main script; "
+                             + MAIN_GUARD_HINT)
 
 
 def default_n_workers() -> int:
@@ -116,10 +139,15 @@ def cohort_client(client=None, *, scheduler=None, n_workers=None):
         # the statistical profiler samples every worker thread each 10 ms: CPU that a
         # batch of short tasks on a busy machine does not spare (the dashboard keeps its
         # other pages)
-        with dask.config.set({"distributed.worker.profile.enabled": False}):
-            cluster = distributed.LocalCluster(
-                n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=":0",
-            )
+        try:
+            with dask.config.set({"distributed.worker.profile.enabled": False}):
+                cluster = distributed.LocalCluster(
+                    n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=":0",
+                )
+        except (RuntimeError, OSError, TimeoutError) as exc:  # e.g. "Nanny failed to start"
+            raise InputDataError(
+                f"the local Dask cluster did not start ({type(exc).__name__}: {exc}); {MAIN_GUARD_HINT}"
+            ) from exc
         own = distributed.Client(cluster)
         # Ctrl-C on a terminal signals the whole process group: the workers leave it
         # to this process, which cancels the tasks and stops them in order

@@ -13,7 +13,9 @@ import errno
 import hashlib
 import logging
 import os
+import signal
 import tempfile
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,7 +29,9 @@ __all__ = [
     "atomic_write",
     "write_all_or_none",
     "record_outputs",
+    "signals_held",
     "file_sha256",
+    "ProtectedFiles",
     "temporary_files",
     "has_suffix",
     "meta_strings",
@@ -73,7 +77,51 @@ def check_input_path(path, what: str, *, expected: str = "a file") -> Path:
     return p
 
 
-def check_output_path(path, *, force: bool = False, inputs=()) -> Path:
+def _identities(path) -> set:
+    """Keys that two names of one file share: the resolved path, and (device, inode) when it exists."""
+    p = Path(path)
+    keys = {("path", os.path.realpath(p))}
+    try:
+        st = os.stat(p)
+    except OSError:
+        return keys
+    keys.add(("inode", st.st_dev, st.st_ino))
+    return keys
+
+
+class ProtectedFiles:
+    """Files that no output may replace, whatever ``force`` says: the inputs of a run.
+
+    A name is the same file as a protected one when it resolves to the same
+    path (symbolic links, ``..``) or names the same inode (hard links).
+
+    Examples
+    --------
+    >>> keep = ProtectedFiles([("input", "in/x.nii.gz"), ("mask", "m.nii.gz")])   # doctest: +SKIP
+    >>> keep.role_of("in/./x.nii.gz")                                            # doctest: +SKIP
+    ('input', 'in/x.nii.gz')
+    """
+
+    def __init__(self, files=()):
+        self._by_key = {}
+        for role, path in files:
+            self.add(role, path)
+
+    def add(self, role: str, path) -> None:
+        if path is None:
+            return
+        for key in _identities(path):
+            self._by_key.setdefault(key, (str(role), str(path)))
+
+    def role_of(self, path):
+        """``(role, protected path)`` when ``path`` is a protected file, else ``None``."""
+        for key in _identities(path):
+            if key in self._by_key:
+                return self._by_key[key]
+        return None
+
+
+def check_output_path(path, *, force: bool = False, inputs=(), flag: str = "-o") -> Path:
     """Validate an output path before any work is done.
 
     Refuses an output equal to one of ``inputs``, an existing file without
@@ -82,21 +130,19 @@ def check_output_path(path, *, force: bool = False, inputs=()) -> Path:
     and removing a temporary file).  This is an early check only: the final
     move into place (:func:`atomic_write`) refuses an existing file again,
     atomically, so that of two runs racing for one name exactly one wins.
+
+    ``flag`` is the option that names this output in messages (``'-o'``,
+    ``'--report'``, ``'--json'``).
     """
     out = Path(path)
     try:
-        for src in inputs:
-            src = Path(src)
-            same = out.resolve() == src.resolve()
-            if not same and out.exists() and src.exists():
-                same = os.path.samefile(out, src)
-            if same:
-                raise OutputFileError(f"output {out}: is the input file; choose another output name with -o")
+        if ProtectedFiles(("input", src) for src in inputs).role_of(out) is not None:
+            raise OutputFileError(f"output {out}: is the input file; choose another output name with {flag}")
         if out.is_dir():
             raise OutputFileError(f"output {out}: is a directory; give a file name")
         if out.exists() and not force:
             raise OutputFileError(
-                f"output {out}: already exists; use --force to overwrite it or -o to choose another name"
+                f"output {out}: already exists; use --force to overwrite it or {flag} to choose another name"
             )
         parent = out.parent if str(out.parent) else Path(".")
         if not parent.exists():
@@ -108,7 +154,8 @@ def check_output_path(path, *, force: bool = False, inputs=()) -> Path:
     try:
         fd, probe = tempfile.mkstemp(prefix=".hksmooth-probe-", dir=parent)
     except OSError as exc:
-        raise OutputFileError(f"output {out}: directory {parent} is not writable ({exc.strerror}); choose another -o") from None
+        raise OutputFileError(
+            f"output {out}: directory {parent} is not writable ({exc.strerror}); choose another {flag}") from None
     os.close(fd)
     os.unlink(probe)
     return out
@@ -153,16 +200,59 @@ def _already_exists(out: Path) -> OutputFileError:
     return OutputFileError(f"output {out}: already exists; use --force to overwrite it or -o to choose another name")
 
 
+#: the signals that stop a run (Ctrl-C, a batch system's time limit); held over the steps of a write
+_STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM") if hasattr(signal, name))
+
+
+@contextlib.contextmanager
+def signals_held():
+    """SIGINT and SIGTERM wait until the block has ended, then act as they would have.
+
+    The steps of a write that must not be cut in two (creating a temporary
+    file and remembering its name, moving outputs into place, removing
+    temporary files after a failure) run inside: a Ctrl-C there is delivered
+    right after the step, when it can be cleaned up after.  Python runs
+    signal handlers in the main thread only, so elsewhere this does nothing.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught = []
+
+    def hold(signum, frame):
+        caught.append(signum)
+
+    previous = []
+    try:
+        for sig in _STOP_SIGNALS:
+            handler = signal.getsignal(sig)
+            if handler is None or handler == signal.SIG_IGN:  # installed outside Python, or ignored: leave it
+                continue
+            previous.append((sig, signal.signal(sig, hold)))
+        yield
+    finally:
+        for sig, handler in reversed(previous):
+            signal.signal(sig, handler)
+        if caught:  # delivered now, to the handler that was there (KeyboardInterrupt, the CLI's SIGTERM ...)
+            signal.raise_signal(caught[0])
+
+
 def _write_temporary(out: Path, write, suffix: str) -> str:
-    """``write(tmp)`` into a new hidden file beside ``out``; the file is removed if ``write`` fails."""
+    """``write(tmp)`` into a new hidden file beside ``out``; the file is removed if ``write`` fails.
+
+    A signal (Ctrl-C) at any point, even right after the file was created,
+    removes the file.
+    """
     parent = out.parent if str(out.parent) else Path(".")
     prefix = _temporary_prefix(out)
+    tmp = None
     try:
-        fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=f".tmp{suffix}", dir=parent)
-    except OSError as exc:
-        raise OutputFileError(f"output {out}: cannot create a file in {parent} ({exc.strerror})") from None
-    os.close(fd)
-    try:
+        with signals_held():  # the file and its name come into being together
+            try:
+                fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=f".tmp{suffix}", dir=parent)
+            except OSError as exc:
+                raise OutputFileError(f"output {out}: cannot create a file in {parent} ({exc.strerror})") from None
+            os.close(fd)
         write(tmp)
         # mkstemp creates the file owner-only (0600); give the output the
         # permissions of an ordinary new file (0666 less the umask)
@@ -170,7 +260,9 @@ def _write_temporary(out: Path, write, suffix: str) -> str:
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
     except BaseException:
-        _remove(tmp)
+        if tmp is not None:
+            with signals_held():  # a second Ctrl-C waits until the file is gone
+                _remove(tmp)
         raise
     return tmp
 
@@ -263,8 +355,9 @@ def atomic_write(path, write, *, suffix: str = "", force: bool = False) -> Path:
     if pending is not None:
         pending.append(_Pending(tmp, out, bool(force)))
         return out
-    _move_into_place(tmp, out, bool(force))
-    _committed(out)
+    with signals_held():  # moved and recorded, or neither
+        _move_into_place(tmp, out, bool(force))
+        _committed(out)
     return out
 
 
@@ -294,12 +387,14 @@ def write_all_or_none():
     try:
         yield
     except BaseException:
-        for item in pending:
-            _remove(item.tmp)
+        with signals_held():  # a second Ctrl-C waits until every temporary file is gone
+            for item in pending:
+                _remove(item.tmp)
         raise
     finally:
         _PENDING.reset(token)
-    _commit_all(pending)
+    with signals_held():  # all moved into place, or all taken back: never some
+        _commit_all(pending)
 
 
 def _commit_all(pending) -> None:

@@ -260,7 +260,7 @@ def check_report_path(path, *, force: bool = False, inputs=()) -> Path:
     out = Path(path)
     if not has_suffix(out, REPORT_SUFFIXES):
         raise OutputFileError(f"report {out}: name must end in .html (a self-contained HTML page)")
-    return check_output_path(out, force=force, inputs=inputs)
+    return check_output_path(out, force=force, inputs=inputs, flag="--report")
 
 
 @dataclass(frozen=True)

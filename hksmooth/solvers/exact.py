@@ -149,7 +149,9 @@ class ExactHeatSmoother:
     dtype : {numpy.float64, numpy.float32}
         Arithmetic of the recurrence and type of the results.  float32 halves
         memory traffic; its rounding bound (about ``2e-5`` relative at
-        ``sigma lambda_max ~ 40``) is part of every error estimate.
+        ``sigma lambda_max ~ 40``) is part of every error estimate.  Values
+        that overflow float32 (near 3.4e38) are smoothed in float64 instead,
+        with a warning (``ExactInfo.dtype`` says which ran).
     operator : {'auto', 'stencil', 'csr'}
         ``'auto'``: the domain's choice (on voxel domains the matrix-free
         stencil for fewer than ``STENCIL_MAX_COLUMNS`` signals, CSR for
@@ -246,8 +248,44 @@ class ExactHeatSmoother:
         tol = check_tol(tol)
         if max_degree is not None:
             max_degree = check_positive_int(max_degree, "max_degree")
-        f = check_values(values, self.domain.n_points, self.dtype, min_columns=1)
-        return self._apply(f, sigmas, scalar, tol, max_degree, t0)
+        return self._apply_values(values, sigmas, scalar, tol, max_degree, t0)
+
+    def _apply_values(self, values, sigmas, scalar, tol, max_degree, t0):
+        """:meth:`apply` on validated options: in float32, redone in float64 where float32 overflows.
+
+        Values near the float32 limit (3.4e38) overflow in the recurrence
+        (or do not fit at all): the result would be NaN or Inf.  Then the
+        smoothing is done again in float64, with a warning; the result and
+        its :class:`ExactInfo` are then float64.
+        """
+        if self.dtype != np.float32:
+            f = check_values(values, self.domain.n_points, self.dtype, min_columns=1)
+            return self._apply(f, sigmas, scalar, tol, max_degree, t0)
+        f64 = check_values(values, self.domain.n_points, np.float64, min_columns=1)
+        with np.errstate(over="ignore"):
+            f = f64.astype(np.float32)
+        if np.isfinite(f).all():
+            with np.errstate(over="ignore", invalid="ignore"):
+                result, info = self._apply(f, sigmas, scalar, tol, max_degree, t0)
+            if np.isfinite(result).all():
+                return result, info
+            why = "overflowed in the Chebyshev recurrence"
+        else:
+            why = "do not fit in float32"
+        logger.warning(
+            "float32 arithmetic: values up to %.3g %s (float32 holds up to %.3g); smoothed in float64 instead",
+            float(np.max(np.abs(f64))), why, float(np.finfo(np.float32).max),
+        )
+        return self._in_float64()._apply(f64, sigmas, scalar, tol, max_degree, t0)
+
+    def _in_float64(self):
+        """A float64 twin of this smoother (same domain, bc, mass and operator), built on first use."""
+        twin = self.__dict__.get("_float64")
+        if twin is None:
+            twin = ExactHeatSmoother(self.domain, bc=self.bc, lumped=self.lumped, dtype=np.float64,
+                                     operator=self.operator)
+            self._float64 = twin
+        return twin
 
     def _apply(self, f, sigmas, scalar, tol, max_degree, t0):
         """:meth:`apply` on validated input."""
@@ -377,7 +415,7 @@ def heat_apply(domain, values, sigma, *, bc: str = "neumann", lumped=None, tol: 
         max_degree = check_positive_int(max_degree, "max_degree")
     dt = check_dtype(dtype)
     sigmas, scalar = check_sigmas(sigma)
-    f = check_values(values, domain.n_points, dt, min_columns=1)
+    check_values(values, domain.n_points, np.float64, min_columns=1)  # before any assembly
     smoother = ExactHeatSmoother(domain, bc=bc, lumped=lumped, dtype=dt, operator=operator)
-    result, info = smoother._apply(f, sigmas, scalar, tol, max_degree, t0)
+    result, info = smoother._apply_values(values, sigmas, scalar, tol, max_degree, t0)
     return result, replace(info, elapsed=time.perf_counter() - t0)
