@@ -33,6 +33,7 @@ from .main import (
     add_dtype_argument,
     add_fwhm_convention_argument,
     add_method_arguments,
+    fwhm_float,
     add_report_argument,
     check_report_argument,
     smoothing_options,
@@ -42,7 +43,6 @@ from .main import (
 )
 
 __all__ = ["build", "run"]
-
 
 
 def build(p):
@@ -69,7 +69,7 @@ def build(p):
     dom.add_argument("--surface", metavar="MESH", help="triangle surface; the inputs are per-vertex data files of it")
     bw = p.add_mutually_exclusive_group(required=True)
     bw.add_argument("--sigma", type=positive_float, help="bandwidth as diffusion time (units^2)")
-    bw.add_argument("--fwhm", type=positive_float, help="bandwidth as full width at half maximum (units; the "
+    bw.add_argument("--fwhm", type=fwhm_float, help="bandwidth as full width at half maximum (units; the "
                     "effective FWHM on voxel masks, see --fwhm-convention; the continuum law on a surface)")
     add_fwhm_convention_argument(p)
     p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output directory (created if missing)")
@@ -201,7 +201,7 @@ def run(args) -> int:
         return interrupted_exit_code(exc)
     print(f"hksmooth batch: {summary.describe()}")
     if report_out is not None:
-        _write_report(summary, report_out, args, surface=bool(args.surface))
+        _write_report(summary, report_out, args, surface=bool(args.surface), mask=mask)
         print(str(report_out))
     failed = summary.failed
     if failed:
@@ -216,7 +216,7 @@ def run(args) -> int:
     return EXIT_OK
 
 
-def _write_report(summary, path, args, *, surface: bool):
+def _write_report(summary, path, args, *, surface: bool, mask=None):
     """The batch's quality-control page: one row per input (failures first), thumbnails of volumes."""
     import nibabel as nib
 
@@ -238,7 +238,13 @@ def _write_report(summary, path, args, *, surface: bool):
         message = row.message or ("done by an earlier run (--resume)" if row.status == "skipped" else "")
         records.append(BatchRecord(subject=Path(row.input).name, status=status, figures=figures,
                                    thumbnail=thumbnail, message=message, link=row.output or None))
-    prov = make_provenance(command=args.command_line)
+    # every input with the SHA-256 the workers computed (the manifest's: not hashed again), then the shared files
+    inputs = [("input", row.input, row.input_sha256) for row in summary
+              if row.input_sha256 and Path(row.input).is_file()]
+    masks = sorted({str(m) for m in (mask if isinstance(mask, list) else [mask]) if m is not None})
+    inputs += [("mask", m) for m in masks]
+    inputs += [(role, p) for role, p in (("surface", args.surface), ("input list", args.input_list)) if p]
+    prov = make_provenance(command=args.command_line, inputs=inputs)
     batch_report(records, title="hksmooth batch", lead=summary.describe(), provenance=prov).write(
         path, force=args.force)
 

@@ -29,6 +29,7 @@ from .main import (
     UsageError,
     add_fwhm_convention_argument,
     add_method_arguments,
+    fwhm_float,
     lumped_from_args,
     positive_float,
     register_subcommand,
@@ -54,7 +55,7 @@ def build(p):
     p.add_argument("cifti", help="dense CIFTI-2 input: .dscalar.nii or .dtseries.nii")
     bw = p.add_mutually_exclusive_group(required=True)
     bw.add_argument("--sigma", type=positive_float, help="bandwidth as diffusion time (mm^2)")
-    bw.add_argument("--fwhm", type=positive_float, help="bandwidth as full width at half maximum (mm; on the "
+    bw.add_argument("--fwhm", type=fwhm_float, help="bandwidth as full width at half maximum (mm; on the "
                     "volume structures the effective FWHM, see --fwhm-convention; on the surfaces the continuum law)")
     add_fwhm_convention_argument(p)
     p.add_argument("--left", metavar="MESH", help="surface of CORTEX_LEFT (e.g. L.midthickness.32k_fs_LR.surf.gii)")

@@ -16,11 +16,19 @@ import numpy as np
 
 from hksmooth.analysis.components import find_components
 from hksmooth.domains import Domain
-from hksmooth.errors import DomainError, InputDataError
-from hksmooth.image import image_like
+from hksmooth.errors import DomainError, HKSmoothError, InputDataError, MaskError
+from hksmooth.image import image_like, threshold_mask
 from hksmooth.io import check_output_path, load_nifti, nifti_suffix, save_nifti
 
-from .main import EXIT_OK, UsageError, add_report_argument, check_report_argument, positive_float, register_subcommand
+from .main import (
+    EXIT_OK,
+    UsageError,
+    add_report_argument,
+    check_report_argument,
+    mask_message,
+    positive_float,
+    register_subcommand,
+)
 
 __all__ = ["build", "run"]
 
@@ -39,6 +47,10 @@ def build(p):
         choices=(4, 6, 8, 18, 26),
         default=6,
         help="voxel neighbours (3D: 6/18/26, 2D: 4/8; default 6)",
+    )
+    p.add_argument(
+        "--mask-threshold", type=float, metavar="T",
+        help="use MASK > T as the mask (for a probability or label map; without it the mask must be 0/1)",
     )
     p.add_argument("-o", "--output", help="write the labels (int32 NIfTI, 1..K inside, 0 outside)")
     p.add_argument(
@@ -71,12 +83,19 @@ def run(args) -> int:
         data = data[..., 0]
     if data.ndim not in (2, 3):
         raise InputDataError(f"mask {path}: must be 2D or 3D, got shape {data.shape}")
+    if args.mask_threshold is not None:  # NaN is outside, as for smooth_image's mask_threshold
+        try:
+            data = threshold_mask(data, args.mask_threshold)
+        except MaskError as exc:
+            raise HKSmoothError(mask_message(path, exc, {"mask_threshold": "--mask-threshold T"})) from None
     if data.dtype.kind == "f" and not np.all(np.isfinite(data)):
-        raise InputDataError(f"mask {path}: contains NaN or Inf; a mask holds 0 and 1 only")
+        raise InputDataError(f"mask {path}: contains NaN or Inf; a mask holds 0 and 1 only (or give "
+                             "--mask-threshold T: NaN is then outside)")
     try:
         domain = Domain.from_mask(data, affine=img.affine, connectivity=args.connectivity)
     except DomainError as exc:
-        raise InputDataError(f"mask {path}: {exc}") from None
+        hint = " (--mask-threshold T keeps the voxels above T)" if "not binary" in str(exc) else ""
+        raise InputDataError(f"mask {path}: {exc}{hint}") from None
     result = find_components(domain, sigma=args.sigma, seed=args.seed)
     qc = None
     if report_out is not None:

@@ -170,15 +170,21 @@ def run(args) -> int:
         check_output_path(out, force=args.force, inputs=inputs)
     result = _surface_estimate(args, path) if surface else _image_estimate(args, path)
     result["hksmooth_version"] = hksmooth.__version__
-    if not all(math.isfinite(f) for f in result["fwhm"]):
-        logger.warning("hksmooth fwhm: some FWHM is not finite (no correlation between neighbours along that axis)")
+    bad = [axis for axis, f in zip(result.get("axes", ["surface"]), result["fwhm"]) if not math.isfinite(f)]
+    if bad or not math.isfinite(result["resels"]):
+        # an infinite FWHM (neighbours perfectly correlated) or NaN is no estimate: refused, as for images
+        where = f"along axis {', '.join(bad)}" if result["kind"] == "image" else "on the surface"
+        raise HKSmoothError(
+            f"{'data ' + str(args.data) if surface else 'image ' + str(path)}: the FWHM {where} is not finite (the "
+            "neighbouring residuals are perfectly correlated or zero): the smoothness cannot be estimated"
+        )
     logger.info("smoothness of %s from %d neighbour pairs", path, result["n_pairs"])
     if out is None:
         print(_text(result))
         return EXIT_OK
 
     def write(tmp):
-        Path(tmp).write_text(json.dumps(result, indent=2, allow_nan=True) + "\n")
+        Path(tmp).write_text(json.dumps(result, indent=2, allow_nan=False) + "\n")  # JSON has no NaN
 
     atomic_write(out, write, suffix=".json", force=args.force)
     print(str(out))

@@ -33,11 +33,14 @@ from hksmooth.io import (
     check_output_path,
     load_nifti,
     nifti_output_name,
+    nifti_sidecar,
     nifti_suffix,
     record_outputs,
     save_nifti,
+    save_sidecar,
     write_all_or_none,
 )
+from hksmooth.provenance import make_provenance, output_record
 
 __all__ = [
     "main",
@@ -55,6 +58,7 @@ __all__ = [
     "lumped_from_args",
     "smoothing_options",
     "add_fwhm_convention_argument",
+    "fwhm_float",
 ]
 
 #: name -> (build_parser(subparser), run(args) -> int)
@@ -117,6 +121,20 @@ def positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
     if not math.isfinite(value) or value <= 0:
         raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text}")
+    return value
+
+
+def fwhm_float(text: str) -> float:
+    """An FWHM on the command line: positive, finite, and in :data:`hksmooth.heat.FWHM_RANGE`."""
+    from hksmooth.heat import FWHM_RANGE
+
+    value = positive_float(text)
+    lo, hi = FWHM_RANGE
+    if not lo <= value <= hi:
+        raise argparse.ArgumentTypeError(
+            f"must lie between {lo:g} and {hi:g} (the FWHM's square, the diffusion time, must be a finite "
+            f"positive number), got {text}"
+        )
     return value
 
 
@@ -296,13 +314,13 @@ def _smooth_parser() -> argparse.ArgumentParser:
         "4D image with --stack), from one domain and one solve",
     )
     bw.add_argument(
-        "--fwhm", type=positive_float, nargs="+", metavar="F",
+        "--fwhm", type=fwhm_float, nargs="+", metavar="F",
         help="bandwidth as full width at half maximum (units), the effective FWHM (see --fwhm-convention); "
         "several values as for --sigma",
     )
     bw.add_argument(
         "--fwhm-xyz",
-        type=positive_float,
+        type=fwhm_float,
         nargs="+",
         metavar="F",
         help="anisotropic bandwidth: one FWHM per image axis i j k (units; 2 values for a 2D image), a "
@@ -310,7 +328,7 @@ def _smooth_parser() -> argparse.ArgumentParser:
     )
     bw.add_argument(
         "--to-fwhm",
-        type=positive_float,
+        type=fwhm_float,
         metavar="F",
         help="smooth until the data's estimated smoothness (geometric-mean FWHM, as hksmooth fwhm reports "
         "it) is F, by exact steps (like AFNI 3dBlurToFWHM; -v shows the steps)",
@@ -336,7 +354,7 @@ def _smooth_parser() -> argparse.ArgumentParser:
         "--stack",
         action="store_true",
         help="with several bandwidths: write one 4D image whose 4th axis is the bandwidth (3D input only), "
-        "in the order given, with a JSON sidecar (same name, .json) listing sigma and fwhm per volume",
+        "in the order given; its JSON sidecar (same name, .json) lists sigma and fwhm per volume",
     )
     p.add_argument(
         "--mask-threshold",
@@ -477,19 +495,19 @@ def _bandwidth_outputs(args, image, name, values, sigmas, fwhms) -> list:
     pattern = bool(args.output) and ("{sigma}" in args.output or "{fwhm}" in args.output)
     if args.stack or (len(values) == 1 and not pattern):
         tag = name + "_".join(f"{v:g}" for v in values)
-        return [Path(args.output) if args.output else nifti_output_name(image, tag)]
+        return [Path(args.output) if args.output else nifti_output_name(image, tag, domain=args.domain)]
     if pattern:
         outs = [Path(args.output.replace("{sigma}", f"{s:g}").replace("{fwhm}", f"{f:g}"))
                 for s, f in zip(sigmas, fwhms)]
     elif args.output and Path(args.output).is_dir():
-        outs = [Path(args.output) / nifti_output_name(image, f"{name}{v:g}") for v in values]
+        outs = [Path(args.output) / nifti_output_name(image, f"{name}{v:g}", domain=args.domain) for v in values]
     elif args.output:
         raise UsageError(
             f"hksmooth: -o {args.output}: with {len(values)} bandwidths -o must contain {{sigma}} or {{fwhm}} "
             "(e.g. -o 'out_fwhm{fwhm}.nii.gz'), or name an existing directory; or write one 4D image with --stack"
         )
     else:
-        outs = [nifti_output_name(image, f"{name}{v:g}") for v in values]
+        outs = [nifti_output_name(image, f"{name}{v:g}", domain=args.domain) for v in values]
     resolved = [o.resolve() for o in outs]
     if len(set(resolved)) < len(outs):
         raise UsageError(f"hksmooth: two bandwidths give the same output name ({outs[0]}); give values that differ "
@@ -497,14 +515,8 @@ def _bandwidth_outputs(args, image, name, values, sigmas, fwhms) -> list:
     return outs
 
 
-def _stack_sidecar(out: Path) -> Path:
-    """``OUT.json`` beside a ``--stack`` output ``OUT.nii[.gz]``."""
-    suffix = nifti_suffix(out)
-    return out.with_name(out.name[: len(out.name) - len(suffix)] + ".json")
-
-
 def _stacked(img, results, sigmas, fwhms):
-    """One 4D image whose 4th axis is the bandwidth, and its sidecar's content."""
+    """One 4D image whose 4th axis is the bandwidth, and what its sidecar adds to the first bandwidth's record."""
     from hksmooth.image import image_like
 
     spatial = img.shape[:3] if len(img.shape) >= 3 else tuple(img.shape) + (1,)
@@ -512,31 +524,17 @@ def _stacked(img, results, sigmas, fwhms):
     data = np.stack([np.asarray(r.dataobj, dtype=dtype).reshape(spatial) for r in results], axis=3)
     rep = results[0].hksmooth_report
     sigmas = [r.hksmooth_report.sigma for r in results]  # as smoothed (a FWHM calibrated to the grid)
-    listed = ",".join(f"{s:.4g}" for s in sigmas)
-    text = f"hksmooth {hksmooth.__version__} stack sigma={listed} bc={rep.bc}"
-    if rep.n_labels is not None:
-        text += f" labels={rep.n_labels}"
-    if rep.n_nonfinite_excluded:
-        text += f" nan-excluded={rep.n_nonfinite_excluded}"
-    text += f" method={rep.method}"
+    text = rep.describe(bandwidth="stack sigma=" + ",".join(f"{s:.4g}" for s in sigmas))
     stacked = image_like(img, data, dtype=dtype, descrip=text)
-    sidecar = {
-        "hksmooth_version": hksmooth.__version__,
+    per_volume = {
         "axis": 3,
         "sigma": [float(s) for s in sigmas],
         "fwhm": [float(f) for f in fwhms],
         "units": "sigma: diffusion time in the affine's units squared (mm^2); fwhm: units (mm)",
         "bandwidths": [r.hksmooth_report.bandwidth.as_dict() for r in results],
-        "bc": rep.bc,
-        "method": rep.method,
-        "mass": rep.mass,
-        "operator": rep.operator,
-        "monotone": rep.monotone,
         "error_estimate": [float(r.hksmooth_report.error_estimate) for r in results],
-        "n_labels": rep.n_labels,
-        "n_nonfinite_excluded": int(rep.n_nonfinite_excluded),
     }
-    return stacked, sidecar
+    return stacked, per_volume
 
 
 def _run_smooth(args) -> int:
@@ -571,19 +569,17 @@ def _run_smooth(args) -> int:
     if name is None:
         tag = ("fwhm" + "x".join(f"{f:g}" for f in args.fwhm_xyz) if args.fwhm_xyz is not None
                else f"tofwhm{args.to_fwhm:g}")
-        outs = [Path(args.output) if args.output else nifti_output_name(image, tag)]
+        outs = [Path(args.output) if args.output else nifti_output_name(image, tag, domain=args.domain)]
     else:
         outs = _bandwidth_outputs(args, image, name, values, sigmas, fwhms)
     for out in outs:
         if not nifti_suffix(out):
             raise UsageError(f"hksmooth: output {out}: name must end in .nii or .nii.gz")
     inputs = [image] + ([Path(args.mask)] if args.mask else []) + ([Path(args.labels)] if args.labels else [])
-    for out in outs:
-        check_output_path(out, force=args.force, inputs=inputs)
-    sidecar_out = None
-    if args.stack:
-        sidecar_out = _stack_sidecar(outs[0])
-        check_output_path(sidecar_out, force=args.force, inputs=inputs)
+    # every NIfTI output has its JSON sidecar OUT.json (BIDS style) with the full provenance
+    sidecars = [nifti_sidecar(o) for o in outs]
+    for path in outs + sidecars:
+        check_output_path(path, force=args.force, inputs=inputs)
     out = outs[0]
     if args.domain != "tet":
         for flag, given in (("--edge-length", args.edge_length is not None), ("--save-mesh", bool(args.save_mesh)),
@@ -601,7 +597,7 @@ def _run_smooth(args) -> int:
         if mesh_out.resolve() == out.resolve():
             raise UsageError(f"hksmooth: --save-mesh {mesh_out} is the NIfTI output; choose another name")
         check_tet_mesh_path(mesh_out, force=args.force, inputs=inputs)
-    report_out = check_report_argument(args, inputs=inputs, outputs=[out, mesh_out])
+    report_out = check_report_argument(args, inputs=inputs, outputs=[*outs, *sidecars, mesh_out])
     tet_options = dict(basis_cache=args.cache_basis, cache_dir=args.cache_dir)
     for flag, value, keyword in (("--fwhm-xyz", args.fwhm_xyz, "fwhm_xyz"), ("--to-fwhm", args.to_fwhm, "to_fwhm")):
         if value is not None:
@@ -639,13 +635,14 @@ def _run_smooth(args) -> int:
         raise HKSmoothError(f"image {image}: {exc}") from None  # the data's, not an internal failure
     results = result if isinstance(result, list) else [result]
     report = results[0].hksmooth_report
+    run_prov = make_provenance(command=args.command_line,
+                               inputs=[("image", image), ("mask", args.mask), ("labels", args.labels)])
     qc = None
     if report_out is not None:
-        from hksmooth.qc import make_provenance, volume_report
+        from hksmooth.qc import volume_report
 
-        prov = make_provenance(command=args.command_line, inputs=[("image", image), ("mask", args.mask)])
-        qc = volume_report(result, img, provenance=prov)
-    with write_all_or_none():  # the NIfTI(s), the sidecar, the mesh and the report: all or none
+        qc = volume_report(result, img, provenance=run_prov)
+    with write_all_or_none():  # the NIfTI(s), their sidecars, the mesh and the report: all or none
         if mesh_out is not None:
             from hksmooth.io import save_tet_mesh
 
@@ -662,17 +659,13 @@ def _run_smooth(args) -> int:
                 force=args.force,
             )
         if args.stack:
-            import json
-
-            from hksmooth.io import atomic_write
-
-            stacked, sidecar = _stacked(img, results, sigmas, fwhms)
+            stacked, per_volume = _stacked(img, results, sigmas, fwhms)
             save_nifti(stacked, out, force=args.force)
-            text = json.dumps(sidecar, indent=2) + "\n"
-            atomic_write(sidecar_out, lambda tmp: Path(tmp).write_text(text), suffix=".json", force=args.force)
+            save_sidecar(out, output_record(report, run=run_prov, output=out, **per_volume), force=args.force)
         else:
             for res, path in zip(results, outs):
                 save_nifti(res, path, force=args.force)
+                save_sidecar(path, output_record(res.hksmooth_report, run=run_prov, output=path), force=args.force)
         if qc is not None:
             qc.write(report_out, force=args.force)
     logging.getLogger("hksmooth").info(
@@ -683,10 +676,10 @@ def _run_smooth(args) -> int:
         ", ".join(f"{s:g}" for s in (sigmas or [report.sigma])),
         report.bc,
     )
-    for path in outs:
+    for path in outs:  # the sidecar of each is OUT.json beside it (a --stack's is printed, as it always was)
         print(str(path))
-    if sidecar_out is not None:
-        print(str(sidecar_out))
+    if args.stack:
+        print(str(sidecars[0]))
     if report_out is not None:
         print(str(report_out))
     return EXIT_OK

@@ -43,6 +43,7 @@ from .main import (
     UsageError,
     add_fwhm_convention_argument,
     add_method_arguments,
+    fwhm_float,
     lumped_from_args,
     positive_float,
     positive_int,
@@ -97,7 +98,7 @@ def add_domain_arguments(p):
     dom.add_argument("--surface", metavar="MESH", help="triangle surface; subjects are per-vertex data files of it")
     bw = p.add_mutually_exclusive_group(required=True)
     bw.add_argument("--sigma", type=positive_float, help="bandwidth as diffusion time (units^2)")
-    bw.add_argument("--fwhm", type=positive_float, help="bandwidth as full width at half maximum (units; the "
+    bw.add_argument("--fwhm", type=fwhm_float, help="bandwidth as full width at half maximum (units; the "
                     "effective FWHM on a voxel mask, see --fwhm-convention; the continuum law on a surface)")
     add_fwhm_convention_argument(p)
     p.add_argument("-o", "--output", required=True, metavar="OUT_PREFIX", help="prefix of the output maps")

@@ -38,6 +38,7 @@ from hksmooth.io import (
     vertex_output_name,
 )
 from hksmooth.domains.meshcheck import MeshWarning, repair_mesh
+from hksmooth.provenance import smoothing_provenance
 
 from .main import (
     EXIT_OK,
@@ -45,6 +46,7 @@ from .main import (
     positive_float,
     add_basis_cache_arguments,
     add_method_arguments,
+    fwhm_float,
     add_report_argument,
     check_report_argument,
     lumped_from_args,
@@ -75,7 +77,7 @@ def build(p):
     )
     bw = p.add_mutually_exclusive_group(required=True)
     bw.add_argument("--sigma", type=positive_float, help="bandwidth as diffusion time (units^2)")
-    bw.add_argument("--fwhm", type=positive_float, help="bandwidth as full width at half maximum (units)")
+    bw.add_argument("--fwhm", type=fwhm_float, help="bandwidth as full width at half maximum (units)")
     p.add_argument(
         "-o",
         "--output",
@@ -288,18 +290,19 @@ def run(args) -> int:
         qc = surface_report(
             sinfo.domain, values[sinfo.index], result[sinfo.index], sinfo.smoothing, sigma=sigma, data_name="coordinates" if coords else Path(args.data).name,
             mesh_name=mesh_path.name, coordinates=coords, hemisphere=args.hemisphere or hemisphere_of(mesh_path),
-            units="mm", provenance=prov,
+            units="mm", provenance=prov, roi=sinfo.domain.n_points < sinfo.n_vertices,
         )
-    meta = {
-        "hksmooth_version": hksmooth.__version__,
-        "sigma": sigma,
-        "fwhm": float(hksmooth.sigma_to_fwhm(sigma)),
+    # the one provenance dict: every field of the SmoothingInfo, then this run's
+    meta = smoothing_provenance(
+        sinfo.smoothing,
+        sigma=sigma,
+        fwhm=float(hksmooth.sigma_to_fwhm(sigma)),
         **({} if args.fwhm is None else {"fwhm_requested": float(args.fwhm), "fwhm_convention": "continuum"}),
-        "laplacian": args.laplacian,
+        laplacian=args.laplacian,
         **meta,  # method, bc actually used (a closed surface has no Dirichlet boundary), error bound
-        "mesh": mesh_path.name,
-        "data": "coords" if coords else Path(args.data).name,
-    }
+        mesh=mesh_path.name,
+        data="coords" if coords else Path(args.data).name,
+    )
     if coords:
         save_surface(out, result, domain.faces, meta=meta, force=args.force)
     else:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -21,9 +21,9 @@ from .bandwidth import (
     resolve_fwhm_xyz,
     resolve_sigma,
 )
-from .heat import sigma_to_fwhm
+from .heat import fwhm_to_sigma, sigma_to_fwhm
 from .analysis.variance import estimate_smoothness
-from .smoothing import HeatSmoother, choose_method, keep_maximum_principle
+from .smoothing import HeatSmoother, choose_method
 from .validation import (
     NAN_POLICIES,
     check_bc,
@@ -33,7 +33,6 @@ from .validation import (
     check_nan,
     check_sigma,
     check_tol,
-    check_values,
 )
 
 __all__ = [
@@ -46,6 +45,7 @@ __all__ = [
     "image_bandwidths",
     "image_domain_mask",
     "image_like",
+    "threshold_mask",
     "output_dtype_for",
     "OUTPUT_DTYPES",
     "SmoothingReport",
@@ -108,6 +108,9 @@ class SmoothingReport:
     bandwidth: object = None
     #: the domain smoothed in (its pieces are counted when first asked for)
     smoothed_domain: object = field(default=None, repr=False, compare=False)
+    #: the :class:`~hksmooth.smoothing.SmoothingInfo` of this bandwidth (every field of it is in
+    #: :meth:`provenance`)
+    info: object = field(default=None, repr=False, compare=False)
 
     @property
     def n_components(self) -> int:
@@ -119,48 +122,45 @@ class SmoothingReport:
         """``'lumped'`` or ``'consistent'``."""
         return "lumped" if self.lumped else "consistent"
 
-    def provenance(self) -> dict:
-        """What was asked for and what ran, as plain JSON-ready values (``descrip`` is its short form)."""
-        out = {
-            "hksmooth_version": __version__,
-            "sigma": float(self.sigma),
-            "bc": self.bc,
-            "method": self.method,
-            "mass": self.mass,
-            "operator": self.operator,
-            "monotone": self.monotone,
-            "error_estimate": float(self.error_estimate),
-            "tol": self.tol,
-            "domain": self.domain,
-            "n_points": self.n_points,
-            "n_volumes": int(self.n_volumes),
-            "n_eigs": self.n_eigs,
-            "chebyshev_degree": self.degree,
-            "reason": self.reason,
-            "n_labels": self.n_labels,
-            "n_nonfinite_excluded": int(self.n_nonfinite_excluded),
-        }
-        if self.bandwidth is not None:
-            out.update(self.bandwidth.as_dict())
-        if self.to_fwhm is not None:
-            out.update(to_fwhm=float(self.to_fwhm), to_fwhm_steps=self.to_fwhm_steps,
-                       fwhm_estimate=float(self.fwhm_estimate))
-        return out
-
     @property
     def truncated(self) -> bool:
         """Whether the error bound exceeds the tolerance asked for (a truncation accepted by name)."""
         return self.tol is not None and self.error_estimate > self.tol
 
-    def describe(self) -> str:
-        """Short text for the NIfTI ``descrip`` field (at most 80 bytes).
+    def provenance(self, **run) -> dict:
+        """Everything about this smoothing as one JSON-ready dict (what the sidecar ``OUT.json`` holds).
 
-        A FWHM run says the FWHM asked for, its convention and, where the
-        80 bytes leave room, the sigma per axis (``fwhm=6 effective
-        sigma=3.844``); :meth:`provenance` has everything.
+        :func:`hksmooth.provenance.smoothing_provenance` of :attr:`info` (every
+        field of the :class:`~hksmooth.smoothing.SmoothingInfo`) with this
+        report's fields (the image's side: voxels, volumes, domain, labels,
+        timings, ...; the :attr:`bandwidth`'s at the top level: the FWHM
+        asked for, its convention, the sigma per axis, the effective FWHM)
+        and ``run`` (the caller's: files, command) after them.
+        """
+        from .provenance import record_of, smoothing_provenance
+
+        record = record_of(self)
+        bandwidth = record.pop("bandwidth", None)
+        if isinstance(bandwidth, dict):
+            record.update(bandwidth)
+        return smoothing_provenance(self.info, **record, mass=self.mass, **run)
+
+    def describe(self, bandwidth: str | None = None) -> str:
+        """Short summary for the NIfTI ``descrip`` field (at most 79 characters, every word whole).
+
+        The version and the bandwidth: a FWHM run says the FWHM asked for,
+        its convention and, where the 79 characters leave room, the sigma per
+        axis (``fwhm=6 effective sigma=3.844``); ``bandwidth`` is another text
+        for it (a stack's ``stack sigma=1,2``).  Then, in this order, as many
+        of the ``to_fwhm`` result, labels, excluded voxels, bc, method, mass,
+        domain and monotone as fit, the most important first (method, mass,
+        the ``to_fwhm`` result, labels, excluded voxels, bc); :meth:`provenance`
+        (the JSON sidecar) has everything.
         """
         bw = self.bandwidth
-        if bw is not None and bw.fwhm is not None:
+        if bandwidth is not None:
+            heads = [bandwidth]
+        elif bw is not None and bw.fwhm is not None:
             # the longest form that fits: per-axis sigmas to 4 digits, then 3, then the convention abbreviated,
             # then without the sigmas (per axis on anisotropic voxels they rarely fit: provenance() has them)
             forms = [dict(digits=4), dict(digits=3), dict(digits=3, short=True), dict(sigma=False)]
@@ -168,27 +168,49 @@ class SmoothingReport:
                      for f in forms]
         elif self.fwhm_xyz is not None:
             heads = [f"fwhm_xyz={'x'.join(f'{f:.4g}' for f in self.fwhm_xyz)}"]
-        else:
-            heads = [f"sigma={self.sigma:.6g}"]
-        tail = ""
+        else:  # the total sigma of to_fwhm is an outcome, not a request: 4 digits
+            heads = [f"sigma={self.sigma:{'.4g' if self.to_fwhm is not None else '.6g'}}"]
+        parts = []  # (priority, text) in the order shown; priorities below 6 must fit
         if self.to_fwhm is not None:
-            tail += f" to_fwhm={self.to_fwhm:.4g} est={self.fwhm_estimate:.4g} steps={self.to_fwhm_steps}"
-        if self.truncated:  # accepted by name (allow_truncation): early in the tail, where 80 bytes never cut it
-            tail += f" bound={self.error_estimate:.2g}"
+            parts.append((2, f"to_fwhm={self.to_fwhm:.4g} est={self.fwhm_estimate:.4g} steps={self.to_fwhm_steps}"))
+        if self.truncated:  # accepted by name (allow_truncation): right after the essentials, never left out
+            parts.append((1.5, f"bound={self.error_estimate:.2g}"))
         if self.n_labels is not None:
-            tail += f" labels={self.n_labels}"
+            parts.append((3, f"labels={self.n_labels}"))
         if self.n_nonfinite_excluded:
-            tail += f" nan-excluded={self.n_nonfinite_excluded}"
-        tail += f" bc={self.bc} method={self.method} mass={self.mass}"
+            parts.append((4, f"nan-excluded={self.n_nonfinite_excluded}"))
+        parts += [(5, f"bc={self.bc}"), (0, f"method={self.method}"), (1, f"mass={self.mass}")]
         if self.domain != "voxel":
-            tail += f" domain={self.domain}"
+            parts.append((6, f"domain={self.domain}"))
         if self.monotone is not None:
-            tail += f" mono={int(self.monotone)}"
-        for head in heads:
-            text = f"hksmooth {__version__} {head}{tail}"
-            if len(text) <= 79:
-                break
-        return text[:79]
+            parts.append((7, f"mono={int(self.monotone)}"))
+        return _fit_descrip([f"hksmooth {__version__} {h}" for h in heads], parts)
+
+
+#: the NIfTI-1 ``descrip`` field holds 80 bytes, the last a NUL
+DESCRIP_LENGTH = 79
+#: parts of a descrip of lower priority than this may be left out before a shorter bandwidth text is used
+_DESCRIP_OPTIONAL = 6
+
+
+def _fit_descrip(heads, parts) -> str:
+    """The first of ``heads`` (longest first) with which every essential part fits, and the parts that do.
+
+    ``parts`` are ``(priority, text)`` in the order shown; they are taken by
+    priority (0 first) while they fit whole in :data:`DESCRIP_LENGTH`, then
+    shown in their order.  Never a word cut off.
+    """
+    for k, head in enumerate(heads):
+        room = DESCRIP_LENGTH - len(head)
+        taken = set()
+        for i in sorted(range(len(parts)), key=lambda i: parts[i][0]):
+            if len(parts[i][1]) + 1 <= room:
+                taken.add(i)
+                room -= len(parts[i][1]) + 1
+        essential = {i for i, (priority, _) in enumerate(parts) if priority < _DESCRIP_OPTIONAL}
+        if essential <= taken or k == len(heads) - 1:
+            return " ".join([head[:DESCRIP_LENGTH]] + [parts[i][1] for i in sorted(taken)])
+    return ""
 
 
 def _label_volume(labels, spatial_shape, affine) -> np.ndarray:
@@ -320,6 +342,28 @@ def _shape_text(shape) -> str:
     return "x".join(str(int(n)) for n in shape)
 
 
+def threshold_mask(values, threshold) -> np.ndarray:
+    """``values > threshold`` as a mask (NaN is outside), for a probability or label map.
+
+    Raises
+    ------
+    MaskError
+        A threshold that is not a finite number, or one that leaves no voxel.
+    """
+    try:
+        t = float(threshold)
+    except (TypeError, ValueError):
+        t = math.nan
+    if not np.isfinite(t):
+        raise MaskError(f"threshold {threshold!r} is not a finite number", "give a finite threshold",
+                        parameter="mask_threshold")
+    m = np.nan_to_num(np.asarray(values).astype(float), nan=-np.inf) > t
+    if not m.any():
+        raise MaskError(f"is empty: no voxel is above the threshold {t:g}", "give a lower threshold",
+                        parameter="mask_threshold")
+    return m
+
+
 def _mask_array(mask, spatial_shape, affine, threshold=None):
     """Mask from an array or a nibabel image, checked against the image grid.
 
@@ -354,17 +398,7 @@ def _mask_array(mask, spatial_shape, affine, threshold=None):
     if m.dtype.kind not in "biuf":
         raise MaskError(f"holds {m.dtype} values", "give a boolean or 0/1 mask")
     if threshold is not None:
-        try:
-            t = float(threshold)
-        except (TypeError, ValueError):
-            t = math.nan
-        if not np.isfinite(t):
-            raise MaskError(f"threshold {threshold!r} is not a finite number", "give a finite threshold",
-                            parameter="mask_threshold")
-        m = np.nan_to_num(m.astype(float), nan=-np.inf) > t
-        if not m.any():
-            raise MaskError(f"is empty: no voxel is above the threshold {t:g}", "give a lower threshold",
-                            parameter="mask_threshold")
+        m = threshold_mask(m, threshold)
     elif m.dtype != bool:
         finite = np.isfinite(m) if m.dtype.kind == "f" else np.ones(m.shape, bool)
         values = np.unique(m[finite])
@@ -563,6 +597,10 @@ def smooth_image(
     check_bandwidth(sigma, fwhm, fwhm_xyz, to_fwhm)
     if to_fwhm is not None:
         target = float(check_sigma(to_fwhm, what="smooth_image (to_fwhm)"))
+        try:  # in range: the steps square it
+            fwhm_to_sigma(target)
+        except InputDataError as exc:
+            raise InputDataError(f"to_{exc}") from None
         if method == "spectral" or n_eigs is not None:
             raise InputDataError("to_fwhm smooths by steps with the exact method; leave method='auto' or 'exact'")
         if domain != "voxel":
@@ -864,18 +902,8 @@ class ImageSmoother:
         return self._smooth_data(img, data, data4, progress)
 
     def _smooth_values(self, values):
-        """Smooth ``(n_points, m)`` values at every bandwidth: ``(n_points, m, s)``, and what ran."""
-        smoother, sigmas = self.smoother, np.asarray(self.sigmas)
-        if smoother.basis is not None:
-            f = check_values(values, self.domain.n_points, min_columns=1)
-            out = smoother.basis.smooth(f, sigmas)
-            ran = ("spectral", None, smoother.basis.n_eigs, np.asarray(smoother.basis.truncation_error(sigmas)))
-        else:
-            out, xinfo = smoother.exact.apply(values, sigmas, tol=self.tol)
-            ran = (xinfo.method, int(xinfo.degree), xinfo.n_modes, np.asarray(xinfo.error_estimate, dtype=float))
-        if smoother.basis is None and self.domain.is_monotone(smoother.bc, lumped=smoother.lumped):
-            keep_maximum_principle(out, values, bc=smoother.bc)  # the exact method's (as heat_kernel_smooth)
-        return (out,) + ran
+        """Smooth ``(n_points, m)`` values at every bandwidth: ``(n_points, m, s)`` and its SmoothingInfo."""
+        return self.smoother.smooth(values, sigmas=self.sigmas)
 
     def _smooth_data(self, img, data, data4, progress, n_excluded=0):
         """:meth:`smooth` on data already read and checked."""
@@ -893,15 +921,12 @@ class ImageSmoother:
             chunk = max(1, min(n_vol, int(2**27 // max(1, dom.n_points * n_sig))))
         else:
             chunk = max(1, min(n_vol, 32))
-        methods, degrees, errors = set(), [], []
-        n_eigs_used = None
+        infos = []
         t0 = time.perf_counter()
         for start in range(0, n_vol, chunk):
             stop = min(n_vol, start + chunk)
-            smoothed, ran, degree, n_eigs_used, err = self._smooth_values(values[:, start:stop])
-            methods.add(ran)
-            degrees.append(degree)
-            errors.append(err)
+            smoothed, info = self._smooth_values(values[:, start:stop])
+            infos.append(info)
             for k in range(n_sig):
                 if point_values is not None:
                     point_values[k][:, start:stop] = smoothed[:, :, k]
@@ -909,13 +934,17 @@ class ImageSmoother:
             if progress is not None:
                 progress(stop, n_vol)
         timings["smoothing"] = time.perf_counter() - t0
-        err = np.max(np.array(errors), axis=0)  # per bandwidth, over the chunks
-        if smoother.method == "spectral":
-            ran, degree = "spectral", None
-        else:
-            ran = methods.pop() if len(methods) == 1 else "exact-mixed"
-            degree = max(degrees)
+        err = np.max(np.array([i.error_estimate for i in infos]), axis=0)  # per bandwidth, over the chunks
+        methods = {i.method for i in infos}
+        ran = methods.pop() if len(methods) == 1 else "exact-mixed"
+        degree = None if smoother.method == "spectral" else max(int(i.degree) for i in infos)
+        n_eigs_used = infos[-1].n_eigs
+        if smoother.method != "spectral":
             timings["assembly_exact"] = smoother.exact.assembly_seconds
+        # one SmoothingInfo for the whole series (every field kept, the chunks' bounds merged)
+        info = replace(infos[0], method=ran, degree=degree, error_estimate=err,
+                       elapsed=float(sum(i.elapsed for i in infos)),
+                       bound_correction=float(max(i.bound_correction for i in infos)))
         results = []
         for k, sigma in enumerate(self.sigmas):
             report = SmoothingReport(
@@ -940,6 +969,7 @@ class ImageSmoother:
                 fwhm_xyz=self.fwhm_xyz,
                 bandwidth=self.bandwidths[k],
                 smoothed_domain=dom,
+                info=replace(info, sigma=info.sigma[k: k + 1], error_estimate=err[k: k + 1]),
             )
             result = _output_image(img, outs[k].reshape(data.shape), report)
             result.hksmooth_domain = dom
@@ -962,7 +992,6 @@ class ImageSmoother:
     def _smooth_to_fwhm(self, img, data, data4, target, start_fwhm, progress, n_excluded=0):
         """Smooth by exact steps until the estimated FWHM is within ``TO_FWHM_RTOL`` of ``target``."""
         dom, m = self.domain, self.mask
-        exact = self.smoother.exact
         timings = dict(self.timings)
         values = dom.from_volume(data4).reshape(dom.n_points, -1).astype(np.float64)
         n_vol = values.shape[1]
@@ -970,15 +999,16 @@ class ImageSmoother:
         current, total, err, degree = start_fwhm, 0.0, 0.0, 0
         step_sigma, steps, history = self.sigma, 0, [start_fwhm]
         t0 = time.perf_counter()
+        info = None
         while True:
             steps += 1
             step_err = 0.0
             for start in range(0, n_vol, chunk):
                 stop = min(n_vol, start + chunk)
-                out, xinfo = exact.apply(values[:, start:stop], step_sigma, tol=self.tol)
-                values[:, start:stop] = out
-                step_err = max(step_err, float(np.max(xinfo.error_estimate)))
-                degree = max(degree, int(xinfo.degree))
+                out, info = self.smoother.smooth(values[:, start:stop], sigmas=[step_sigma])
+                values[:, start:stop] = out[..., 0]
+                step_err = max(step_err, float(np.max(info.error_estimate)))
+                degree = max(degree, int(info.degree))
             total += step_sigma
             err += step_err  # the heat operator is a contraction: the step errors add up at most
             previous, current = current, float(estimate_smoothness(dom, values, warn=False).fwhm_mean)
@@ -1010,14 +1040,17 @@ class ImageSmoother:
             progress(n_vol, n_vol)
         out = np.array(data4, dtype=output_dtype_for(data, self.output_dtype))
         _put_inside(out, m, dom.to_mask_values(values))
+        reason = f"to_fwhm {target:g}: {steps} exact step(s) of one operator"
         report = SmoothingReport(
             sigma=total, bc=self.smoother.bc, method="exact", n_voxels=int(m.sum()), smoothed_domain=dom,
             n_volumes=n_vol, n_eigs=None, degree=degree, error_estimate=err, timings=timings,
             domain=self.domain_kind, n_points=dom.n_points, lumped=self.smoother.lumped,
             operator=dom.operator_name(self.smoother.lumped),
             monotone=dom.is_monotone(self.smoother.bc, lumped=self.smoother.lumped),
-            reason=f"to_fwhm {target:g}: {steps} exact step(s) of one operator", tol=self.tol,
+            reason=reason, tol=self.tol,
             to_fwhm=target, to_fwhm_steps=steps, fwhm_estimate=current, n_nonfinite_excluded=int(n_excluded),
+            info=replace(info, sigma=np.array([total]), error_estimate=np.array([err]), degree=degree, reason=reason,
+                         elapsed=timings["smoothing"]),
         )
         logger.info(
             "smoothed to FWHM %.4g (target %.4g, from %.4g) in %d step(s): total sigma %.6g (FWHM %.4g in flat "

@@ -614,27 +614,34 @@ class HeatSmoother:
     def n_points(self) -> int:
         return self.domain.n_points
 
-    def smooth(self, values):
-        """Smooth values with the heat kernel at :attr:`sigma`.
+    def smooth(self, values, *, sigmas=None):
+        """Smooth values with the heat kernel at :attr:`sigma` (or at several bandwidths).
 
         Parameters
         ----------
         values : array_like, shape (n,) or (n, m)
             One value (or ``m`` signals) per point of the domain, finite.
+        sigmas : sequence of float, optional
+            Several bandwidths, each at least :attr:`sigma` (the eigenbasis
+            was computed for the smallest; the exact method takes any).
 
         Returns
         -------
         result : ndarray
-            Shape of ``values`` (float64; ``dtype`` for the exact method).
+            Shape of ``values`` (float64; ``dtype`` for the exact method);
+            with ``sigmas``, a trailing axis of length ``len(sigmas)``.
         info : SmoothingInfo
+            For every bandwidth (``info.sigma``, ``info.error_estimate``).
         """
         t0 = time.perf_counter()
-        sigmas = np.array([self.sigma])
+        several = sigmas is not None
+        sigmas = np.array([self.sigma]) if not several else check_sigmas(sigmas)[0]
         if self.basis is not None:
             f = check_values(values, self.n_points, min_columns=1)
-            out = self.basis.smooth(f, sigmas)[..., 0]
+            out = self.basis.smooth(f, sigmas)
             info = _spectral_info(self.basis, sigmas, self.reason, time.perf_counter() - t0)
         else:
-            out, xinfo = self.exact.apply(values, self.sigma, tol=self.tol)
+            out, xinfo = self.exact.apply(values, sigmas, tol=self.tol)
             info = _exact_info(xinfo, sigmas, self.reason, time.perf_counter() - t0, self.domain)
-        return out, _keep_bounds(out, values, info)
+        info = _keep_bounds(out, values, info)  # every bandwidth's column at once (the trailing axis)
+        return (out if several else out[..., 0]), info

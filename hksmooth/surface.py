@@ -134,6 +134,12 @@ def roi_vertex_mask(roi, n_vertices: int, *, values=None) -> np.ndarray:
         mask = a.copy()
     elif a.dtype.kind in "iuf" and a.size == n and n > 2 and np.isin(a, (0, 1)).all():
         mask = a != 0
+    elif a.dtype.kind in "iuf" and a.size > 2 and np.isin(a, (0, 1)).all():
+        # only 0 and 1, repeated: a vertex mask of the wrong length (as indices it would name vertices 0 and 1)
+        raise InputDataError(
+            f"the ROI holds only 0s and 1s, so it is a vertex mask, but it has {a.size} entries and the surface "
+            f"has {n} vertices; give one value per vertex (or distinct vertex indices)"
+        )
     elif a.dtype.kind in "iu" or (a.dtype.kind == "f" and a.size and np.all(a == np.round(a))):
         idx = a.astype(np.int64)
         if idx.size and (idx.min() < 0 or idx.max() >= n):

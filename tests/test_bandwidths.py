@@ -144,7 +144,8 @@ def test_cli_output_pattern_and_directory(image, tmp_path, capsys):
     (tmp_path / "outdir").mkdir()
     code, out, err = run_cli([path, "--fwhm", "4", "6", "-o", "outdir"], capsys)
     assert code == 0, err
-    assert list_files(tmp_path / "outdir") == ["img_hksmooth-fwhm4.nii.gz", "img_hksmooth-fwhm6.nii.gz"]
+    assert list_files(tmp_path / "outdir") == ["img_hksmooth-fwhm4.json", "img_hksmooth-fwhm4.nii.gz",
+                                               "img_hksmooth-fwhm6.json", "img_hksmooth-fwhm6.nii.gz"]
     before = list_files(tmp_path)
     code, out, err = run_cli([path, "--fwhm", "4", "6", "-o", "one.nii.gz"], capsys)
     assert code == 2 and "{fwhm}" in err and "--stack" in err

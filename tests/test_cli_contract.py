@@ -113,7 +113,10 @@ def test_two_processes_racing_for_one_output_exactly_one_wins(volume, tmp_path):
     loser_err = next(err for code, _, err in results.values() if code == 2)
     assert "already exists" in _one_error_line(loser_err) and "--force" in loser_err
     assert f"sigma={winner}".encode() in nib.load(str(target)).header["descrip"].tobytes()
-    assert _files(outdir) == ["smoothed.nii.gz"]  # the loser's temporary file is gone
+    import json  # the sidecar is the winner's too: the image and its sidecar are written all or none
+
+    assert json.loads((outdir / "smoothed.json").read_text())["sigma"] == float(winner)
+    assert _files(outdir) == ["smoothed.json", "smoothed.nii.gz"]  # the loser's temporary files are gone
 
 
 def test_atomic_write_refuses_a_file_created_after_the_early_check(tmp_path):
@@ -444,7 +447,8 @@ def test_default_output_goes_to_the_current_directory(volume, tmp_path, capsys, 
     code, out, err = _run([image, "--fwhm", "3"], capsys)
     assert code == 0, err
     assert out.strip() == "sub01_hksmooth-fwhm3.nii.gz"
-    assert _files(work) == ["sub01_hksmooth-fwhm3.nii.gz"] and _files(readonly_data) == ["sub01.nii.gz"]
+    assert _files(work) == ["sub01_hksmooth-fwhm3.json", "sub01_hksmooth-fwhm3.nii.gz"]
+    assert _files(readonly_data) == ["sub01.nii.gz"]
     assert "current directory" in _run(["--help"], capsys)[1]
 
 

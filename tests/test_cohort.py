@@ -808,3 +808,21 @@ def test_a_manifest_of_a_batch_that_did_nothing_blocks_nothing(cohort, cluster):
     # a manifest with a finished row still refuses
     with pytest.raises(hk.HKSmoothError, match="manifest of an earlier batch"):
         hk.smooth_cohort(subjects[:2], d / "out", fwhm=FWHM, mask=mask, client=cluster)
+
+
+def test_batch_report_provenance_lists_every_input(cohort, cluster, capsys):
+    """Item 18: the batch report's provenance said "No input files (data given in memory)" although every
+    input was a file; now it lists each with the SHA-256 of the manifest, and the mask."""
+    from hksmooth.qc import read_provenance
+
+    d, mask, subjects = cohort
+    report = d / "batch.html"
+    code, _, err = run_cli(["batch", *subjects[:3], "--mask", mask, "--fwhm", FWHM, "-o", d / "out", "--report",
+                            report, "--scheduler", cluster.scheduler.address], capsys)
+    assert code == 0, err
+    page = report.read_text(encoding="utf-8")
+    assert "No input files" not in page
+    listed = {(f["role"], f["path"]): f["sha256"] for f in read_provenance(page)["inputs"]}
+    expected = {("input", str(s)): hashlib.sha256(s.read_bytes()).hexdigest() for s in subjects[:3]}
+    expected[("mask", str(mask))] = hashlib.sha256(mask.read_bytes()).hexdigest()
+    assert listed == expected

@@ -311,3 +311,38 @@ def test_batch_report_lists_failures_first(tmp_path):
         batch_report([])
     with pytest.raises(InputDataError, match="BatchRecord"):
         batch_report([{"subject": "x"}])
+
+
+def test_surface_report_kernel_inside_an_roi_has_content(tmp_path, capsys, icosphere, monkeypatch):
+    """Issue 24 item 17: with --roi nonzero (a medial wall of zeros) the kernel's vertex was picked on the
+    ROI's border, which the first view cannot see: its panels were blank.  Now it is the vertex deepest
+    inside the ROI, and every panel of the kernel shows the kernel's colours, not only the grey surface."""
+    import hksmooth.qc.render as render
+
+    v, f = icosphere(10.0, 3)
+    rng = np.random.default_rng(7)
+    thickness = np.where(v[:, 0] > 6.0, 0.0, 2.5 + 0.3 * rng.standard_normal(len(v)))  # the medial wall: zeros
+    mesh = save_surface(tmp_path / "lh.sphere.surf.gii", v, f)
+    data = save_vertex_data(tmp_path / "thick.npy", thickness)
+    rendered = []
+    real = render.render_surface
+
+    def recording(vertices, faces, scalars=None, **kwargs):
+        images = real(vertices, faces, scalars, **kwargs)
+        rendered.append((kwargs.get("marker") is not None, scalars, images))
+        return images
+
+    monkeypatch.setattr(render, "render_surface", recording)
+    argv = ["surface", mesh, "--data", data, "--roi", "nonzero", "--fwhm", "3", "-o", tmp_path / "o.npy",
+            "--report", tmp_path / "r.html"]
+    code, _, err = run_cli(argv, capsys)
+    assert code == 0, err
+    text = (tmp_path / "r.html").read_text()
+    assert "inside the region of interest, the vertex farthest from its border" in text
+    kernel_panels = [images for marked, _, images in rendered if marked][:2]  # the heat kernel: views, close-up
+    assert len(kernel_panels) == 2
+    for images in kernel_panels:
+        for img in images:
+            rgb = np.asarray(img, dtype=int)[..., :3]
+            coloured = (rgb.max(axis=-1) - rgb.min(axis=-1)) > 60  # the kernel's colours, not grey or white
+            assert coloured.mean() > 0.005, coloured.mean()

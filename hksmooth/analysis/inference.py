@@ -168,6 +168,10 @@ class GLMContrast:
     beta: np.ndarray
 
 
+#: the largest coefficient of a contrast must lie in this range: its variance ``c' (X'X)^-1 c`` squares it
+CONTRAST_RANGE = (1e-100, 1e100)
+
+
 def _check_design(design, contrast, n_subjects: int):
     X = np.asarray(design, dtype=float)
     if X.ndim == 1:
@@ -181,6 +185,13 @@ def _check_design(design, contrast, n_subjects: int):
         raise InputDataError(f"contrast has {c.size} entries, the design has {X.shape[1]} columns")
     if not np.all(np.isfinite(c)) or not np.any(c):
         raise InputDataError("contrast must be finite and not all zero")
+    scale = float(np.abs(c).max())
+    if not CONTRAST_RANGE[0] <= scale <= CONTRAST_RANGE[1]:
+        raise InputDataError(
+            f"contrast coefficients reach {scale:.3g}: outside [{CONTRAST_RANGE[0]:g}, {CONTRAST_RANGE[1]:g}], "
+            "where the effect c'beta and its variance overflow or vanish; divide the contrast by a constant (the "
+            "t statistic does not depend on its scale)"
+        )
     pinv = np.linalg.pinv(X)
     rank = int(np.linalg.matrix_rank(X))
     df = n_subjects - rank

@@ -570,9 +570,17 @@ def estimate_smoothness(domain, values, *, detrend: str = "mean", where=None, wa
     """
     if not isinstance(domain, Domain):
         raise InputDataError(f"domain must be a hksmooth.Domain, got {type(domain).__name__}")
-    R = smoothness_residuals(
-        check_values(values, domain.n_points), point_masses=domain.point_masses, detrend=detrend
-    )
+    f = check_values(values, domain.n_points)
+    R = smoothness_residuals(f, point_masses=domain.point_masses, detrend=detrend)
+    # residuals at the rounding level of the data are zero: constant data (or an exact trend) have no
+    # smoothness, and rounding noise would give an arbitrary or NaN estimate
+    scale = float(np.abs(f).max()) if f.size else 0.0
+    if not np.any(np.abs(R) > 256.0 * np.finfo(float).eps * scale):
+        what = "constant" if detrend == "mean" else "constant or linear in the fields"
+        raise InputDataError(
+            f"the data are {what} (their residuals are zero to rounding): their smoothness is undefined; give "
+            "data with noise (residuals of a model)"
+        )
     sm = effective_smoothness(domain, None, residuals=R, where=where)
     if warn:
         _warn_unresolved(sm)

@@ -33,7 +33,6 @@ from pathlib import Path
 import numpy as np
 
 from ..domains.surface import DEFAULT_LAPLACIAN
-from .._version import __version__
 from ..domains import Domain
 from ..errors import HKSmoothError, InputDataError
 from ..heat import sigma_to_fwhm
@@ -48,12 +47,17 @@ from ..io import (
     load_surface,
     load_vertex_data,
     nifti_output_name,
+    nifti_sidecar,
+    nifti_suffix,
     save_nifti,
+    save_sidecar,
     save_vertex_data,
     vertex_output_name,
+    write_all_or_none,
 )
 from ..io.cache import content_key
 from ..io.files import ProtectedFiles, temporary_files
+from ..provenance import make_provenance, output_record, smoothing_provenance
 from ..smoothing import HeatSmoother
 from ..validation import check_bc, check_dtype, check_fwhm_convention, check_lumped, check_method, check_tol
 from .cluster import check_not_starting_a_worker, cohort_client, import_distributed
@@ -138,13 +142,14 @@ def read_input_list(path):
     return inputs, masks
 
 
-def _output_paths(inputs, out_dir: Path, tag: str, surface: bool):
+def _output_paths(inputs, out_dir: Path, tag: str, surface: bool, domain: str = "voxel"):
     """Output of each input in ``out_dir``, keeping the inputs' layout below their common directory."""
     parents = [os.path.dirname(os.path.abspath(p)) for p in inputs]
     common = os.path.commonpath(parents)
     outs, seen = [], {}
     for p, parent in zip(inputs, parents):
-        name = vertex_output_name(p, tag, surface=False).name if surface else nifti_output_name(p, tag).name
+        name = vertex_output_name(p, tag, surface=False).name if surface else \
+            nifti_output_name(p, tag, domain=domain).name
         out = out_dir / os.path.relpath(parent, common) / name
         out = Path(os.path.normpath(out))
         key = os.path.abspath(out)
@@ -162,7 +167,8 @@ def _refuse_protected(paths, outputs, manifest_path, protected: ProtectedFiles):
     input (``x.nii.gz`` and ``x_hksmooth-fwhm4.nii.gz`` smoothed into their own directory)
     would otherwise be overwritten and then smoothed again.
     """
-    for src, out in [*zip(paths, outputs), (None, manifest_path)]:
+    sidecars = [(src, nifti_sidecar(out)) for src, out in zip(paths, outputs) if nifti_suffix(out)]
+    for src, out in [*zip(paths, outputs), *sidecars, (None, manifest_path)]:
         hit = protected.role_of(out)
         if hit is None:
             continue
@@ -184,11 +190,16 @@ class _VolumeWork:
     voxels by :func:`smooth_image` with ``options`` (no mask: nothing to share).
     """
 
-    def __init__(self, smoother: ImageSmoother | None = None, options: dict | None = None):
+    def __init__(self, smoother: ImageSmoother | None = None, options: dict | None = None, mask_inputs=(),
+                 command: str = "hksmooth.smooth_cohort"):
         self.smoother = smoother
         self.options = options
+        #: ``(role, path, sha256)`` of the mask, for the outputs' sidecars (hashed once, not per subject)
+        self.mask_inputs = tuple(mask_inputs)
+        #: the command line of the batch (the client's, not the worker's), for the sidecars
+        self.command = command
 
-    def smooth_file(self, src: Path, out: Path) -> dict:
+    def smooth_file(self, src: Path, out: Path, digest: str = "") -> dict:
         img, data = load_nifti(src, what="image")
         try:
             if self.smoother is not None:
@@ -197,8 +208,12 @@ class _VolumeWork:
                 result = smooth_image(img, **self.options)
         except InputDataError as exc:
             raise InputDataError(f"image {src}: {exc}") from None
-        save_nifti(result, out, force=True)
-        return _report_fields(result.hksmooth_report)
+        report = result.hksmooth_report
+        run = make_provenance(command=self.command, inputs=[("image", src, digest), *self.mask_inputs])
+        with write_all_or_none():  # the image and its sidecar, or neither
+            save_nifti(result, out, force=True)
+            save_sidecar(out, output_record(report, run=run, output=out), force=True)
+        return _report_fields(report)
 
 
 class _SurfaceWork:
@@ -211,7 +226,7 @@ class _SurfaceWork:
         self.mesh = mesh
         self.laplacian = laplacian
 
-    def smooth_file(self, src: Path, out: Path) -> dict:
+    def smooth_file(self, src: Path, out: Path, digest: str = "") -> dict:
         vd = load_vertex_data(src, n_vertices=len(self.vertices), mesh_name=self.mesh)
         try:
             result, info = self.smoother.smooth(vd.values)
@@ -221,19 +236,8 @@ class _SurfaceWork:
             "sigma": self.smoother.sigma, "bc": info.bc, "mass": info.mass, "method": info.method,
             "error_bound": float(np.max(info.error_estimate)),
         }
-        meta = {
-            "hksmooth_version": __version__,
-            "sigma": self.smoother.sigma,
-            "fwhm": float(sigma_to_fwhm(self.smoother.sigma)),
-            "laplacian": self.laplacian,
-            "method": info.method,
-            "bc": info.bc,
-            "mass": info.mass,
-            "error_bound": fields["error_bound"],
-            **({"n_eigs": info.n_eigs} if info.method == "spectral" else {"chebyshev_degree": int(info.degree)}),
-            "mesh": Path(self.mesh).name,
-            "data": src.name,
-        }
+        meta = smoothing_provenance(info, fwhm=float(sigma_to_fwhm(self.smoother.sigma)), laplacian=self.laplacian,
+                                    error_bound=fields["error_bound"], mesh=Path(self.mesh).name, data=src.name)
         save_vertex_data(out, result, names=vd.names, meta=meta, vertices=self.vertices, faces=self.faces, force=True)
         return fields
 
@@ -268,6 +272,8 @@ def _stale(job: _Job, digest: str) -> str:
         size = os.path.getsize(job.output)
     except OSError:
         return "redone: the output was missing"
+    if nifti_suffix(job.output) and not os.path.exists(nifti_sidecar(job.output)):
+        return "redone: the output's JSON sidecar was missing"
     if size != job.expected_output_bytes:
         return f"redone: the output had {size} bytes, the earlier run wrote {job.expected_output_bytes}"
     if file_sha256(job.output, what="output") != job.expected_output_sha256:
@@ -289,7 +295,7 @@ def run_job(job: _Job, work) -> dict:
         why = _stale(job, digest) if job.resumed else ""
         if job.resumed and not why:
             return {"status": "skipped", "input_sha256": digest}
-        fields = work.smooth_file(Path(job.input), Path(job.output))
+        fields = work.smooth_file(Path(job.input), Path(job.output), digest)
         written = {"output_bytes": os.path.getsize(job.output),
                    "output_sha256": file_sha256(job.output, what="output")}
         return {"status": "done", "input_sha256": digest, "seconds": time.perf_counter() - t0, "message": why,
@@ -584,7 +590,7 @@ def smooth_cohort(
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise OutputFileError(f"output directory {out_dir}: is a file; give a directory")
-    outputs = _output_paths(paths, out_dir, tag, surface is not None)
+    outputs = _output_paths(paths, out_dir, tag, surface is not None, domain)
     manifest_path = out_dir / MANIFEST_NAME
     protected = ProtectedFiles(("input", p) for p in paths)
     for m in (mask if isinstance(mask, (list, tuple)) else [mask]):
@@ -602,6 +608,7 @@ def smooth_cohort(
 
     # ---- the shared objects: one per distinct mask (or the surface)
     groups, works, options = [], {}, {}
+    command = make_provenance().command  # this process's command line, for the outputs' sidecars
     if surface is not None:
         vertices, faces = load_surface(surface)
         key = content_key({"laplacian": laplacian}, vertices, faces)
@@ -631,7 +638,7 @@ def smooth_cohort(
             if m is None:
                 key = "own"
                 if key not in works:
-                    works[key] = _VolumeWork(options=dict(image_options, **image_bandwidth))
+                    works[key] = _VolumeWork(options=dict(image_options, **image_bandwidth), command=command)
                     options[key] = _options_text(**volume_opts, mask="own")
                 groups.append(key)
                 continue
@@ -651,7 +658,10 @@ def smooth_cohort(
                 except HKSmoothError as exc:
                     failed_groups[key] = f"mask {m}: {exc}" if isinstance(m, (str, os.PathLike)) else str(exc)
                 else:
-                    works[key] = _VolumeWork(smoother)
+                    mask_inputs = []
+                    if isinstance(m, (str, os.PathLike)):
+                        mask_inputs.append(("mask", str(m), file_sha256(m, what="mask")))
+                    works[key] = _VolumeWork(smoother, mask_inputs=mask_inputs, command=command)
                     options[key] = _options_text(**volume_opts, mask=key[:16])
             groups.append(key)
         if failed_groups and all(g in failed_groups for g in groups):
@@ -672,8 +682,10 @@ def smooth_cohort(
             jobs[i] = _Job(str(src), str(out), expected_sha256=old.input_sha256,
                            expected_output_bytes=old.output_bytes, expected_output_sha256=old.output_sha256)
             continue
-        if out.exists() and not force and not (old is not None and os.path.abspath(old.output) == os.path.abspath(out)):
-            in_the_way.append(out)
+        mine = old is not None and os.path.abspath(old.output) == os.path.abspath(out)
+        if not force and not mine:
+            in_the_way += [p for p in (out, nifti_sidecar(out) if nifti_suffix(out) else None)
+                           if p is not None and p.exists()]
         records.append(base)
         jobs[i] = _Job(str(src), str(out))
     if in_the_way:

@@ -18,7 +18,7 @@ from .files import (
     record_outputs,
     write_all_or_none,
 )
-from .nifti import NIFTI_SUFFIXES, load_nifti, nifti_output_name, nifti_suffix, save_nifti
+from .nifti import NIFTI_SUFFIXES, load_nifti, nifti_output_name, nifti_sidecar, nifti_suffix, save_nifti, save_sidecar
 from .surfaces import (
     PYVISTA_SUFFIXES,
     SURFACE_OUTPUT_SUFFIXES,
@@ -44,6 +44,8 @@ __all__ = [
     "load_nifti",
     "check_output_path",
     "save_nifti",
+    "nifti_sidecar",
+    "save_sidecar",
     "atomic_write",
     "write_all_or_none",
     "record_outputs",

@@ -94,6 +94,16 @@ def load_cifti(path):
         )
     if not isinstance(rows, (cifti2.ScalarAxis, cifti2.SeriesAxis)):
         raise InputFileError(f"cifti {p}: rows are a {type(rows).__name__}; expected scalar maps or a series")
+    if img.shape[0] == 0:
+        what = "time points" if isinstance(rows, cifti2.SeriesAxis) else "maps"
+        raise InputFileError(f"cifti {p}: holds no {what} (0 rows of {img.shape[1]} grayordinates); nothing to smooth")
+    try:  # read everything now (cached, as smooth_cifti reads it): a truncated file is refused before any work
+        img.get_fdata(dtype=np.float64)
+    except (OSError, EOFError, ValueError) as exc:
+        raise InputFileError(
+            f"cifti {p}: its data cannot be read ({type(exc).__name__}: {' '.join(str(exc).split())}); the file is "
+            "corrupt or truncated"
+        ) from None
     logger.info("read cifti %s: %d maps x %d grayordinates", p, img.shape[0], img.shape[1])
     return img
 

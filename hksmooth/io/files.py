@@ -476,7 +476,17 @@ def has_suffix(path, suffixes) -> str:
 
 
 def meta_strings(meta) -> dict:
-    return {str(k): (f"{v:.10g}" if isinstance(v, float) else str(v)) for k, v in (meta or {}).items()}
+    """Metadata as strings (GIfTI, VTK field data): floats to 10 digits, lists and dicts as JSON, no ``None``."""
+    import json
+
+    def text(v):
+        if isinstance(v, float):
+            return f"{v:.10g}"
+        if isinstance(v, (list, dict)):
+            return json.dumps(v)
+        return str(v)
+
+    return {str(k): text(v) for k, v in (meta or {}).items() if v is not None}
 
 
 def output_suffix(path, allowed, what) -> str:

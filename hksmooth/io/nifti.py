@@ -13,7 +13,8 @@ import numpy as np
 
 from .files import InputFileError, OutputFileError, atomic_write, check_input_path
 
-__all__ = ["NIFTI_SUFFIXES", "nifti_suffix", "nifti_output_name", "load_nifti", "save_nifti", "verify_gzip"]
+__all__ = ["NIFTI_SUFFIXES", "nifti_suffix", "nifti_output_name", "nifti_sidecar", "load_nifti", "save_nifti",
+           "save_sidecar", "verify_gzip"]
 
 logger = logging.getLogger(__name__)
 
@@ -32,18 +33,43 @@ def nifti_suffix(path) -> str:
 def _one_line(exc) -> str:
     """An exception's message on one line (nibabel's messages may span several)."""
     return " ".join(str(exc).split())
-def nifti_output_name(image, tag: str) -> Path:
+def nifti_output_name(image, tag: str, *, domain: str = "voxel") -> Path:
     """The default output file name for ``image``: ``STEM_hksmooth-TAG`` with its NIfTI suffix (default ``.nii.gz``).
 
     A bare name, without a directory: the command line writes it in the
     current directory (never beside an input that may sit in a read-only
     or package folder), a batch in its output directory.  ``tag`` names the
-    bandwidth, e.g. ``'fwhm6'`` or ``'sigma0.1'``.
+    bandwidth, e.g. ``'fwhm6'`` or ``'sigma0.1'``; a domain other than the
+    voxel graph is named after it (``STEM_hksmooth-fwhm6-tet.nii.gz``), so
+    that a tet run and a voxel run of one image never claim one name.
     """
     image = Path(image)
     suffix = nifti_suffix(image) or ".nii.gz"
     stem = image.name[: len(image.name) - len(suffix)] if nifti_suffix(image) else image.stem
-    return Path(f"{stem}_hksmooth-{tag}{suffix}")
+    kind = "" if domain == "voxel" else f"-{domain}"
+    return Path(f"{stem}_hksmooth-{tag}{kind}{suffix}")
+
+
+def nifti_sidecar(path) -> Path:
+    """The JSON sidecar of a NIfTI file, BIDS style: ``OUT.nii.gz`` -> ``OUT.json`` (same folder)."""
+    out = Path(path)
+    suffix = nifti_suffix(out)
+    stem = out.name[: len(out.name) - len(suffix)] if suffix else out.stem
+    return out.with_name(stem + ".json")
+
+
+def save_sidecar(path, record: dict, *, force: bool = False) -> Path:
+    """Write ``record`` (JSON data) as the sidecar of the NIfTI file ``path``, atomically; returns its path.
+
+    Strict JSON: a NaN or infinity in ``record`` is an error (write ``None``).
+    """
+    import json
+
+    out = nifti_sidecar(path)
+    if out.exists() and not force:
+        raise OutputFileError(f"output {out}: already exists; use --force to overwrite it")
+    text = json.dumps(record, indent=2, allow_nan=False) + "\n"
+    return atomic_write(out, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"), suffix=".json", force=force)
 
 
 def verify_gzip(p: Path, what: str):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gzip
 import logging
+import warnings
 from pathlib import Path
 from typing import NamedTuple
 
@@ -514,9 +515,13 @@ def load_roi(path) -> np.ndarray:
     low = p.name.lower()
     if low.endswith(".label"):
         try:
-            idx = nib.freesurfer.read_label(str(p))
+            with warnings.catch_warnings():  # numpy's "input contained no data": said below, in hksmooth's words
+                warnings.simplefilter("ignore", UserWarning)
+                idx = nib.freesurfer.read_label(str(p))
         except Exception as exc:
             raise InputFileError(f"roi {p}: not a readable FreeSurfer label file ({type(exc).__name__}: {exc})") from None
+        if np.size(idx) == 0:
+            raise InputFileError(f"roi {p}: the label file lists no vertex; give a label with at least one vertex")
         return np.asarray(idx, dtype=np.int64)
     suffix = has_suffix(p, (".gii", ".gii.gz", ".npy"))
     if suffix in (".gii", ".gii.gz"):

@@ -13,19 +13,15 @@ read it back (:func:`read_provenance`).
 from __future__ import annotations
 
 import base64
-import datetime
-import hashlib
 import html
 import json
-import platform
 import re
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .._version import __version__
 from ..errors import InputDataError
-from ..io.files import OutputFileError, atomic_write, check_output_path, has_suffix
+from ..io.files import OutputFileError, atomic_write, check_output_path, file_sha256, has_suffix
+from ..provenance import InputFile, Provenance, make_provenance
 
 __all__ = [
     "REPORT_SUFFIXES",
@@ -81,95 +77,7 @@ def escape(text) -> str:
 
 
 # ------------------------------------------------------------ provenance
-@dataclass(frozen=True)
-class InputFile:
-    """An input of the run: its role (``'image'``, ``'mask'``, ...), path and SHA-256."""
-
-    role: str
-    path: str
-    sha256: str
-    size: int
-
-
-@dataclass(frozen=True)
-class Provenance:
-    """Where a report's results come from.
-
-    Attributes
-    ----------
-    version : str
-        hksmooth's version.
-    command : str
-        The full command line (shell-quoted), or a description of the Python call.
-    inputs : tuple of InputFile
-    created : str
-        Date and time of the report, ISO 8601 in UTC.
-    python : str
-        Python version and platform.
-    """
-
-    version: str
-    command: str
-    inputs: tuple = ()
-    created: str = ""
-    python: str = ""
-
-    def as_dict(self) -> dict:
-        return {
-            "hksmooth_version": self.version,
-            "command": self.command,
-            "inputs": [
-                {"role": f.role, "path": f.path, "sha256": f.sha256, "bytes": f.size} for f in self.inputs
-            ],
-            "created": self.created,
-            "python": self.python,
-        }
-
-
-def file_sha256(path, *, chunk: int = 1 << 20) -> str:
-    """Hex SHA-256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while True:
-            block = fh.read(chunk)
-            if not block:
-                break
-            h.update(block)
-    return h.hexdigest()
-
-
-def make_provenance(*, command=None, inputs=()) -> Provenance:
-    """The provenance of a run now.
-
-    Parameters
-    ----------
-    command : str or sequence of str, optional
-        The command line (a sequence is shell-quoted); default ``sys.argv``.
-    inputs : iterable of (role, path)
-        Input files; each is hashed (SHA-256).  ``None`` paths are skipped.
-    """
-    import shlex
-
-    if command is None:
-        command = [Path(sys.argv[0]).name if sys.argv and sys.argv[0] else "python"] + sys.argv[1:]
-    if not isinstance(command, str):
-        command = shlex.join(str(c) for c in command)
-    files = []
-    for role, path in inputs:
-        if path is None:
-            continue
-        p = Path(path)
-        files.append(InputFile(role=str(role), path=str(p), sha256=file_sha256(p), size=p.stat().st_size))
-    now = datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0)
-    return Provenance(
-        version=__version__,
-        command=command,
-        inputs=tuple(files),
-        created=now.isoformat(),
-        python=f"Python {platform.python_version()} on {platform.platform(terse=True)}",
-    )
-
-
+# the run's provenance (command, inputs and their hashes, date) is hksmooth.provenance's: one place
 _PROVENANCE_RE = re.compile(
     r'<script type="application/json" id="hksmooth-provenance">(.*?)</script>', re.DOTALL
 )

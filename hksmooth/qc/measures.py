@@ -43,7 +43,7 @@ def noise_field_count(domain, sigma: float) -> int:
     return int(min(N_NOISE_FIELDS, max(4, -(-_RESEL_FIELDS // int(resels)))))
 
 
-def probe_point(domain, *, bc: str = "neumann", toward=None) -> int:
+def probe_point(domain, *, bc: str = "neumann", toward=None, interior: bool = False) -> int:
     """The boundary point of the largest connected piece nearest that piece's centroid.
 
     Where ``bc`` eliminates the boundary points (Dirichlet on a mesh: ``u = 0``
@@ -52,6 +52,11 @@ def probe_point(domain, *, bc: str = "neumann", toward=None) -> int:
     direction ``toward`` (a camera's) among those within a quarter of the
     piece's extent of the line through the centroid, so that it faces the
     viewer; the point nearest the centroid when ``toward`` is None.
+
+    ``interior=True`` (the border is a region of interest's, such as the
+    medial wall's, not the surface's own): the unknown of the piece farthest
+    from the boundary along the domain's edges, deep inside the region,
+    where its kernel is whole.
     """
     pts = np.asarray(domain.points, dtype=float)
     labels = np.asarray(domain.component_labels)
@@ -59,6 +64,14 @@ def probe_point(domain, *, bc: str = "neumann", toward=None) -> int:
     piece = labels == int(np.argmax(np.bincount(labels, weights=masses)))
     centroid = masses[piece] @ pts[piece] / masses[piece].sum()
     boundary = np.asarray(domain.boundary, dtype=bool)
+    if interior and piece[boundary].any():
+        free = np.zeros(domain.n_points, dtype=bool)
+        free[domain.operators(bc).free] = True
+        inside = piece & free & ~boundary
+        if inside.any():
+            depth = _distance_to(domain, piece & boundary)
+            candidates = np.flatnonzero(inside)
+            return int(candidates[int(np.argmax(depth[candidates]))])
     if piece[boundary].any():
         free = np.zeros(domain.n_points, dtype=bool)
         free[domain.operators(bc).free] = True
@@ -81,6 +94,18 @@ def probe_point(domain, *, bc: str = "neumann", toward=None) -> int:
         return int(candidates[int(np.argmax(along[candidates]))])
     d2 = np.sum((pts[candidates] - centroid) ** 2, axis=1)
     return int(candidates[int(np.argmin(d2))])
+
+
+def _distance_to(domain, sources) -> np.ndarray:
+    """Shortest-path distance of every point to the set ``sources`` along the domain's edges (length units)."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import dijkstra
+
+    pts = np.asarray(domain.points, dtype=float)
+    graph = domain.adjacency().tocoo()
+    lengths = np.linalg.norm(pts[graph.row] - pts[graph.col], axis=1)
+    weighted = sp.csr_matrix((lengths, (graph.row, graph.col)), shape=graph.shape)
+    return dijkstra(weighted, directed=False, indices=np.flatnonzero(sources), min_only=True)
 
 
 def impulse_response(domain, point: int, sigma: float, *, bc: str, lumped: bool, tol: float):

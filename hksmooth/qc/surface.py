@@ -49,7 +49,7 @@ def _views_figure(vertices, faces, panels, views, *, title, colourbars, focus=No
 def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: str = "data", mesh_name: str = "",
                    column: int = 0, coordinates: bool = False, hemisphere=None, units: str = "mm",
                    provenance=None, n_noise_fields=None, seed: int = 0,
-                   title: str | None = None) -> Report:
+                   title: str | None = None, roi: bool = False) -> Report:
     """The quality-control report of per-vertex smoothing on a triangle surface.
 
     Parameters
@@ -74,6 +74,11 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
     units : str
         Length unit of the mesh coordinates.
     provenance : Provenance, optional
+    roi : bool
+        ``domain`` is a region of interest of a larger surface (``--roi``,
+        ``--nan exclude``): its border is the region's, not the surface's, so
+        the heat kernel shown is that of the vertex deepest inside the region
+        (farthest from its border), not of a border vertex.
 
     Returns
     -------
@@ -133,7 +138,7 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
 
     # ---------------------------------------------------------- kernel
     t1 = time.perf_counter()
-    p = probe_point(domain, bc=info.bc, toward=views[0][1])
+    p = probe_point(domain, bc=info.bc, toward=views[0][1], interior=roi)
     kernel, kinfo = impulse_response(domain, p, sigma, bc=info.bc, lumped=info.lumped, tol=1e-6)
     d2 = np.sum((verts - verts[p]) ** 2, axis=1)
     euclid = np.exp(-d2 / (4.0 * sigma))
@@ -162,6 +167,8 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
     )
     if not domain.has_boundary:
         where = "no boundary: the point facing the first view, near the centroid's line of sight"
+    elif roi and not domain.boundary[p]:
+        where = "inside the region of interest, the vertex farthest from its border"
     elif domain.boundary[p]:
         where = "on the boundary, nearest the centroid"
     else:
