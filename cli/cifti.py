@@ -4,7 +4,9 @@ Smooths a dense CIFTI-2 file structure by structure (:func:`hksmooth.smooth_cift
 the cortical surfaces on their meshes, restricted to the vertices the file
 has (the medial wall is outside), the subcortical structures each in its own
 voxel mask.  Everything is read and checked before any work; the output
-keeps the input's header and axes, float32, written atomically.
+keeps the input's header and axes, float32, written atomically, with a JSON
+sidecar (``OUT.json``: the provenance of every structure); ``--report`` adds
+the quality-control page.
 """
 
 from __future__ import annotations
@@ -18,9 +20,11 @@ from hksmooth.cifti import smooth_cifti
 from hksmooth.domains.surface import DEFAULT_LAPLACIAN, LAPLACIANS
 from hksmooth.errors import HKSmoothError
 from hksmooth.bandwidth import resolve_sigma
-from hksmooth.io import check_output_path, load_surface
+from hksmooth.io import check_output_path, load_surface, write_all_or_none
+from hksmooth.io.files import write_json
 from hksmooth.cifti import cifti_structure_name
-from hksmooth.io.cifti import cifti_output_name, cifti_suffix, load_cifti, save_cifti
+from hksmooth.io.cifti import cifti_output_name, cifti_sidecar, cifti_suffix, load_cifti, save_cifti
+from hksmooth.provenance import make_provenance, smoothing_provenance
 
 from hksmooth.validation import NAN_POLICIES
 
@@ -29,6 +33,8 @@ from .main import (
     UsageError,
     add_fwhm_convention_argument,
     add_method_arguments,
+    add_report_argument,
+    check_report_argument,
     fwhm_float,
     lumped_from_args,
     positive_float,
@@ -83,8 +89,24 @@ def build(p):
     p.add_argument("--nan", choices=NAN_POLICIES, default="error",
                    help="NaN/Inf in a smoothed structure: an error (default), or 'exclude': those grayordinates "
                    "are left out of the domain (holes with the boundary condition) and stay NaN")
+    add_report_argument(p)
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     p.add_argument("-v", "--verbose", action="count", default=0, help="show stage timings (-vv: debug)")
+
+
+def _sidecar_record(structures, run, sigma, out) -> dict:
+    """The output's JSON sidecar: the run's provenance and, per structure, the one provenance dict."""
+    record = {"Description": "heat-kernel smoothing of a dense CIFTI-2 file, each structure on its own domain, "
+                             "by hksmooth",
+              "Sources": [f.path for f in run.inputs]}
+    record.update(smoothing_provenance(None, sigma=sigma, output=out))
+    record["structures"] = [
+        smoothing_provenance(s.info, name=s.name, model=s.model, n_grayordinates=s.n_grayordinates,
+                             n_smoothed=s.n_smoothed, smoothed=s.info is not None)
+        for s in structures
+    ]
+    record.update(run.as_dict())
+    return record
 
 
 def run(args) -> int:
@@ -104,10 +126,15 @@ def run(args) -> int:
                                                                  ("right", cifti_structure_name("right")))
              if name in meshes}
     inputs += list(meshes.values())
-    check_output_path(out, force=args.force, inputs=inputs)
-    surfaces = {}
+    sidecar = cifti_sidecar(out)
+    for path in (out, sidecar):
+        check_output_path(path, force=args.force, inputs=inputs)
+    report_out = check_report_argument(args, inputs=inputs, outputs=[out, sidecar])
+    surfaces, drawn = {}, {}
     for name, mesh in meshes.items():  # validated, errors name the file
-        surfaces[name], _ = build_domain(*load_surface(mesh), mesh, repair=False, laplacian=args.laplacian)
+        v, f = load_surface(mesh)
+        surfaces[name], _ = build_domain(v, f, mesh, repair=False, laplacian=args.laplacian)
+        drawn[name] = (v, f)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # also logged, and shown once by the CLI handler
@@ -126,13 +153,27 @@ def run(args) -> int:
             if msg.startswith(f"{name}: the mesh has"):
                 msg += f" ({flag})"
         raise type(exc)(f"cifti {src}: {msg}") from None
-    save_cifti(result, out, force=args.force)
+    run_prov = make_provenance(command=args.command_line,
+                               inputs=[("cifti", src)] + [(f"mesh {n.replace('CIFTI_STRUCTURE_', '')}", m)
+                                                          for n, m in meshes.items()])
+    qc = None
+    if report_out is not None:
+        from hksmooth.qc import cifti_report
+
+        qc = cifti_report(img, result, infos, meshes=drawn, sigma=sigma, provenance=run_prov)
+    with write_all_or_none():  # the file, its sidecar and the report: all or none
+        save_cifti(result, out, force=args.force)
+        write_json(sidecar, _sidecar_record(infos, run_prov, sigma, out), force=args.force)
+        if qc is not None:
+            qc.write(report_out, force=args.force)
     logger.info(
         "done in %.2f s: %s (sigma %g, bc %s; %s)", time.perf_counter() - t_start, out, sigma, args.bc,
         ", ".join(f"{s.name.replace('CIFTI_STRUCTURE_', '')} {s.info.method if s.info else 'unsmoothed'}"
                   for s in infos),
     )
     print(str(out))
+    if report_out is not None:
+        print(str(report_out))
     return EXIT_OK
 
 

@@ -278,3 +278,50 @@ def test_nan_exclude_leaves_nonfinite_grayordinates_out_of_their_structure(cifti
     filled = hksmooth.smooth_cifti(cifti2.Cifti2Image(zeros, src.header), {"left": (v, f), "right": (v, f)}, SIGMA,
                                    method="exact", tol=1e-9)
     assert np.max(np.abs(np.asarray(filled.get_fdata())[:, ~bad] - got[:, ~bad])) > 0.05
+
+
+def test_cli_report_and_sidecar(cifti, tmp_path, capsys):
+    """Issue 24 item 20: ``hksmooth cifti`` had no --report.  Now the page has the structures (one row each,
+    as smoothed), both cortices rendered, the volume structures on three planes, a histogram and the
+    provenance of the file and the meshes; the output's sidecar has the provenance of every structure."""
+    import dataclasses
+    import hashlib
+    import json
+
+    from hksmooth.qc import read_provenance
+    from hksmooth.smoothing import SmoothingInfo
+    from reportparse import ReportPage, assert_self_contained
+
+    path, lh, rh, _, _ = cifti
+    out, report = tmp_path / "out.dscalar.nii", tmp_path / "c.html"
+    # one cortex drawn (each takes seconds to render), the other left unsmoothed
+    argv = ["cifti", path, "--fwhm", FWHM, "--left", lh, "--unsmoothed", "CORTEX_RIGHT", "-o", out,
+            "--report", report]
+    code, stdout, err = _run(argv, capsys)
+    assert code == 0, err
+    assert stdout.split() == [str(out), str(report)]
+    text = report.read_text(encoding="utf-8")
+    page = ReportPage(text)
+    assert page.sections == ["structures", "surfaces", "volume", "histogram", "provenance"]
+    assert_self_contained(text, page)
+    rows = page.table("structures-table")[1:]
+    assert [r[0] for r in rows] == ["CORTEX_LEFT", "CORTEX_RIGHT", "THALAMUS_LEFT", "THALAMUS_RIGHT"]
+    assert [r[1] for r in rows] == ["surface", "surface", "volume", "volume"]
+    assert [r[4] for r in rows][1] == "unsmoothed" and all(r[4] != "unsmoothed" for k, r in enumerate(rows) if k != 1)
+    img = nib.load(str(path))
+    assert [int(r[2]) for r in rows] == [len(sub.vertex) if sub.surface_mask.all() else len(sub.voxel)
+                                        for _, _, sub in img.header.get_axis(1).iter_structures()]
+    images = page.decoded_images()
+    assert len(images) == 3  # the left cortex, the volume, the histogram
+    for image in images[:2]:
+        assert np.unique(image.reshape(-1, 3), axis=0).shape[0] > 200  # rendered, not flat
+    digests = {f["role"]: f["sha256"] for f in read_provenance(text)["inputs"]}
+    assert digests == {"cifti": hashlib.sha256(path.read_bytes()).hexdigest(),
+                       "mesh CORTEX_LEFT": hashlib.sha256(lh.read_bytes()).hexdigest()}
+    record = json.loads((tmp_path / "out.json").read_text())
+    assert record["Sources"] == [str(path), str(lh)] and record["sigma"] == pytest.approx(SIGMA)
+    names = [f.name for f in dataclasses.fields(SmoothingInfo)]
+    for k, s in enumerate(record["structures"]):
+        assert s["smoothed"] == (k != 1)
+        assert [n for n in names if n not in s] == ([] if k != 1 else names)
+    assert [s["name"] for s in record["structures"]] == ["CIFTI_STRUCTURE_" + r[0] for r in rows]

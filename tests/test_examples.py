@@ -175,3 +175,28 @@ def test_shape_dataset_writer_feeds_the_retrieval_command(tmp_path):
     code = main(["retrieval", str(folder), "--labels", str(folder / "labels.csv"), "-o", str(tmp_path / "pr.csv"),
                  "--k", "3", "--n-eigs", "30", "--no-png"])
     assert code == 0 and (tmp_path / "pr.csv").exists()
+
+
+def test_group_analysis_example_finds_the_simulated_effect(tmp_path):
+    """Issue 24 item 22: ``examples/group_analysis.py`` was run by no test.  It simulates 12 + 12 subjects
+    (an effect of 1.2 SD in a ball of radius 9 mm in group A), runs ``hksmooth ttest`` in a child process
+    and prints the corrected result; with 99 permutations (fixed seeds) it must find the effect: the peak
+    within the ball, FWER-significant voxels, none of them outside the ball."""
+    import re
+
+    out = tmp_path / "study"
+    stdout, _ = _run("group_analysis.py", "--out", out, "--n-perm", 99)
+    for key in ("t", "p", "pfwer", "pfdr"):
+        assert (out / "results" / f"group_{key}.nii.gz").exists()
+    peak = re.search(r"peak t ([\d.]+) at \(([-\d.]+), ([-\d.]+), ([-\d.]+)\) mm", stdout)
+    assert peak, stdout
+    t_peak = float(peak.group(1))
+    where = np.array([float(peak.group(k)) for k in (2, 3, 4)])
+    assert t_peak > 5 and np.linalg.norm(where - np.array([-18.0, 12.0, 6.0])) <= 9.0, stdout
+    fwer = re.search(r"FWER: (\d+) significant voxels, (\d+) of the (\d+) effect voxels .*?, (\d+) outside", stdout)
+    assert fwer, stdout
+    n_sig, n_in, n_effect, n_out = map(int, fwer.groups())
+    assert n_sig > 0 and n_in == n_sig and n_out == 0 and n_effect > 100
+    # the maps agree with what it printed
+    t_map = np.asanyarray(nib.load(str(out / "results" / "group_t.nii.gz")).dataobj)
+    assert np.nanmax(np.abs(t_map)) == pytest.approx(t_peak, abs=0.01)

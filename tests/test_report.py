@@ -346,3 +346,47 @@ def test_surface_report_kernel_inside_an_roi_has_content(tmp_path, capsys, icosp
             rgb = np.asarray(img, dtype=int)[..., :3]
             coloured = (rgb.max(axis=-1) - rgb.min(axis=-1)) > 60  # the kernel's colours, not grey or white
             assert coloured.mean() > 0.005, coloured.mean()
+
+
+def test_volume_report_panels_say_their_anatomical_orientation_and_world_coordinates(tmp_path):
+    """Issue 24 item 19: the panels were labelled by voxel axis only.  Now each plane is named (sagittal,
+    coronal, axial, from the affine) with its world coordinate, each axis says which way it runs (L to R ...)
+    and reads world coordinates; the directions agree with nibabel's aff2axcodes (the reference)."""
+    from hksmooth.qc import figures
+
+    # voxel axis i runs toward P (world -y), j toward R (+x), k toward S (+z): a permuted, flipped affine
+    affine = np.array([[0.0, 1.5, 0.0, -20.0], [-2.0, 0.0, 0.0, 30.0], [0.0, 0.0, 3.0, -9.0], [0, 0, 0, 1.0]])
+    assert nib.aff2axcodes(affine) == ("P", "R", "S")
+    grid = figures.GridOrientation(affine, 3, (2.0, 1.5, 3.0))
+    assert tuple(grid.toward) == nib.aff2axcodes(affine) and all(grid.aligned)
+    m = np.zeros((9, 8, 6), bool)
+    m[1:8, 1:7, 1:5] = True
+    vol = np.where(m, 1.0, np.nan)
+    fig = figures.slice_grid([("input", vol, "viridis", (0.0, 1.0), "value")], m, (4, 3, 2), (2.0, 1.5, 3.0),
+                             units="mm", title="t", affine=affine)
+    axes = [ax for ax in fig.axes if ax.get_title()]
+    titles = [ax.get_title() for ax in axes]
+    # plane i = 4 is at world y = 30 - 2 * 4 = 22: a coronal plane; j = 3 at x = -15.5: sagittal; k = 2: axial
+    assert titles == ["input, coronal i = 4, y = 22", "input, sagittal j = 3, x = -15.5", "input, axial k = 2, z = -3"]
+    coronal = axes[0]  # its horizontal axis is j (L to R, world x), its vertical one k (I to S, world z)
+    assert coronal.get_xlabel() == "j: L to R, world x (mm)" and coronal.get_ylabel() == "k: I to S, world z (mm)"
+    np.testing.assert_allclose(coronal.get_xlim(), (-20.0 - 0.75, -20.0 + 1.5 * 7.5))  # voxel edges in world x
+    sagittal = axes[1]  # horizontal i runs toward P: world y falls to the right
+    assert sagittal.get_xlabel() == "i: A to P, world y (mm)"
+    left, right = sagittal.get_xlim()
+    assert left == pytest.approx(30.0 + 1.0) and right == pytest.approx(30.0 - 2.0 * 8.5) and left > right
+    # an oblique affine: the directions still agree with nibabel, the axes read distance from the corner voxel
+    theta = 0.3
+    rot = np.array([[np.cos(theta), -np.sin(theta), 0], [np.sin(theta), np.cos(theta), 0], [0, 0, 1]])
+    oblique = np.eye(4)
+    oblique[:3, :3] = rot @ np.diag([-2.0, 1.5, 3.0])
+    g = figures.GridOrientation(oblique, 3, (2.0, 1.5, 3.0))
+    assert tuple(g.toward) == nib.aff2axcodes(oblique) and not g.aligned[0] and not g.aligned[1] and g.aligned[2]
+    assert "oblique" in g.label(0, "mm") and "from the corner voxel" in g.label(0, "mm")
+    # the report says it in its caption
+    rng = np.random.default_rng(3)
+    data = np.where(m, rng.normal(size=m.shape) + 5.0, 0.0).astype(np.float32)
+    img = nib.Nifti1Image(data, affine)
+    out = hk.smooth_image(img, sigma=1.0, mask=m)
+    rpt = hksmooth.qc.volume_report(out, img, n_noise_fields=4)
+    assert "voxel axes i to P, j to R, k to S" in rpt.section("slices").body

@@ -18,7 +18,8 @@ import numpy as np
 
 from .files import InputFileError, OutputFileError, atomic_write, check_input_path, refuse_existing
 
-__all__ = ["CIFTI_SUFFIXES", "cifti_suffix", "cifti_output_name", "load_cifti", "save_cifti", "cifti_like"]
+__all__ = ["CIFTI_SUFFIXES", "cifti_suffix", "cifti_output_name", "cifti_sidecar", "load_cifti", "save_cifti",
+           "cifti_like"]
 
 logger = logging.getLogger(__name__)
 
@@ -42,6 +43,13 @@ def cifti_output_name(path, tag: str) -> Path:
     suffix = cifti_suffix(p) or ".dscalar.nii"
     stem = p.name[: len(p.name) - len(suffix)] if cifti_suffix(p) else p.name.split(".")[0]
     return Path(f"{stem}_hksmooth-{tag}{suffix}")
+
+
+def cifti_sidecar(path) -> Path:
+    """The JSON sidecar of a CIFTI file, BIDS style: ``OUT.dscalar.nii`` -> ``OUT.json`` (same folder)."""
+    p = Path(path)
+    suffix = cifti_suffix(p)
+    return p.with_name((p.name[: len(p.name) - len(suffix)] if suffix else p.stem) + ".json")
 
 
 def load_cifti(path):

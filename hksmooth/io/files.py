@@ -37,6 +37,7 @@ __all__ = [
     "meta_strings",
     "output_suffix",
     "refuse_existing",
+    "write_json",
 ]
 
 logger = logging.getLogger(__name__)
@@ -500,3 +501,13 @@ def refuse_existing(out: Path, force: bool):
     """Early check (before the work of writing): ``out`` exists and ``force`` is not given."""
     if out.exists() and not force:
         raise OutputFileError(f"output {out}: already exists; use --force to overwrite it")
+
+
+def write_json(path, record, *, force: bool = False) -> Path:
+    """Write ``record`` as strict JSON (NaN or infinity is an error: give ``None``), atomically."""
+    import json
+
+    out = Path(path)
+    refuse_existing(out, force)
+    text = json.dumps(record, indent=2, allow_nan=False) + "\n"
+    return atomic_write(out, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"), suffix=".json", force=force)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .files import InputFileError, OutputFileError, atomic_write, check_input_path
+from .files import InputFileError, OutputFileError, atomic_write, check_input_path, write_json
 
 __all__ = ["NIFTI_SUFFIXES", "nifti_suffix", "nifti_output_name", "nifti_sidecar", "load_nifti", "save_nifti",
            "save_sidecar", "verify_gzip"]
@@ -63,13 +63,7 @@ def save_sidecar(path, record: dict, *, force: bool = False) -> Path:
 
     Strict JSON: a NaN or infinity in ``record`` is an error (write ``None``).
     """
-    import json
-
-    out = nifti_sidecar(path)
-    if out.exists() and not force:
-        raise OutputFileError(f"output {out}: already exists; use --force to overwrite it")
-    text = json.dumps(record, indent=2, allow_nan=False) + "\n"
-    return atomic_write(out, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"), suffix=".json", force=force)
+    return write_json(nifti_sidecar(path), record, force=force)
 
 
 def verify_gzip(p: Path, what: str):

@@ -6,6 +6,8 @@
   (``hksmooth surface ... --report``);
 * :func:`components_report`: the connected pieces of a mask
   (``hksmooth components ... --report``);
+* :func:`cifti_report`: a dense CIFTI-2 file, structure by structure
+  (``hksmooth cifti ... --report``);
 * :func:`batch_report`: one row per subject of a batch of runs.
 
 Pages embed their figures as PNG data URIs and need neither JavaScript nor a
@@ -15,6 +17,7 @@ when a report is made.
 """
 
 from .batch import BatchRecord, batch_report, volume_thumbnail
+from .cifti import cifti_report
 from .components import components_report
 from .html import (
     REPORT_SUFFIXES,
@@ -36,6 +39,7 @@ __all__ = [
     "volume_report",
     "surface_report",
     "components_report",
+    "cifti_report",
     "batch_report",
     "BatchRecord",
     "volume_thumbnail",

@@ -24,6 +24,7 @@ __all__ = [
     "image_slices",
     "slice_grid",
     "kernel_slices",
+    "GridOrientation",
     "histogram",
     "smoothness_bars",
     "label_projections",
@@ -128,35 +129,132 @@ def _plane_axes(axis, ndim):
     return names[rest[0]], names[rest[1]], tuple(rest)
 
 
+#: where a voxel axis points in RAS world coordinates: the letter it increases toward, and the opposite
+_TOWARD, _FROM = ("R", "A", "S"), ("L", "P", "I")
+#: the plane whose normal is world axis x, y, z
+_PLANE_NAMES = ("sagittal", "coronal", "axial")
+
+
+class GridOrientation:
+    """How an image's voxel axes lie in its world (the affine, RAS+ as NIfTI defines it).
+
+    For each voxel axis: the anatomical direction it increases toward (as
+    :func:`nibabel.aff2axcodes`: ``'L'``, ``'A'``, ``'S'``, ...) and, when the
+    axis runs along one world axis (no rotation mixing it with another, as
+    in most scanner images), the world coordinate of every voxel, so that a
+    figure's axes read world coordinates; an oblique axis reads distance
+    from the grid's corner voxel.  Without an affine: distance from the
+    corner and no direction.
+    """
+
+    def __init__(self, affine, ndim: int, spacing):
+        self.ndim = int(ndim)
+        self.spacing = [float(h) for h in spacing]
+        self.world_axis, self.toward, self.aligned = [], [], []
+        self.start, self.step = [], []
+        A = None if affine is None else np.asarray(affine, dtype=float)
+        for a in range(self.ndim):
+            if A is None:
+                self.world_axis.append(None)
+                self.toward.append("")
+                self.aligned.append(False)
+            else:
+                col = A[:3, a]
+                w = int(np.argmax(np.abs(col)))
+                others = np.delete(np.abs(col), w)
+                self.world_axis.append(w)
+                self.toward.append(_TOWARD[w] if col[w] > 0 else _FROM[w])
+                self.aligned.append(bool(np.all(others <= 1e-6 * abs(col[w]))))
+            if self.aligned[a]:  # voxel index i is at world coordinate A[w, 3] + A[w, a] i
+                self.start.append(float(A[self.world_axis[a], 3]))
+                self.step.append(float(A[self.world_axis[a], a]))
+            else:  # the centre of voxel i is at (i + 1/2) h from the grid's corner
+                self.start.append(0.5 * self.spacing[a])
+                self.step.append(self.spacing[a])
+        self.affine = A
+
+    def coordinate(self, axis: int, index):
+        """The figure coordinate of voxel ``index`` (its centre) along voxel ``axis``."""
+        return self.start[axis] + self.step[axis] * np.asarray(index, dtype=float)
+
+    def label(self, axis: int, units: str) -> str:
+        """Axis label: the voxel axis, the anatomical direction it runs in, and what the numbers are."""
+        name = "ijk"[axis]
+        if self.world_axis[axis] is None:
+            return f"along {name} ({units} from the corner voxel)"
+        w = self.world_axis[axis]
+        toward = self.toward[axis]
+        start = _FROM[w] if toward == _TOWARD[w] else _TOWARD[w]
+        if self.aligned[axis]:
+            return f"{name}: {start} to {toward}, world {'xyz'[w]} ({units})"
+        return f"{name}: about {start} to {toward} (oblique), {units} from the corner voxel"
+
+    def plane(self, axis, index) -> str:
+        """The name of the plane of constant voxel ``axis`` at ``index``: anatomy and world position."""
+        if axis is None or self.world_axis[axis] is None:
+            return "" if axis is None else f"{'ijk'[axis]} = {int(index)}"
+        w = self.world_axis[axis]
+        if self.aligned[axis]:
+            return (f"{_PLANE_NAMES[w]} {'ijk'[axis]} = {int(index)}, "
+                    f"{'xyz'[w]} = {float(self.coordinate(axis, index)):.4g}")
+        return f"about {_PLANE_NAMES[w]} {'ijk'[axis]} = {int(index)}"
+
+    def codes(self) -> str:
+        """``'i to L, j to A, k to S'``: where each voxel axis increases."""
+        if self.affine is None:
+            return ""
+        return ", ".join(f"{'ijk'[a]} to {self.toward[a]}" + ("" if self.aligned[a] else " (oblique)")
+                         for a in range(self.ndim))
+
+    def world_point(self, index) -> tuple:
+        """The world coordinates of a voxel (its centre)."""
+        ijk = np.zeros(3)
+        ijk[: self.ndim] = np.asarray(index, dtype=float)[: self.ndim]
+        return tuple(float(v) for v in self.affine[:3, :3] @ ijk + self.affine[:3, 3])
+
+
 def _show_plane(ax, plane, mask_plane, spacing, axes_pair, *, cmap, vmin, vmax, outside_nan=True,
-                outline=True, marker=None, offset=None, gamma=None):
+                outline=True, marker=None, offset=None, gamma=None, orientation=None):
     """imshow of a plane (first axis horizontal) in physical units, the domain outline on top.
 
     ``offset`` is the voxel index of the plane's first pixel (for a cropped
-    plane), so that the axes read distance from the grid's corner voxel.
+    plane).  The axes read world coordinates along voxel axes that run along
+    one world axis (``orientation``, a :class:`GridOrientation`), else the
+    distance from the grid's corner voxel.  The image is drawn in voxel
+    order; an axis that runs toward smaller world coordinates reads downward.
     """
     from matplotlib.colors import Normalize, PowerNorm
 
     data = np.asarray(plane, dtype=float)
     if outside_nan:
         data = np.where(mask_plane, data, np.nan)
-    h0, h1 = spacing[axes_pair[0]], spacing[axes_pair[1]]
-    o0, o1 = (0, 0) if offset is None else (offset[axes_pair[0]], offset[axes_pair[1]])
-    extent = (o0 * h0, (o0 + data.shape[0]) * h0, o1 * h1, (o1 + data.shape[1]) * h1)
+    grid = orientation if orientation is not None else GridOrientation(None, max(axes_pair) + 1, spacing)
+    a0, a1 = axes_pair
+    o0, o1 = (0, 0) if offset is None else (offset[a0], offset[a1])
+
+    def edges(axis, first, n):  # pixel edges: half a voxel beyond the first and last centres
+        return float(grid.coordinate(axis, first - 0.5)), float(grid.coordinate(axis, first + n - 0.5))
+
+    extent = (*edges(a0, o0, data.shape[0]), *edges(a1, o1, data.shape[1]))
     norm = PowerNorm(gamma, vmin=vmin, vmax=vmax) if gamma else Normalize(vmin, vmax)
     im = ax.imshow(data.T, origin="lower", cmap=colormap(cmap), norm=norm, extent=extent,
                    interpolation="nearest", aspect="equal")
     if outline and mask_plane.any() and not mask_plane.all():
-        x = (o0 + np.arange(mask_plane.shape[0]) + 0.5) * h0
-        y = (o1 + np.arange(mask_plane.shape[1]) + 0.5) * h1
+        x = grid.coordinate(a0, o0 + np.arange(mask_plane.shape[0]))
+        y = grid.coordinate(a1, o1 + np.arange(mask_plane.shape[1]))
         ax.contour(x, y, mask_plane.T.astype(float), levels=[0.5], colors=style.outline_colour(cmap), linewidths=1.0)
     if marker is not None:
-        ax.plot((o0 + marker[0] + 0.5) * h0, (o1 + marker[1] + 0.5) * h1, "+", color="cyan", ms=14, mew=2)
+        ax.plot(grid.coordinate(a0, o0 + marker[0]), grid.coordinate(a1, o1 + marker[1]), "+", color="cyan",
+                ms=14, mew=2)
     return im
 
 
-def slice_grid(rows, mask, centre, spacing, *, units: str, title: str, offset=None):
+def slice_grid(rows, mask, centre, spacing, *, units: str, title: str, offset=None, affine=None):
     """Rows of planes through ``centre`` (three for 3D, one for 2D), each row with its colour bar.
+
+    With the image's ``affine`` the planes are named (sagittal, coronal,
+    axial, with their world coordinate) and the axes say which way they run
+    (``L`` to ``R`` ...) and read world coordinates (:class:`GridOrientation`).
 
     Parameters
     ----------
@@ -177,16 +275,17 @@ def slice_grid(rows, mask, centre, spacing, *, units: str, title: str, offset=No
     fig = new_figure(4.2 * n_cols + 1.6, 3.3 * len(rows) + 0.6)
     axes = np.array(fig.subplots(len(rows), n_cols, squeeze=False))
     mask_planes = image_slices(mask, centre)
+    grid = GridOrientation(affine, mask.ndim, spacing)
     groups = {}
     for r, (label, vol, cmap, (vmin, vmax), cb_label) in enumerate(rows):
         for c, (name, axis, plane) in enumerate(image_slices(vol, centre)):
             ax = axes[r, c]
-            h, v, pair = _plane_axes(axis, mask.ndim)
+            _, _, pair = _plane_axes(axis, mask.ndim)
             im = _show_plane(ax, plane, mask_planes[c][2], spacing, pair, cmap=cmap, vmin=vmin, vmax=vmax,
-                             offset=offset)
-            ax.set_title(f"{label}, slice {_plane_name(name, axis, offset)}" if mask.ndim == 3 else label)
-            ax.set_xlabel(f"along {h} ({units})")
-            ax.set_ylabel(f"along {v} ({units})")
+                             offset=offset, orientation=grid)
+            ax.set_title(_panel_title(label, name, axis, offset, grid))
+            ax.set_xlabel(grid.label(pair[0], units))
+            ax.set_ylabel(grid.label(pair[1], units))
         groups.setdefault(cb_label, []).append((r, im))
     for cb_label, members in groups.items():
         rows_idx = [r for r, _ in members]
@@ -203,28 +302,41 @@ def _plane_name(name, axis, offset):
     return f"{letter} = {int(index) + int(offset[axis])}"
 
 
+def _panel_title(label, name, axis, offset, grid):
+    """``'input, axial k = 12, z = 24.5'``: the plane in full-grid indices, named by the affine when there is one."""
+    if axis is None:
+        return label
+    index = int(name.split(" = ")[1]) + (0 if offset is None else int(offset[axis]))
+    if grid.affine is None:
+        return f"{label}, slice {_plane_name(name, axis, offset)}"
+    return f"{label}, {grid.plane(axis, index)}"
+
+
 def kernel_slices(heat, gauss, mask, probe, spacing, *, units: str, title: str, heat_label: str,
-                  gauss_label: str, density_label: str, offset=None):
+                  gauss_label: str, density_label: str, offset=None, affine=None):
     """The heat kernel (inside the domain) and the box Gaussian (everywhere) through the probe voxel.
 
-    Both on one square-root colour scale (the tails show), the probe marked.
+    Both on one square-root colour scale (the tails show), the probe marked;
+    planes and axes named from ``affine`` as in :func:`slice_grid`.
     """
     mask = np.asarray(mask, dtype=bool)
     n_cols = 1 if mask.ndim == 2 else 3
     fig = new_figure(4.2 * n_cols + 1.6, 6.9)
     axes = np.array(fig.subplots(2, n_cols, squeeze=False))
     planes_m = image_slices(mask, probe)
+    grid = GridOrientation(affine, mask.ndim, spacing)
     vmax = float(max(np.nanmax(heat), np.nanmax(gauss)))
     for r, (label, vol, inside_only) in enumerate(((heat_label, heat, True), (gauss_label, gauss, False))):
         for c, (name, axis, plane) in enumerate(image_slices(vol, probe)):
             ax = axes[r, c]
-            h, v, pair = _plane_axes(axis, mask.ndim)
+            _, _, pair = _plane_axes(axis, mask.ndim)
             mark = tuple(probe[a] for a in pair)
             im = _show_plane(ax, plane, planes_m[c][2], spacing, pair, cmap=style.MAGNITUDE_CMAP, vmin=0.0,
-                             vmax=vmax, outside_nan=inside_only, marker=mark, offset=offset, gamma=0.5)
-            ax.set_title(f"{label}, slice {_plane_name(name, axis, offset)}" if mask.ndim == 3 else label)
-            ax.set_xlabel(f"along {h} ({units})")
-            ax.set_ylabel(f"along {v} ({units})")
+                             vmax=vmax, outside_nan=inside_only, marker=mark, offset=offset, gamma=0.5,
+                             orientation=grid)
+            ax.set_title(_panel_title(label, name, axis, offset, grid))
+            ax.set_xlabel(grid.label(pair[0], units))
+            ax.set_ylabel(grid.label(pair[1], units))
     fig.colorbar(im, ax=list(axes.ravel()), label=density_label + " (square-root scale)", shrink=0.9)
     suptitle(fig, title)
     return fig

@@ -19,12 +19,12 @@ from .html import Report, Section, escape, make_provenance, table_html
 from .measures import impulse_response, noise_field_count, noise_smoothness, probe_point
 from .volume import figure_section, method_rows, run_facts, run_lead, smoothness_section
 
-__all__ = ["surface_report"]
+__all__ = ["surface_report", "views_figure"]
 
 logger = logging.getLogger(__name__)
 
 
-def _views_figure(vertices, faces, panels, views, *, title, colourbars, focus=None):
+def views_figure(vertices, faces, panels, views, *, title, colourbars, focus=None):
     """Render each ``(label, points, scalars, cmap, clim, marker)`` from every view into one figure.
 
     With ``focus`` ``(point, radius)``, a close-up of the first view is added to each row.
@@ -105,7 +105,7 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
     if coordinates:
         moved = np.linalg.norm(vout2[:, :3] - vin2[:, :3], axis=1)
         mlim = (0.0, float(np.percentile(moved, 99.5)) or 1.0)
-        png, alt = _views_figure(
+        png, alt = views_figure(
             verts, faces,
             [("input surface", vin2[:, :3], None, None, None, None),
              ("smoothed surface", vout2[:, :3], moved, style.MAGNITUDE_CMAP, mlim, None)],
@@ -120,7 +120,7 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
         a, b = vin2[:, column], vout2[:, column]
         lim = figures.value_limits(a, b)
         dlim = figures.symmetric_limits(b - a)
-        png, alt = _views_figure(
+        png, alt = views_figure(
             verts, faces,
             [("input", None, a, style.VALUE_CMAP, lim, None),
              ("output", None, b, style.VALUE_CMAP, lim, None),
@@ -156,7 +156,7 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
     def shown(k):  # below 1 % of the peak: grey, so that the kernel's support shows
         return np.where(k >= 0.01 * peak, k, np.nan)
 
-    png, alt = _views_figure(
+    png, alt = views_figure(
         verts, faces,
         [("heat kernel (hksmooth)", None, shown(kernel), style.MAGNITUDE_CMAP, klim, verts[p]),
          ("Euclidean Gaussian", None, shown(euclid), style.MAGNITUDE_CMAP, klim, verts[p])],

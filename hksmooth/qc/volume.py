@@ -278,9 +278,10 @@ def volume_report(smoothed, original, *, provenance=None, n_noise_fields=None, s
         [("input", inp[box], style.VALUE_CMAP, lim, "value (image units)"),
          ("output", out[box], style.VALUE_CMAP, lim, "value (image units)"),
          ("output - input", diff[box], style.SIGNED_CMAP, dlim, "difference (image units)")],
-        mask[box], planes - offset, spacing, units=units, offset=offset,
+        mask[box], planes - offset, spacing, units=units, offset=offset, affine=original.affine,
         title=f"{name}{vol_note}: input, output and difference through the domain",
     )
+    orient = figures.GridOrientation(original.affine, ndim, spacing)
     where = ", ".join(f"{a} = {c}" for a, c in zip("ijk", centroid))
     if any(moved):
         which = ", ".join("ijk"[a] for a in range(ndim) if moved[a])
@@ -288,8 +289,12 @@ def volume_report(smoothed, original, *, provenance=None, n_noise_fields=None, s
                  f"plane holds little of the domain and the plane with the most domain voxels is shown")
     else:
         place = f"Planes through the domain's centroid (voxel {escape(where)})"
+    world = ", ".join(f"{v:.4g}" for v in orient.world_point(centroid))
+    axes_text = (f"the affine's world coordinates in {escape(units)} (RAS: x to the right, y anterior, z superior; "
+                 f"voxel axes {escape(orient.codes())}; an oblique axis reads {escape(units)} from the grid's corner "
+                 f"voxel instead; the centroid is at ({world}))")
     caption = (
-        f"{place}; axes in {escape(units)} from the grid's corner voxel, cropped to the domain. The line is "
+        f"{place}; axes in {axes_text}, cropped to the domain. The line is "
         f"the domain's outline (white; dark on the difference) and grey is outside it (the output equals the "
         f"input there). Input and output share one colour scale (1st to 99th percentile inside the domain), the difference has its own, "
         f"symmetric about 0. Inside the outline the output should look like a smoothed input and the "
@@ -322,7 +327,7 @@ def volume_report(smoothed, original, *, provenance=None, n_noise_fields=None, s
     kbox = crop_box(mask, half, around=ijk)
     koff = np.array([b.start for b in kbox])
     fig = figures.kernel_slices(
-        kvol[kbox], gauss[kbox], mask[kbox], ijk - koff, spacing, units=units, offset=koff,
+        kvol[kbox], gauss[kbox], mask[kbox], ijk - koff, spacing, units=units, offset=koff, affine=original.affine,
         title=(f"Heat kernel of a boundary voxel at sigma = {sigma:.4g} {sq}: {100 * heat_integral:.1f}% of it "
                f"inside the domain; box Gaussian: {100 * gauss_outside:.1f}% outside"),
         heat_label="heat kernel (hksmooth)", gauss_label="Gaussian of the image box",
