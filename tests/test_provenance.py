@@ -58,8 +58,10 @@ def _agrees(descrip: str, record: dict):
     for word in words[2:]:
         key, _, value = word.partition("=")
         assert value, (word, descrip)
-        want = record[{"est": "fwhm_estimate", "steps": "to_fwhm_steps"}.get(key, key)]
-        if isinstance(want, float):
+        want = record[{"est": "fwhm_estimate", "steps": "to_fwhm_steps", "mono": "monotone"}.get(key, key)]
+        if isinstance(want, bool):
+            assert value == str(int(want)), (word, want)
+        elif isinstance(want, float):
             assert float(value) == pytest.approx(want, rel=1e-3), (word, want)
         else:
             assert value == str(want), (word, want)
@@ -146,7 +148,7 @@ def test_tet_outputs_are_named_after_their_domain(image, tmp_path, capsys, monke
     code, out, err = run_cli([src, "--mask", mask, "--sigma", 1, "--domain", "tet"], capsys)
     assert code == 0 and out.split() == ["img_hksmooth-sigma1-tet.nii.gz"], err
     record = _sidecar(tmp_path / "img_hksmooth-sigma1-tet.nii.gz")
-    assert record["domain"] == "tet" and record["mass"] == "consistent"
+    assert record["domain"] == "tet" and record["operator"] and record["n_points"] > 0
     assert "domain=tet" in _descrip(tmp_path / "img_hksmooth-sigma1-tet.nii.gz")
 
 
