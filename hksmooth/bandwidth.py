@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InputDataError
-from .heat import fwhm_to_sigma
+from .heat import check_fwhm_range, fwhm_to_sigma
 from .validation import check_fwhm_convention, check_sigma, check_sigmas
 
 __all__ = ["resolve_sigma", "resolve_bandwidths", "resolve_fwhm_xyz", "check_bandwidth", "Bandwidth",
@@ -189,6 +189,7 @@ def check_fwhm_per_axis(fwhm_xyz, ndim: int) -> np.ndarray:
         )
     if not np.all(np.isfinite(f)) or np.any(f <= 0):
         raise InputDataError(f"fwhm_xyz must be positive finite numbers, got {f.tolist()}")
+    check_fwhm_range(f, "fwhm_xyz")
     return f
 
 
@@ -219,6 +220,8 @@ def check_bandwidths(sigma=None, fwhm=None):
         raise InputDataError("give sigma or fwhm, not both")
     name = "sigma" if sigma is not None else "fwhm"
     values, scalar = check_sigmas(sigma if sigma is not None else fwhm, name=name)
+    if name == "fwhm":
+        check_fwhm_range(values)
     unique, counts = np.unique(values, return_counts=True)
     if np.any(counts > 1):
         raise InputDataError(f"{name} {unique[counts > 1][0]:g} is given more than once; give distinct bandwidths")

@@ -19,6 +19,7 @@ from .validation import check_sigmas
 
 __all__ = [
     "FWHM_RANGE",
+    "check_fwhm_range",
     "fwhm_to_sigma",
     "sigma_to_fwhm",
     "heat_kernel",
@@ -30,6 +31,18 @@ __all__ = [
 #: the FWHMs (length units) whose diffusion time ``FWHM^2 / (16 ln 2)`` is a finite, positive, normal
 #: float64: outside it the square overflows to inf or underflows to 0
 FWHM_RANGE = (1e-150, 1e150)
+
+
+def check_fwhm_range(fwhm, name: str = "fwhm") -> None:
+    """Refuse FWHMs outside :data:`FWHM_RANGE` (their square, a diffusion time, overflows or vanishes)."""
+    f = np.asarray(fwhm, dtype=float)
+    lo, hi = FWHM_RANGE
+    outside = (f < lo) | (f > hi)
+    if np.any(outside):
+        raise InputDataError(
+            f"{name} {float(f[outside].flat[0]):g} is out of range: give an FWHM between {lo:g} and {hi:g} (length "
+            "units), whose diffusion time FWHM^2 / (16 ln 2) is a finite positive number"
+        )
 
 
 def fwhm_to_sigma(fwhm, *, spacing=None, connectivity: int = 6, convention: str = "effective"):
@@ -76,13 +89,7 @@ def fwhm_to_sigma(fwhm, *, spacing=None, connectivity: int = 6, convention: str 
     f = np.asarray(fwhm, dtype=float)
     if np.any(~np.isfinite(f)) or np.any(f <= 0):
         raise InputDataError(f"fwhm must be positive and finite, got {fwhm!r}")
-    lo, hi = FWHM_RANGE
-    outside = (f < lo) | (f > hi)
-    if np.any(outside):
-        raise InputDataError(
-            f"fwhm {float(f[outside].flat[0]):g} is out of range: give an FWHM between {lo:g} and {hi:g} (length "
-            "units), whose diffusion time FWHM^2 / (16 ln 2) is a finite positive number"
-        )
+    check_fwhm_range(f)
     if spacing is None or convention == "continuum":
         out = f**2 / (16.0 * math.log(2.0))
         if spacing is not None and np.ndim(spacing) == 1:

@@ -21,7 +21,7 @@ from .bandwidth import (
     resolve_fwhm_xyz,
     resolve_sigma,
 )
-from .heat import fwhm_to_sigma, sigma_to_fwhm
+from .heat import check_fwhm_range, sigma_to_fwhm
 from .analysis.variance import estimate_smoothness
 from .smoothing import HeatSmoother, choose_method
 from .validation import (
@@ -597,10 +597,7 @@ def smooth_image(
     check_bandwidth(sigma, fwhm, fwhm_xyz, to_fwhm)
     if to_fwhm is not None:
         target = float(check_sigma(to_fwhm, what="smooth_image (to_fwhm)"))
-        try:  # in range: the steps square it
-            fwhm_to_sigma(target)
-        except InputDataError as exc:
-            raise InputDataError(f"to_{exc}") from None
+        check_fwhm_range(target, "to_fwhm")  # the steps square it
         if method == "spectral" or n_eigs is not None:
             raise InputDataError("to_fwhm smooths by steps with the exact method; leave method='auto' or 'exact'")
         if domain != "voxel":

@@ -35,8 +35,8 @@ def jsonable(value):
     """``value`` as plain JSON data.
 
     Numpy scalars and arrays become numbers and lists (an array of one
-    element its number), tuples lists, paths strings, dataclasses and objects
-    with ``as_dict()`` dicts; NaN and infinities ``None``.
+    element its number), tuples lists, paths strings, objects with
+    ``as_dict()`` and dataclasses dicts; NaN and infinities ``None``.
     """
     if value is None or isinstance(value, (bool, str)):
         return value
@@ -55,11 +55,11 @@ def jsonable(value):
         return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple, set, frozenset)):
         return [jsonable(v) for v in value]
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return record_of(value)
-    as_dict = getattr(value, "as_dict", None)
+    as_dict = getattr(value, "as_dict", None)  # an object's own record first (a Bandwidth's, a Provenance's)
     if callable(as_dict):
         return jsonable(as_dict())
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return record_of(value)
     return str(value)
 
 

@@ -55,11 +55,19 @@ def _agrees(descrip: str, record: dict):
     """Every ``key=value`` word of descrip is whole and says what the sidecar says."""
     words = descrip.split()
     assert words[:2] == ["hksmooth", hk.__version__]
+    names = {"est": "fwhm_estimate", "steps": "to_fwhm_steps", "mono": "monotone", "fwhm": "fwhm_requested"}
     for word in words[2:]:
         key, _, value = word.partition("=")
-        assert value, (word, descrip)
-        want = record[{"est": "fwhm_estimate", "steps": "to_fwhm_steps", "mono": "monotone"}.get(key, key)]
-        if isinstance(want, bool):
+        if not value:  # the FWHM's convention, after fwhm=
+            assert record["fwhm_convention"].startswith(word), (word, descrip)
+            continue
+        want = record[names.get(key, key)]
+        if key == "sigma" and record.get("sigma_xyz") and "/" in value:
+            want = record["sigma_xyz"]
+        if isinstance(want, list):
+            got = [float(v) for v in value.split("/")]
+            np.testing.assert_allclose(got if len(got) == len(want) else got * len(want), want, rtol=1e-3)
+        elif isinstance(want, bool):
             assert value == str(int(want)), (word, want)
         elif isinstance(want, float):
             assert float(value) == pytest.approx(want, rel=1e-3), (word, want)
@@ -75,7 +83,9 @@ def test_sidecar_has_every_field_of_the_smoothing_info_and_the_inputs(image, tmp
     record = _sidecar(tmp_path / "o.nii.gz")
     missing = [name for name in INFO_FIELDS if name not in record]
     assert missing == []  # every field, including any added later (read generically)
-    assert record["sigma"] == pytest.approx(hk.fwhm_to_sigma(3.0)) and record["mass"] == "lumped"
+    assert record["fwhm_requested"] == [3.0] * 3 and record["fwhm_convention"] == "effective"  # issue 22's
+    np.testing.assert_allclose(record["sigma_xyz"], hk.fwhm_to_sigma(3.0, spacing=(1.5, 1.0, 2.0)), rtol=1e-12)
+    assert record["mass"] == "lumped"
     assert record["n_voxels"] == int(m.sum()) and record["domain"] == "voxel"
     assert record["Sources"] == [str(src), str(mask)]
     digests = {f["role"]: f["sha256"] for f in record["inputs"]}
