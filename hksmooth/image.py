@@ -152,10 +152,11 @@ class SmoothingReport:
         its convention and, where the 79 characters leave room, the sigma per
         axis (``fwhm=6 effective sigma=3.844``); ``bandwidth`` is another text
         for it (a stack's ``stack sigma=1,2``).  Then, in this order, as many
-        of the ``to_fwhm`` result, labels, excluded voxels, bc, method, mass,
-        domain and monotone as fit, the most important first (method, mass,
-        the ``to_fwhm`` result, labels, excluded voxels, bc); :meth:`provenance`
-        (the JSON sidecar) has everything.
+        of the ``to_fwhm`` result, an accepted truncation's bound, labels,
+        excluded voxels, bc, method, mass, domain and monotone as fit, the most
+        important first (method, mass, the bound, the ``to_fwhm`` result,
+        labels, excluded voxels, bc); :meth:`provenance` (the JSON sidecar)
+        has everything.
         """
         bw = self.bandwidth
         if bandwidth is not None:

@@ -205,37 +205,6 @@ def test_report_path_messages_name_report(image, tmp_path, capsys):
     assert " -o " not in line
 
 
-def test_huge_sigma_spectral_records_the_exact_mean_without_a_warning(tmp_path, capsys):
-    """--sigma 1e300 --method spectral warned "truncated basis ... use more modes" and recorded an error bound
-    of 1, although the result, the mean of each piece, is exact: the basis of the zero modes has its cut
-    above zero verified by the inertia count."""
-    m = np.zeros((14, 14, 10), bool)
-    m[1:7, 1:13, 1:9] = True
-    m[8:13, 1:13, 1:9] = True  # two pieces, 1056 voxels: the sparse solver (the dense one sees every mode)
-    m[2:6, 2:5, 2:4] = False
-    rng = np.random.default_rng(SEED)
-    data = np.where(m, rng.normal(size=m.shape) + 4.0, 0.0)
-    dom = hk.Domain.from_mask(m)
-    basis = hk.compute_eigenbasis(dom, 2, dense=False)
-    assert not basis.complete and basis.eigenvalues.max() == 0 and basis.cutoff > 0
-    np.testing.assert_array_equal(basis.truncation_error(1e300), [0.0])
-    assert basis.truncation_error(1e-6)[0] == pytest.approx(np.exp(-1e-6 * basis.cutoff))
-    src = write_nifti(tmp_path / "two.nii.gz", data, np.eye(4))
-    mask = write_nifti(tmp_path / "m.nii.gz", m.astype(np.uint8), np.eye(4))
-    code, _, err = run_cli([src, "--mask", mask, "--sigma", "1e300", "--method", "spectral", "--n-eigs", 2,
-                            "-o", tmp_path / "o.nii.gz"], capsys)
-    assert code == 0, err
-    assert "truncated basis" not in err
-    record = json.loads((tmp_path / "o.json").read_text())
-    assert record["error_estimate"] == 0.0
-    out = np.asanyarray(nib.load(str(tmp_path / "o.nii.gz")).dataobj)
-    from scipy import ndimage
-
-    labels, _ = ndimage.label(m)
-    for k in (1, 2):
-        np.testing.assert_allclose(out[labels == k], data[labels == k].mean(), rtol=1e-9)
-
-
 def test_components_mask_threshold(tmp_path, capsys):
     """components said "threshold it first" but had no --mask-threshold."""
     prob = np.zeros((9, 9, 9), np.float32)

@@ -55,7 +55,8 @@ def _agrees(descrip: str, record: dict):
     """Every ``key=value`` word of descrip is whole and says what the sidecar says."""
     words = descrip.split()
     assert words[:2] == ["hksmooth", hk.__version__]
-    names = {"est": "fwhm_estimate", "steps": "to_fwhm_steps", "mono": "monotone", "fwhm": "fwhm_requested"}
+    names = {"est": "fwhm_estimate", "steps": "to_fwhm_steps", "mono": "monotone", "fwhm": "fwhm_requested",
+             "bound": "error_estimate"}
     for word in words[2:]:
         key, _, value = word.partition("=")
         if not value:  # the FWHM's convention, after fwhm=

@@ -137,12 +137,6 @@ class Eigenbasis:
         when no eigenvalue was missed, which the truncation bound
         ``exp(-sigma lambda_k)`` assumes.  ``None`` when not needed (dense
         solver, complete basis) or not computable.
-    cutoff : float or None
-        A verified lower bound on the first omitted eigenvalue: the point
-        ``mu`` (between ``lambda_k`` and ``lambda_{k+1}``) below which the
-        inertia counted exactly ``n_eigs`` eigenvalues, or the next
-        eigenvalue itself from a dense solve.  The truncation bound is
-        ``exp(-sigma cutoff)``; ``None``: ``lambda_k`` stands in for it.
     """
 
     eigenvalues: np.ndarray
@@ -154,7 +148,6 @@ class Eigenbasis:
     complete: bool = False
     domain: Domain | None = field(default=None, repr=False)
     inertia: int | None = None
-    cutoff: float | None = None
 
     @property
     def n_eigs(self) -> int:
@@ -206,21 +199,16 @@ class Eigenbasis:
         return np.einsum("nk,kms->nms", self.eigenfunctions, coef[:, :, None] * weights[:, None, :], optimize=True)
 
     def truncation_error(self, sigma) -> np.ndarray:
-        """Bound on the relative truncation error of :meth:`smooth`, ``exp(-sigma mu)`` (0 if complete).
+        """Bound on the relative truncation error of :meth:`smooth`, ``exp(-sigma lambda_k)`` (0 if complete).
 
-        In the mass norm: ``||K f - K_k f||_A <= exp(-sigma mu) ||f||_A``,
-        where ``mu`` is a lower bound on the first omitted eigenvalue: the
-        verified :attr:`cutoff`, else ``lambda_k`` (when no eigenvalue below
-        it is missing).  A basis of the zero modes alone, with the cut above
-        zero verified, is exact at a large enough sigma (the mean of each
-        piece), not bounded by 1.
+        In the mass norm: ``||K f - K_k f||_A <= exp(-sigma lambda_k) ||f||_A``
+        when no eigenvalue below ``lambda_k`` is missing.
         """
         sigmas, _ = check_sigmas(sigma, allow_zero=True)
         if self.complete:
             return np.zeros_like(sigmas)
-        mu = self.eigenvalues[-1] if self.cutoff is None else max(float(self.cutoff), float(self.eigenvalues[-1]))
-        with np.errstate(over="ignore"):  # sigma mu beyond the float range: the weight is 0
-            return np.exp(-sigmas * mu)
+        with np.errstate(over="ignore"):  # sigma lambda_k beyond the float range: the weight is 0
+            return np.exp(-sigmas * self.eigenvalues[-1])
 
     def truncate(self, n_eigs: int) -> "Eigenbasis":
         """The first ``n_eigs`` modes, extended to the end of a repeated-eigenvalue cluster."""
@@ -234,8 +222,6 @@ class Eigenbasis:
             lumped=self.lumped,
             complete=self.complete and k == self.n_eigs,
             domain=self.domain,
-            # the first omitted mode is now one of the computed (and verified) ones
-            cutoff=float(self.eigenvalues[k]) if k < self.n_eigs else self.cutoff,
         )
 
 
@@ -830,11 +816,9 @@ def compute_eigenbasis(
             f"{RESIDUAL_TOL:g}: the {backend} solver did not converge; try dense=True, solver='lanczos' "
             "or another factorization"
         )
-    inertia = cutoff = None
-    if backend == "dense" and lam_next is not None:
-        cutoff = lam_next  # the dense solve has the whole spectrum: the next eigenvalue itself
+    inertia = None
     if backend != "dense" and verify and not low_modes and lam_next is not None:
-        inertia, cutoff = _check_inertia(C, A, lam, lam_next, k_keep, timings, ahead)
+        inertia = _check_inertia(C, A, lam, lam_next, k_keep, timings, ahead)
     if n_free < n:
         full = np.zeros((n, V.shape[1]))
         full[ops.free] = V
@@ -856,7 +840,6 @@ def compute_eigenbasis(
         complete=k_keep == n_free,
         domain=domain,
         inertia=inertia,
-        cutoff=cutoff,
     )
     if entry is not None:
         from ..io.cache import write_entry
@@ -883,8 +866,7 @@ def _check_inertia(C, A, lam, lam_next, k_keep, timings, ahead=None):
     ``lam_next``: the first computed eigenvalue past the cut (the count is at
     the middle of the gap).  ``ahead``: an :class:`_InertiaAhead` whose count,
     started while the solver iterated, is used when its ``mu`` lies inside the
-    final gap.  Returns ``(count, mu)`` (``mu``: a verified lower bound on the
-    first omitted eigenvalue), or ``(None, None)`` when no count was made."""
+    final gap."""
     top = float(lam[-1])
     count = ahead.count(top, lam_next, timings) if ahead is not None else None
     if count is not None:
@@ -896,14 +878,14 @@ def _check_inertia(C, A, lam, lam_next, k_keep, timings, ahead=None):
             count = inertia_count(C, A, mu)
         except (RuntimeError, MemoryError) as exc:  # mu numerically an eigenvalue, or no memory: say so
             logger.warning("could not count the eigenvalues below %.6g (%s); the basis is not verified", mu, exc)
-            return None, None
+            return None
         timings["inertia"] = time.perf_counter() - t0
     if count != k_keep:
         raise ConvergenceError(
             f"the eigen-solver found {k_keep} eigenvalues below {mu:.6g}, but the inertia of C - mu A counts "
             f"{count}: eigenvalues were missed; try dense=True or another factorization"
         )
-    return count, float(mu)
+    return count
 
 
 #: count the inertia in a second thread while the block solver converges (where there are 2 or
