@@ -476,16 +476,23 @@ class Domain:
         return 1.0 / (self.simplex_dim + 2), 1.0
 
     #: seconds per point and Chebyshev step of the exact method's CSR operator (lumped mass), one
-    #: signal: this per point plus :attr:`exact_step_seconds_nnz` per stored entry, measured on this
-    #: project's 2-core machines (``benchmarks/bench_auto.py``); the consistent mass's inner solves
-    #: cost about ten times more
-    exact_step_seconds_csr = 8e-9
-    exact_step_seconds_nnz = 0.0
+    #: signal: this per point plus :attr:`exact_step_seconds_nnz` per stored entry; and the set-up
+    #: (reverse Cuthill-McKee order, scaling) per point.  Fitted to ``benchmarks/bench_auto.py`` on this
+    #: project's 2-core machine (compiled sweeps; fsaverage5 and its 163,842-vertex subdivision, FWHM
+    #: 4-40: 6.9-7.8e-9 s per point and step at 7 entries a row, 5-8e-7 s per point of set-up).  The
+    #: consistent mass's inner solves cost about ten times more per step.
+    exact_step_seconds_csr = 2e-9
+    exact_step_seconds_nnz = 0.8e-9
+    exact_setup_seconds_point = 6e-7
 
     def exact_step_seconds(self, lumped=None) -> float:
         """Estimated seconds per point and Chebyshev step of the exact method (one signal), for ``method='auto'``."""
         per_point = self.exact_step_seconds_csr + self.exact_step_seconds_nnz * self._entries_per_row
         return per_point * (1.0 if self.resolve_lumped(lumped) else 10.0)
+
+    def exact_setup_seconds(self, lumped=None) -> float:
+        """Estimated seconds to build the exact method's operator (a fixed 3 ms and a cost per point)."""
+        return 3e-3 + self.exact_setup_seconds_point * self.n_points
 
     @cached_property
     def _entries_per_row(self) -> float:

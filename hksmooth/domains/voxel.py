@@ -400,8 +400,12 @@ class VoxelDomain(Domain):
         return bound * (1.0 + 1e-9)
 
     def exact_step_seconds(self, lumped=None) -> float:
-        """The matrix-free stencil: about 3e-9 s per voxel and step (1 mm MNI152 brain, float64)."""
-        return 3e-9
+        """The matrix-free stencil: about 4.5e-9 s per voxel and step (MNI152 brain masks at 1 and 2 mm,
+        float64, compiled sweeps, ``benchmarks/bench_auto.py``: 3.8e-9 and 5.5e-9)."""
+        return 4.5e-9
+
+    #: the stencil's block layout, per voxel (MNI152 masks: 2.4e-8 at 2 mm, 8.5e-8 at 1 mm)
+    exact_setup_seconds_point = 6e-8
 
     def exact_memory_bytes(self, lumped=None, *, n_sigmas: int = 1) -> int:
         """The stencil's padded state vectors (three, one sum per sigma, the result, the layout's

@@ -52,7 +52,8 @@ LOWMODE_MIN_DEGREE = 2000
 def exact_path(domain, degree: int, sigma: float, tol: float, *, lumped=None):
     """``(path, seconds)``: how the exact method smooths at ``sigma``, and its estimated cost.
 
-    ``'chebyshev'`` (``degree`` steps of the domain's operator,
+    ``'chebyshev'`` (building the domain's operator,
+    :meth:`hksmooth.Domain.exact_setup_seconds`, and ``degree`` steps of it,
     :meth:`hksmooth.Domain.exact_step_seconds` each) or ``'lowmodes'`` (an
     eigen-solve for the modes above the truncation weight ``tol``,
     :func:`hksmooth.solvers.eigen.estimate_eigen_cost`), whichever is
@@ -62,7 +63,8 @@ def exact_path(domain, degree: int, sigma: float, tol: float, *, lumped=None):
     from .eigen import eigen_solve_is_dense, estimate_eigen_cost, estimate_n_modes
 
     n = domain.n_points
-    cheb = float("inf") if degree < 0 else degree * n * domain.exact_step_seconds(lumped)
+    cheb = float("inf") if degree < 0 else (domain.exact_setup_seconds(lumped)
+                                             + degree * n * domain.exact_step_seconds(lumped))
     if 0 <= degree <= LOWMODE_MIN_DEGREE:
         return "chebyshev", cheb
     k = estimate_n_modes(domain, sigma, tol)
