@@ -20,9 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-
-from hksmooth.domains.surface import DEFAULT_LAPLACIAN
-from hksmooth.cohort import MANIFEST_NAME, read_input_list, smooth_cohort
+from hksmooth.choices import DEFAULT_LAPLACIAN
 
 from .main import (
     EXIT_OK,
@@ -98,6 +96,8 @@ def build(p):
 
 
 def _inputs(args):
+    from hksmooth.cohort import read_input_list
+
     inputs, masks = list(args.inputs) + list(args.data), None
     if args.data and not args.surface:
         raise UsageError("hksmooth batch: --data names per-vertex data files of --surface; give --surface MESH")
@@ -155,6 +155,8 @@ def _terminate(signum, frame):  # a batch scheduler's SIGTERM (walltime) stops t
 
 
 def run(args) -> int:
+    from hksmooth.cohort import MANIFEST_NAME, smooth_cohort
+
     if args.mask_threshold is not None and not args.mask and not args.input_list:
         raise UsageError("hksmooth batch: --mask-threshold needs --mask")
     if args.surface and args.domain != "voxel":

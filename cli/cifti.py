@@ -14,15 +14,9 @@ import time
 import warnings
 from pathlib import Path
 
-from hksmooth.cifti import smooth_cifti
-from hksmooth.domains.surface import DEFAULT_LAPLACIAN, LAPLACIANS
+from hksmooth.choices import DEFAULT_LAPLACIAN, LAPLACIANS, NAN_POLICIES
 from hksmooth.errors import HKSmoothError
-from hksmooth.bandwidth import resolve_sigma
-from hksmooth.io import check_output_path, load_surface
-from hksmooth.cifti import cifti_structure_name
-from hksmooth.io.cifti import cifti_output_name, cifti_suffix, load_cifti, save_cifti
 
-from hksmooth.validation import NAN_POLICIES
 
 from .main import (
     EXIT_OK,
@@ -87,6 +81,12 @@ def build(p):
 
 
 def run(args) -> int:
+    from hksmooth.bandwidth import resolve_sigma
+    from hksmooth.cifti import cifti_structure_name
+    from hksmooth.cifti import smooth_cifti
+    from hksmooth.io import check_output_path, load_surface
+    from hksmooth.io.cifti import cifti_output_name, cifti_suffix, load_cifti, save_cifti
+
     t_start = time.perf_counter()
     src = Path(args.cifti)
     sigma = resolve_sigma(args.sigma, args.fwhm)

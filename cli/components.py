@@ -12,13 +12,7 @@ import logging
 import time
 from pathlib import Path
 
-import numpy as np
-
-from hksmooth.analysis.components import find_components
-from hksmooth.domains import Domain
 from hksmooth.errors import DomainError, InputDataError
-from hksmooth.image import image_like
-from hksmooth.io import check_output_path, load_nifti, nifti_suffix, save_nifti
 
 from .main import EXIT_OK, UsageError, add_report_argument, check_report_argument, positive_float, register_subcommand
 
@@ -53,10 +47,18 @@ def build(p):
 
 
 def _label_image(mask_img, labels):
+    import numpy as np
+    from hksmooth.image import image_like
+
     return image_like(mask_img, labels, dtype=np.int32, descrip="hksmooth components")
 
 
 def run(args) -> int:
+    import numpy as np
+    from hksmooth.analysis.components import find_components
+    from hksmooth.domains import Domain
+    from hksmooth.io import check_output_path, load_nifti, nifti_suffix, save_nifti
+
     t_start = time.perf_counter()
     path = Path(args.mask)
     img, data = load_nifti(path, what="mask")

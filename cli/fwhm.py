@@ -22,12 +22,9 @@ import logging
 import math
 from pathlib import Path
 
-import numpy as np
-
 import hksmooth
-from hksmooth.analysis.variance import DETREND_MODES, estimate_smoothness
+from hksmooth.choices import DETREND_MODES
 from hksmooth.errors import HKSmoothError, MaskError
-from hksmooth.io import atomic_write, check_output_path, load_nifti, load_surface, load_vertex_data
 
 from .main import EXIT_OK, UsageError, mask_message, register_subcommand
 from .surface import build_domain
@@ -79,6 +76,8 @@ def build(p):
 
 
 def _image_estimate(args, path: Path) -> dict:
+    from hksmooth.io import load_nifti
+
     img, _ = load_nifti(path, what="image")
     mask = None
     if args.mask:
@@ -109,6 +108,10 @@ def _image_estimate(args, path: Path) -> dict:
 
 
 def _surface_estimate(args, path: Path) -> dict:
+    import numpy as np
+    from hksmooth.analysis.variance import estimate_smoothness
+    from hksmooth.io import load_surface, load_vertex_data
+
     data_path = Path(args.data)
     vertices, faces = load_surface(path)
     vd = load_vertex_data(data_path, n_vertices=len(vertices), mesh_name=str(path))
@@ -153,6 +156,8 @@ def _text(result: dict) -> str:
 
 
 def run(args) -> int:
+    from hksmooth.io import atomic_write, check_output_path
+
     path = Path(args.input)
     surface = args.data is not None
     if surface and (args.mask or args.mask_threshold is not None):

@@ -17,9 +17,6 @@ import logging
 import time
 from pathlib import Path
 
-from hksmooth.analysis.design import load_design
-from hksmooth.analysis.inference import check_design, permutation_test, plan_permutations
-from hksmooth.bandwidth import resolve_sigma
 
 from .main import EXIT_OK, UsageError, register_subcommand
 from .subjects import (
@@ -72,6 +69,10 @@ def build(p):
 
 
 def run(args) -> int:
+    from hksmooth.analysis.design import load_design
+    from hksmooth.analysis.inference import check_design, permutation_test, plan_permutations
+    from hksmooth.bandwidth import resolve_sigma
+
     t_start = time.perf_counter()
     log = logging.getLogger("hksmooth")
     paths = [Path(p) for p in args.subjects]

@@ -12,20 +12,9 @@ import logging
 import time
 from pathlib import Path
 
-import numpy as np
-
 import hksmooth
-from hksmooth.solvers.eigen import compute_eigenbasis
-from hksmooth.domains.surface import DEFAULT_LAPLACIAN, LAPLACIANS
+from hksmooth.choices import DEFAULT_LAPLACIAN, LAPLACIANS, VERTEX_OUTPUT_SUFFIXES
 from hksmooth.errors import HKSmoothError
-from hksmooth.io.surfaces import check_output_columns
-from hksmooth.io import (
-    VERTEX_OUTPUT_SUFFIXES,
-    check_output_path,
-    load_surface,
-    save_vertex_data,
-)
-from hksmooth.analysis.signature import default_times, hks, scaled_hks
 
 from .main import (
     EXIT_OK,
@@ -69,6 +58,12 @@ def build(p):
 
 
 def run(args) -> int:
+    import numpy as np
+    from hksmooth.analysis.signature import default_times, hks, scaled_hks
+    from hksmooth.io import check_output_path, load_surface, save_vertex_data
+    from hksmooth.io.surfaces import check_output_columns
+    from hksmooth.solvers.eigen import compute_eigenbasis
+
     t_start = time.perf_counter()
     mesh_path = Path(args.mesh)
     v_all, f_all = load_surface(mesh_path)

@@ -1,8 +1,11 @@
 """The ``hksmooth`` command line: a thin layer over the library.
 
 ``hksmooth IMAGE (--sigma S | --fwhm F) [options]`` smooths a NIfTI image.
-A first argument naming a registered subcommand (see ``SUBCOMMANDS``) runs
-that subcommand instead; anything else is taken as the image path.
+A first argument naming a subcommand (see ``SUBCOMMAND_MODULES``) runs that
+subcommand instead; anything else is taken as the image path.  Only the
+module of the command that runs is imported, and the numerical libraries only
+once its arguments are parsed: ``hksmooth --help`` and ``hksmooth SUBCOMMAND
+--help`` load no NumPy (``tests/test_startup.py``).
 
 Exit codes: 0 success, 2 bad usage or bad input (one line on stderr,
 ``hksmooth: error: ...``, naming the file, the problem and the fix), 1 internal
@@ -24,20 +27,9 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-
-import hksmooth
+import hksmooth  # lazy (hksmooth/__init__.py): loads nothing numerical until a name is used
+from hksmooth.choices import METHODS, NAN_POLICIES
 from hksmooth.errors import ConvergenceError, HKSmoothError, MaskError
-from hksmooth.validation import NAN_POLICIES
-from hksmooth.io import (
-    check_output_path,
-    load_nifti,
-    nifti_output_name,
-    nifti_suffix,
-    record_outputs,
-    save_nifti,
-    write_all_or_none,
-)
 
 __all__ = [
     "main",
@@ -45,6 +37,8 @@ __all__ = [
     "mask_message",
     "Terminated",
     "SUBCOMMANDS",
+    "SUBCOMMAND_MODULES",
+    "load_subcommand",
     "register_subcommand",
     "add_method_arguments",
     "add_basis_cache_arguments",
@@ -58,8 +52,8 @@ __all__ = [
 #: name -> (build_parser(subparser), run(args) -> int)
 SUBCOMMANDS: dict = {}
 
-#: modules of ``hksmooth_cli`` that register subcommands when imported
-SUBCOMMAND_MODULES = ("components", "surface", "hks", "ttest", "glm", "retrieval", "batch", "fwhm", "cifti")
+#: the subcommands: ``hksmooth NAME`` imports module ``hksmooth_cli.NAME``, which registers NAME
+SUBCOMMAND_MODULES = ("components", "surface", "hks", "ttest", "glm", "retrieval", "batch", "bids", "fwhm", "cifti")
 
 EXIT_OK, EXIT_INTERNAL, EXIT_USAGE = 0, 1, 2
 
@@ -137,8 +131,6 @@ def tolerance(text: str) -> float:
 
 def add_method_arguments(p):
     """``--method``, ``--n-eigs``, ``--allow-truncation`` and ``--tol``: the same for every smoothing command."""
-    from hksmooth.smoothing import METHODS
-
     p.add_argument(
         "--method",
         choices=METHODS,
@@ -173,6 +165,8 @@ def add_method_arguments(p):
 
 def smoothing_options(args) -> dict:
     """The smoothing keywords of ``smooth_image`` / ``smooth_cohort`` from the shared volume flags."""
+    import numpy as np
+
     return dict(
         sigma=args.sigma,
         fwhm=args.fwhm,
@@ -223,7 +217,7 @@ def add_basis_cache_arguments(p, *, cache_dir: bool = True):
 
 
 def _usage() -> str:
-    subcommands = ",".join(sorted(SUBCOMMANDS))
+    subcommands = ",".join(sorted(SUBCOMMAND_MODULES))
     return (
         "%(prog)s [-h] [--version] IMAGE (--sigma S | --fwhm F) [options]\n"
         f"       %(prog)s {{{subcommands}}} ...   (%(prog)s SUBCOMMAND --help: its options)"
@@ -269,7 +263,7 @@ def _smooth_parser() -> argparse.ArgumentParser:
             "sigma is calibrated per axis to the voxel grid (on fine grids FWHM = 4 sqrt(sigma ln 2))."
         ),
         epilog=(
-            "subcommands: " + (", ".join(sorted(SUBCOMMANDS)) if SUBCOMMANDS else "(none yet)")
+            "subcommands: " + ", ".join(sorted(SUBCOMMAND_MODULES))
             + ". Example: hksmooth image.nii --sigma 0.1"
         ),
     )
@@ -458,6 +452,8 @@ def _bandwidth_outputs(args, image, name, values, sigmas, fwhms) -> list:
     ``{sigma}`` / ``{fwhm}`` replaced by each value, or ``-o DIR`` (an
     existing directory) for the default names there.
     """
+    from hksmooth.io import nifti_output_name
+
     pattern = bool(args.output) and ("{sigma}" in args.output or "{fwhm}" in args.output)
     if args.stack or (len(values) == 1 and not pattern):
         tag = name + "_".join(f"{v:g}" for v in values)
@@ -483,12 +479,16 @@ def _bandwidth_outputs(args, image, name, values, sigmas, fwhms) -> list:
 
 def _stack_sidecar(out: Path) -> Path:
     """``OUT.json`` beside a ``--stack`` output ``OUT.nii[.gz]``."""
+    from hksmooth.io import nifti_suffix
+
     suffix = nifti_suffix(out)
     return out.with_name(out.name[: len(out.name) - len(suffix)] + ".json")
 
 
 def _stacked(img, results, sigmas, fwhms):
     """One 4D image whose 4th axis is the bandwidth, and its sidecar's content."""
+    import numpy as np
+
     from hksmooth.image import image_like
 
     spatial = img.shape[:3] if len(img.shape) >= 3 else tuple(img.shape) + (1,)
@@ -523,6 +523,15 @@ def _stacked(img, results, sigmas, fwhms):
 
 
 def _run_smooth(args) -> int:
+    from hksmooth.io import (
+        check_output_path,
+        load_nifti,
+        nifti_output_name,
+        nifti_suffix,
+        save_nifti,
+        write_all_or_none,
+    )
+
     t_start = time.perf_counter()
     image = Path(args.image)
     several = len(args.sigma or args.fwhm or ()) > 1
@@ -689,14 +698,28 @@ def mask_message(mask_path, exc: MaskError, flags: dict) -> str:
     return text
 
 
-def _load_subcommands():
-    """Import the subcommand modules that exist (each calls :func:`register_subcommand`)."""
+def load_subcommand(name):
+    """``(build, run)`` of subcommand ``name``, importing its module (which registers it) on first use."""
     import importlib
 
-    for name in SUBCOMMAND_MODULES:
-        # a subcommand that fails to import is a broken installation: an error,
-        # never a silently missing subcommand
+    if name not in SUBCOMMANDS:
+        # a subcommand that fails to import is a broken installation: an error, never a missing subcommand
         importlib.import_module(f"hksmooth_cli.{name}")
+    return SUBCOMMANDS[name]
+
+
+def _parse(argv):
+    """``(run, args)`` of a command line; ``--help`` and ``--version`` exit here, before any numerical import."""
+    if argv and argv[0] in SUBCOMMAND_MODULES:
+        build, run = load_subcommand(argv[0])
+        parser = _Parser(prog=f"hksmooth {argv[0]}")
+        build(parser)
+        args = parser.parse_args(argv[1:])
+    else:
+        run, parser = _run_smooth, _smooth_parser()
+        args = parser.parse_args(argv)
+    args.command_line, args.prog = ["hksmooth", *argv], parser.prog
+    return run, args
 
 
 def _raise_terminated(signum, frame):
@@ -718,26 +741,21 @@ def main(argv=None) -> int:
     temporary files of unfinished outputs are removed before it returns.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
-    _load_subcommands()
     verbose = sum(a.count("v") for a in argv if a.startswith("-") and not a.startswith("--") and set(a[1:]) == {"v"})
     verbose += argv.count("--verbose")
     handler = setup_logging(verbose)
     in_main_thread = threading.current_thread() is threading.main_thread()  # signals can be handled there only
     previous_sigterm = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
     try:
+        try:
+            run, args = _parse(argv)
+        except KeyboardInterrupt as exc:
+            return _interrupted(exc, [])
+        from hksmooth.io import record_outputs
+
         with record_outputs() as written:
             try:
-                if argv and argv[0] in SUBCOMMANDS:
-                    build, run = SUBCOMMANDS[argv[0]]
-                    parser = _Parser(prog=f"hksmooth {argv[0]}")
-                    build(parser)
-                    args = parser.parse_args(argv[1:])
-                    args.command_line, args.prog = ["hksmooth", *argv], parser.prog
-                    return int(run(args))
-                parser = _smooth_parser()
-                args = parser.parse_args(argv)
-                args.command_line, args.prog = ["hksmooth", *argv], parser.prog
-                return _run_smooth(args)
+                return int(run(args))
             except KeyboardInterrupt as exc:
                 return _interrupted(exc, written)
     except SystemExit as exc:  # --help / --version

@@ -19,22 +19,8 @@ import time
 import warnings
 from pathlib import Path
 
-import numpy as np
-
-from hksmooth.analysis.retrieval import (
-    BOF_PRESETS,
-    METRICS,
-    knn_classify,
-    plot_precision_recall,
-    retrieval_precision_recall,
-    shape_bags,
-    shape_google_times,
-)
-from hksmooth.domains.surface import DEFAULT_LAPLACIAN, LAPLACIANS
+from hksmooth.choices import BOF_PRESETS, DEFAULT_LAPLACIAN, LAPLACIANS, METRICS, PYVISTA_SUFFIXES
 from hksmooth.errors import HKSmoothError
-from hksmooth.io import PYVISTA_SUFFIXES, atomic_write, check_output_path, load_labels, load_surface, save_table
-from hksmooth.io.files import write_all_or_none
-from hksmooth.solvers.eigen import compute_eigenbasis
 
 from .main import EXIT_OK, UsageError, positive_float, positive_int, register_subcommand
 from .surface import build_domain
@@ -120,6 +106,9 @@ def _stem(path: Path) -> str:
 
 
 def _labels_for(paths, labels_path):
+    import numpy as np
+    from hksmooth.io import load_labels
+
     table = load_labels(labels_path)
     out, used = [], set()
     for q in paths:
@@ -137,6 +126,18 @@ def _labels_for(paths, labels_path):
 
 
 def run(args) -> int:
+    import numpy as np
+    from hksmooth.analysis.retrieval import (
+        knn_classify,
+        plot_precision_recall,
+        retrieval_precision_recall,
+        shape_bags,
+        shape_google_times,
+    )
+    from hksmooth.io import atomic_write, check_output_path, load_surface, save_table
+    from hksmooth.io.files import write_all_or_none
+    from hksmooth.solvers.eigen import compute_eigenbasis
+
     t_start = time.perf_counter()
     paths = _mesh_paths(args.meshes)
     labels = _labels_for(paths, Path(args.labels))

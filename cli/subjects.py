@@ -16,28 +16,16 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
-import numpy as np
-
-from hksmooth.analysis.inference import TAILS
-from hksmooth.analysis.tfce import TFCE
-from hksmooth.cohort import cohort_client
-from hksmooth.domains import Domain
-from hksmooth.domains.surface import DEFAULT_LAPLACIAN, LAPLACIANS
+from hksmooth.choices import DEFAULT_LAPLACIAN, LAPLACIANS, TAILS, VERTEX_OUTPUT_SUFFIXES
 from hksmooth.errors import DomainError, InputDataError
-from hksmooth.image import image_like
-from hksmooth.io import (
-    VERTEX_OUTPUT_SUFFIXES,
-    check_output_path,
-    load_nifti,
-    load_surface,
-    load_vertex_data,
-    nifti_suffix,
-    save_nifti,
-    save_vertex_data,
-    write_all_or_none,
-)
+
+if TYPE_CHECKING:  # for annotations: the command imports NumPy and the library when it runs
+    import numpy as np
+
+    from hksmooth.analysis.tfce import TFCE
+    from hksmooth.domains import Domain
 
 from .main import (
     UsageError,
@@ -120,6 +108,8 @@ def add_domain_arguments(p):
 
 
 def _non_negative_float(text: str) -> float:
+    import numpy as np
+
     try:
         value = float(text)
     except ValueError:
@@ -131,6 +121,7 @@ def _non_negative_float(text: str) -> float:
 
 def add_permutation_arguments(p, *, n_perm_help: str):
     """``--n-perm``, ``--seed``, ``--tail``, ``--alpha``, ``--tfce`` (and its E, H, dh), ``--scheduler``, ``--workers``."""
+
     p.add_argument("--n-perm", type=positive_int, default=1000, help=n_perm_help)
     p.add_argument("--seed", type=int, default=0, help="seed of the permutations (default 0)")
     p.add_argument("--tail", choices=TAILS, default="two-sided", help="alternative hypothesis (default two-sided)")
@@ -170,6 +161,8 @@ def check_distinct(command: str, args, paths):
 
 def output_paths(command: str, prefix: str, suffix: str | None, mask_path: Path | None, keys):
     """``{map: path}`` from the prefix; a NIfTI (or per-vertex) suffix on the prefix is moved to the end."""
+    from hksmooth.io import VERTEX_OUTPUT_SUFFIXES, nifti_suffix
+
     base = str(prefix)
     if mask_path is not None:
         given = nifti_suffix(base)
@@ -233,6 +226,11 @@ def _spatial(data, path):
 
 
 def _load_volumes(command, args, subjects, outputs, intents) -> Subjects:
+    import numpy as np
+    from hksmooth.domains import Domain
+    from hksmooth.image import image_like
+    from hksmooth.io import check_output_path, load_nifti, save_nifti
+
     mask_path = Path(args.mask)
     mask_img, mask_data = load_nifti(mask_path, what="mask")
     mask_data = _spatial(mask_data, mask_path)
@@ -286,6 +284,9 @@ def _load_volumes(command, args, subjects, outputs, intents) -> Subjects:
 
 
 def _load_vertex_data(command, args, subjects, outputs, intents) -> Subjects:
+    import numpy as np
+    from hksmooth.io import check_output_path, load_surface, load_vertex_data, save_vertex_data
+
     mesh_path = Path(args.surface)
     vertices, faces = load_surface(mesh_path)
     columns = []
@@ -359,6 +360,8 @@ def smooth_subjects(args, subjects: Subjects, sigma: float):
 
 def tfce_from_args(args, domain) -> TFCE | None:
     """The :class:`TFCE` of ``--tfce`` (None without it) on the domain's neighbour graph."""
+    from hksmooth.analysis.tfce import TFCE
+
     if not args.tfce:
         return None
     return TFCE.from_domain(domain, E=args.tfce_E, H=args.tfce_H, dh=args.tfce_dh)
@@ -367,6 +370,8 @@ def tfce_from_args(args, domain) -> TFCE | None:
 @contextlib.contextmanager
 def permutation_client(args):
     """The Dask client of ``--scheduler`` / ``--workers``, or None."""
+    from hksmooth.cohort import cohort_client
+
     if args.scheduler or args.workers:
         with cohort_client(scheduler=args.scheduler, n_workers=args.workers) as client:
             yield client
@@ -378,6 +383,8 @@ def write_maps(args, subjects: Subjects, outputs: dict, names: dict, result, *, 
                **facts):
     """Every map of ``result`` (``names[key][0]`` is its attribute), all complete or none, each with the
     test, the bandwidth, ``facts`` and the permutation facts in its metadata."""
+    from hksmooth.io import write_all_or_none
+
     meta = {"test": test, "sigma": sigma, **facts, "df": result.df, "n_perm": result.n_perm, "exact": result.exact,
             "n_labellings": result.n_labellings, "seed": args.seed, "smoothing": method}
     with write_all_or_none():  # every map complete, or none
@@ -388,6 +395,8 @@ def write_maps(args, subjects: Subjects, outputs: dict, names: dict, result, *, 
 def print_summary(args, result, subjects: Subjects, *, outputs: dict, what: str, sampled_exact: str,
                   labellings: str = "labellings"):
     """The lines every test prints after its first one: peak, exactness, FWER, FDR, TFCE, the files."""
+    import numpy as np
+
     log = logging.getLogger("hksmooth")
     unit = subjects.unit
     stat = np.abs(result.t) if args.tail == "two-sided" else (result.t if args.tail == "greater" else -result.t)

@@ -17,27 +17,9 @@ import time
 import warnings
 from pathlib import Path
 
-import numpy as np
-
 import hksmooth
-from hksmooth.domains import Domain
-from hksmooth.domains.surface import DEFAULT_LAPLACIAN, LAPLACIANS
+from hksmooth.choices import DEFAULT_LAPLACIAN, LAPLACIANS, NAN_POLICIES
 from hksmooth.errors import HKSmoothError, InputDataError
-from hksmooth.bandwidth import resolve_sigma
-from hksmooth.io.surfaces import check_output_columns, load_roi
-from hksmooth.surface import NAN_POLICIES, roi_vertex_mask, smooth_surface
-from hksmooth.io import (
-    SURFACE_OUTPUT_SUFFIXES,
-    VERTEX_OUTPUT_SUFFIXES,
-    check_output_path,
-    load_surface,
-    load_vertex_data,
-    freesurfer_style_name,
-    save_surface,
-    save_vertex_data,
-    vertex_output_name,
-)
-from hksmooth.domains.meshcheck import MeshWarning, repair_mesh
 
 from .main import (
     EXIT_OK,
@@ -131,6 +113,8 @@ def build(p):
 
 # --------------------------------------------------------------- helpers
 def check_output_kind(out: Path, *, surface: bool):
+    from hksmooth.io import SURFACE_OUTPUT_SUFFIXES, VERTEX_OUTPUT_SUFFIXES, freesurfer_style_name
+
     low = out.name.lower()
     if surface:
         ok = freesurfer_style_name(out) or any(low.endswith(s) for s in SURFACE_OUTPUT_SUFFIXES)
@@ -149,6 +133,9 @@ def build_domain(vertices, faces, path: Path, *, repair: bool, laplacian: str):
 
     Returns ``(domain, repair_or_None)``; problems are errors that name the file.
     """
+    from hksmooth.domains import Domain
+    from hksmooth.domains.meshcheck import MeshWarning, repair_mesh
+
     fix = None
     try:
         if repair:
@@ -178,6 +165,9 @@ def smooth_values(domain, values, sigma, *, method, bc, lumped=None, n_eigs=None
     (:func:`hksmooth.smoothing.choose_method`).  With ``return_info`` also
     the :class:`~hksmooth.surface.SurfaceSmoothingInfo`: ``(result, meta, info)``.
     """
+    import numpy as np
+    from hksmooth.surface import smooth_surface
+
     result, sinfo = smooth_surface(
         values, domain, sigma, roi=roi, nan=nan, method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs,
         return_info=True, cache=cache, cache_dir=cache_dir, allow_truncation=allow_truncation,
@@ -206,6 +196,19 @@ def hemisphere_of(path: Path):
 
 
 def run(args) -> int:
+    import numpy as np
+    from hksmooth.bandwidth import resolve_sigma
+    from hksmooth.io import (
+        check_output_path,
+        load_surface,
+        load_vertex_data,
+        save_surface,
+        save_vertex_data,
+        vertex_output_name,
+    )
+    from hksmooth.io.surfaces import check_output_columns, load_roi
+    from hksmooth.surface import roi_vertex_mask
+
     t_start = time.perf_counter()
     mesh_path = Path(args.mesh)
     coords = args.data == "coords"

@@ -34,8 +34,6 @@ import logging
 import time
 from pathlib import Path
 
-from hksmooth.analysis.inference import paired_test, plan_permutations, two_sample_test
-from hksmooth.bandwidth import resolve_sigma
 
 from .main import EXIT_OK, UsageError, register_subcommand
 from .subjects import (
@@ -105,6 +103,9 @@ def _check_groups(args):
 
 
 def run(args) -> int:
+    from hksmooth.analysis.inference import paired_test, plan_permutations, two_sample_test
+    from hksmooth.bandwidth import resolve_sigma
+
     t_start = time.perf_counter()
     log = logging.getLogger("hksmooth")
     groups = _check_groups(args)

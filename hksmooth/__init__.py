@@ -12,76 +12,57 @@ the heat semigroup) -> ``smoothing`` / ``image`` -> ``analysis`` -> ``qc``
 (self-contained HTML quality-control reports, ``hksmooth.report``).
 """
 
+import importlib
 import logging
 
 from ._version import __version__
-from . import datasets
-from .analysis.components import ComponentAnalysis, ComponentMismatchError, find_components, mask_components
-from .analysis.embedding import heat_kernel_clusters, heat_kernel_distance, heat_kernel_embedding, varadhan_distance
-from .analysis.geodesic import HeatGeodesicSolver, geodesic_distance
-from .analysis.inference import (
-    GLMContrast,
-    PermutationResult,
-    fdr_bh,
-    glm_contrast,
-    paired_t,
-    paired_test,
-    permutation_test,
-    two_sample_t,
-    two_sample_test,
-)
-from .analysis.design import Design, design_from_columns, load_design, parse_contrast
-from .analysis.tfce import TFCE, tfce
-from .analysis.retrieval import (
-    RetrievalCurves,
-    adjusted_rand_index,
-    bag_distances,
-    knn_classify,
-    plot_precision_recall,
-    retrieval_precision_recall,
-    shape_bags,
-    shape_google_times,
-)
-from .analysis.regression import DegreeSelection, RegressionFit, heat_kernel_regression, select_degree
-from .analysis.signature import (
-    bag_of_features,
-    bof_vocabulary,
-    classical_mds,
-    default_times,
-    hks,
-    hks_descriptors,
-    hks_distance,
-    scale_invariant_hks,
-    scaled_hks,
-    si_hks_times,
-)
-from .analysis.variance import (
-    Filtration,
-    Smoothness,
-    effective_smoothness,
-    estimate_smoothness,
-    smoothed_noise_variance,
-    smoothness_residuals,
-    variance_filtration,
-    variance_reduction_ratio,
-)
-from .cohort import CohortRecord, CohortSummary, smooth_cohort
-from .domains import Domain, GraphDomain, Operators, SurfaceDomain, TetDomain, VoxelDomain, VoxelGrid
-from .domains.meshcheck import MeshError, MeshReport, MeshWarning, check_mesh, orient_faces, repair_mesh
-from .errors import (
-    ConvergenceError,
-    DomainError,
-    HKSmoothError,
-    InputDataError,
-    MemoryBudgetError,
-)
-from .heat import fwhm_to_sigma, heat_kernel, heat_kernel_diagonal, heat_trace, sigma_to_fwhm
-from .image import ImageSmoother, estimate_fwhm, smooth_image
-from .qc import report
-from .smoothing import HeatSmoother, heat_kernel_smooth
-from .surface import SurfaceSmoothingInfo, smooth_surface
-from .cifti import StructureSmoothing, smooth_cifti
-from .solvers.eigen import Eigenbasis, compute_eigenbasis, estimate_n_modes, weyl_count
+
+#: public name -> the submodule that defines it (imported on first use: ``hksmooth.smooth_image``
+#: loads the image smoothing modules, ``hksmooth.smooth_cohort`` Dask, ``hksmooth.report`` matplotlib)
+_SOURCES = {
+    "analysis.components": "ComponentAnalysis ComponentMismatchError find_components mask_components",
+    "analysis.embedding": (
+        "heat_kernel_clusters heat_kernel_distance heat_kernel_embedding "
+        "varadhan_distance"
+    ),
+    "analysis.geodesic": "HeatGeodesicSolver geodesic_distance",
+    "analysis.inference": (
+        "GLMContrast PermutationResult fdr_bh glm_contrast paired_t paired_test "
+        "permutation_test two_sample_t two_sample_test"
+    ),
+    "analysis.design": "Design design_from_columns load_design parse_contrast",
+    "analysis.tfce": "TFCE tfce",
+    "analysis.retrieval": (
+        "RetrievalCurves adjusted_rand_index bag_distances knn_classify "
+        "plot_precision_recall retrieval_precision_recall shape_bags "
+        "shape_google_times"
+    ),
+    "analysis.regression": "DegreeSelection RegressionFit heat_kernel_regression select_degree",
+    "analysis.signature": (
+        "bag_of_features bof_vocabulary classical_mds default_times hks "
+        "hks_descriptors hks_distance scale_invariant_hks scaled_hks si_hks_times"
+    ),
+    "analysis.variance": (
+        "Filtration Smoothness effective_smoothness estimate_smoothness "
+        "smoothed_noise_variance smoothness_residuals variance_filtration "
+        "variance_reduction_ratio"
+    ),
+    "cohort": "CohortRecord CohortSummary smooth_cohort",
+    "domains": "Domain GraphDomain Operators SurfaceDomain TetDomain VoxelDomain VoxelGrid",
+    "domains.meshcheck": "MeshError MeshReport MeshWarning check_mesh orient_faces repair_mesh",
+    "errors": "ConvergenceError DomainError HKSmoothError InputDataError MemoryBudgetError",
+    "heat": "fwhm_to_sigma heat_kernel heat_kernel_diagonal heat_trace sigma_to_fwhm",
+    "image": "ImageSmoother estimate_fwhm smooth_image",
+    "qc": "report",
+    "smoothing": "HeatSmoother heat_kernel_smooth",
+    "surface": "SurfaceSmoothingInfo smooth_surface",
+    "cifti": "StructureSmoothing smooth_cifti",
+    "solvers.eigen": "Eigenbasis compute_eigenbasis estimate_n_modes weyl_count",
+}
+_WHERE = {name: module for module, names in _SOURCES.items() for name in names.split()}
+#: subpackages and modules reachable as attributes (``hksmooth.io``, ``hksmooth.datasets``)
+_SUBMODULES = frozenset({"analysis", "bandwidth", "cifti", "cohort", "datasets", "domains", "errors", "fem",
+                         "heat", "image", "io", "meshing", "qc", "smoothing", "solvers", "surface", "validation"})
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
 
@@ -183,3 +164,20 @@ __all__ = [
     "RetrievalCurves",
     "adjusted_rand_index",
 ]
+
+
+def __getattr__(name):
+    """A public name, or a submodule, imported on first use (SPEC 1 lazy loading) and then kept."""
+    module = _WHERE.get(name)
+    if module is not None:
+        value = getattr(importlib.import_module(f".{module}", __name__), name)
+    elif name in _SUBMODULES:
+        value = importlib.import_module(f".{name}", __name__)
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__) | _SUBMODULES)

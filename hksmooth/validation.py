@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 
+from .choices import BOUNDARY_CONDITIONS, METHODS, NAN_POLICIES
 from .errors import InputDataError
 
 __all__ = [
@@ -37,9 +38,6 @@ __all__ = [
 #: inverse: cotangents, areas and volumes multiply up to four coordinates
 COORDINATE_LIMIT = 1e75
 
-BOUNDARY_CONDITIONS = ("neumann", "dirichlet")
-#: smoothing methods (``'auto'`` picks one of the other two)
-METHODS = ("auto", "spectral", "exact")
 _DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
 
 
@@ -84,11 +82,6 @@ def check_sigma(sigma, *, allow_zero: bool = False, what: str = "this function")
     if not scalar:
         raise InputDataError(f"{what} takes one sigma, got {s.size}")
     return float(s[0])
-
-
-#: what smoothing does with NaN / Inf values inside the domain: refuse them, or leave
-#: their points out of the domain (holes with the boundary condition; images, surfaces, CIFTI)
-NAN_POLICIES = ("error", "exclude")
 
 
 def check_nan(nan) -> str:

@@ -182,7 +182,7 @@ def small_study(tmp_path):
 def test_ttest_interrupted_after_its_first_map_leaves_no_map(small_study, tmp_path, capsys, monkeypatch):
     """Ctrl-C after group_t is written: none of the four maps may appear, the message
     "no output written" must be true, and a rerun must not be refused."""
-    import hksmooth_cli.subjects as ttest  # the maps of ttest (and glm) are written there
+    import hksmooth.io as ttest  # the maps of ttest (and glm) are written by its save_nifti, imported on use
 
     real = ttest.save_nifti
     calls = []
@@ -450,7 +450,7 @@ def test_default_output_goes_to_the_current_directory(volume, tmp_path, capsys, 
 
 # ---------------------------------------------------- item 18: --help
 def test_help_usage_lists_the_subcommands(capsys):
-    from hksmooth_cli.main import SUBCOMMANDS
+    from hksmooth_cli.main import SUBCOMMAND_MODULES as SUBCOMMANDS
 
     code, out, _ = _run(["--help"], capsys)
     assert code == 0

@@ -236,7 +236,6 @@ def test_interrupted_forced_rerun_keeps_the_previous_image_and_mesh(volume, tmp_
     """Issue 12 item 7: --save-mesh writes two outputs, both or neither.  A forced rerun
     interrupted while writing the NIfTI must leave the previous pair as it was (it used to
     leave the new mesh beside the old image)."""
-    import hksmooth_cli.main as cli_main
 
     path, mask, _, _ = volume
     out, mesh = tmp_path / "smooth.nii.gz", tmp_path / "mesh.vtu"
@@ -248,7 +247,9 @@ def test_interrupted_forced_rerun_keeps_the_previous_image_and_mesh(volume, tmp_
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(cli_main, "save_nifti", interrupted)
+    import hksmooth.io  # the CLI imports its writers from there when it runs
+
+    monkeypatch.setattr(hksmooth.io, "save_nifti", interrupted)
     code, _, err = _run(argv + ["--sigma", "4", "--force"], capsys)
     assert code == 130 and "no output written" in err
     assert {p.name: p.read_bytes() for p in (out, mesh)} == before

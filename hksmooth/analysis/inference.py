@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..choices import TAILS
 from ..errors import InputDataError, MemoryBudgetError
 from .tfce import TFCE
 
@@ -347,7 +348,6 @@ class PermutationResult:
         return self.p_fwer <= self.alpha
 
 
-TAILS = ("two-sided", "greater", "less")
 
 
 def _stat(t, tail):

@@ -45,6 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..choices import BOF_PRESETS, METRICS
 from ..errors import InputDataError
 from ..validation import check_positive_int
 from .signature import bag_of_features, bof_vocabulary, hks_descriptors
@@ -64,8 +65,6 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-#: distances between bags: name -> scipy.spatial.distance.cdist metric
-METRICS = {"l1": "cityblock", "l2": "euclidean"}
 
 
 def shape_google_times(n_times: int = 6, *, t0: float = 10.0, alpha: float = 1.32) -> np.ndarray:
@@ -82,14 +81,6 @@ def shape_google_times(n_times: int = 6, *, t0: float = 10.0, alpha: float = 1.3
     return float(t0) * float(alpha) ** np.arange(n_times)
 
 
-#: bag-of-features parameters of :func:`shape_bags`: hksmooth's defaults and the seed's (see the module
-#: docstring); descriptor times ``shape_google_times(n_times, t0=t0, alpha=alpha)``
-BOF_PRESETS = {
-    "hksmooth": {"n_words": 32, "t0": 10.0, "alpha": 1.32, "n_times": 6, "reference_area": 1000.0,
-                 "normalize": True, "n_init": 1},
-    "seed": {"n_words": 10, "t0": 10.0, "alpha": 1.32, "n_times": 6, "reference_area": None,
-             "normalize": False, "n_init": 10},
-}
 _PRESET = object()  # a keyword left to the preset
 
 

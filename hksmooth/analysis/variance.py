@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from ..choices import DETREND_MODES
 from ..domains import Domain
 from ..errors import InputDataError, MemoryBudgetError
 from ..solvers.eigen import Eigenbasis, check_basis
@@ -489,7 +490,6 @@ def _pooled_roughness(R, p, q, ax, n_axes, dist2):
     return out
 
 
-DETREND_MODES = ("mean", "linear")
 
 
 def smoothness_residuals(values, *, point_masses=None, detrend: str = "mean") -> np.ndarray:

@@ -8,6 +8,7 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
+from ..choices import DEFAULT_LAPLACIAN, LAPLACIANS
 from ..errors import DomainError, InputDataError
 from ..fem import belkin, trifem
 from ..fem.intrinsic import intrinsic_delaunay_operators
@@ -18,12 +19,6 @@ __all__ = ["SurfaceDomain", "LAPLACIANS", "DEFAULT_LAPLACIAN"]
 
 logger = logging.getLogger(__name__)
 
-#: stiffness constructions of a surface
-LAPLACIANS = ("cotan", "robust", "belkin")
-#: the stiffness of ``Domain.from_mesh`` when none is named: the intrinsic Delaunay weights, whose
-#: pair with the lumped mass is monotone (positivity, maximum principle, L1 contraction), and which
-#: is more accurate than cotan with the consistent mass on fsaverage5 (README, "Operators")
-DEFAULT_LAPLACIAN = "robust"
 
 
 class SurfaceDomain(Domain):

@@ -9,6 +9,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..choices import PYVISTA_SUFFIXES, VERTEX_OUTPUT_SUFFIXES
 from .nifti import verify_gzip
 from .files import (
     InputFileError,
@@ -50,12 +51,8 @@ logger = logging.getLogger(__name__)
 # (lh.thickness, lh.curv: "new curv" format), MGH/MGZ, .npy, .csv / .tsv /
 # .txt (one column per signal), VTK / VTP point data.
 
-#: suffixes read and written by pyvista
-PYVISTA_SUFFIXES = (".vtk", ".vtp", ".ply", ".obj", ".stl")
 #: suffixes of per-vertex data files (besides FreeSurfer morphometry files)
 VERTEX_DATA_SUFFIXES = (".gii", ".gii.gz", ".mgh", ".mgz", ".npy", ".csv", ".tsv", ".txt", ".vtk", ".vtp")
-#: suffixes to which per-vertex results can be written
-VERTEX_OUTPUT_SUFFIXES = (".gii", ".vtk", ".vtp", ".npy", ".csv", ".tsv", ".txt", ".mgh", ".mgz")
 
 _FS_TRIANGLE_MAGIC = b"\xff\xff\xfe"
 _FS_CURV_MAGIC = b"\xff\xff\xff"
