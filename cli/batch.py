@@ -37,7 +37,7 @@ from .main import (
     register_subcommand,
 )
 
-__all__ = ["build", "run"]
+__all__ = ["build", "run", "add_cohort_arguments", "cohort_options", "run_cohort"]
 
 EXIT_INTERRUPTED = 130
 
@@ -63,12 +63,17 @@ def build(p):
     dom.add_argument("--mask", help="domain mask of every input (0/1 NIfTI on the inputs' grid); default: the "
                      "finite nonzero voxels of each input (then nothing is shared between subjects)")
     dom.add_argument("--surface", metavar="MESH", help="triangle surface; the inputs are per-vertex data files of it")
+    p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output directory (created if missing)")
+    add_cohort_arguments(p)
+
+
+def add_cohort_arguments(p):
+    """The bandwidth, smoothing, cluster, resume, report and output flags of ``batch`` and ``bids``."""
     bw = p.add_mutually_exclusive_group(required=True)
     bw.add_argument("--sigma", type=positive_float, help="bandwidth as diffusion time (units^2)")
     bw.add_argument("--fwhm", type=positive_float, help="bandwidth as full width at half maximum (units; the "
                     "effective FWHM on voxel masks, see --fwhm-convention; the continuum law on a surface)")
     add_fwhm_convention_argument(p)
-    p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output directory (created if missing)")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="run on a running Dask cluster (tcp://host:port from `dask scheduler` or dask-jobqueue) "
                    "instead of a local one")
@@ -88,7 +93,7 @@ def build(p):
                    help="voxel graph of the mask or a tetrahedral mesh of it, built once per mask (default voxel)")
     p.add_argument("--edge-length", type=positive_float, help="target tet edge length (--domain tet)")
     p.add_argument("--laplacian", choices=("cotan", "robust"), default=DEFAULT_LAPLACIAN,
-                   help=f"surface operators (--surface; default {DEFAULT_LAPLACIAN}: intrinsic Delaunay, monotone)")
+                   help=f"surface operators (surface data; default {DEFAULT_LAPLACIAN}: intrinsic Delaunay, monotone)")
     add_basis_cache_arguments(p)
     add_report_argument(p)
     p.add_argument("--force", action="store_true", help="overwrite existing outputs and start a new manifest")
@@ -119,7 +124,7 @@ def _inputs(args):
     return inputs, masks if masks is not None else args.mask
 
 
-def _progress_printer(verbose: bool, terminal: bool):
+def _progress_printer(prog: str, verbose: bool, terminal: bool):
     """``-v``: a line per finished input; on a terminal otherwise: one status line, rewritten in place."""
     if not verbose and not terminal:
         return None
@@ -128,7 +133,7 @@ def _progress_printer(verbose: bool, terminal: bool):
     def show(p):
         eta = "" if not math.isfinite(p.eta) or not p.remaining else f", about {_duration(p.eta)} left"
         skipped = f", {p.skipped} already done" if p.skipped else ""
-        text = f"hksmooth batch: {p.done}/{p.total} done, {p.failed} failed{skipped}, {p.remaining} remaining{eta}"
+        text = f"{prog}: {p.done}/{p.total} done, {p.failed} failed{skipped}, {p.remaining} remaining{eta}"
         if verbose:
             print(text, file=sys.stderr, flush=True)
             return
@@ -155,7 +160,7 @@ def _terminate(signum, frame):  # a batch scheduler's SIGTERM (walltime) stops t
 
 
 def run(args) -> int:
-    from hksmooth.cohort import MANIFEST_NAME, smooth_cohort
+    from hksmooth.cohort import smooth_cohort
 
     if args.mask_threshold is not None and not args.mask and not args.input_list:
         raise UsageError("hksmooth batch: --mask-threshold needs --mask")
@@ -167,6 +172,36 @@ def run(args) -> int:
         raise UsageError("hksmooth batch: --workers sizes the local cluster; a --scheduler has its own workers")
     inputs, mask = _inputs(args)
     out_dir = Path(args.output)
+    return run_cohort(args, out_dir, lambda progress: smooth_cohort(
+        inputs,
+        out_dir,
+        mask=mask,
+        surface=args.surface,
+        **cohort_options(args),
+        progress=progress,
+    ))
+
+
+def cohort_options(args) -> dict:
+    """The keywords of :func:`hksmooth.smooth_cohort` from the flags of :func:`add_cohort_arguments`."""
+    return dict(
+        laplacian=args.laplacian,
+        **smoothing_options(args),
+        domain=args.domain,
+        edge_length=args.edge_length,
+        basis_cache=args.cache_basis,
+        cache_dir=args.cache_dir,
+        scheduler=args.scheduler,
+        n_workers=args.workers,
+        resume=args.resume,
+        force=args.force,
+    )
+
+
+def run_cohort(args, out_dir: Path, call) -> int:
+    """Run ``call(progress) -> CohortSummary`` as a command: SIGTERM as Ctrl-C, the summary, the report, the exit code."""
+    from hksmooth.cohort import MANIFEST_NAME
+
     report_out = check_report_argument(args)
     previous = signal.getsignal(signal.SIGTERM)
     try:
@@ -174,41 +209,25 @@ def run(args) -> int:
     except ValueError:  # not the main thread (an embedding application)
         previous = None
     try:
-        summary = smooth_cohort(
-            inputs,
-            out_dir,
-            mask=mask,
-            surface=args.surface,
-            laplacian=args.laplacian,
-            **smoothing_options(args),
-            domain=args.domain,
-            edge_length=args.edge_length,
-            basis_cache=args.cache_basis,
-            cache_dir=args.cache_dir,
-            scheduler=args.scheduler,
-            n_workers=args.workers,
-            resume=args.resume,
-            force=args.force,
-            progress=_progress_printer(args.verbose > 0, sys.stderr.isatty()),
-        )
+        summary = call(_progress_printer(args.prog, args.verbose > 0, sys.stderr.isatty()))
     except KeyboardInterrupt:
         manifest = out_dir / MANIFEST_NAME
         where = f"; {manifest} lists what was done (continue with --resume)" if manifest.exists() else ""
-        print(f"hksmooth batch: interrupted; the cluster is stopped{where}", file=sys.stderr)
+        print(f"{args.prog}: interrupted; the cluster is stopped{where}", file=sys.stderr)
         return EXIT_INTERRUPTED
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
-    print(f"hksmooth batch: {summary.describe()}")
+    print(f"{args.prog}: {summary.describe()}")
     if report_out is not None:
-        _write_report(summary, report_out, args, surface=bool(args.surface))
+        _write_report(summary, report_out, args)
         print(str(report_out))
     failed = summary.failed
     if failed:
         first = failed[0]
         more = f" (and {len(failed) - 1} more)" if len(failed) > 1 else ""
         print(
-            f"hksmooth batch: {len(failed)} of {len(summary)} inputs failed; first: {first.message}{more}; "
+            f"{args.prog}: {len(failed)} of {len(summary)} inputs failed; first: {first.message}{more}; "
             f"see {summary.manifest}",
             file=sys.stderr,
         )
@@ -216,17 +235,18 @@ def run(args) -> int:
     return EXIT_OK
 
 
-def _write_report(summary, path, args, *, surface: bool):
+def _write_report(summary, path, args):
     """The batch's quality-control page: one row per input (failures first), thumbnails of volumes."""
     import nibabel as nib
 
+    from hksmooth.io import nifti_suffix
     from hksmooth.qc import batch_report, make_provenance
     from hksmooth.qc.batch import BatchRecord, volume_thumbnail
 
     records = []
     for row in summary:
         thumbnail = None
-        if row.status in ("done", "skipped") and not surface:
+        if row.status in ("done", "skipped") and nifti_suffix(Path(row.output)):
             try:
                 thumbnail = volume_thumbnail(nib.load(row.output))
             except Exception as exc:  # a thumbnail is decoration: the row says why it is missing
@@ -239,7 +259,7 @@ def _write_report(summary, path, args, *, surface: bool):
         records.append(BatchRecord(subject=Path(row.input).name, status=status, figures=figures,
                                    thumbnail=thumbnail, message=message, link=row.output or None))
     prov = make_provenance(command=args.command_line)
-    batch_report(records, title="hksmooth batch", lead=summary.describe(), provenance=prov).write(
+    batch_report(records, title=args.prog, lead=summary.describe(), provenance=prov).write(
         path, force=args.force)
 
 

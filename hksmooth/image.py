@@ -115,32 +115,15 @@ class SmoothingReport:
         return "lumped" if self.lumped else "consistent"
 
     def provenance(self) -> dict:
-        """What was asked for and what ran, as plain JSON-ready values (``descrip`` is its short form)."""
-        out = {
-            "hksmooth_version": __version__,
-            "sigma": float(self.sigma),
-            "bc": self.bc,
-            "method": self.method,
-            "mass": self.mass,
-            "operator": self.operator,
-            "monotone": self.monotone,
-            "error_estimate": float(self.error_estimate),
-            "tol": self.tol,
-            "domain": self.domain,
-            "n_points": self.n_points,
-            "n_volumes": int(self.n_volumes),
-            "n_eigs": self.n_eigs,
-            "chebyshev_degree": self.degree,
-            "reason": self.reason,
-            "n_labels": self.n_labels,
-            "n_nonfinite_excluded": int(self.n_nonfinite_excluded),
-        }
-        if self.bandwidth is not None:
-            out.update(self.bandwidth.as_dict())
-        if self.to_fwhm is not None:
-            out.update(to_fwhm=float(self.to_fwhm), to_fwhm_steps=self.to_fwhm_steps,
-                       fwhm_estimate=float(self.fwhm_estimate))
-        return out
+        """What was asked for and what ran, as plain JSON-ready values (``descrip`` is its short form).
+
+        :func:`hksmooth.provenance.smoothing_provenance` of this report: every
+        field, the bandwidth's as its own keys (``fwhm_requested``,
+        ``fwhm_convention``, ``sigma_xyz``, ``fwhm_effective``).
+        """
+        from .provenance import smoothing_provenance
+
+        return smoothing_provenance(self)
 
     @property
     def truncated(self) -> bool:

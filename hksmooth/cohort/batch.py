@@ -22,6 +22,7 @@ was done, and ``resume=True`` skips them.
 from __future__ import annotations
 
 import glob
+import json
 import logging
 import math
 import os
@@ -32,11 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..domains.surface import DEFAULT_LAPLACIAN
-from .._version import __version__
+from ..choices import DEFAULT_LAPLACIAN
 from ..domains import Domain
 from ..errors import HKSmoothError, InputDataError
-from ..heat import sigma_to_fwhm
 from ..bandwidth import resolve_sigma
 from ..image import ImageSmoother, smooth_image
 from ..io import (
@@ -53,7 +52,9 @@ from ..io import (
     vertex_output_name,
 )
 from ..io.cache import content_key
+from ..io import atomic_write
 from ..io.files import temporary_files
+from ..provenance import bids_fields, smoothing_provenance
 from ..smoothing import HeatSmoother
 from ..validation import check_bc, check_dtype, check_fwhm_convention, check_lumped, check_method, check_tol
 from .cluster import cohort_client, import_distributed
@@ -156,19 +157,44 @@ def _output_paths(inputs, out_dir: Path, tag: str, surface: bool):
     return outs
 
 
+def _given_outputs(inputs, outputs):
+    """Explicit output paths, one per input: distinct, and none of them an input."""
+    outputs = [Path(o) for o in outputs]
+    if len(outputs) != len(inputs):
+        raise InputDataError(f"outputs: {len(outputs)} given for {len(inputs)} inputs; give one per input")
+    seen, sources = {}, {os.path.abspath(p) for p in inputs}
+    for p, out in zip(inputs, outputs):
+        key = os.path.abspath(out)
+        if key in seen:
+            raise InputDataError(f"inputs {seen[key]} and {p} would both be written to {out}; rename one of them")
+        if key in sources:
+            raise InputDataError(f"output {out} is an input; choose another output directory")
+        seen[key] = p
+    return outputs
+
+
 # ---------------------------------------------------------- shared objects
+def _write_sidecar(sidecar, provenance: dict):
+    """The JSON sidecar of an output: ``(path, fields)``, the fields then the provenance (BIDS keys)."""
+    path, fields = sidecar
+    text = json.dumps({**fields, **bids_fields(provenance)}, indent=2) + "\n"
+    atomic_write(Path(path), lambda tmp: Path(tmp).write_text(text, encoding="utf-8"), suffix=".json", force=True)
+
+
 class _VolumeWork:
     """Smooths NIfTI files on one mask with a prebuilt :class:`ImageSmoother` (sent to the workers once).
 
     Without a smoother, each image is smoothed inside its own finite nonzero
     voxels by :func:`smooth_image` with ``options`` (no mask: nothing to share).
+    ``parameters`` are the run's, for the provenance of each output.
     """
 
-    def __init__(self, smoother: ImageSmoother | None = None, options: dict | None = None):
+    def __init__(self, smoother: ImageSmoother | None = None, options: dict | None = None, parameters=None):
         self.smoother = smoother
         self.options = options
+        self.parameters = dict(parameters or {})
 
-    def smooth_file(self, src: Path, out: Path) -> dict:
+    def smooth_file(self, src: Path, out: Path, sidecar=None) -> dict:
         img, data = load_nifti(src, what="image")
         try:
             if self.smoother is not None:
@@ -177,6 +203,8 @@ class _VolumeWork:
                 result = smooth_image(img, **self.options)
         except InputDataError as exc:
             raise InputDataError(f"image {src}: {exc}") from None
+        if sidecar is not None:  # before the output: an output that exists has its sidecar (resume skips both)
+            _write_sidecar(sidecar, smoothing_provenance(result.hksmooth_report, **self.parameters))
         save_nifti(result, out, force=True)
         return _report_fields(result.hksmooth_report)
 
@@ -184,14 +212,15 @@ class _VolumeWork:
 class _SurfaceWork:
     """Smooths per-vertex data files of one surface with a prebuilt :class:`HeatSmoother`."""
 
-    def __init__(self, smoother: HeatSmoother, vertices, faces, mesh: str, laplacian: str):
+    def __init__(self, smoother: HeatSmoother, vertices, faces, mesh: str, laplacian: str, parameters=None):
         self.smoother = smoother
         self.vertices = vertices
         self.faces = faces
         self.mesh = mesh
         self.laplacian = laplacian
+        self.parameters = dict(parameters or {})
 
-    def smooth_file(self, src: Path, out: Path) -> dict:
+    def smooth_file(self, src: Path, out: Path, sidecar=None) -> dict:
         vd = load_vertex_data(src, n_vertices=len(self.vertices), mesh_name=self.mesh)
         try:
             result, info = self.smoother.smooth(vd.values)
@@ -201,19 +230,10 @@ class _SurfaceWork:
             "sigma": self.smoother.sigma, "bc": info.bc, "mass": info.mass, "method": info.method,
             "error_bound": float(np.max(info.error_estimate)),
         }
-        meta = {
-            "hksmooth_version": __version__,
-            "sigma": self.smoother.sigma,
-            "fwhm": float(sigma_to_fwhm(self.smoother.sigma)),
-            "laplacian": self.laplacian,
-            "method": info.method,
-            "bc": info.bc,
-            "mass": info.mass,
-            "error_bound": fields["error_bound"],
-            **({"n_eigs": info.n_eigs} if info.method == "spectral" else {"chebyshev_degree": int(info.degree)}),
-            "mesh": Path(self.mesh).name,
-            "data": src.name,
-        }
+        meta = smoothing_provenance(info, sigma=self.smoother.sigma, laplacian=self.laplacian, **self.parameters,
+                                    mesh=Path(self.mesh).name, data=src.name)
+        if sidecar is not None:
+            _write_sidecar(sidecar, meta)
         save_vertex_data(out, result, names=vd.names, meta=meta, vertices=self.vertices, faces=self.faces, force=True)
         return fields
 
@@ -228,6 +248,8 @@ class _Job:
     input: str
     output: str
     expected_sha256: str = ""  # resume: skip when the input still has this hash and the output exists
+    sidecar: str = ""  # a JSON sidecar written with the output: its path,
+    sidecar_fields: str = ""  # and its fields before the provenance (JSON text)
 
 
 def run_job(job: _Job, work) -> dict:
@@ -238,7 +260,8 @@ def run_job(job: _Job, work) -> dict:
         digest = file_sha256(job.input, what="input")
         if job.expected_sha256 and digest == job.expected_sha256 and os.path.exists(job.output):
             return {"status": "skipped", "input_sha256": digest}
-        fields = work.smooth_file(Path(job.input), Path(job.output))
+        sidecar = (job.sidecar, json.loads(job.sidecar_fields or "{}")) if job.sidecar else None
+        fields = work.smooth_file(Path(job.input), Path(job.output), sidecar=sidecar)
         return {"status": "done", "input_sha256": digest, "seconds": time.perf_counter() - t0, **fields}
     except HKSmoothError as exc:
         message = str(exc)
@@ -384,6 +407,8 @@ def smooth_cohort(
     progress=None,
     fwhm_convention: str = "effective",
     allow_truncation: bool = False,
+    outputs=None,
+    sidecars=None,
 ) -> CohortSummary:
     """Heat-kernel smoothing of many subjects on Dask, with a manifest and restarts.
 
@@ -409,7 +434,7 @@ def smooth_cohort(
         inside its own finite nonzero voxels (nothing is shared).
     mask_threshold : float, optional
         Take ``mask > mask_threshold`` (see :func:`hksmooth.smooth_image`).
-    surface : path, optional
+    surface : path or (vertices, faces), optional
         A triangle surface: the inputs are per-vertex data files of it,
         smoothed with one :class:`~hksmooth.smoothing.HeatSmoother` (one
         eigenbasis for the spectral method).
@@ -435,6 +460,15 @@ def smooth_cohort(
         Overwrite existing outputs and start a new manifest.
     progress : callable, optional
         ``progress(CohortProgress)`` called as inputs finish.
+    outputs : sequence of path, optional
+        The output of each input (default: named as ``hksmooth`` names them,
+        see ``out_dir``); ``hksmooth bids`` gives BIDS derivative names.
+    sidecars : sequence of ``(path, dict)`` or None, optional
+        Per input, a JSON sidecar written beside its output (before it, so
+        that an output that exists has its sidecar): the dict's fields, then
+        the output's provenance (:func:`hksmooth.provenance.smoothing_provenance`
+        with BIDS keys: ``Sigma``, ``FWHM``, ``Method``, ``BoundaryCondition``,
+        ``ErrorBound``, ...).
 
     Returns
     -------
@@ -473,7 +507,15 @@ def smooth_cohort(
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise OutputFileError(f"output directory {out_dir}: is a file; give a directory")
-    outputs = _output_paths(paths, out_dir, tag, surface is not None)
+    if outputs is None:
+        outputs = _output_paths(paths, out_dir, tag, surface is not None)
+    else:
+        outputs = _given_outputs(paths, outputs)
+    if sidecars is not None and len(sidecars) != len(paths):
+        raise InputDataError(f"sidecars: {len(sidecars)} given for {len(paths)} inputs; give one (or None) per input")
+    sidecar_of = [(str(s[0]), json.dumps(s[1])) if s is not None else ("", "")
+                  for s in (sidecars or [None] * len(paths))]
+    parameters = {"fwhm": fwhm}
     manifest_path = out_dir / MANIFEST_NAME
 
     # ---- what an earlier run left
@@ -492,16 +534,21 @@ def smooth_cohort(
     # ---- the shared objects: one per distinct mask (or the surface)
     groups, works, options = [], {}, {}
     if surface is not None:
-        vertices, faces = load_surface(surface)
+        if isinstance(surface, tuple):  # (vertices, faces) in memory, e.g. a template's midthickness
+            vertices, faces = np.asarray(surface[0], dtype=float), np.asarray(surface[1])
+            mesh_name = "the given surface"
+        else:
+            vertices, faces = load_surface(surface)
+            mesh_name = str(surface)
         key = content_key({"laplacian": laplacian}, vertices, faces)
         opts = _options_text(**common, surface=key[:16], laplacian=laplacian, precision=dtype.name)
         try:
             dom = Domain.from_mesh(vertices, faces, laplacian=laplacian)
         except HKSmoothError as exc:
-            raise type(exc)(f"mesh {surface}: {exc}") from None
+            raise type(exc)(f"mesh {mesh_name}: {exc}") from None
         heat = HeatSmoother(dom, sigma, method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs, dtype=dtype,
                             cache=basis_cache, cache_dir=cache_dir, allow_truncation=allow_truncation)
-        works[key] = _SurfaceWork(heat, vertices, faces, str(surface), laplacian)
+        works[key] = _SurfaceWork(heat, vertices, faces, mesh_name, laplacian, parameters)
         options[key] = opts
         groups = [key] * len(paths)
     else:
@@ -518,7 +565,7 @@ def smooth_cohort(
             if m is None:
                 key = "own"
                 if key not in works:
-                    works[key] = _VolumeWork(options=dict(image_options, **image_bandwidth))
+                    works[key] = _VolumeWork(options=dict(image_options, **image_bandwidth), parameters=parameters)
                     options[key] = _options_text(**volume_opts, mask="own")
                 groups.append(key)
                 continue
@@ -538,7 +585,7 @@ def smooth_cohort(
                 except HKSmoothError as exc:
                     failed_groups[key] = f"mask {m}: {exc}" if isinstance(m, (str, os.PathLike)) else str(exc)
                 else:
-                    works[key] = _VolumeWork(smoother)
+                    works[key] = _VolumeWork(smoother, parameters=parameters)
                     options[key] = _options_text(**volume_opts, mask=key[:16])
             groups.append(key)
         if failed_groups and all(g in failed_groups for g in groups):
@@ -555,12 +602,13 @@ def smooth_cohort(
         if old is not None and old.ok and old.options == base.options and os.path.abspath(old.output) == \
                 os.path.abspath(out) and out.exists() and old.input_sha256:
             records.append(old.updated(input=str(src), output=str(out)))
-            jobs[i] = _Job(str(src), str(out), expected_sha256=old.input_sha256)
+            jobs[i] = _Job(str(src), str(out), expected_sha256=old.input_sha256, sidecar=sidecar_of[i][0],
+                           sidecar_fields=sidecar_of[i][1])
             continue
         if out.exists() and not force and not (old is not None and os.path.abspath(old.output) == os.path.abspath(out)):
             in_the_way.append(out)
         records.append(base)
-        jobs[i] = _Job(str(src), str(out))
+        jobs[i] = _Job(str(src), str(out), sidecar=sidecar_of[i][0], sidecar_fields=sidecar_of[i][1])
     if in_the_way:
         raise OutputFileError(
             f"output {in_the_way[0]}: already exists" + (f" (and {len(in_the_way) - 1} more)" if len(in_the_way) > 1

@@ -716,6 +716,9 @@ class ConsistentMassHeatOperator:
         self.cg_iterations = 0
         self.solves = 0
         self.refinements = 0
+        self._factorize()
+
+    def _factorize(self):
         self._factor = None
         try:
             from .factor import factorize
@@ -723,6 +726,14 @@ class ConsistentMassHeatOperator:
             self._factor, _ = factorize(self.A, "cholespy")
         except (ImportError, RuntimeError, MemoryError, ValueError) as exc:  # pragma: no cover - no cholespy
             logger.info("no sparse Cholesky of the mass (%s): conjugate gradients for the mass solves", exc)
+
+    def __getstate__(self):
+        """Pickled without the Cholesky factor (a compiled object): a cohort sends this operator to its workers."""
+        return {k: v for k, v in self.__dict__.items() if k != "_factor"}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._factorize()  # each worker factorises the mass once, when the operator arrives
 
     def set_inner_tolerance(self, eps: float):
         """Relative ``A``-norm accuracy of every mass solve (the local error is ``4 eps``)."""
