@@ -1,4 +1,6 @@
-"""Heat-kernel smoothing inside a brain mask vs a Gaussian blur of the whole box.
+"""Heat-kernel smoothing inside a brain mask vs a Gaussian blur of the whole box
+=============================================================================
+
 
 A 2 mm brain mask (nilearn's bundled MNI152 mask when nilearn is installed,
 else an ellipsoid), a noisy signal that is high inside the brain and zero
@@ -27,6 +29,11 @@ from scipy import ndimage
 
 import hksmooth as hk
 
+try:
+    HERE = Path(__file__).resolve().parent
+except NameError:  # sphinx-gallery runs the script in its folder, without __file__
+    HERE = Path.cwd()
+
 
 def brain_mask():
     """(mask, affine, label): the MNI152 2 mm brain mask, or an ellipsoid."""
@@ -43,8 +50,8 @@ def brain_mask():
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out-dir", type=Path, default=Path(__file__).resolve().parent / "output",
+    ap = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
+    ap.add_argument("--out-dir", type=Path, default=HERE / "output",
                     help="directory of the PNG (default examples/output)")
     ap.add_argument("--fwhm", type=float, default=8.0, help="FWHM in mm (default 8)")
     args = ap.parse_args()

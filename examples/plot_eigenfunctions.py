@@ -1,4 +1,6 @@
-"""Laplace-Beltrami eigenfunctions on a brain structure's surface.
+"""Laplace-Beltrami eigenfunctions on a brain structure's surface
+==============================================================
+
 
 The surface is the marching-cubes boundary of the MNI152 2 mm brain mask
 that nilearn ships (:func:`sample_surfaces.brain_surface`, about 33k
@@ -34,12 +36,17 @@ from hksmooth.qc import figures, render, style
 
 from sample_surfaces import mesh_or_brain
 
-DEFAULT_OUT = Path(__file__).resolve().parent / "output"
+try:
+    HERE = Path(__file__).resolve().parent
+except NameError:  # sphinx-gallery runs the script in its folder, without __file__
+    HERE = Path.cwd()
+
+DEFAULT_OUT = HERE / "output"
 N_SHOWN = 6
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     ap.add_argument("--mesh", help="closed surface file (default: the MNI152 brain mask surface from nilearn)")
     ap.add_argument("--out-dir", type=Path, default=DEFAULT_OUT, help=f"directory of the PNG (default {DEFAULT_OUT})")
     ap.add_argument("--resolution", type=int, choices=(1, 2), default=2, help="MNI152 mask resolution, mm (default 2)")
@@ -77,4 +84,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    if code:  # a failure ends the script with its code; success runs on (sphinx-gallery executes it)
+        sys.exit(code)

@@ -1,4 +1,6 @@
-"""Geodesic distance from one point by the heat method (Crane, Weischedel and Wardetzky).
+"""Geodesic distance from one point by the heat method (Crane, Weischedel and Wardetzky)
+=====================================================================================
+
 
 The surface is the marching-cubes boundary of the MNI152 2 mm brain mask
 that nilearn ships (:func:`sample_surfaces.brain_surface`), or any mesh given
@@ -34,7 +36,12 @@ from hksmooth.qc import figures, render, style
 
 from sample_surfaces import mesh_or_brain
 
-DEFAULT_OUT = Path(__file__).resolve().parent / "output"
+try:
+    HERE = Path(__file__).resolve().parent
+except NameError:  # sphinx-gallery runs the script in its folder, without __file__
+    HERE = Path.cwd()
+
+DEFAULT_OUT = HERE / "output"
 STEP = 20.0  # mm between isolines
 
 
@@ -51,7 +58,7 @@ def edge_path_distance(vertices, faces, source):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     ap.add_argument("--mesh", help="surface file (default: the MNI152 brain mask surface from nilearn)")
     ap.add_argument("--source", type=int, help="source vertex (default: the frontal pole, largest y)")
     ap.add_argument("--out-dir", type=Path, default=DEFAULT_OUT, help=f"directory of the PNG (default {DEFAULT_OUT})")
@@ -99,4 +106,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    if code:  # a failure ends the script with its code; success runs on (sphinx-gallery executes it)
+        sys.exit(code)

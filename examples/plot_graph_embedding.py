@@ -1,4 +1,6 @@
-"""Communities of a graph from its heat-kernel embedding (Xiao, Wilson and Hancock).
+"""Communities of a graph from its heat-kernel embedding (Xiao, Wilson and Hancock)
+================================================================================
+
 
 A planted-partition graph (stochastic block model, fixed seed): three blocks
 of 60 nodes, an edge inside a block with probability ``p_in``, across with
@@ -34,7 +36,12 @@ import numpy as np
 import hksmooth as hk
 from hksmooth.datasets import planted_partition
 
-DEFAULT_OUT = Path(__file__).resolve().parent / "output" / "graph_embedding.png"
+try:
+    HERE = Path(__file__).resolve().parent
+except NameError:  # sphinx-gallery runs the script in its folder, without __file__
+    HERE = Path.cwd()
+
+DEFAULT_OUT = HERE / "output" / "graph_embedding.png"
 N_BLOCKS = 3
 
 
@@ -55,7 +62,7 @@ def embed_and_cluster(block_size, p_in, p_out, seed=0):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     ap.add_argument("--out", default=str(DEFAULT_OUT), help="output PNG")
     ap.add_argument("--block-size", type=int, default=60, help="nodes per block (default 60)")
     ap.add_argument("--p-in", type=float, default=0.25)
@@ -119,4 +126,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    if code:  # a failure ends the script with its code; success runs on (sphinx-gallery executes it)
+        sys.exit(code)

@@ -1,4 +1,6 @@
-"""Heat kernel signatures (Sun, Ovsjanikov and Guibas): three figures on a starfish and its poses.
+"""Heat kernel signatures (Sun, Ovsjanikov and Guibas): three figures on a starfish and its poses
+==============================================================================================
+
 
 The surface is a "starfish" (:func:`sample_surfaces.starfish`): a sphere
 with six arms of three lengths (long along x, medium along y, short along
@@ -45,7 +47,12 @@ from hksmooth.qc import figures, render, style
 
 from sample_surfaces import starfish_poses
 
-DEFAULT_OUT = Path(__file__).resolve().parent / "output"
+try:
+    HERE = Path(__file__).resolve().parent
+except NameError:  # sphinx-gallery runs the script in its folder, without __file__
+    HERE = Path.cwd()
+
+DEFAULT_OUT = HERE / "output"
 #: landmark name -> direction from the centre (the vertex farthest along it)
 LANDMARKS = (
     ("+x tip (long arm)", (1, 0, 0)),
@@ -71,7 +78,7 @@ def landmarks(vertices):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     ap.add_argument("--out-dir", type=Path, default=DEFAULT_OUT, help=f"directory of the PNGs (default {DEFAULT_OUT})")
     ap.add_argument("--n-eigs", type=int, default=200, help="Laplace-Beltrami modes per pose (default 200)")
     ap.add_argument("--poses", type=int, default=4, help="number of poses, the unbent one first (default 4)")
@@ -178,4 +185,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    if code:  # a failure ends the script with its code; success runs on (sphinx-gallery executes it)
+        sys.exit(code)

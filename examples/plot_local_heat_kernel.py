@@ -1,4 +1,6 @@
-"""The heat kernel is local for small t: the whole surface against a patch with a Dirichlet boundary.
+"""The heat kernel is local for small t: the whole surface against a patch with a Dirichlet boundary
+=================================================================================================
+
 
 Sun, Ovsjanikov and Guibas argue that the heat kernel signature at small
 times describes the neighbourhood of a point only.  Here the heat kernel
@@ -34,7 +36,12 @@ import numpy as np
 
 import hksmooth as hk
 
-DEFAULT_OUT = Path(__file__).resolve().parent / "output" / "local_heat_kernel.png"
+try:
+    HERE = Path(__file__).resolve().parent
+except NameError:  # sphinx-gallery runs the script in its folder, without __file__
+    HERE = Path.cwd()
+
+DEFAULT_OUT = HERE / "output" / "local_heat_kernel.png"
 
 
 def bumpy_sphere(nsub):
@@ -56,7 +63,7 @@ def kernel_row(domain, point, t, bc):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     ap.add_argument("--out", default=str(DEFAULT_OUT), help="output PNG")
     ap.add_argument("--nsub", type=int, default=5, help="icosphere subdivisions (default 5: 10242 vertices)")
     ap.add_argument("--radius", type=float, default=0.6, help="geodesic radius of the patch (default 0.6)")
@@ -121,4 +128,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    if code:  # a failure ends the script with its code; success runs on (sphinx-gallery executes it)
+        sys.exit(code)

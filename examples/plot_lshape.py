@@ -1,4 +1,6 @@
-"""Dirichlet eigenfunctions and heat kernels of the L-shaped domain (Chung and Wang, figs. 2-3).
+"""Dirichlet eigenfunctions and heat kernels of the L-shaped domain (Chung and Wang, figs. 2-3)
+============================================================================================
+
 
 The L-shape is ``[-1, 1]^2`` minus the quadrant ``x > 0, y < 0``, sampled on
 a 128 x 128 grid of spacing ``h = 2 / 128`` (voxel centres ``(i + 0.5) h - 1``),
@@ -39,9 +41,14 @@ import numpy as np
 import hksmooth
 from hksmooth.qc import figures, style
 
+try:
+    HERE = Path(__file__).resolve().parent
+except NameError:  # sphinx-gallery runs the script in its folder, without __file__
+    HERE = Path.cwd()
+
 N = 128
 H = 2.0 / N
-DEFAULT_OUT = Path(__file__).resolve().parent / "output"
+DEFAULT_OUT = HERE / "output"
 #: Dirichlet eigenvalues of the continuum L-shape [-1, 1]^2 minus a quadrant
 #: (Fox, Henrici and Moler; Trefethen and Betcke)
 REFERENCE_EIGENVALUES = (9.6397238440, 15.1972519266, 19.7392088022, 29.5214811142)
@@ -82,7 +89,7 @@ def _panel(fig, ax, domain, values, extent, *, title, cmap, lim, label, marker=N
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     parser.add_argument("--out-dir", type=Path, default=DEFAULT_OUT, help=f"directory of the PNGs (default {DEFAULT_OUT})")
     parser.add_argument("--mask", type=Path, help="read the L-shape mask from this NIfTI file instead of building it")
     parser.add_argument("--point", type=float, nargs=2, default=(0.25, 0.25), metavar=("X", "Y"),
@@ -147,4 +154,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    if code:  # a failure ends the script with its code; success runs on (sphinx-gallery executes it)
+        sys.exit(code)

@@ -1,4 +1,6 @@
-"""Shape retrieval and classification with bags of heat-kernel-signature features (Shape Google).
+"""Shape retrieval and classification with bags of heat-kernel-signature features (Shape Google)
+=============================================================================================
+
 
 The shapes are generated offline (``hksmooth.datasets.deformed_shapes``, fixed
 seed): nine classes (spheres with one to six arms, and a torus), each shape
@@ -38,11 +40,16 @@ import numpy as np
 
 import hksmooth as hk
 
-DEFAULT_OUT = Path(__file__).resolve().parent / "output" / "shape_retrieval.png"
+try:
+    HERE = Path(__file__).resolve().parent
+except NameError:  # sphinx-gallery runs the script in its folder, without __file__
+    HERE = Path.cwd()
+
+DEFAULT_OUT = HERE / "output" / "shape_retrieval.png"
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     ap.add_argument("--out", default=str(DEFAULT_OUT), help="output PNG")
     ap.add_argument("--n-per-class", type=int, default=10, help="shapes per class (default 10)")
     ap.add_argument("--subdivisions", type=int, default=3, help="icosphere subdivisions (default 3: 642 vertices)")
@@ -137,4 +144,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    if code:  # a failure ends the script with its code; success runs on (sphinx-gallery executes it)
+        sys.exit(code)

@@ -1,4 +1,6 @@
-"""Heat-kernel smoothing of the coordinates of a noisy hippocampus-like surface at four bandwidths.
+"""Heat-kernel smoothing of the coordinates of a noisy hippocampus-like surface at four bandwidths
+===============================================================================================
+
 
 Chung and Wang smooth the vertex coordinates of a hippocampus surface with
 the heat kernel: the noise goes first, then finer and finer features, and at
@@ -40,7 +42,12 @@ from hksmooth.qc import figures, render, style
 
 from sample_surfaces import hippocampus
 
-DEFAULT_OUT = Path(__file__).resolve().parent / "output"
+try:
+    HERE = Path(__file__).resolve().parent
+except NameError:  # sphinx-gallery runs the script in its folder, without __file__
+    HERE = Path.cwd()
+
+DEFAULT_OUT = HERE / "output"
 DEFAULT_SIGMAS = (0.002, 0.01, 0.05, 0.25)
 
 
@@ -56,7 +63,7 @@ def smooth_coordinates(vertices, faces, sigmas, tol=1e-8):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     ap.add_argument("--mesh", help="closed surface file (default: the synthetic hippocampus with noise)")
     ap.add_argument("--sigmas", type=float, nargs=4, default=DEFAULT_SIGMAS, help="four bandwidths (units^2)")
     ap.add_argument("--out-dir", type=Path, default=DEFAULT_OUT, help=f"directory of the PNG (default {DEFAULT_OUT})")
@@ -114,4 +121,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    if code:  # a failure ends the script with its code; success runs on (sphinx-gallery executes it)
+        sys.exit(code)

@@ -1,4 +1,6 @@
-"""Varadhan's formula against the heat method and the exact great-circle distance on the unit sphere.
+"""Varadhan's formula against the heat method and the exact great-circle distance on the unit sphere
+=================================================================================================
+
 
 ``d(x, y) = lim_{t -> 0} sqrt(-4 t log k_t(x, y))`` (``hksmooth.varadhan_distance``,
 normalised by ``sqrt(k_t(x, x) k_t(y, y))``) from a truncated eigenbasis, and
@@ -31,12 +33,17 @@ import numpy as np
 
 import hksmooth as hk
 
-DEFAULT_OUT = Path(__file__).resolve().parent / "output" / "varadhan.png"
+try:
+    HERE = Path(__file__).resolve().parent
+except NameError:  # sphinx-gallery runs the script in its folder, without __file__
+    HERE = Path.cwd()
+
+DEFAULT_OUT = HERE / "output" / "varadhan.png"
 BAND = (0.3, 1.5)
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     ap.add_argument("--out", default=str(DEFAULT_OUT), help="output PNG")
     ap.add_argument("--nsub", type=int, default=4, help="icosphere subdivisions (default 4: 2562 vertices)")
     ap.add_argument("--n-eigs", type=int, default=400, help="eigenmodes (default 400)")
@@ -111,4 +118,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    if code:  # a failure ends the script with its code; success runs on (sphinx-gallery executes it)
+        sys.exit(code)

@@ -1,4 +1,6 @@
-"""Heat-kernel smoothing of a lung-vessel-like tree up to the large-bandwidth limit (Chung and Wang, fig. 6).
+"""Heat-kernel smoothing of a lung-vessel-like tree up to the large-bandwidth limit (Chung and Wang, fig. 6)
+=========================================================================================================
+
 
 The sample ``examples/data/vessels.nii.gz`` holds, inside the 7-piece vessel
 mask ``vessels_mask.nii.gz`` (96^3, 1 mm), the normalised coordinate
@@ -38,7 +40,10 @@ import hksmooth
 from hksmooth.io import load_nifti
 from hksmooth.qc import figures, style
 
-HERE = Path(__file__).resolve().parent
+try:
+    HERE = Path(__file__).resolve().parent
+except NameError:  # sphinx-gallery runs the script in its folder, without __file__
+    HERE = Path.cwd()
 DEFAULT_IMAGE = HERE / "data" / "vessels.nii.gz"
 DEFAULT_MASK = HERE / "data" / "vessels_mask.nii.gz"
 DEFAULT_OUT = HERE / "output"
@@ -52,7 +57,7 @@ def smooth_small_sigmas(domain, values, sigmas):
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     parser.add_argument("--image", type=Path, default=DEFAULT_IMAGE, help="noisy signal (NIfTI)")
     parser.add_argument("--mask", type=Path, default=DEFAULT_MASK, help="vessel mask (NIfTI)")
     parser.add_argument("--out-dir", type=Path, default=DEFAULT_OUT, help=f"directory of the PNG (default {DEFAULT_OUT})")
@@ -136,4 +141,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    if code:  # a failure ends the script with its code; success runs on (sphinx-gallery executes it)
+        sys.exit(code)

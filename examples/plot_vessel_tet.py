@@ -1,4 +1,6 @@
-"""The vessel tree as a tetrahedral mesh, coloured by a heat-kernel smoothed signal.
+"""The vessel tree as a tetrahedral mesh, coloured by a heat-kernel smoothed signal
+================================================================================
+
 
 The sample ``examples/data/vessels_mask.nii.gz`` (96^3, 1 mm, 7 separate
 trees of tubes of radius 1.7-3 voxels) is tetrahedralized with
@@ -42,7 +44,10 @@ import numpy as np
 
 import hksmooth
 
-HERE = Path(__file__).resolve().parent
+try:
+    HERE = Path(__file__).resolve().parent
+except NameError:  # sphinx-gallery runs the script in its folder, without __file__
+    HERE = Path.cwd()
 DATA = HERE / "data"
 DEFAULT_OUT = HERE / "output"
 SIGMA = 4.0  # mm^2
@@ -119,7 +124,7 @@ def render(dom, raw, smoothed, out: Path, sigma=SIGMA):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=(__doc__ or "").partition("\n")[0])
     ap.add_argument("--out-dir", type=Path, default=DEFAULT_OUT, help=f"directory of the PNG (default {DEFAULT_OUT})")
     ap.add_argument("--edge-length", type=float, help="target tet edge length, mm (default 1.5)")
     ap.add_argument("--sigma", type=float, default=SIGMA, help="diffusion time, mm^2 (default 4)")
@@ -140,4 +145,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    if code:  # a failure ends the script with its code; success runs on (sphinx-gallery executes it)
+        sys.exit(code)

@@ -125,7 +125,7 @@ class ComponentAnalysis:
     domain: Domain | None = field(default=None, repr=False)
 
     def label_volume(self, *, background: int = 0) -> np.ndarray:
-        """Image-grid labels ``1 .. n_components`` (``background`` outside), int32."""
+        """Image-grid labels ``1`` to ``n_components`` (``background`` outside), int32."""
         if self.domain is None:
             raise DomainError("label_volume needs the domain the components were found on")
         return self.domain.labels_to_volume(self.labels + 1, background=background)

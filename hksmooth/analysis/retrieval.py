@@ -68,7 +68,7 @@ logger = logging.getLogger(__name__)
 
 
 def shape_google_times(n_times: int = 6, *, t0: float = 10.0, alpha: float = 1.32) -> np.ndarray:
-    """Descriptor times ``t0 alpha^(i - 1)``, ``i = 1 .. n_times`` (length^2).
+    """Descriptor times ``t0 alpha^(i - 1)``, ``i`` from 1 to ``n_times`` (length^2).
 
     With the defaults: 10, 13.2, 17.4, 23.0, 30.4, 40.1 (Shape Google's
     geometric progression, for shapes of area about ``10^3``).

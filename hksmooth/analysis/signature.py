@@ -185,7 +185,7 @@ def hks_distance(basis, source, *, times=None) -> np.ndarray:
 
 
 def si_hks_times(t_min: float, *, base: float = 2.0, step: float = 1.0 / 16.0, n_times: int = 385) -> np.ndarray:
-    """Geometric time grid ``t_min * base^(step * i)``, ``i = 0 .. n_times - 1``.
+    """Geometric time grid ``t_min * base^(step * i)``, ``i`` from 0 to ``n_times - 1``.
 
     The default spans 24 octaves in steps of 1/16 (Bronstein and Kokkinos).
     Compare shapes with grids of the same ``base``, ``step`` and ``n_times``;

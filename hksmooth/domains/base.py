@@ -528,7 +528,7 @@ class Domain:
     # ------------------------------------------------------------ pieces
     @cached_property
     def component_labels(self) -> np.ndarray:
-        """Connected piece of every point, ``0 .. K-1`` in order of first point, ``(n,)``.
+        """Connected piece of every point, ``0`` to ``K-1`` in order of first point, ``(n,)``.
 
         Found by a graph search of the domain's own adjacency (mask
         neighbours, mesh edges, graph edges), independent of the operators.
