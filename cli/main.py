@@ -490,6 +490,7 @@ def _stacked(img, results, sigmas, fwhms):
     import numpy as np
 
     from hksmooth.image import image_like
+    from hksmooth.provenance import smoothing_provenance
 
     spatial = img.shape[:3] if len(img.shape) >= 3 else tuple(img.shape) + (1,)
     data = np.stack([np.asarray(r.dataobj, dtype=np.float32).reshape(spatial) for r in results], axis=3)
@@ -503,22 +504,18 @@ def _stacked(img, results, sigmas, fwhms):
         text += f" nan-excluded={rep.n_nonfinite_excluded}"
     text += f" method={rep.method}"
     stacked = image_like(img, data, descrip=text)
-    sidecar = {
-        "hksmooth_version": hksmooth.__version__,
-        "axis": 3,
-        "sigma": [float(s) for s in sigmas],
-        "fwhm": [float(f) for f in fwhms],
-        "units": "sigma: diffusion time in the affine's units squared (mm^2); fwhm: units (mm)",
-        "bandwidths": [r.hksmooth_report.bandwidth.as_dict() for r in results],
-        "bc": rep.bc,
-        "method": rep.method,
-        "mass": rep.mass,
-        "operator": rep.operator,
-        "monotone": rep.monotone,
-        "error_estimate": [float(r.hksmooth_report.error_estimate) for r in results],
-        "n_labels": rep.n_labels,
-        "n_nonfinite_excluded": int(rep.n_nonfinite_excluded),
-    }
+    # the run's provenance (one dictionary for every output), with the per-volume bandwidths and bounds
+    sidecar = smoothing_provenance(
+        rep,
+        axis=3,
+        sigma=[float(s) for s in sigmas],
+        fwhm=[float(f) for f in fwhms],
+        units="sigma: diffusion time in the affine's units squared (mm^2); fwhm: units (mm)",
+        bandwidths=[r.hksmooth_report.bandwidth.as_dict() for r in results],
+        error_bound=[float(r.hksmooth_report.error_estimate) for r in results],
+    )
+    for key in ("sigma_xyz", "conductivity", "fwhm_requested", "fwhm_effective"):  # per volume: in bandwidths
+        sidecar.pop(key, None)
     return stacked, sidecar
 
 
@@ -640,6 +637,7 @@ def _run_smooth(args) -> int:
     with write_all_or_none():  # the NIfTI(s), the sidecar, the mesh and the report: all or none
         if mesh_out is not None:
             from hksmooth.io import save_tet_mesh
+            from hksmooth.provenance import smoothing_provenance
 
             dom = result.hksmooth_domain
             vals = result.hksmooth_vertex_values
@@ -649,8 +647,7 @@ def _run_smooth(args) -> int:
                 dom.points,
                 dom.tets,
                 point_data={name: vals[:, j] for j, name in enumerate(names)},
-                meta={"sigma": report.sigma, "bc": report.bc, "method": report.method, "mass": report.mass,
-                      "operator": report.operator, "monotone": report.monotone, "source": str(image)},
+                meta=smoothing_provenance(report, source=str(image)),
                 force=args.force,
             )
         if args.stack:

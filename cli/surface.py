@@ -166,6 +166,8 @@ def smooth_values(domain, values, sigma, *, method, bc, lumped=None, n_eigs=None
     the :class:`~hksmooth.surface.SurfaceSmoothingInfo`: ``(result, meta, info)``.
     """
     import numpy as np
+
+    from hksmooth.provenance import smoothing_provenance
     from hksmooth.surface import smooth_surface
 
     result, sinfo = smooth_surface(
@@ -173,15 +175,11 @@ def smooth_values(domain, values, sigma, *, method, bc, lumped=None, n_eigs=None
         return_info=True, cache=cache, cache_dir=cache_dir, allow_truncation=allow_truncation,
     )
     info = sinfo.smoothing
-    meta = {"method": info.method, "bc": info.bc, "mass": info.mass, "operator": info.operator,
-            "monotone": info.monotone, "error_bound": float(np.max(info.error_estimate))}
+    meta = smoothing_provenance(info)  # every field of the SmoothingInfo: method, operator, monotone, bounds
+    meta["error_bound"] = float(np.max(info.error_estimate))
     if sinfo.n_unsmoothed:
         meta.update(smoothed_vertices=sinfo.n_smoothed, roi_vertices=sinfo.n_roi,
                     nonfinite_excluded=sinfo.n_nonfinite, roi_vertices_not_smoothed=sinfo.n_dropped)
-    if info.method == "spectral":
-        meta["n_eigs"] = info.n_eigs
-    else:
-        meta["chebyshev_degree"] = int(info.degree)
     return (result, meta, sinfo) if return_info else (result, meta)
 
 

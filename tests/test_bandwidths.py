@@ -218,10 +218,10 @@ def test_cli_existing_output_kept_without_force(image, tmp_path, capsys):
 
 def test_cli_outputs_all_or_none(image, tmp_path, capsys, monkeypatch):
     """A failure while writing the third output leaves none of the three."""
-    import hksmooth_cli.main as climain
+    import hksmooth.io as io  # the CLI imports its writers from there when it runs
 
     path, _ = image
-    real, count = climain.save_nifti, []
+    real, count = io.save_nifti, []
 
     def failing(img, out, **kw):
         count.append(out)
@@ -229,7 +229,7 @@ def test_cli_outputs_all_or_none(image, tmp_path, capsys, monkeypatch):
             raise OSError(28, "No space left on device", str(out))
         return real(img, out, **kw)
 
-    monkeypatch.setattr(climain, "save_nifti", failing)
+    monkeypatch.setattr(io, "save_nifti", failing)
     code, out, err = run_cli([path, "--sigma", "1", "2", "4"], capsys)
     assert code == 2 and len(count) == 3
     assert list_files(tmp_path) == ["img.nii.gz"]
