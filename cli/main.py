@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 import hksmooth  # lazy (hksmooth/__init__.py): loads nothing numerical until a name is used
-from hksmooth.choices import METHODS, NAN_POLICIES
+from hksmooth.choices import FWHM_CONVENTIONS, METHODS, NAN_POLICIES
 from hksmooth.errors import ConvergenceError, HKSmoothError, MaskError
 
 __all__ = [
@@ -185,8 +185,6 @@ def smoothing_options(args) -> dict:
 
 def add_fwhm_convention_argument(p):
     """``--fwhm-convention``: what ``--fwhm`` means on a voxel grid."""
-    from hksmooth.validation import FWHM_CONVENTIONS
-
     p.add_argument(
         "--fwhm-convention",
         choices=FWHM_CONVENTIONS,

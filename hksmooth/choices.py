@@ -11,6 +11,7 @@ __all__ = [
     "NAN_POLICIES",
     "LAPLACIANS",
     "DEFAULT_LAPLACIAN",
+    "FWHM_CONVENTIONS",
     "DETREND_MODES",
     "TAILS",
     "METRICS",
@@ -30,8 +31,12 @@ NAN_POLICIES = ("error", "exclude")
 LAPLACIANS = ("cotan", "robust", "belkin")
 #: the stiffness of ``Domain.from_mesh`` when none is named: the intrinsic Delaunay weights, whose
 #: pair with the lumped mass is monotone (positivity, maximum principle, L1 contraction), and which
-#: is more accurate than cotan with the consistent mass on fsaverage5 (the user guide, "Operators")
+#: is more accurate than cotan with the consistent mass on fsaverage5 (docs/guide/conventions.md, "Operators: monotone by default")
 DEFAULT_LAPLACIAN = "robust"
+#: what a FWHM means: the effective smoothness in the flat interior of the domain's grid
+#: (what a Gaussian of that FWHM gives, as the lag-1 estimator measures it), or the
+#: continuum law ``sigma = FWHM^2 / (16 ln 2)`` whatever the grid
+FWHM_CONVENTIONS = ("effective", "continuum")
 #: what is removed from each point's time series before a smoothness estimate
 DETREND_MODES = ("mean", "linear")
 #: alternative hypotheses of the permutation tests

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from .choices import BOUNDARY_CONDITIONS, METHODS, NAN_POLICIES
+from .choices import BOUNDARY_CONDITIONS, FWHM_CONVENTIONS, METHODS, NAN_POLICIES
 from .errors import InputDataError
 
 __all__ = [
@@ -89,12 +89,6 @@ def check_nan(nan) -> str:
     if nan not in NAN_POLICIES:
         raise InputDataError(f"nan must be one of {', '.join(map(repr, NAN_POLICIES))}, got {nan!r}")
     return nan
-
-
-#: what a FWHM means: the effective smoothness in the flat interior of the domain's grid
-#: (what a Gaussian of that FWHM gives, as the lag-1 estimator measures it), or the
-#: continuum law ``sigma = FWHM^2 / (16 ln 2)`` whatever the grid
-FWHM_CONVENTIONS = ("effective", "continuum")
 
 
 def check_fwhm_convention(convention) -> str:
