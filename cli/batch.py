@@ -19,9 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-
-from hksmooth.domains.surface import DEFAULT_LAPLACIAN
-from hksmooth.cohort import MANIFEST_NAME, expand_inputs, read_input_list, smooth_cohort
+from hksmooth.choices import DEFAULT_LAPLACIAN
 
 from .main import (
     EXIT_OK,
@@ -42,7 +40,7 @@ from .main import (
     register_subcommand,
 )
 
-__all__ = ["build", "run"]
+__all__ = ["build", "run", "add_cohort_arguments", "cohort_options", "run_cohort"]
 
 
 def build(p):
@@ -67,12 +65,17 @@ def build(p):
     dom.add_argument("--mask", help="domain mask of every input (0/1 NIfTI on the inputs' grid); default: the "
                      "finite nonzero voxels of each input (then nothing is shared between subjects)")
     dom.add_argument("--surface", metavar="MESH", help="triangle surface; the inputs are per-vertex data files of it")
+    p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output directory (created if missing)")
+    add_cohort_arguments(p)
+
+
+def add_cohort_arguments(p):
+    """The bandwidth, smoothing, cluster, resume, report and output flags of ``batch`` and ``bids``."""
     bw = p.add_mutually_exclusive_group(required=True)
     bw.add_argument("--sigma", type=positive_float, help="bandwidth as diffusion time (units^2)")
     bw.add_argument("--fwhm", type=fwhm_float, help="bandwidth as full width at half maximum (units; the "
                     "effective FWHM on voxel masks, see --fwhm-convention; the continuum law on a surface)")
     add_fwhm_convention_argument(p)
-    p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output directory (created if missing)")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="run on a running Dask cluster (tcp://host:port from `dask scheduler` or dask-jobqueue) "
                    "instead of a local one")
@@ -93,7 +96,7 @@ def build(p):
                    help="voxel graph of the mask or a tetrahedral mesh of it, built once per mask (default voxel)")
     p.add_argument("--edge-length", type=positive_float, help="target tet edge length (--domain tet)")
     p.add_argument("--laplacian", choices=("cotan", "robust"), default=DEFAULT_LAPLACIAN,
-                   help=f"surface operators (--surface; default {DEFAULT_LAPLACIAN}: intrinsic Delaunay, monotone)")
+                   help=f"surface operators (surface data; default {DEFAULT_LAPLACIAN}: intrinsic Delaunay, monotone)")
     add_basis_cache_arguments(p)
     add_report_argument(p)
     p.add_argument("--force", action="store_true", help="overwrite existing outputs and start a new manifest")
@@ -101,6 +104,8 @@ def build(p):
 
 
 def _inputs(args):
+    from hksmooth.cohort import read_input_list
+
     inputs, masks = list(args.inputs) + list(args.data), None
     if args.data and not args.surface:
         raise UsageError("hksmooth batch: --data names per-vertex data files of --surface; give --surface MESH")
@@ -122,7 +127,7 @@ def _inputs(args):
     return inputs, masks if masks is not None else args.mask
 
 
-def _progress_printer(verbose: bool, terminal: bool):
+def _progress_printer(prog: str, verbose: bool, terminal: bool):
     """``-v``: a line per finished input; on a terminal otherwise: one status line, rewritten in place."""
     if not verbose and not terminal:
         return None
@@ -131,7 +136,7 @@ def _progress_printer(verbose: bool, terminal: bool):
     def show(p):
         eta = "" if not math.isfinite(p.eta) or not p.remaining else f", about {_duration(p.eta)} left"
         skipped = f", {p.skipped} already done" if p.skipped else ""
-        text = f"hksmooth batch: {p.done}/{p.total} done, {p.failed} failed{skipped}, {p.remaining} remaining{eta}"
+        text = f"{prog}: {p.done}/{p.total} done, {p.failed} failed{skipped}, {p.remaining} remaining{eta}"
         if verbose:
             print(text, file=sys.stderr, flush=True)
             return
@@ -154,6 +159,8 @@ def _duration(seconds: float) -> str:
 
 
 def run(args) -> int:
+    from hksmooth.cohort import smooth_cohort
+
     if args.mask_threshold is not None and not args.mask and not args.input_list:
         raise UsageError("hksmooth batch: --mask-threshold needs --mask")
     if args.surface and args.domain != "voxel":
@@ -167,48 +174,72 @@ def run(args) -> int:
     inputs, mask = _inputs(args)
     out_dir = Path(args.output)
     # the files the batch reads: no output, manifest or report may replace one of them, even with --force
+    from hksmooth.cohort import expand_inputs
+
     masks = mask if isinstance(mask, list) else [mask]
-    read = [*expand_inputs(inputs), *(m for m in masks if m is not None)]
+    read = [*expand_inputs(inputs), *(Path(m) for m in masks if m is not None)]
     read += [Path(p) for p in (args.input_list, args.surface) if p]
+    return run_cohort(args, out_dir, lambda progress, protect: smooth_cohort(
+        inputs,
+        out_dir,
+        mask=mask,
+        surface=args.surface,
+        **cohort_options(args),
+        progress=progress,
+        protect=[*protect, ("input list", args.input_list)] if args.input_list else protect,
+    ), read=read, report_inputs=[*(("mask", m) for m in dict.fromkeys(str(m) for m in masks if m is not None)),
+                                 *((role, p) for role, p in (("surface", args.surface),
+                                                              ("input list", args.input_list)) if p)])
+
+
+def cohort_options(args) -> dict:
+    """The keywords of :func:`hksmooth.smooth_cohort` from the flags of :func:`add_cohort_arguments`."""
+    return dict(
+        laplacian=args.laplacian,
+        **smoothing_options(args),
+        domain=args.domain,
+        edge_length=args.edge_length,
+        basis_cache=args.cache_basis,
+        cache_dir=args.cache_dir,
+        scheduler=args.scheduler,
+        n_workers=args.workers,
+        resume=args.resume,
+        force=args.force,
+    )
+
+
+def run_cohort(args, out_dir: Path, call, *, read=(), report_inputs=()) -> int:
+    """Run ``call(progress, protect) -> CohortSummary`` as a command: the summary, the report, the exit code.
+
+    ``read``: the files the run reads (the report may not be one of them); ``protect``, given to ``call``,
+    names the report for :func:`hksmooth.smooth_cohort`, which no output may replace.  SIGTERM (a batch
+    system's time limit) and Ctrl-C stop the run in order: :func:`main` turns them into
+    :class:`Terminated` / ``KeyboardInterrupt`` in this thread, the batch cancels its tasks and writes
+    its manifest; the exit code is 143 or 130.  ``report_inputs``: ``(role, path)`` of the shared files
+    the report's provenance lists after the inputs (masks, the surface, the list).
+    """
+    from hksmooth.cohort import MANIFEST_NAME
+
     report_out = check_report_argument(args, inputs=read)
-    protect = [("input list", args.input_list), ("report", report_out)]
-    # SIGTERM (a batch system's time limit) and Ctrl-C stop the run in order: main() turns them into
-    # Terminated / KeyboardInterrupt in this thread, the batch cancels its tasks and writes the manifest
+    protect = [("report", report_out)] if report_out is not None else []
     try:
-        summary = smooth_cohort(
-            inputs,
-            out_dir,
-            mask=mask,
-            surface=args.surface,
-            laplacian=args.laplacian,
-            **smoothing_options(args),
-            domain=args.domain,
-            edge_length=args.edge_length,
-            basis_cache=args.cache_basis,
-            cache_dir=args.cache_dir,
-            scheduler=args.scheduler,
-            n_workers=args.workers,
-            resume=args.resume,
-            force=args.force,
-            progress=_progress_printer(args.verbose > 0, sys.stderr.isatty()),
-            protect=[(role, path) for role, path in protect if path is not None],
-        )
+        summary = call(_progress_printer(args.prog, args.verbose > 0, sys.stderr.isatty()), protect)
     except KeyboardInterrupt as exc:
         manifest = out_dir / MANIFEST_NAME
         where = f"; {manifest} lists what was done (continue with --resume)" if manifest.exists() else ""
         what = "terminated" if isinstance(exc, Terminated) else "interrupted"
-        print(f"hksmooth batch: {what}; the cluster is stopped{where}", file=sys.stderr)
+        print(f"{args.prog}: {what}; the cluster is stopped{where}", file=sys.stderr)
         return interrupted_exit_code(exc)
-    print(f"hksmooth batch: {summary.describe()}")
+    print(f"{args.prog}: {summary.describe()}")
     if report_out is not None:
-        _write_report(summary, report_out, args, surface=bool(args.surface), mask=mask)
+        _write_report(summary, report_out, args, shared=report_inputs)
         print(str(report_out))
     failed = summary.failed
     if failed:
         first = failed[0]
         more = f" (and {len(failed) - 1} more)" if len(failed) > 1 else ""
         print(
-            f"hksmooth batch: {len(failed)} of {len(summary)} inputs failed; first: {first.message}{more}; "
+            f"{args.prog}: {len(failed)} of {len(summary)} inputs failed; first: {first.message}{more}; "
             f"see {summary.manifest}",
             file=sys.stderr,
         )
@@ -216,17 +247,18 @@ def run(args) -> int:
     return EXIT_OK
 
 
-def _write_report(summary, path, args, *, surface: bool, mask=None):
+def _write_report(summary, path, args, *, shared=()):
     """The batch's quality-control page: one row per input (failures first), thumbnails of volumes."""
     import nibabel as nib
 
+    from hksmooth.io import nifti_suffix
     from hksmooth.qc import batch_report, make_provenance
     from hksmooth.qc.batch import BatchRecord, volume_thumbnail
 
     records = []
     for row in summary:
         thumbnail = None
-        if row.status in ("done", "skipped") and not surface:
+        if row.status in ("done", "skipped") and nifti_suffix(Path(row.output)):
             try:
                 thumbnail = volume_thumbnail(nib.load(row.output))
             except Exception as exc:  # a thumbnail is decoration: the row says why it is missing
@@ -241,11 +273,9 @@ def _write_report(summary, path, args, *, surface: bool, mask=None):
     # every input with the SHA-256 the workers computed (the manifest's: not hashed again), then the shared files
     inputs = [("input", row.input, row.input_sha256) for row in summary
               if row.input_sha256 and Path(row.input).is_file()]
-    masks = sorted({str(m) for m in (mask if isinstance(mask, list) else [mask]) if m is not None})
-    inputs += [("mask", m) for m in masks]
-    inputs += [(role, p) for role, p in (("surface", args.surface), ("input list", args.input_list)) if p]
+    inputs += list(shared)
     prov = make_provenance(command=args.command_line, inputs=inputs)
-    batch_report(records, title="hksmooth batch", lead=summary.describe(), provenance=prov).write(
+    batch_report(records, title=args.prog, lead=summary.describe(), provenance=prov).write(
         path, force=args.force)
 
 

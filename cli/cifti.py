@@ -16,17 +16,9 @@ import time
 import warnings
 from pathlib import Path
 
-from hksmooth.cifti import smooth_cifti
-from hksmooth.domains.surface import DEFAULT_LAPLACIAN, LAPLACIANS
+from hksmooth.choices import DEFAULT_LAPLACIAN, LAPLACIANS, NAN_POLICIES
 from hksmooth.errors import HKSmoothError
-from hksmooth.bandwidth import resolve_sigma
-from hksmooth.io import check_output_path, load_surface, write_all_or_none
-from hksmooth.io.files import write_json
-from hksmooth.cifti import cifti_structure_name
-from hksmooth.io.cifti import cifti_output_name, cifti_sidecar, cifti_suffix, load_cifti, save_cifti
-from hksmooth.provenance import make_provenance, smoothing_provenance
 
-from hksmooth.validation import NAN_POLICIES
 
 from .main import (
     EXIT_OK,
@@ -96,20 +88,32 @@ def build(p):
 
 def _sidecar_record(structures, run, sigma, out) -> dict:
     """The output's JSON sidecar: the run's provenance and, per structure, the one provenance dict."""
+    import hksmooth
+    from hksmooth.provenance import smoothing_provenance
+
+    def structure(s):
+        own = dict(name=s.name, model=s.model, n_grayordinates=s.n_grayordinates, n_smoothed=s.n_smoothed,
+                   smoothed=s.info is not None)
+        return smoothing_provenance(s.info, **own) if s.info is not None else own
+
     record = {"Description": "heat-kernel smoothing of a dense CIFTI-2 file, each structure on its own domain, "
                              "by hksmooth",
-              "Sources": [f.path for f in run.inputs]}
-    record.update(smoothing_provenance(None, sigma=sigma, output=out))
-    record["structures"] = [
-        smoothing_provenance(s.info, name=s.name, model=s.model, n_grayordinates=s.n_grayordinates,
-                             n_smoothed=s.n_smoothed, smoothed=s.info is not None)
-        for s in structures
-    ]
+              "Sources": [f.path for f in run.inputs],
+              "hksmooth_version": hksmooth.__version__, "sigma": float(sigma), "output": str(out),
+              "structures": [structure(s) for s in structures]}
     record.update(run.as_dict())
     return record
 
 
 def run(args) -> int:
+    from hksmooth.bandwidth import resolve_sigma
+    from hksmooth.cifti import cifti_structure_name
+    from hksmooth.cifti import smooth_cifti
+    from hksmooth.io import check_output_path, load_surface, write_all_or_none
+    from hksmooth.io.cifti import cifti_output_name, cifti_sidecar, cifti_suffix, load_cifti, save_cifti
+    from hksmooth.io.files import write_json
+    from hksmooth.provenance import make_provenance
+
     t_start = time.perf_counter()
     src = Path(args.cifti)
     sigma = resolve_sigma(args.sigma, args.fwhm)

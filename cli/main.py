@@ -1,8 +1,11 @@
 """The ``hksmooth`` command line: a thin layer over the library.
 
 ``hksmooth IMAGE (--sigma S | --fwhm F) [options]`` smooths a NIfTI image.
-A first argument naming a registered subcommand (see ``SUBCOMMANDS``) runs
-that subcommand instead; anything else is taken as the image path.
+A first argument naming a subcommand (see ``SUBCOMMAND_MODULES``) runs that
+subcommand instead; anything else is taken as the image path.  Only the
+module of the command that runs is imported, and the numerical libraries only
+once its arguments are parsed: ``hksmooth --help`` and ``hksmooth SUBCOMMAND
+--help`` load no NumPy (``tests/test_startup.py``).
 
 Exit codes: 0 success, 2 bad usage or bad input (one line on stderr,
 ``hksmooth: error: ...``, naming the file, the problem and the fix), 1 internal
@@ -24,23 +27,9 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-
-import hksmooth
+import hksmooth  # lazy (hksmooth/__init__.py): loads nothing numerical until a name is used
+from hksmooth.choices import FWHM_CONVENTIONS, METHODS, NAN_POLICIES
 from hksmooth.errors import ConvergenceError, HKSmoothError, MaskError
-from hksmooth.validation import NAN_POLICIES
-from hksmooth.io import (
-    check_output_path,
-    load_nifti,
-    nifti_output_name,
-    nifti_sidecar,
-    nifti_suffix,
-    record_outputs,
-    save_nifti,
-    save_sidecar,
-    write_all_or_none,
-)
-from hksmooth.provenance import make_provenance, output_record
 
 __all__ = [
     "main",
@@ -49,6 +38,8 @@ __all__ = [
     "Terminated",
     "interrupted_exit_code",
     "SUBCOMMANDS",
+    "SUBCOMMAND_MODULES",
+    "load_subcommand",
     "register_subcommand",
     "add_method_arguments",
     "add_basis_cache_arguments",
@@ -64,8 +55,8 @@ __all__ = [
 #: name -> (build_parser(subparser), run(args) -> int)
 SUBCOMMANDS: dict = {}
 
-#: modules of ``hksmooth_cli`` that register subcommands when imported
-SUBCOMMAND_MODULES = ("components", "surface", "hks", "ttest", "glm", "retrieval", "batch", "fwhm", "cifti")
+#: the subcommands: ``hksmooth NAME`` imports module ``hksmooth_cli.NAME``, which registers NAME
+SUBCOMMAND_MODULES = ("components", "surface", "hks", "ttest", "glm", "retrieval", "batch", "bids", "fwhm", "cifti")
 
 EXIT_OK, EXIT_INTERNAL, EXIT_USAGE = 0, 1, 2
 
@@ -157,8 +148,6 @@ def tolerance(text: str) -> float:
 
 def add_method_arguments(p):
     """``--method``, ``--n-eigs``, ``--allow-truncation`` and ``--tol``: the same for every smoothing command."""
-    from hksmooth.smoothing import METHODS
-
     p.add_argument(
         "--method",
         choices=METHODS,
@@ -193,6 +182,8 @@ def add_method_arguments(p):
 
 def smoothing_options(args) -> dict:
     """The smoothing keywords of ``smooth_image`` / ``smooth_cohort`` from the shared volume flags."""
+    import numpy as np
+
     return dict(
         sigma=args.sigma,
         fwhm=args.fwhm,
@@ -212,8 +203,6 @@ def smoothing_options(args) -> dict:
 
 def add_fwhm_convention_argument(p):
     """``--fwhm-convention``: what ``--fwhm`` means on a voxel grid."""
-    from hksmooth.validation import FWHM_CONVENTIONS
-
     p.add_argument(
         "--fwhm-convention",
         choices=FWHM_CONVENTIONS,
@@ -256,7 +245,7 @@ def add_basis_cache_arguments(p, *, cache_dir: bool = True):
 
 
 def _usage() -> str:
-    subcommands = ",".join(sorted(SUBCOMMANDS))
+    subcommands = ",".join(sorted(SUBCOMMAND_MODULES))
     return (
         "%(prog)s [-h] [--version] IMAGE (--sigma S | --fwhm F) [options]\n"
         f"       %(prog)s {{{subcommands}}} ...   (%(prog)s SUBCOMMAND --help: its options)"
@@ -302,7 +291,7 @@ def _smooth_parser() -> argparse.ArgumentParser:
             "sigma is calibrated per axis to the voxel grid (on fine grids FWHM = 4 sqrt(sigma ln 2))."
         ),
         epilog=(
-            "subcommands: " + (", ".join(sorted(SUBCOMMANDS)) if SUBCOMMANDS else "(none yet)")
+            "subcommands: " + ", ".join(sorted(SUBCOMMAND_MODULES))
             + ". Example: hksmooth image.nii --sigma 0.1"
         ),
     )
@@ -492,6 +481,8 @@ def _bandwidth_outputs(args, image, name, values, sigmas, fwhms) -> list:
     ``{sigma}`` / ``{fwhm}`` replaced by each value, or ``-o DIR`` (an
     existing directory) for the default names there.
     """
+    from hksmooth.io import nifti_output_name
+
     pattern = bool(args.output) and ("{sigma}" in args.output or "{fwhm}" in args.output)
     if args.stack or (len(values) == 1 and not pattern):
         tag = name + "_".join(f"{v:g}" for v in values)
@@ -517,6 +508,8 @@ def _bandwidth_outputs(args, image, name, values, sigmas, fwhms) -> list:
 
 def _stacked(img, results, sigmas, fwhms):
     """One 4D image whose 4th axis is the bandwidth, and what its sidecar adds to the first bandwidth's record."""
+    import numpy as np
+
     from hksmooth.image import image_like
 
     spatial = img.shape[:3] if len(img.shape) >= 3 else tuple(img.shape) + (1,)
@@ -532,12 +525,35 @@ def _stacked(img, results, sigmas, fwhms):
         "fwhm": [float(f) for f in fwhms],
         "units": "sigma: diffusion time in the affine's units squared (mm^2); fwhm: units (mm)",
         "bandwidths": [r.hksmooth_report.bandwidth.as_dict() for r in results],
-        "error_estimate": [float(r.hksmooth_report.error_estimate) for r in results],
+        "error_bound": [float(r.hksmooth_report.error_estimate) for r in results],
     }
     return stacked, per_volume
 
 
+def _stack_record(report, run, out, per_volume) -> dict:
+    """A --stack's sidecar: the first bandwidth's record with the per-volume lists (the per-axis ones live in
+    ``bandwidths``)."""
+    from hksmooth.provenance import output_record
+
+    record = output_record(report, run=run, output=out, **per_volume)
+    for key in ("sigma_xyz", "conductivity", "fwhm_requested", "fwhm_effective"):  # per volume: in bandwidths
+        record.pop(key, None)
+    return record
+
+
 def _run_smooth(args) -> int:
+    from hksmooth.io import (
+        check_output_path,
+        load_nifti,
+        nifti_output_name,
+        nifti_sidecar,
+        nifti_suffix,
+        save_nifti,
+        save_sidecar,
+        write_all_or_none,
+    )
+    from hksmooth.provenance import make_provenance, output_record
+
     t_start = time.perf_counter()
     image = Path(args.image)
     several = len(args.sigma or args.fwhm or ()) > 1
@@ -645,6 +661,7 @@ def _run_smooth(args) -> int:
     with write_all_or_none():  # the NIfTI(s), their sidecars, the mesh and the report: all or none
         if mesh_out is not None:
             from hksmooth.io import save_tet_mesh
+            from hksmooth.provenance import smoothing_provenance
 
             dom = result.hksmooth_domain
             vals = result.hksmooth_vertex_values
@@ -654,14 +671,13 @@ def _run_smooth(args) -> int:
                 dom.points,
                 dom.tets,
                 point_data={name: vals[:, j] for j, name in enumerate(names)},
-                meta={"sigma": report.sigma, "bc": report.bc, "method": report.method, "mass": report.mass,
-                      "operator": report.operator, "monotone": report.monotone, "source": str(image)},
+                meta=smoothing_provenance(report, source=str(image)),
                 force=args.force,
             )
         if args.stack:
             stacked, per_volume = _stacked(img, results, sigmas, fwhms)
             save_nifti(stacked, out, force=args.force)
-            save_sidecar(out, output_record(report, run=run_prov, output=out, **per_volume), force=args.force)
+            save_sidecar(out, _stack_record(report, run_prov, out, per_volume), force=args.force)
         else:
             for res, path in zip(results, outs):
                 save_nifti(res, path, force=args.force)
@@ -699,14 +715,28 @@ def mask_message(mask_path, exc: MaskError, flags: dict) -> str:
     return text
 
 
-def _load_subcommands():
-    """Import the subcommand modules that exist (each calls :func:`register_subcommand`)."""
+def load_subcommand(name):
+    """``(build, run)`` of subcommand ``name``, importing its module (which registers it) on first use."""
     import importlib
 
-    for name in SUBCOMMAND_MODULES:
-        # a subcommand that fails to import is a broken installation: an error,
-        # never a silently missing subcommand
+    if name not in SUBCOMMANDS:
+        # a subcommand that fails to import is a broken installation: an error, never a missing subcommand
         importlib.import_module(f"hksmooth_cli.{name}")
+    return SUBCOMMANDS[name]
+
+
+def _parse(argv):
+    """``(run, args)`` of a command line; ``--help`` and ``--version`` exit here, before any numerical import."""
+    if argv and argv[0] in SUBCOMMAND_MODULES:
+        build, run = load_subcommand(argv[0])
+        parser = _Parser(prog=f"hksmooth {argv[0]}")
+        build(parser)
+        args = parser.parse_args(argv[1:])
+    else:
+        run, parser = _run_smooth, _smooth_parser()
+        args = parser.parse_args(argv)
+    args.command_line, args.prog = ["hksmooth", *argv], parser.prog
+    return run, args
 
 
 class _StopSignals:
@@ -763,26 +793,21 @@ def main(argv=None) -> int:
     a second signal during that cleanup waits for it (:class:`_StopSignals`).
     """
     argv = list(sys.argv[1:] if argv is None else argv)
-    _load_subcommands()
     verbose = sum(a.count("v") for a in argv if a.startswith("-") and not a.startswith("--") and set(a[1:]) == {"v"})
     verbose += argv.count("--verbose")
     handler = setup_logging(verbose)
     in_main_thread = threading.current_thread() is threading.main_thread()  # signals can be handled there only
     stop = _StopSignals().install() if in_main_thread else None
     try:
+        try:
+            run, args = _parse(argv)
+        except KeyboardInterrupt as exc:
+            return _interrupted(exc, [])
+        from hksmooth.io import record_outputs
+
         with record_outputs() as written:
             try:
-                if argv and argv[0] in SUBCOMMANDS:
-                    build, run = SUBCOMMANDS[argv[0]]
-                    parser = _Parser(prog=f"hksmooth {argv[0]}")
-                    build(parser)
-                    args = parser.parse_args(argv[1:])
-                    args.command_line, args.prog = ["hksmooth", *argv], parser.prog
-                    return int(run(args))
-                parser = _smooth_parser()
-                args = parser.parse_args(argv)
-                args.command_line, args.prog = ["hksmooth", *argv], parser.prog
-                return _run_smooth(args)
+                return int(run(args))
             except KeyboardInterrupt as exc:
                 return _interrupted(exc, written)
     except SystemExit as exc:  # --help / --version

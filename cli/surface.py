@@ -17,28 +17,9 @@ import time
 import warnings
 from pathlib import Path
 
-import numpy as np
-
 import hksmooth
-from hksmooth.domains import Domain
-from hksmooth.domains.surface import DEFAULT_LAPLACIAN, LAPLACIANS
+from hksmooth.choices import DEFAULT_LAPLACIAN, LAPLACIANS, NAN_POLICIES
 from hksmooth.errors import HKSmoothError, InputDataError
-from hksmooth.bandwidth import resolve_sigma
-from hksmooth.io.surfaces import check_output_columns, load_roi
-from hksmooth.surface import NAN_POLICIES, roi_vertex_mask, smooth_surface
-from hksmooth.io import (
-    SURFACE_OUTPUT_SUFFIXES,
-    VERTEX_OUTPUT_SUFFIXES,
-    check_output_path,
-    load_surface,
-    load_vertex_data,
-    freesurfer_style_name,
-    save_surface,
-    save_vertex_data,
-    vertex_output_name,
-)
-from hksmooth.domains.meshcheck import MeshWarning, repair_mesh
-from hksmooth.provenance import smoothing_provenance
 
 from .main import (
     EXIT_OK,
@@ -133,6 +114,8 @@ def build(p):
 
 # --------------------------------------------------------------- helpers
 def check_output_kind(out: Path, *, surface: bool):
+    from hksmooth.io import SURFACE_OUTPUT_SUFFIXES, VERTEX_OUTPUT_SUFFIXES, freesurfer_style_name
+
     low = out.name.lower()
     if surface:
         ok = freesurfer_style_name(out) or any(low.endswith(s) for s in SURFACE_OUTPUT_SUFFIXES)
@@ -151,6 +134,9 @@ def build_domain(vertices, faces, path: Path, *, repair: bool, laplacian: str):
 
     Returns ``(domain, repair_or_None)``; problems are errors that name the file.
     """
+    from hksmooth.domains import Domain
+    from hksmooth.domains.meshcheck import MeshWarning, repair_mesh
+
     fix = None
     try:
         if repair:
@@ -180,20 +166,21 @@ def smooth_values(domain, values, sigma, *, method, bc, lumped=None, n_eigs=None
     (:func:`hksmooth.smoothing.choose_method`).  With ``return_info`` also
     the :class:`~hksmooth.surface.SurfaceSmoothingInfo`: ``(result, meta, info)``.
     """
+    import numpy as np
+
+    from hksmooth.provenance import smoothing_provenance
+    from hksmooth.surface import smooth_surface
+
     result, sinfo = smooth_surface(
         values, domain, sigma, roi=roi, nan=nan, method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs,
         return_info=True, cache=cache, cache_dir=cache_dir, allow_truncation=allow_truncation,
     )
     info = sinfo.smoothing
-    meta = {"method": info.method, "bc": info.bc, "mass": info.mass, "operator": info.operator,
-            "monotone": info.monotone, "error_bound": float(np.max(info.error_estimate))}
+    meta = smoothing_provenance(info)  # every field of the SmoothingInfo: method, operator, monotone, bounds
+    meta["error_bound"] = float(np.max(info.error_estimate))
     if sinfo.n_unsmoothed:
         meta.update(smoothed_vertices=sinfo.n_smoothed, roi_vertices=sinfo.n_roi,
                     nonfinite_excluded=sinfo.n_nonfinite, roi_vertices_not_smoothed=sinfo.n_dropped)
-    if info.method == "spectral":
-        meta["n_eigs"] = info.n_eigs
-    else:
-        meta["chebyshev_degree"] = int(info.degree)
     return (result, meta, sinfo) if return_info else (result, meta)
 
 
@@ -208,6 +195,19 @@ def hemisphere_of(path: Path):
 
 
 def run(args) -> int:
+    import numpy as np
+    from hksmooth.bandwidth import resolve_sigma
+    from hksmooth.io import (
+        check_output_path,
+        load_surface,
+        load_vertex_data,
+        save_surface,
+        save_vertex_data,
+        vertex_output_name,
+    )
+    from hksmooth.io.surfaces import check_output_columns, load_roi
+    from hksmooth.surface import roi_vertex_mask
+
     t_start = time.perf_counter()
     mesh_path = Path(args.mesh)
     coords = args.data == "coords"
@@ -292,17 +292,16 @@ def run(args) -> int:
             mesh_name=mesh_path.name, coordinates=coords, hemisphere=args.hemisphere or hemisphere_of(mesh_path),
             units="mm", provenance=prov, roi=sinfo.domain.n_points < sinfo.n_vertices,
         )
-    # the one provenance dict: every field of the SmoothingInfo, then this run's
-    meta = smoothing_provenance(
-        sinfo.smoothing,
-        sigma=sigma,
-        fwhm=float(hksmooth.sigma_to_fwhm(sigma)),
+    meta = {
+        "hksmooth_version": hksmooth.__version__,
+        "sigma": sigma,
+        "fwhm": float(hksmooth.sigma_to_fwhm(sigma)),
         **({} if args.fwhm is None else {"fwhm_requested": float(args.fwhm), "fwhm_convention": "continuum"}),
-        laplacian=args.laplacian,
+        "laplacian": args.laplacian,
         **meta,  # method, bc actually used (a closed surface has no Dirichlet boundary), error bound
-        mesh=mesh_path.name,
-        data="coords" if coords else Path(args.data).name,
-    )
+        "mesh": mesh_path.name,
+        "data": "coords" if coords else Path(args.data).name,
+    }
     if coords:
         save_surface(out, result, domain.faces, meta=meta, force=args.force)
     else:

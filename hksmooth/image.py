@@ -128,22 +128,20 @@ class SmoothingReport:
         return self.tol is not None and self.error_estimate > self.tol
 
     def provenance(self, **run) -> dict:
-        """Everything about this smoothing as one JSON-ready dict (what the sidecar ``OUT.json`` holds).
+        """What was asked for and what ran, as plain JSON-ready values (``descrip`` is its short form).
 
         :func:`hksmooth.provenance.smoothing_provenance` of :attr:`info` (every
-        field of the :class:`~hksmooth.smoothing.SmoothingInfo`) with this
-        report's fields (the image's side: voxels, volumes, domain, labels,
-        timings, ...; the :attr:`bandwidth`'s at the top level: the FWHM
-        asked for, its convention, the sigma per axis, the effective FWHM)
-        and ``run`` (the caller's: files, command) after them.
+        field of the :class:`~hksmooth.smoothing.SmoothingInfo`: operator,
+        monotone, inertia, ...) and of this report (every field, the
+        bandwidth's as its own keys: ``fwhm_requested``, ``fwhm_convention``,
+        ``sigma_xyz``, ``fwhm_effective``), with ``run`` (the caller's: files,
+        command) after them.
         """
-        from .provenance import record_of, smoothing_provenance
+        from .provenance import smoothing_provenance
 
-        record = record_of(self)
-        bandwidth = record.pop("bandwidth", None)
-        if isinstance(bandwidth, dict):
-            record.update(bandwidth)
-        return smoothing_provenance(self.info, **record, mass=self.mass, **run)
+        out = smoothing_provenance(self.info) if self.info is not None else {}
+        out.update(smoothing_provenance(self, **run))
+        return out
 
     def describe(self, bandwidth: str | None = None) -> str:
         """Short summary for the NIfTI ``descrip`` field (at most 79 characters, every word whole).

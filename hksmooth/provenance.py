@@ -1,14 +1,16 @@
-"""The provenance of a smoothing: one dictionary behind every record of it, and the run's own.
+"""The provenance of a smoothed output: one dictionary, from the run's result and parameters.
 
-A NIfTI output's JSON sidecar (``OUT.json``), its ``descrip`` summary, the
-metadata of GIfTI and VTK outputs and the rows of a batch all come from
-:func:`smoothing_provenance`: the fields of the
-:class:`~hksmooth.smoothing.SmoothingInfo` (every field, read generically,
-so that one added there appears everywhere) and the run's own parameters.
-Values are plain JSON: numbers, strings, lists and dicts; NaN and infinity
-become ``None`` (JSON has no NaN).  :func:`make_provenance` is the run's part
-(the command line, the input files and their SHA-256, the date), which the
-sidecars and the quality-control reports share.
+:func:`smoothing_provenance` turns the record of what ran (a
+:class:`~hksmooth.smoothing.SmoothingInfo`, or the
+:class:`~hksmooth.image.SmoothingReport` of an image) and the run's
+parameters into one JSON-ready dictionary.  It takes every field of the
+record, so a field added there (the operator pair, whether it is monotone)
+appears in every output built from it: the JSON sidecar ``OUT.json`` beside
+every smoothed NIfTI (:func:`output_record`), those of ``hksmooth bids``
+(:func:`bids_fields`), the GIfTI metadata of surface and cohort outputs.
+:func:`make_provenance` is the run's own part (the command line, the input
+files and their SHA-256, the date), which the sidecars and the
+quality-control reports share.
 """
 
 from __future__ import annotations
@@ -16,92 +18,99 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import math
-import os
 import platform
+import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from ._version import __version__
 from .io.files import file_sha256
 
-__all__ = ["smoothing_provenance", "output_record", "record_of", "jsonable", "make_provenance", "Provenance",
-           "InputFile"]
+__all__ = ["smoothing_provenance", "bids_fields", "PROVENANCE_RENAMES", "output_record", "make_provenance",
+           "Provenance", "InputFile"]
+
+#: fields of the run's record that say how long it took, not what it computed (left out: an output's
+#: provenance is the same however loaded the machine was)
+_NOT_PROVENANCE = frozenset({"timings", "elapsed", "smoothed_domain"})
+#: record field -> provenance key
+PROVENANCE_RENAMES = {"error_estimate": "error_bound", "degree": "chebyshev_degree"}
+#: provenance key -> BIDS sidecar key, where CamelCase of the words is not the usual spelling
+_BIDS_KEYS = {"bc": "BoundaryCondition", "n_eigs": "NumberOfEigenmodes", "tol": "Tolerance"}
+#: words spelled as they are usually spelled (``fwhm_requested`` -> ``FWHMRequested``)
+_BIDS_WORDS = {"fwhm": "FWHM", "hksmooth": "HKSmooth", "xyz": "PerAxis"}
 
 
-def jsonable(value):
-    """``value`` as plain JSON data.
-
-    Numpy scalars and arrays become numbers and lists (an array of one
-    element its number), tuples lists, paths strings, objects with
-    ``as_dict()`` and dataclasses dicts; NaN and infinities ``None``.
-    """
-    if value is None or isinstance(value, (bool, str)):
-        return value
-    if isinstance(value, np.bool_):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        v = float(value)
-        return v if math.isfinite(v) else None
-    if isinstance(value, os.PathLike):
-        return os.fspath(value)
-    if isinstance(value, np.ndarray):
-        return jsonable(value.item()) if value.size == 1 else [jsonable(v) for v in value.tolist()]
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple, set, frozenset)):
-        return [jsonable(v) for v in value]
-    as_dict = getattr(value, "as_dict", None)  # an object's own record first (a Bandwidth's, a Provenance's)
-    if callable(as_dict):
-        return jsonable(as_dict())
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return record_of(value)
-    return str(value)
+def _plain(value):
+    """A JSON value: NumPy scalars and arrays to Python numbers and lists, a one-element array to its number."""
+    if hasattr(value, "tolist"):
+        value = value.tolist()
+    if isinstance(value, (list, tuple)):
+        value = [_plain(v) for v in value]
+        return value[0] if len(value) == 1 else value
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    return value
 
 
-def record_of(obj, *, skip=()) -> dict:
-    """The fields of a dataclass as JSON data, in their order.
-
-    Fields declared with ``compare=False`` (objects such as the domain, kept
-    for convenience, not a result) and the names in ``skip`` are left out.
-    """
-    return {
-        f.name: jsonable(getattr(obj, f.name))
-        for f in dataclasses.fields(obj)
-        if f.compare and f.name not in skip
-    }
-
-
-def smoothing_provenance(info=None, **run) -> dict:
-    """The one provenance dictionary of a smoothing.
+def smoothing_provenance(record, **parameters) -> dict:
+    """What produced an output, as one JSON-ready dictionary.
 
     Parameters
     ----------
-    info : SmoothingInfo, optional
-        What smoothed (method, bandwidth, boundary condition, mass, error
-        bound, ...): every field of it, read generically, plus ``mass``.
-    **run
-        The run's own parameters (the input and output files, the domain,
-        the options): added after the info's fields, and replacing those of
-        the same name.  ``None`` values are kept (as JSON ``null``).
+    record : SmoothingInfo or SmoothingReport
+        What ran (a dataclass); every field is kept except timings, under its
+        own name (``error_estimate`` as ``error_bound``, ``degree`` as
+        ``chebyshev_degree``), with the ``mass`` (``'lumped'`` or
+        ``'consistent'``).  A field that is a record itself (the
+        :class:`~hksmooth.bandwidth.Bandwidth`) contributes its ``as_dict()``:
+        the FWHM asked for, its convention, the sigma per axis, the effective
+        FWHM.  ``None`` fields are left out.
+    **parameters
+        The run's parameters (the requested ``fwhm``, the surface operator,
+        file names); they take precedence over the record's fields.
 
     Returns
     -------
     dict
-        ``hksmooth_version`` first, then the info's fields, then ``run``.
+        ``hksmooth_version``, ``sigma`` (length^2), ``fwhm`` (the requested
+        one; else, where the record has no effective FWHM of its grid,
+        ``4 sqrt(sigma ln 2)``), then the record's fields and the parameters.
     """
+    from .heat import sigma_to_fwhm
+
     out = {"hksmooth_version": __version__}
-    if info is not None:
-        out.update(record_of(info))
-        mass = getattr(info, "mass", None)
-        if mass is not None:
-            out["mass"] = mass
-    out.update({str(k): jsonable(v) for k, v in run.items()})
-    return out
+    for f in dataclasses.fields(record):
+        if f.name in _NOT_PROVENANCE or not f.repr:
+            continue
+        value = getattr(record, f.name)
+        if hasattr(value, "as_dict"):
+            out.update({k: _plain(v) for k, v in value.as_dict().items() if v is not None})
+            continue
+        value = _plain(value)
+        if value is not None:
+            out[PROVENANCE_RENAMES.get(f.name, f.name)] = value
+    mass = getattr(record, "mass", None)
+    if mass is not None:
+        out["mass"] = mass
+    for key, value in parameters.items():
+        if value is not None:
+            out[key] = _plain(value)
+    if "fwhm" not in out and "fwhm_effective" not in out and isinstance(out.get("sigma"), (int, float)):
+        out["fwhm"] = float(sigma_to_fwhm(out["sigma"]))
+    first = ("hksmooth_version", "sigma", "fwhm")
+    return {k: out[k] for k in first if k in out} | {k: v for k, v in out.items() if k not in first}
+
+
+def _bids_key(key: str) -> str:
+    if key in _BIDS_KEYS:
+        return _BIDS_KEYS[key]
+    return "".join(_BIDS_WORDS.get(word, word[:1].upper() + word[1:]) for word in re.split(r"_+", key))
+
+
+def bids_fields(provenance: dict) -> dict:
+    """A provenance dictionary with BIDS sidecar keys (CamelCase: ``FWHM``, ``Sigma``, ``ErrorBound``, ...)."""
+    return {_bids_key(k): v for k, v in provenance.items()}
 
 
 def output_record(report, *, run=None, **extra) -> dict:
@@ -121,7 +130,8 @@ def output_record(report, *, run=None, **extra) -> dict:
     -------
     dict
         BIDS' ``Description`` and ``Sources`` (the input files) first, then
-        every field of the smoothing (:func:`smoothing_provenance`), the
+        every field of the smoothing (:meth:`SmoothingReport.provenance`:
+        :func:`smoothing_provenance` of its SmoothingInfo and of itself), the
         run's command, inputs, date and Python, and ``extra``.
     """
     out = {"Description": "heat-kernel smoothing inside a domain, by hksmooth"}
@@ -130,7 +140,7 @@ def output_record(report, *, run=None, **extra) -> dict:
     out.update(report.provenance())
     if run is not None:
         out.update(run.as_dict())
-    out.update({str(k): jsonable(v) for k, v in extra.items()})
+    out.update({str(k): _plain(v) for k, v in extra.items()})
     return out
 
 

@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 
+from .choices import BOUNDARY_CONDITIONS, FWHM_CONVENTIONS, METHODS, NAN_POLICIES
 from .errors import InputDataError
 
 __all__ = [
@@ -37,9 +38,6 @@ __all__ = [
 #: inverse: cotangents, areas and volumes multiply up to four coordinates
 COORDINATE_LIMIT = 1e75
 
-BOUNDARY_CONDITIONS = ("neumann", "dirichlet")
-#: smoothing methods (``'auto'`` picks one of the other two)
-METHODS = ("auto", "spectral", "exact")
 _DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
 
 
@@ -86,22 +84,11 @@ def check_sigma(sigma, *, allow_zero: bool = False, what: str = "this function")
     return float(s[0])
 
 
-#: what smoothing does with NaN / Inf values inside the domain: refuse them, or leave
-#: their points out of the domain (holes with the boundary condition; images, surfaces, CIFTI)
-NAN_POLICIES = ("error", "exclude")
-
-
 def check_nan(nan) -> str:
     """A NaN policy, one of :data:`NAN_POLICIES`."""
     if nan not in NAN_POLICIES:
         raise InputDataError(f"nan must be one of {', '.join(map(repr, NAN_POLICIES))}, got {nan!r}")
     return nan
-
-
-#: what a FWHM means: the effective smoothness in the flat interior of the domain's grid
-#: (what a Gaussian of that FWHM gives, as the lag-1 estimator measures it), or the
-#: continuum law ``sigma = FWHM^2 / (16 ln 2)`` whatever the grid
-FWHM_CONVENTIONS = ("effective", "continuum")
 
 
 def check_fwhm_convention(convention) -> str:

@@ -22,6 +22,7 @@ was done, and ``resume=True`` skips them.
 from __future__ import annotations
 
 import glob
+import json
 import logging
 import math
 import os
@@ -32,10 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..domains.surface import DEFAULT_LAPLACIAN
+from ..choices import DEFAULT_LAPLACIAN
 from ..domains import Domain
 from ..errors import HKSmoothError, InputDataError
-from ..heat import sigma_to_fwhm
 from ..bandwidth import resolve_sigma
 from ..image import ImageSmoother, smooth_image
 from ..io import (
@@ -56,8 +56,9 @@ from ..io import (
     write_all_or_none,
 )
 from ..io.cache import content_key
+from ..io import atomic_write
 from ..io.files import ProtectedFiles, temporary_files
-from ..provenance import make_provenance, output_record, smoothing_provenance
+from ..provenance import bids_fields, make_provenance, output_record, smoothing_provenance
 from ..smoothing import HeatSmoother
 from ..validation import check_bc, check_dtype, check_fwhm_convention, check_lumped, check_method, check_tol
 from .cluster import check_not_starting_a_worker, cohort_client, import_distributed
@@ -182,24 +183,49 @@ def _refuse_protected(paths, outputs, manifest_path, protected: ProtectedFiles):
         )
 
 
+def _given_outputs(inputs, outputs):
+    """Explicit output paths, one per input: distinct, and none of them an input."""
+    outputs = [Path(o) for o in outputs]
+    if len(outputs) != len(inputs):
+        raise InputDataError(f"outputs: {len(outputs)} given for {len(inputs)} inputs; give one per input")
+    seen, sources = {}, {os.path.abspath(p) for p in inputs}
+    for p, out in zip(inputs, outputs):
+        key = os.path.abspath(out)
+        if key in seen:
+            raise InputDataError(f"inputs {seen[key]} and {p} would both be written to {out}; rename one of them")
+        if key in sources:
+            raise InputDataError(f"output {out} is an input; choose another output directory")
+        seen[key] = p
+    return outputs
+
+
 # ---------------------------------------------------------- shared objects
+def _write_sidecar(sidecar, provenance: dict):
+    """The JSON sidecar of an output: ``(path, fields)``, the fields then the provenance (BIDS keys)."""
+    path, fields = sidecar
+    text = json.dumps({**fields, **bids_fields(provenance)}, indent=2) + "\n"
+    atomic_write(Path(path), lambda tmp: Path(tmp).write_text(text, encoding="utf-8"), suffix=".json", force=True)
+
+
 class _VolumeWork:
     """Smooths NIfTI files on one mask with a prebuilt :class:`ImageSmoother` (sent to the workers once).
 
     Without a smoother, each image is smoothed inside its own finite nonzero
     voxels by :func:`smooth_image` with ``options`` (no mask: nothing to share).
+    ``parameters`` are the run's, for the provenance of each output.
     """
 
-    def __init__(self, smoother: ImageSmoother | None = None, options: dict | None = None, mask_inputs=(),
-                 command: str = "hksmooth.smooth_cohort"):
+    def __init__(self, smoother: ImageSmoother | None = None, options: dict | None = None, parameters=None,
+                 mask_inputs=(), command: str = "hksmooth.smooth_cohort"):
         self.smoother = smoother
         self.options = options
+        self.parameters = dict(parameters or {})
         #: ``(role, path, sha256)`` of the mask, for the outputs' sidecars (hashed once, not per subject)
         self.mask_inputs = tuple(mask_inputs)
         #: the command line of the batch (the client's, not the worker's), for the sidecars
         self.command = command
 
-    def smooth_file(self, src: Path, out: Path, digest: str = "") -> dict:
+    def smooth_file(self, src: Path, out: Path, sidecar=None, digest: str = "") -> dict:
         img, data = load_nifti(src, what="image")
         try:
             if self.smoother is not None:
@@ -209,24 +235,31 @@ class _VolumeWork:
         except InputDataError as exc:
             raise InputDataError(f"image {src}: {exc}") from None
         report = result.hksmooth_report
-        run = make_provenance(command=self.command, inputs=[("image", src, digest), *self.mask_inputs])
-        with write_all_or_none():  # the image and its sidecar, or neither
+        if sidecar is not None:  # before the output: an output that exists has its sidecar (resume skips both)
+            _write_sidecar(sidecar, smoothing_provenance(report, **self.parameters))
             save_nifti(result, out, force=True)
-            save_sidecar(out, output_record(report, run=run, output=out), force=True)
+            return _report_fields(report)
+        # the default sidecar OUT.json beside the output, with the run's inputs: the image and its sidecar,
+        # or neither
+        run = make_provenance(command=self.command, inputs=[("image", src, digest), *self.mask_inputs])
+        with write_all_or_none():
+            save_nifti(result, out, force=True)
+            save_sidecar(out, output_record(report, run=run, output=out, **self.parameters), force=True)
         return _report_fields(report)
 
 
 class _SurfaceWork:
     """Smooths per-vertex data files of one surface with a prebuilt :class:`HeatSmoother`."""
 
-    def __init__(self, smoother: HeatSmoother, vertices, faces, mesh: str, laplacian: str):
+    def __init__(self, smoother: HeatSmoother, vertices, faces, mesh: str, laplacian: str, parameters=None):
         self.smoother = smoother
         self.vertices = vertices
         self.faces = faces
         self.mesh = mesh
         self.laplacian = laplacian
+        self.parameters = dict(parameters or {})
 
-    def smooth_file(self, src: Path, out: Path, digest: str = "") -> dict:
+    def smooth_file(self, src: Path, out: Path, sidecar=None, digest: str = "") -> dict:
         vd = load_vertex_data(src, n_vertices=len(self.vertices), mesh_name=self.mesh)
         try:
             result, info = self.smoother.smooth(vd.values)
@@ -236,8 +269,10 @@ class _SurfaceWork:
             "sigma": self.smoother.sigma, "bc": info.bc, "mass": info.mass, "method": info.method,
             "error_bound": float(np.max(info.error_estimate)),
         }
-        meta = smoothing_provenance(info, fwhm=float(sigma_to_fwhm(self.smoother.sigma)), laplacian=self.laplacian,
-                                    error_bound=fields["error_bound"], mesh=Path(self.mesh).name, data=src.name)
+        meta = smoothing_provenance(info, sigma=self.smoother.sigma, laplacian=self.laplacian, **self.parameters,
+                                    mesh=Path(self.mesh).name, data=src.name)
+        if sidecar is not None:
+            _write_sidecar(sidecar, meta)
         save_vertex_data(out, result, names=vd.names, meta=meta, vertices=self.vertices, faces=self.faces, force=True)
         return fields
 
@@ -256,6 +291,8 @@ class _Job:
     expected_sha256: str = ""
     expected_output_bytes: int | None = None
     expected_output_sha256: str = ""
+    sidecar: str = ""  # a JSON sidecar written with the output (hksmooth bids): its path,
+    sidecar_fields: str = ""  # and its fields before the provenance (JSON text)
 
     @property
     def resumed(self) -> bool:
@@ -272,7 +309,8 @@ def _stale(job: _Job, digest: str) -> str:
         size = os.path.getsize(job.output)
     except OSError:
         return "redone: the output was missing"
-    if nifti_suffix(job.output) and not os.path.exists(nifti_sidecar(job.output)):
+    sidecar = job.sidecar or (str(nifti_sidecar(job.output)) if nifti_suffix(job.output) else "")
+    if sidecar and not os.path.exists(sidecar):
         return "redone: the output's JSON sidecar was missing"
     if size != job.expected_output_bytes:
         return f"redone: the output had {size} bytes, the earlier run wrote {job.expected_output_bytes}"
@@ -295,7 +333,8 @@ def run_job(job: _Job, work) -> dict:
         why = _stale(job, digest) if job.resumed else ""
         if job.resumed and not why:
             return {"status": "skipped", "input_sha256": digest}
-        fields = work.smooth_file(Path(job.input), Path(job.output), digest)
+        sidecar = (job.sidecar, json.loads(job.sidecar_fields or "{}")) if job.sidecar else None
+        fields = work.smooth_file(Path(job.input), Path(job.output), sidecar=sidecar, digest=digest)
         written = {"output_bytes": os.path.getsize(job.output),
                    "output_sha256": file_sha256(job.output, what="output")}
         return {"status": "done", "input_sha256": digest, "seconds": time.perf_counter() - t0, "message": why,
@@ -490,6 +529,8 @@ def smooth_cohort(
     progress=None,
     fwhm_convention: str = "effective",
     allow_truncation: bool = False,
+    outputs=None,
+    sidecars=None,
     protect=(),
 ) -> CohortSummary:
     """Heat-kernel smoothing of many subjects on Dask, with a manifest and restarts.
@@ -516,7 +557,7 @@ def smooth_cohort(
         inside its own finite nonzero voxels (nothing is shared).
     mask_threshold : float, optional
         Take ``mask > mask_threshold`` (see :func:`hksmooth.smooth_image`).
-    surface : path, optional
+    surface : path or (vertices, faces), optional
         A triangle surface: the inputs are per-vertex data files of it,
         smoothed with one :class:`~hksmooth.smoothing.HeatSmoother` (one
         eigenbasis for the spectral method).
@@ -546,6 +587,17 @@ def smooth_cohort(
         ``protect`` is refused even so.
     progress : callable, optional
         ``progress(CohortProgress)`` called as inputs finish.
+    outputs : sequence of path, optional
+        The output of each input (default: named as ``hksmooth`` names them,
+        see ``out_dir``); ``hksmooth bids`` gives BIDS derivative names.
+    sidecars : sequence of ``(path, dict)`` or None, optional
+        Per input, a JSON sidecar written beside its output (before it, so
+        that an output that exists has its sidecar): the dict's fields, then
+        the output's provenance (:func:`hksmooth.provenance.smoothing_provenance`
+        with BIDS keys: ``Sigma``, ``FWHM``, ``Method``, ``BoundaryCondition``,
+        ``ErrorBound``, ...).  Without them every NIfTI output gets its
+        sidecar ``OUT.json`` (:func:`hksmooth.provenance.output_record`: the
+        provenance and the run's inputs with their SHA-256).
     protect : iterable of (role, path)
         Other files that no output may replace (``('input list',
         'subjects.txt')``, ``('report', 'batch.html')``).
@@ -590,7 +642,15 @@ def smooth_cohort(
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise OutputFileError(f"output directory {out_dir}: is a file; give a directory")
-    outputs = _output_paths(paths, out_dir, tag, surface is not None, domain)
+    if outputs is None:
+        outputs = _output_paths(paths, out_dir, tag, surface is not None, domain)
+    else:
+        outputs = _given_outputs(paths, outputs)
+    if sidecars is not None and len(sidecars) != len(paths):
+        raise InputDataError(f"sidecars: {len(sidecars)} given for {len(paths)} inputs; give one (or None) per input")
+    sidecar_of = [(str(s[0]), json.dumps(s[1])) if s is not None else ("", "")
+                  for s in (sidecars or [None] * len(paths))]
+    parameters = {"fwhm": fwhm}
     manifest_path = out_dir / MANIFEST_NAME
     protected = ProtectedFiles(("input", p) for p in paths)
     for m in (mask if isinstance(mask, (list, tuple)) else [mask]):
@@ -610,16 +670,21 @@ def smooth_cohort(
     groups, works, options = [], {}, {}
     command = make_provenance().command  # this process's command line, for the outputs' sidecars
     if surface is not None:
-        vertices, faces = load_surface(surface)
+        if isinstance(surface, tuple):  # (vertices, faces) in memory, e.g. a template's midthickness
+            vertices, faces = np.asarray(surface[0], dtype=float), np.asarray(surface[1])
+            mesh_name = "the given surface"
+        else:
+            vertices, faces = load_surface(surface)
+            mesh_name = str(surface)
         key = content_key({"laplacian": laplacian}, vertices, faces)
         opts = _options_text(**common, surface=key[:16], laplacian=laplacian, precision=dtype.name)
         try:
             dom = Domain.from_mesh(vertices, faces, laplacian=laplacian)
         except HKSmoothError as exc:
-            raise type(exc)(f"mesh {surface}: {exc}") from None
+            raise type(exc)(f"mesh {mesh_name}: {exc}") from None
         heat = HeatSmoother(dom, sigma, method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs, dtype=dtype,
                             cache=basis_cache, cache_dir=cache_dir, allow_truncation=allow_truncation)
-        works[key] = _SurfaceWork(heat, vertices, faces, str(surface), laplacian)
+        works[key] = _SurfaceWork(heat, vertices, faces, mesh_name, laplacian, parameters)
         options[key] = opts
         groups = [key] * len(paths)
     else:
@@ -638,7 +703,8 @@ def smooth_cohort(
             if m is None:
                 key = "own"
                 if key not in works:
-                    works[key] = _VolumeWork(options=dict(image_options, **image_bandwidth), command=command)
+                    works[key] = _VolumeWork(options=dict(image_options, **image_bandwidth), parameters=parameters,
+                                             command=command)
                     options[key] = _options_text(**volume_opts, mask="own")
                 groups.append(key)
                 continue
@@ -661,7 +727,8 @@ def smooth_cohort(
                     mask_inputs = []
                     if isinstance(m, (str, os.PathLike)):
                         mask_inputs.append(("mask", str(m), file_sha256(m, what="mask")))
-                    works[key] = _VolumeWork(smoother, mask_inputs=mask_inputs, command=command)
+                    works[key] = _VolumeWork(smoother, parameters=parameters, mask_inputs=mask_inputs,
+                                             command=command)
                     options[key] = _options_text(**volume_opts, mask=key[:16])
             groups.append(key)
         if failed_groups and all(g in failed_groups for g in groups):
@@ -680,14 +747,15 @@ def smooth_cohort(
             # checked on the worker: skipped only if the input and the output are still as recorded
             records.append(old.updated(input=str(src), output=str(out)))
             jobs[i] = _Job(str(src), str(out), expected_sha256=old.input_sha256,
-                           expected_output_bytes=old.output_bytes, expected_output_sha256=old.output_sha256)
+                           expected_output_bytes=old.output_bytes, expected_output_sha256=old.output_sha256,
+                           sidecar=sidecar_of[i][0], sidecar_fields=sidecar_of[i][1])
             continue
         mine = old is not None and os.path.abspath(old.output) == os.path.abspath(out)
         if not force and not mine:
             in_the_way += [p for p in (out, nifti_sidecar(out) if nifti_suffix(out) else None)
                            if p is not None and p.exists()]
         records.append(base)
-        jobs[i] = _Job(str(src), str(out))
+        jobs[i] = _Job(str(src), str(out), sidecar=sidecar_of[i][0], sidecar_fields=sidecar_of[i][1])
     if in_the_way:
         raise OutputFileError(
             f"output {in_the_way[0]}: already exists" + (f" (and {len(in_the_way) - 1} more)" if len(in_the_way) > 1
