@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import math
+import os
 import platform
 import re
 import sys
@@ -42,7 +43,10 @@ _BIDS_WORDS = {"fwhm": "FWHM", "hksmooth": "HKSmooth", "xyz": "PerAxis"}
 
 
 def _plain(value):
-    """A JSON value: NumPy scalars and arrays to Python numbers and lists, a one-element array to its number."""
+    """A JSON value: NumPy scalars and arrays to Python numbers and lists, a one-element array to its number,
+    a path to its text."""
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
     if hasattr(value, "tolist"):
         value = value.tolist()
     if isinstance(value, (list, tuple)):

@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -749,49 +750,35 @@ def test_sigterm_stops_the_batch_with_exit_143(cohort, cluster, capsys, monkeypa
 
 
 def _readme_cohort_snippet() -> str:
-    """The README's first Python block of the Cohorts section, as a user copies it into a script."""
+    """The README's Python recipe that runs ``smooth_cohort``, as a user copies it into a script."""
+    import re
+
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
-    section = readme[readme.index("\n## Cohorts\n"):]
-    start = section.index("```python\n") + len("```python\n")
-    return section[start: section.index("```\n", start)]
+    blocks = [b for b in re.findall(r"^```python\n(.*?)^```\n", readme, re.M | re.S) if "smooth_cohort(" in b]
+    assert len(blocks) == 1, blocks
+    return blocks[0]
 
 
-def test_readme_cohort_snippet_runs_as_a_script_and_without_its_guard_says_why(tmp_path):
-    """Item 5: the snippet copied into a script failed with "Nanny failed to start" (no main guard), and
-    left a manifest of pending rows that refused the next run.  Now: the snippet runs as copied; without
-    its guard the error says what the guard is for, and nothing is left that blocks the guarded rerun."""
+def test_readme_cohort_recipe_without_its_guard_says_why_and_blocks_nothing(tmp_path):
+    """Item 5: the recipe copied into a script without its ``if __name__ == "__main__":`` guard failed with
+    "Nanny failed to start" and left a manifest of pending rows that refused the next run.  Now the error says
+    what the guard is for, and no manifest is left (tests/test_readme.py runs the guarded recipe as copied)."""
     import textwrap
 
     snippet = _readme_cohort_snippet()
     assert 'if __name__ == "__main__":' in snippet
-    m = _mask()
-    write_nifti(tmp_path / "mask.nii.gz", m.astype(np.uint8), AFFINE)
-    rng = np.random.default_rng(SEED)
-    for i in (1, 2):
-        (tmp_path / f"sub-{i:02d}" / "anat").mkdir(parents=True)
-        write_nifti(tmp_path / f"sub-{i:02d}" / "anat" / f"sub-{i:02d}_T1w.nii.gz",
-                    np.where(m, rng.normal(size=m.shape), 0).astype(np.float32), AFFINE)
-    # as copied, but one worker instead of 4: each worker is a process importing hksmooth (15 s on 2 cores)
-    assert snippet.count("n_workers=4") == 1
-    snippet = snippet.replace("n_workers=4", "n_workers=1")
     head, body = snippet.split('if __name__ == "__main__":', 1)
-    body = body.split("\n", 1)[1]  # the guarded lines, without the guard's comment
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
-
-    def run(code):
-        (tmp_path / "script.py").write_text(code)
-        return subprocess.run([sys.executable, "script.py"], cwd=tmp_path, capture_output=True, text=True,
-                              timeout=240, env=env)
-
-    unguarded = run(head + textwrap.dedent(body))
-    assert unguarded.returncode != 0
-    assert 'under `if __name__ == "__main__":`' in unguarded.stderr, unguarded.stderr[-3000:]
-    assert "imports the main script again" in unguarded.stderr
-    assert not (tmp_path / "smoothed" / MANIFEST_NAME).exists()  # nothing that refuses the next run
-    guarded = run(snippet)
-    assert guarded.returncode == 0, guarded.stderr[-3000:]
-    assert guarded.stdout.startswith("2 inputs: 2 done in "), guarded.stdout
-    assert len(read_manifest(tmp_path / "smoothed" / MANIFEST_NAME)) == 2
+    body = body.split("\n", 1)[1]  # the guarded lines, without the guard's own line
+    unguarded = head + textwrap.dedent(body)
+    unguarded = re.sub(r"n_workers=\d+", "n_workers=1", unguarded)  # one worker process is enough to fail
+    (tmp_path / "examples").symlink_to(Path(__file__).resolve().parents[1] / "examples")
+    (tmp_path / "script.py").write_text(unguarded)
+    done = subprocess.run([sys.executable, "script.py"], cwd=tmp_path, capture_output=True, text=True, timeout=240,
+                          env=dict(os.environ, OPENBLAS_NUM_THREADS="1"))
+    assert done.returncode != 0
+    assert 'under `if __name__ == "__main__":`' in done.stderr, done.stderr[-3000:]
+    assert "imports the main script again" in done.stderr
+    assert not list(tmp_path.rglob(MANIFEST_NAME))  # nothing that refuses the next run
 
 
 def test_a_manifest_of_a_batch_that_did_nothing_blocks_nothing(cohort, cluster):

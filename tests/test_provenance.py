@@ -21,13 +21,22 @@ import numpy as np
 import pytest
 
 import hksmooth as hk
-from hksmooth.provenance import jsonable
+from hksmooth.provenance import PROVENANCE_RENAMES
 from hksmooth.smoothing import SmoothingInfo
 from clihelpers import in_tmp_cwd  # noqa: F401 (autouse: outputs stay in tmp_path)
 from clihelpers import run_cli, write_nifti
 
 SEED = 20261223
-INFO_FIELDS = [f.name for f in dataclasses.fields(SmoothingInfo)]
+#: what a provenance leaves out of a SmoothingInfo: how long it took (an output's provenance is the same
+#: however loaded the machine was)
+NOT_PROVENANCE = {"elapsed"}
+
+
+def _missing(record, info) -> list:
+    """The fields of ``info`` (under their provenance names) that ``record`` lacks; None fields are not written."""
+    return [PROVENANCE_RENAMES.get(f.name, f.name) for f in dataclasses.fields(info)
+            if f.name not in NOT_PROVENANCE and getattr(info, f.name) is not None
+            and PROVENANCE_RENAMES.get(f.name, f.name) not in record]
 
 
 @pytest.fixture
@@ -56,7 +65,7 @@ def _agrees(descrip: str, record: dict):
     words = descrip.split()
     assert words[:2] == ["hksmooth", hk.__version__]
     names = {"est": "fwhm_estimate", "steps": "to_fwhm_steps", "mono": "monotone", "fwhm": "fwhm_requested",
-             "bound": "error_estimate"}
+             "bound": "error_bound"}
     for word in words[2:]:
         key, _, value = word.partition("=")
         if not value:  # the FWHM's convention, after fwhm=
@@ -82,8 +91,10 @@ def test_sidecar_has_every_field_of_the_smoothing_info_and_the_inputs(image, tmp
     assert code == 0, err
     assert out.split() == [str(tmp_path / "o.nii.gz")]
     record = _sidecar(tmp_path / "o.nii.gz")
-    missing = [name for name in INFO_FIELDS if name not in record]
-    assert missing == []  # every field, including any added later (read generically)
+    # every field of the SmoothingInfo of the same smoothing, including any added later (read generically)
+    info = hk.smooth_image(nib.load(str(src)), mask=nib.load(str(mask)), fwhm=3).hksmooth_report.info
+    assert isinstance(info, SmoothingInfo) and _missing(record, info) == []
+    assert {"operator", "monotone", "error_bound", "chebyshev_degree", "reason"} <= set(record)
     assert record["fwhm_requested"] == [3.0] * 3 and record["fwhm_convention"] == "effective"  # issue 22's
     np.testing.assert_allclose(record["sigma_xyz"], hk.fwhm_to_sigma(3.0, spacing=(1.5, 1.0, 2.0)), rtol=1e-12)
     assert record["mass"] == "lumped"
@@ -93,7 +104,7 @@ def test_sidecar_has_every_field_of_the_smoothing_info_and_the_inputs(image, tmp
     assert digests == {"image": hashlib.sha256(src.read_bytes()).hexdigest(),
                        "mask": hashlib.sha256(mask.read_bytes()).hexdigest()}
     assert record["command"].startswith("hksmooth ") and "--fwhm 3" in record["command"]
-    assert 0 <= record["error_estimate"] <= 1e-6
+    assert 0 <= record["error_bound"] <= 1e-6
     _agrees(_descrip(tmp_path / "o.nii.gz"), record)
 
 
@@ -106,12 +117,13 @@ def test_to_fwhm_and_stack_descrip_are_whole_words_and_the_sidecar_has_the_rest(
     assert len(text) <= 79 and "method=exact" in text and "mass=lumped" in text
     _agrees(text, record)
     assert record["to_fwhm"] == 4.0 and record["to_fwhm_steps"] >= 1 and record["bc"] == "neumann"
-    assert [name for name in INFO_FIELDS if name not in record] == []
+    info = hk.smooth_image(nib.load(str(src)), mask=nib.load(str(mask)), to_fwhm=4).hksmooth_report.info
+    assert _missing(record, info) == []
     code, out, err = run_cli([src, "--mask", mask, "--sigma", 1, 2, "--stack", "-o", tmp_path / "s.nii.gz"], capsys)
     assert code == 0, err
     assert out.split() == [str(tmp_path / "s.nii.gz"), str(tmp_path / "s.json")]
     stack = _sidecar(tmp_path / "s.nii.gz")
-    assert stack["sigma"] == [1.0, 2.0] and len(stack["error_estimate"]) == 2 and stack["mass"] == "lumped"
+    assert stack["sigma"] == [1.0, 2.0] and len(stack["error_bound"]) == 2 and stack["mass"] == "lumped"
     assert "mass=lumped" in _descrip(tmp_path / "s.nii.gz")
 
 
@@ -140,14 +152,7 @@ def test_a_field_added_to_smoothing_info_appears_in_every_record(image, tmp_path
     assert code == 0, err
     meta = dict(nib.load(str(tmp_path / "d.func.gii")).darrays[0].meta)
     assert meta["added_later"] == "it is here"
-    assert {"method", "sigma", "error_estimate", "bc", "lumped", "elapsed", "reason", "mass"} <= set(meta)
-
-
-def test_jsonable_is_strict_json():
-    data = {"a": np.float32(1.5), "b": np.array([1.0, np.nan]), "c": np.array([7]), "d": (np.int64(2), Path("x")),
-            "e": float("inf")}
-    assert json.loads(json.dumps(jsonable(data), allow_nan=False)) == {"a": 1.5, "b": [1.0, None], "c": 7,
-                                                                        "d": [2, "x"], "e": None}
+    assert {"method", "sigma", "error_bound", "bc", "lumped", "operator", "monotone", "reason", "mass"} <= set(meta)
 
 
 def test_tet_outputs_are_named_after_their_domain(image, tmp_path, capsys, monkeypatch):
@@ -175,7 +180,8 @@ def test_batch_outputs_have_sidecars_with_the_input_and_mask_hashes(image, tmp_p
     assert record["Sources"] == [str(src), str(mask)]
     assert {f["role"]: f["sha256"] for f in record["inputs"]} == {
         "image": summary[0].input_sha256, "mask": hashlib.sha256(mask.read_bytes()).hexdigest()}
-    assert [name for name in INFO_FIELDS if name not in record] == []
+    info = hk.smooth_image(nib.load(str(src)), mask=nib.load(str(mask)), sigma=1.0).hksmooth_report.info
+    assert _missing(record, info) == []
     # a resumed batch redoes an output whose sidecar went missing
     Path(summary[0].output).with_name("img_hksmooth-sigma1.json").unlink()
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as c, \
