@@ -318,10 +318,23 @@ def test_cli_report_and_sidecar(cifti, tmp_path, capsys):
     digests = {f["role"]: f["sha256"] for f in read_provenance(text)["inputs"]}
     assert digests == {"cifti": hashlib.sha256(path.read_bytes()).hexdigest(),
                        "mesh CORTEX_LEFT": hashlib.sha256(lh.read_bytes()).hexdigest()}
+    from hksmooth.io import load_surface
+
+    _, infos = hksmooth.smooth_cifti(img, {"left": load_surface(lh)}, SIGMA, unsmoothed=["CORTEX_RIGHT"],
+                                     return_info=True)
     record = json.loads((tmp_path / "out.json").read_text())
     assert record["Sources"] == [str(path), str(lh)] and record["sigma"] == pytest.approx(SIGMA)
-    names = [f.name for f in dataclasses.fields(SmoothingInfo)]
-    for k, s in enumerate(record["structures"]):
+    from hksmooth.provenance import PROVENANCE_RENAMES
+
+    # every field of the structure's SmoothingInfo (under its provenance name; None fields and timings are not
+    # written), nothing of one for the structure left unsmoothed
+    names = [PROVENANCE_RENAMES.get(f.name, f.name) for f in dataclasses.fields(SmoothingInfo) if f.name != "elapsed"]
+    for k, (s, info) in enumerate(zip(record["structures"], [i.info for i in infos])):
         assert s["smoothed"] == (k != 1)
-        assert [n for n in names if n not in s] == ([] if k != 1 else names)
+        if info is None:
+            assert not set(names) & set(s)
+        else:
+            written = [PROVENANCE_RENAMES.get(f.name, f.name) for f in dataclasses.fields(info)
+                       if f.name != "elapsed" and getattr(info, f.name) is not None]
+            assert [n for n in written if n not in s] == [] and {"method", "operator", "error_bound"} <= set(s)
     assert [s["name"] for s in record["structures"]] == ["CIFTI_STRUCTURE_" + r[0] for r in rows]

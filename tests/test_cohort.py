@@ -740,7 +740,7 @@ def test_sigterm_stops_the_batch_with_exit_143(cohort, cluster, capsys, monkeypa
     def terminate_on_first(progress):
         os.kill(os.getpid(), signal.SIGTERM)
 
-    monkeypatch.setattr(cli_batch, "_progress_printer", lambda verbose, terminal: terminate_on_first)
+    monkeypatch.setattr(cli_batch, "_progress_printer", lambda *args: terminate_on_first)
     code, _, err = run_cli(["batch", *subjects, "--mask", mask, "--fwhm", FWHM, "-o", d / "out", "--scheduler",
                             cluster.scheduler.address], capsys)
     assert code == 143, err

@@ -656,7 +656,8 @@ def smooth_cohort(
     for m in (mask if isinstance(mask, (list, tuple)) else [mask]):
         if isinstance(m, (str, os.PathLike)):
             protected.add("mask", m)
-    protected.add("surface", surface)
+    if isinstance(surface, (str, os.PathLike)):  # a mesh file (hksmooth bids gives the mesh's arrays)
+        protected.add("surface", surface)
     for role, path in protect:
         protected.add(role, path)
     _refuse_protected(paths, outputs, manifest_path, protected)
@@ -769,7 +770,7 @@ def smooth_cohort(
     this = {os.path.abspath(p) for p in paths}
     kept = [r for k, r in earlier.items() if k not in this]  # rows of an earlier batch's other inputs
     if kept:
-        logger.warning(
+        logger.info(  # the summary says so too (describe); hksmooth bids fills one manifest group by group
             "cohort: the manifest keeps %d row(s) of an earlier batch for inputs not given now (first: %s)",
             len(kept), kept[0].input,
         )
