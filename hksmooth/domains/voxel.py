@@ -14,7 +14,6 @@ from functools import cached_property, partial
 
 import numpy as np
 import scipy.sparse as sp
-from scipy import ndimage
 
 from ..errors import DomainError, InputDataError
 from ..fem.stencil import (
@@ -144,6 +143,8 @@ def _mask_boundary(mask, stencil, labels=None) -> np.ndarray:
     ``labels``, a neighbour of another label is outside too."""
     structure = stencil_structure(stencil)
     if labels is None:
+        from scipy import ndimage  # on first use: a surface run never needs it (0.15 s of start-up)
+
         return (mask & ~ndimage.binary_erosion(mask, structure=structure, border_value=0))[mask]
     return _label_boundary(labels, structure)[mask]
 
@@ -463,6 +464,8 @@ class VoxelDomain(Domain):
     def component_labels(self) -> np.ndarray:
         if self.grid.labels is not None:  # pieces of every label: the cut graph's components
             return Domain.component_labels.func(self)
+        from scipy import ndimage
+
         labels, _ = ndimage.label(self.grid.mask, structure=stencil_structure(self.stencil))
         return readonly(canonical_labels(labels[self.grid.mask]))
 

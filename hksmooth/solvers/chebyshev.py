@@ -12,8 +12,8 @@ With ``x = lambda_max (1 + t) / 2`` and ``a = sigma lambda_max / 2``,
     exp(-a (1 + t)) = sum_k c_k T_k(t),  c_0 = e^-a I_0(a),
     c_k = 2 (-1)^k e^-a I_k(a)  (k >= 1),
 
-with ``I_k`` the modified Bessel functions (``scipy.special.ive`` computes
-``e^-a I_k(a)`` without overflow).  Since ``|T_k| <= 1`` on the spectrum, the
+with ``I_k`` the modified Bessel functions (:func:`scaled_bessel_i` computes
+``e^-a I_k(a)`` without overflow, by Miller's backward recurrence).  Since ``|T_k| <= 1`` on the spectrum, the
 relative error in the mass norm is at most the coefficient tail
 ``sum_{k > d} |c_k|``; the degree is the smallest for which that tail plus a
 bound on the rounding error of the three-term recurrence (in the working
@@ -32,10 +32,10 @@ import logging
 import math
 
 import numpy as np
-from scipy.special import ive
 
 __all__ = [
     "chebyshev_heat_coefficients",
+    "scaled_bessel_i",
     "coefficient_tails",
     "rounding_bounds",
     "chebyshev_degree",
@@ -63,6 +63,50 @@ def degree_terms(sigma, lambda_max: float, cap: int = MAX_DEGREE) -> int:
 _BATCH_SCALARS = 1 << 25
 
 
+#: Miller's recurrence up to this argument (its length grows like sqrt(a)); scipy.special above
+MILLER_MAX_ARGUMENT = 1e6
+
+
+def scaled_bessel_i(n_terms: int, a) -> np.ndarray:
+    """``e^-a I_k(a)`` for ``k = 0 .. n_terms - 1`` and every ``a >= 0``, ``(n_terms, s)``.
+
+    Miller's algorithm in ratio form: ``rho_k = I_k / I_{k-1} = 1 / (2k / a +
+    rho_{k+1})`` run downwards from far beyond the last significant order
+    (where ``e^-a I_k(a) ~ exp(-k^2 / 2a)`` is below 1e-17: ``9 sqrt(a) + 60``),
+    the direction in which the recurrence is stable, with no overflow; then
+    ``I_k = I_0 rho_1 ... rho_k`` normalised by ``e^a = I_0(a) + 2 sum_k I_k(a)``.
+    Agrees with ``scipy.special.ive`` to about 1e-12 relative
+    (``tests/test_exact.py``); computed here so that a smoothing run need not
+    import scipy.special (0.1 s of start-up).  For ``a`` above
+    :data:`MILLER_MAX_ARGUMENT`, ``scipy.special.ive``.
+    """
+    a = np.atleast_1d(np.asarray(a, dtype=float))
+    out = np.zeros((n_terms, a.size))
+    if n_terms == 0:
+        return out
+    big = a > MILLER_MAX_ARGUMENT
+    if big.any():
+        from scipy.special import ive
+
+        out[:, big] = ive(np.arange(n_terms)[:, None], a[None, big])
+    small = np.flatnonzero(~big)
+    out[0, small[a[small] == 0.0]] = 1.0
+    cols = small[a[small] > 0.0]
+    if cols.size == 0:
+        return out
+    x = a[cols]
+    top = int(max(n_terms, math.ceil(9.0 * math.sqrt(float(x.max())) + 60.0)))
+    rho = np.zeros((top + 2, cols.size))
+    two_over = 2.0 / x
+    for k in range(top, 0, -1):
+        rho[k] = 1.0 / (k * two_over + rho[k + 1])
+    products = np.cumprod(rho[1 : top + 1], axis=0)  # I_k / I_0, k = 1 .. top
+    i0 = 1.0 / (1.0 + 2.0 * products.sum(axis=0))  # e^-a I_0(a)
+    out[0, cols] = i0
+    out[1:, cols] = products[: n_terms - 1] * i0
+    return out
+
+
 def chebyshev_heat_coefficients(sigma, lambda_max: float, n_terms: int) -> np.ndarray:
     """Chebyshev coefficients of ``exp(-sigma x)`` on ``[0, lambda_max]``.
 
@@ -82,8 +126,7 @@ def chebyshev_heat_coefficients(sigma, lambda_max: float, n_terms: int) -> np.nd
     """
     with np.errstate(over="ignore"):  # sigma lambda_max beyond the float range: capped (no term is kept)
         a = np.minimum(0.5 * np.atleast_1d(np.asarray(sigma, dtype=float)) * float(lambda_max), 1e300)
-    k = np.arange(n_terms)[:, None]
-    c = 2.0 * ive(k, a[None, :])
+    c = 2.0 * scaled_bessel_i(n_terms, a)
     c[1::2] *= -1.0
     c[0] *= 0.5
     return c
