@@ -310,8 +310,10 @@ def test_affine_with_rotation_and_flip(balls):
     affine = np.eye(4)
     affine[:3, :3] = rot @ np.diag([-1.5, 1.5, 2.0])  # negative determinant (radiological)
     affine[:3, 3] = [10.0, -5.0, 3.0]
-    dom = hk.Domain.from_mask_tetra(mask, affine=affine, cache=False, num_threads=1)
-    ref = hk.Domain.from_mask_tetra(mask, spacing=(1.5, 1.5, 2.0), cache=False, num_threads=1)
+    # the FEM pair: the tolerances below were measured with it; the default (moment-matched) pair's
+    # lambda_1 differs more between two meshings this coarse (3.2 % seen once)
+    dom = hk.Domain.from_mask_tetra(mask, affine=affine, cache=False, num_threads=1, laplacian="fem")
+    ref = hk.Domain.from_mask_tetra(mask, spacing=(1.5, 1.5, 2.0), cache=False, num_threads=1, laplacian="fem")
     assert dom.measure == pytest.approx(ref.measure, rel=0.02)
     assert dom.measure == pytest.approx(mask.sum() * 4.5, rel=0.12)
     centre = affine[:3, :3] @ ((np.array(mask.shape) - 1) / 2) + affine[:3, 3]
