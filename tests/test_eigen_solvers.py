@@ -18,7 +18,7 @@ import pytest
 import scipy.sparse as sp
 
 from hksmooth import Domain, compute_eigenbasis
-from hksmooth.errors import ConvergenceError
+from hksmooth.errors import ConvergenceError, InputDataError
 from hksmooth.solvers import krylov
 from hksmooth.solvers.factor import factorize, inertia_count, pardiso_available
 
@@ -114,30 +114,40 @@ def test_block_solver_reports_non_convergence():
 
 
 def test_inertia_backends_agree_with_a_dense_count():
-    """Sylvester counts of C - mu A: SuperLU's L D L^T and (when installed) PARDISO's, against eigvalsh."""
+    """Sylvester counts of C - mu A: SuperLU's L D L^T, rslab's (its ordering race, and the nested dissection
+    it takes in 3D) and (when installed) PARDISO's, against eigvalsh."""
     dom = Domain.from_mask(np.ones((7, 6, 5), bool))
     C, A = dom.operators("neumann").reduced
     lam = np.linalg.eigvalsh(C.toarray() / dom.voxel_volume)
-    backends = ["superlu"] + (["pardiso"] if pardiso_available() else [])
+    backends = [("superlu", None), ("rslab", None), ("rslab", 3)] + ([("pardiso", 3)] if pardiso_available() else [])
     for mu in (0.3, 1.7, 4.05):
         expected = int(np.sum(lam < mu))
         assert abs(lam - mu).min() > 1e-3  # mu is not an eigenvalue
-        for backend in backends:
-            assert inertia_count(C, A, mu, backend=backend) == expected, (backend, mu)
+        for backend, dim in backends:
+            assert inertia_count(C, A, mu, backend=backend, dim=dim) == expected, (backend, dim, mu)
+    with pytest.raises(InputDataError, match="backend must be"):
+        inertia_count(C, A, 0.3, backend="cholespy")  # a Cholesky has no inertia to count
 
 
 def test_factorizations_solve_several_right_hand_sides():
+    """Every backend, on the 3D path ``factorize`` takes for a volume (rslab: one nested dissection): blocks and
+    single columns (F-ordered views too, as the block solver hands them) solved to a normwise backward error
+    of 1e-14, at a condition number of about 2e3 (measured: 2e-16 to 5e-16)."""
     dom = _vessels()
     C, A = dom.operators("neumann").reduced
     M = (C + 1e-3 * dom.stiffness_scale * A).tocsr()
-    B = np.random.default_rng(0).standard_normal((M.shape[0], 5))
-    backends = ["cholespy", "superlu"] + (["pardiso"] if pardiso_available() else [])
+    rng = np.random.default_rng(0)
+    B = rng.standard_normal((M.shape[0], 5))
+    norm_M = sp.linalg.norm(M, 1)
+    backends = ["cholespy", "superlu", "rslab"] + (["pardiso"] if pardiso_available() else [])
     for backend in backends:
-        solve, used = factorize(M, backend)
+        solve, used = factorize(M, backend, dim=3)
         assert used == backend
-        X = solve(B)
-        assert X.shape == B.shape
-        assert np.abs(M @ X - B).max() <= 1e-10 * np.abs(B).max() * sp.linalg.norm(M, 1)
+        for rhs in (B, np.ascontiguousarray(B.T).T, B[:, 2]):
+            X = solve(rhs)
+            assert X.shape == rhs.shape
+            backward = np.abs(M @ X - rhs).max() / (norm_M * np.abs(X).max() + np.abs(rhs).max())
+            assert backward <= 1e-14, (backend, backward)
 
 
 def test_pardiso_inertia_with_diagonal_pivots_agrees_with_bunch_kaufman_and_a_dense_count():
@@ -211,18 +221,20 @@ def test_an_early_cut_outside_the_final_gap_is_counted_again():
     assert late.count(4.0, 4.6, {}) is None
 
 
-def test_auto_factorisation_prefers_cholespy_on_surfaces_and_pardiso_in_3d():
-    from hksmooth.solvers.factor import auto_backends
+def test_auto_factorisation_prefers_cholespy_on_surfaces_and_a_nested_dissection_in_3d():
+    """3D: PARDISO where installed, else rslab (a dependency: the plain install's nested dissection), never
+    cholespy's minimum degree; surfaces: cholespy.  ``resolve_backend`` (the cost model's) names the same."""
+    from hksmooth.solvers.factor import auto_backends, resolve_backend
 
     assert auto_backends(2)[0] == "cholespy" and auto_backends(1)[0] == "cholespy"
-    assert auto_backends(3)[0] == "pardiso" and auto_backends(None)[0] == "pardiso"
+    assert auto_backends(3)[:2] == ("pardiso", "rslab") and auto_backends(None)[:2] == ("pardiso", "rslab")
     dom = _vessels()
     C, A = dom.operators("neumann").reduced
     M = (C + 1e-3 * dom.stiffness_scale * A).tocsr()
     B = np.random.default_rng(1).standard_normal((M.shape[0], 3))
-    for dim, expected in ((2, "cholespy"), (3, "pardiso" if pardiso_available() else "cholespy")):
+    for dim, expected in ((2, "cholespy"), (3, "pardiso" if pardiso_available() else "rslab")):
         solve, used = factorize(M, "auto", dim=dim)
-        assert used == expected
+        assert used == expected == resolve_backend("auto", dim)
         assert np.abs(M @ solve(B) - B).max() <= 1e-10 * np.abs(B).max() * sp.linalg.norm(M, 1)
 
 

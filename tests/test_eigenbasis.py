@@ -144,13 +144,16 @@ def test_dense_and_sparse_paths_agree_as_subspaces(domains, clusters, subspace_d
     [("ball18", "neumann"), ("ball18", "dirichlet"), ("sphere", "neumann"), ("lshape", "dirichlet"), ("rectangle", "dirichlet")],
 )
 def test_factorizations_give_the_same_eigenvalues(domains, subspace_distance, clusters, name, bc):
+    """cholespy and rslab (the plain install's 3D backend) against SuperLU: eigenvalues to 1e-9, each cluster's
+    eigenspace to 1e-6, and the same inertia count of the cut."""
     dom = domains[name]
-    chol = compute_eigenbasis(dom, 20, bc=bc, dense=False, factorization="cholespy")
     slu = compute_eigenbasis(dom, 20, bc=bc, dense=False, factorization="superlu")
-    assert chol.n_eigs == slu.n_eigs
-    np.testing.assert_allclose(chol.eigenvalues, slu.eigenvalues, rtol=1e-9, atol=1e-9 * slu.eigenvalues.max())
-    for g in clusters(slu.eigenvalues):
-        assert subspace_distance(chol.eigenfunctions[:, g], slu.eigenfunctions[:, g], slu.mass) < 1e-6
+    for backend in ("cholespy", "rslab"):
+        other = compute_eigenbasis(dom, 20, bc=bc, dense=False, factorization=backend)
+        assert other.n_eigs == slu.n_eigs and other.inertia == slu.inertia == slu.n_eigs
+        np.testing.assert_allclose(other.eigenvalues, slu.eigenvalues, rtol=1e-9, atol=1e-9 * slu.eigenvalues.max())
+        for g in clusters(slu.eigenvalues):
+            assert subspace_distance(other.eigenfunctions[:, g], slu.eigenfunctions[:, g], slu.mass) < 1e-6
 
 
 # ------------------------------------------------------ repeated eigenvalues

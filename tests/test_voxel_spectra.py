@@ -89,12 +89,21 @@ def test_box_spectrum_is_exact_with_anisotropic_spacing(shape, spacing, bc):
         np.testing.assert_array_less(relative_error(basis.eigenvalues, exact), 1e-10)
 
 
+@pytest.mark.parametrize("factorization", ["auto", "rslab", "superlu"])
 @pytest.mark.parametrize("bc", ["neumann", "dirichlet"])
-def test_box_spectrum_sparse_solver_is_exact(bc):
-    """The low end of a larger box's spectrum through shift-invert Lanczos."""
+def test_box_spectrum_sparse_solver_is_exact(bc, factorization, monkeypatch):
+    """The low end of a larger box's spectrum through shift-invert Lanczos, with each 3D factorisation
+    (``'auto'``: PARDISO where installed, else rslab); with rslab its inertia count verifies the cut too
+    (the count SuperLU takes on a problem this small is switched off)."""
+    from hksmooth.solvers import factor
+
+    if factorization == "rslab":
+        monkeypatch.setattr(factor, "_SUPERLU_INERTIA_MAX", 0)
+        monkeypatch.setattr(factor, "INERTIA_BACKENDS", ("rslab", "superlu"))
     shape, spacing = (14, 11, 9), (0.8, 1.1, 1.9)
     dom = Domain.from_mask(np.ones(shape, bool), spacing=spacing)
-    basis = compute_eigenbasis(dom, 25, bc=bc, dense=False)
+    basis = compute_eigenbasis(dom, 25, bc=bc, dense=False, factorization=factorization)
+    assert basis.inertia == basis.n_eigs
     exact = box_eigenvalues(shape, spacing, bc)[: basis.n_eigs]
     if bc == "neumann":
         np.testing.assert_allclose(basis.eigenvalues, exact, rtol=1e-10, atol=1e-10 * exact.max())

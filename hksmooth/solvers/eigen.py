@@ -713,7 +713,7 @@ def compute_eigenbasis(
 
     ahead = None
     if verify and not low_modes and INERTIA_AHEAD and usable_cpus() >= 2:
-        ahead = _InertiaAhead(C, A, shift, keep_count)
+        ahead = _InertiaAhead(C, A, shift, keep_count, dim=domain.dim)
     early = {}  # an early stop of the block solver that found the cut past its wanted pairs: {"extend": k_keep}
 
     def enough(lam, rel_res, n_conv, k_wanted):
@@ -818,7 +818,7 @@ def compute_eigenbasis(
         )
     inertia = None
     if backend != "dense" and verify and not low_modes and lam_next is not None:
-        inertia = _check_inertia(C, A, lam, lam_next, k_keep, timings, ahead)
+        inertia = _check_inertia(C, A, lam, lam_next, k_keep, timings, ahead, dim=domain.dim)
     if n_free < n:
         full = np.zeros((n, V.shape[1]))
         full[ops.free] = V
@@ -860,7 +860,7 @@ def cached_basis_exists(domain: Domain, n_eigs=None, *, bc="neumann", lumped=Non
     return path.exists()
 
 
-def _check_inertia(C, A, lam, lam_next, k_keep, timings, ahead=None):
+def _check_inertia(C, A, lam, lam_next, k_keep, timings, ahead=None, dim=None):
     """Count the eigenvalues below the cut-off; raise if the solver missed one.
 
     ``lam_next``: the first computed eigenvalue past the cut (the count is at
@@ -875,7 +875,7 @@ def _check_inertia(C, A, lam, lam_next, k_keep, timings, ahead=None):
         mu = 0.5 * (top + lam_next)
         t0 = time.perf_counter()
         try:
-            count = inertia_count(C, A, mu)
+            count = inertia_count(C, A, mu, dim=dim)
         except (RuntimeError, MemoryError) as exc:  # mu numerically an eigenvalue, or no memory: say so
             logger.warning("could not count the eigenvalues below %.6g (%s); the basis is not verified", mu, exc)
             return None
@@ -934,8 +934,9 @@ class _InertiaAhead:
     with the two threads each.
     """
 
-    def __init__(self, C, A, shift, keep_count):
+    def __init__(self, C, A, shift, keep_count, dim=None):
         self._C, self._A, self._shift, self._keep_count = C, A, float(shift), keep_count
+        self._dim = dim
         self.mu = None
         self._future = None
         self._pool = None
@@ -965,7 +966,7 @@ class _InertiaAhead:
         self.mu = 0.5 * (float(lam[k_keep - 1]) + float(lam[k_keep]))
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hksmooth-inertia")
         self._future = self._pool.submit(inertia_count, self._C, self._A, self.mu,
-                                         threads=max(1, usable_cpus() - 1))
+                                         threads=max(1, usable_cpus() - 1), dim=self._dim)
         if self._split:
             self._main_threads = mkl_local_threads(1)
         logger.info("counting the eigenvalues below %.6g in a second thread while the solver converges", self.mu)

@@ -2,19 +2,30 @@
 
 Backends:
 
+* ``'rslab'``: a supernodal Bunch-Kaufman ``L D L^T`` in Rust (the ``rslab``
+  package, a dependency: wheels for every platform, 3.4 MB) with its own
+  nested-dissection ordering; it releases the GIL, so an inertia count can
+  run beside an eigen-solve.  The 3D default of a plain install.  Measured on
+  the 2 mm MNI152 brain mask (235,375 voxels, one thread, the same process):
+  the ordering and factorisation of ``C + s A`` take about the CPU time of
+  PARDISO's (12.6 s against 12.4 s; 11 s with the ordering ``'metis'``
+  alone), with less fill (62.5 M entries in ``L`` against 86 M), where
+  cholespy's minimum degree takes 151 s; its inertia of ``C - mu A`` is
+  PARDISO's count (100 below the cut, no perturbed pivot).
 * ``'pardiso'``: Intel MKL PARDISO through the ``pypardiso`` package (optional:
   ``pip install hksmooth[pardiso]``), with a nested-dissection (METIS)
   ordering and a supernodal factorisation.  Measured on the 2 mm MNI152 brain
-  mask (235,375 voxels, one thread): 8.5 s against 151 s for cholespy, whose
-  minimum-degree ordering fills in badly on 3D grids; on a 163,842-vertex
+  mask (one thread): 8.5 s against 151 s for cholespy; on a 163,842-vertex
   surface 1.4 s against 3.2 s (``benchmarks/bench_issue15.py``).  Its
   symmetric-indefinite mode also gives the inertia of ``C - mu A`` at the cost
   of one factorisation.
-* ``'cholespy'``: a wheel-installable sparse Cholesky (fast on surfaces).
+* ``'cholespy'``: a wheel-installable sparse Cholesky (fast on surfaces; its
+  minimum-degree ordering fills in on 3D grids, and a matrix handed to it in
+  a nested-dissection order is ordered again: 270 s on the MNI152 mask).
 * ``'superlu'``: SciPy's SuperLU (always available).
 
 ``'auto'`` takes the first installed backend in the order of :func:`auto_backends`:
-PARDISO first for 3D volumes, cholespy first for surfaces and 2D masks.
+PARDISO, then rslab, for 3D volumes; cholespy first for surfaces and 2D masks.
 """
 
 from __future__ import annotations
@@ -28,12 +39,12 @@ import scipy.sparse.linalg as spla
 
 from ..errors import InputDataError
 
-__all__ = ["factorize", "auto_backends", "inertia_count", "FACTORIZATIONS", "PardisoFactor", "pardiso_available",
-           "pardiso_installed", "mkl_local_threads", "mkl_max_threads"]
+__all__ = ["factorize", "auto_backends", "resolve_backend", "backend_installed", "inertia_count", "FACTORIZATIONS",
+           "PardisoFactor", "pardiso_available", "pardiso_installed", "mkl_local_threads", "mkl_max_threads"]
 
 logger = logging.getLogger(__name__)
 
-FACTORIZATIONS = ("auto", "pardiso", "cholespy", "superlu")
+FACTORIZATIONS = ("auto", "pardiso", "rslab", "cholespy", "superlu")
 
 _PARDISO_LIB = []  # the loaded mkl_rt pardiso function, once
 _MKL_LIB = []  # the loaded mkl_rt library, once
@@ -214,19 +225,74 @@ class PardisoFactor:
 def auto_backends(dim=None) -> tuple:
     """The backends ``'auto'`` tries, in order, for a problem of intrinsic dimension ``dim``.
 
-    3D (a voxel or tetrahedral volume, or ``None``: unknown): PARDISO first,
-    whose nested dissection fills in far less than cholespy's minimum degree
-    (2 mm MNI152 mask: 8.5 s against 151 s).  1D and 2D (a surface, a 2D
-    mask): cholespy first, whose supernodal solves are the cheaper part of
-    an eigen-solve there.  Measured on a 163,842-vertex surface, one
-    thread: an 8-column solve takes 66 ms against PARDISO's 118-138 ms,
-    which outweighs the factorisation (2.6 s against 1.0 s) within 20
-    block solves; on fsaverage5 (10,242 vertices) 1.8 ms against 6.6 ms,
-    and cholespy does not load MKL (0.8 s on its first call in a process).
+    3D (a voxel or tetrahedral volume, or ``None``: unknown): PARDISO where
+    installed, then rslab, whose nested dissections fill in far less than
+    cholespy's minimum degree (2 mm MNI152 mask: 8.5 s and 11-12.6 s of CPU
+    against 151 s).  1D and 2D (a surface, a 2D mask): cholespy first, whose
+    supernodal solves are the cheaper part of an eigen-solve there.
+    Measured on a 163,842-vertex surface, one thread: an 8-column solve
+    takes 66 ms against PARDISO's 118-138 ms, which outweighs the
+    factorisation (2.6 s against 1.0 s) within 20 block solves; on
+    fsaverage5 (10,242 vertices) 1.8 ms against 6.6 ms, and cholespy does
+    not load MKL (0.8 s on its first call in a process).
     """
     if dim is not None and dim < 3:
-        return ("cholespy", "pardiso", "superlu")
-    return ("pardiso", "cholespy", "superlu")
+        return ("cholespy", "rslab", "pardiso", "superlu")
+    return ("pardiso", "rslab", "cholespy", "superlu")
+
+
+#: the module each optional or compiled backend imports (SuperLU is SciPy's, always there)
+_BACKEND_MODULES = {"pardiso": "pypardiso", "rslab": "rslab", "cholespy": "cholespy"}
+
+
+def backend_installed(name: str) -> bool:
+    """Whether the backend ``name`` can be imported, without importing it (MKL's load alone takes 0.8 s)."""
+    import importlib.util
+
+    if name == "pardiso" and _PARDISO_LIB:
+        return True
+    module = _BACKEND_MODULES.get(name)
+    return module is None or importlib.util.find_spec(module) is not None
+
+
+def resolve_backend(backend: str, dim=None) -> str:
+    """The backend :func:`factorize` would use for ``backend`` (``'auto'``: the first installed one)."""
+    if backend != "auto":
+        return backend
+    return next(name for name in auto_backends(dim) if backend_installed(name))
+
+
+def rslab_threads(threads=None) -> int:
+    """Threads of an rslab factorisation (and of its solves): ``threads``, else every usable CPU."""
+    from .._cpu import usable_cpus
+
+    return max(1, int(threads)) if threads is not None else usable_cpus()
+
+
+def _rslab_ordering(dim) -> str:
+    """rslab's fill-reducing ordering: one nested dissection for a 3D problem (its ``'auto'`` races minimum
+    degree, minimum fill and a band reducer against it first: 2 mm MNI152 mask, 5.5 s of CPU for the
+    analysis against 3.9 s, the same fill), its race otherwise (surfaces, graphs, small problems)."""
+    return "metis" if dim == 3 else "auto"
+
+
+def _rslab_factor(M, *, dim=None, threads=None):
+    """rslab's ``L D L^T`` of the symmetric matrix ``M`` (exact mode: a numerically zero pivot raises RuntimeError)."""
+    import rslab  # a dependency, but imported here: ImportError handled by the callers
+
+    return rslab.ldlt(M, ordering=_rslab_ordering(dim), threads=rslab_threads(threads))
+
+
+def _rslab_solver(M, *, dim=None, threads=None):
+    factor = _rslab_factor(M, dim=dim, threads=threads)
+    if factor.n_perturbed or factor.inertia[0] != M.shape[0]:  # pragma: no cover - C + s A is positive definite
+        raise RuntimeError(f"rslab: the matrix is not positive definite (inertia {factor.inertia})")
+
+    def solve(b):
+        b = np.asarray(b, dtype=np.float64)
+        return factor.solve(np.ascontiguousarray(b)) if b.ndim == 1 else factor.solve_many(b)
+
+    return solve
 
 
 def _cholespy_solver(M):
@@ -253,17 +319,20 @@ def _cholespy_solver(M):
 
 _INSTALL_HINTS = {
     "pardiso": "factorization='pardiso' needs MKL PARDISO: pip install pypardiso (or pip install hksmooth[pardiso])",
+    "rslab": "factorization='rslab' needs the rslab package: pip install rslab",
     "cholespy": "factorization='cholespy' needs the cholespy package: pip install cholespy",
 }
 
 
-def factorize(M: sp.csr_matrix, backend: str, *, dim=None):
+def factorize(M: sp.csr_matrix, backend: str, *, dim=None, threads=None):
     """Return ``solve(b)`` for the SPD matrix ``M`` and the backend used.
 
     ``solve`` takes ``b`` of shape ``(n,)`` or ``(n, m)`` (several right-hand
     sides at once are cheaper per column).  ``backend='auto'`` tries the
     installed backends in the order of :func:`auto_backends` for the
-    problem's intrinsic dimension ``dim``.
+    problem's intrinsic dimension ``dim``.  ``threads``: rslab's threads
+    (default :func:`rslab_threads`: every usable CPU); PARDISO takes MKL's
+    setting.
     """
     if backend not in FACTORIZATIONS:
         raise InputDataError(f"factorization must be one of {', '.join(map(repr, FACTORIZATIONS))}, got {backend!r}")
@@ -271,6 +340,8 @@ def factorize(M: sp.csr_matrix, backend: str, *, dim=None):
         try:
             if name == "pardiso":
                 return PardisoFactor(M, definite=True).solve, "pardiso"
+            if name == "rslab":
+                return _rslab_solver(M, dim=dim, threads=threads), "rslab"
             if name == "cholespy":
                 return _cholespy_solver(M), "cholespy"
         except (ImportError, OSError, AttributeError):
@@ -287,25 +358,42 @@ def factorize(M: sp.csr_matrix, backend: str, *, dim=None):
 _SUPERLU_INERTIA_MAX = 20_000
 
 
-def inertia_count(C, A, mu: float, *, backend: str = "auto", threads=None) -> int:
+#: the backends ``inertia_count(backend='auto')`` tries, in order (past the small-problem SuperLU shortcut)
+INERTIA_BACKENDS = ("pardiso", "rslab", "superlu")
+
+
+def inertia_count(C, A, mu: float, *, backend: str = "auto", threads=None, dim=None) -> int:
     """The number of eigenvalues of the pencil ``(C, A)`` below ``mu`` (Sylvester's law of inertia).
 
-    ``C - mu A = L D L^T`` by PARDISO's symmetric-indefinite factorisation
-    (``backend='pardiso'``, the default when installed, except for problems of at
-    most ``_SUPERLU_INERTIA_MAX`` unknowns before MKL is loaded: nested-dissection
-    ordering, Bunch-Kaufman pivots; refused if it perturbed a pivot), or by
-    SuperLU in symmetric mode with diagonal pivots only (``'superlu'``), so
-    that ``U = D L^T`` and the count is the number of negative entries of
-    ``diag(U)``.  An independent check that an iterative eigen-solver missed
-    no eigenvalue below ``mu``.  ``threads``: at most this many MKL threads for
-    PARDISO's factorisation (default: MKL's setting), for a count that runs
-    beside other work.
+    ``C - mu A = L D L^T`` by a symmetric-indefinite factorisation, the first
+    that succeeds of :data:`INERTIA_BACKENDS` (``backend='auto'``), except for
+    problems of at most ``_SUPERLU_INERTIA_MAX`` unknowns before MKL is
+    loaded, which SuperLU counts first:
+
+    * ``'pardiso'`` (where installed): nested-dissection ordering, 1x1 then
+      Bunch-Kaufman pivots; refused if it perturbed a pivot.
+    * ``'rslab'``: nested dissection (``dim == 3``) or its ordering race,
+      Bunch-Kaufman pivots, exact mode (a numerically zero pivot raises);
+      refused if it perturbed a pivot.  It releases the GIL: the count may
+      run in a thread beside an eigen-solve.
+    * ``'superlu'``: SuperLU in symmetric mode with diagonal pivots only, so
+      that ``U = D L^T`` and the count is the number of negative entries of
+      ``diag(U)``.
+
+    An independent check that an iterative eigen-solver missed no eigenvalue
+    below ``mu``.  ``threads``: at most this many threads for the
+    factorisation (PARDISO: MKL's threads, default MKL's setting; rslab:
+    default every usable CPU), for a count that runs beside other work.
+    ``dim``: the problem's intrinsic dimension (rslab's ordering).
 
     Raises
     ------
     RuntimeError
         ``mu`` is (numerically) an eigenvalue, so ``C - mu A`` is singular.
     """
+    if backend not in ("auto",) + INERTIA_BACKENDS:
+        raise InputDataError(f"backend must be 'auto' or one of {', '.join(map(repr, INERTIA_BACKENDS))}, "
+                             f"got {backend!r}")
     n = C.shape[0]
 
     def full():
@@ -314,48 +402,65 @@ def inertia_count(C, A, mu: float, *, backend: str = "auto", threads=None) -> in
     if backend == "auto" and n <= _SUPERLU_INERTIA_MAX and not _PARDISO_LIB:
         try:  # a small problem: SuperLU's count costs less than loading MKL
             return _superlu_inertia(full())
-        except RuntimeError:  # an off-diagonal pivot: PARDISO's count, where installed
+        except RuntimeError:  # an off-diagonal pivot: a Bunch-Kaufman count
             pass
-    if backend in ("auto", "pardiso"):
-        # 1x1 diagonal pivots first (2 mm MNI152 mask, one thread: 8.4 s against 19.7 s with
-        # Bunch-Kaufman 2x2 pivots, the same count); a perturbed pivot voids the count, then
-        # the 2x2 pivots, then SuperLU
-        # the upper triangle only (C and A are symmetric): the count may run beside an eigen-solve
-        # at its memory peak, and PARDISO reads no more
-        U = sp.triu(C, format="csr")
-        Au = sp.triu(A, format="csr")
-        if np.array_equal(U.indptr, Au.indptr) and np.array_equal(U.indices, Au.indices):
-            U.data -= float(mu) * Au.data  # one pattern (a mesh's stiffness and consistent mass): in place
-        else:
-            U = U - float(mu) * Au
-        del Au
-        previous = None
+    for name in (INERTIA_BACKENDS if backend == "auto" else (backend,)):
+        if name == "superlu":
+            break
         try:
-            for two_by_two in (False, True):
-                try:
-                    _pardiso_function()
-                    if threads is not None and previous is None:
-                        ceiling = mkl_max_threads()
-                        previous = mkl_local_threads(max(1, min(int(threads), ceiling or int(threads))))
-                    f = PardisoFactor(U, definite=False, two_by_two=two_by_two, upper=True)
-                except (ImportError, OSError, AttributeError):
-                    if backend == "pardiso":
-                        raise ImportError("backend='pardiso' needs MKL PARDISO: pip install pypardiso") from None
-                    break
-                try:
-                    if f.n_perturbed == 0 and f.n_positive + f.n_negative == n:
-                        return f.n_negative
-                finally:
-                    del f
-                logger.info("PARDISO (%s pivots) perturbed pivots of C - %.6g A", "2x2" if two_by_two else "1x1",
-                            mu)
-            else:
-                logger.info("counting the inertia of C - %.6g A with SuperLU", mu)
-        finally:
-            if previous is not None:
-                mkl_local_threads(previous)
-        del U
+            count = (_pardiso_inertia if name == "pardiso" else _rslab_inertia)(C, A, mu, threads=threads, dim=dim)
+        except (ImportError, OSError, AttributeError):
+            if backend != "auto":
+                raise ImportError(_INSTALL_HINTS[name].replace("factorization=", "backend=")) from None
+            continue
+        if count is not None:
+            return count
+    logger.info("counting the inertia of C - %.6g A with SuperLU", mu)
     return _superlu_inertia(full())
+
+
+def _pardiso_inertia(C, A, mu, *, threads=None, dim=None):
+    """PARDISO's count (1x1 pivots, then Bunch-Kaufman), ``None`` where both perturbed a pivot."""
+    # 1x1 diagonal pivots first (2 mm MNI152 mask, one thread: 8.4 s against 19.7 s with
+    # Bunch-Kaufman 2x2 pivots, the same count); a perturbed pivot voids the count
+    _pardiso_function()  # ImportError / OSError where MKL PARDISO is missing
+    n = C.shape[0]
+    # the upper triangle only (C and A are symmetric): the count may run beside an eigen-solve
+    # at its memory peak, and PARDISO reads no more
+    U = sp.triu(C, format="csr")
+    Au = sp.triu(A, format="csr")
+    if np.array_equal(U.indptr, Au.indptr) and np.array_equal(U.indices, Au.indices):
+        U.data -= float(mu) * Au.data  # one pattern (a mesh's stiffness and consistent mass): in place
+    else:
+        U = U - float(mu) * Au
+    del Au
+    previous = None
+    try:
+        if threads is not None:
+            ceiling = mkl_max_threads()
+            previous = mkl_local_threads(max(1, min(int(threads), ceiling or int(threads))))
+        for two_by_two in (False, True):
+            f = PardisoFactor(U, definite=False, two_by_two=two_by_two, upper=True)
+            try:
+                if f.n_perturbed == 0 and f.n_positive + f.n_negative == n:
+                    return f.n_negative
+            finally:
+                del f
+            logger.info("PARDISO (%s pivots) perturbed pivots of C - %.6g A", "2x2" if two_by_two else "1x1", mu)
+    finally:
+        if previous is not None:
+            mkl_local_threads(previous)
+    return None
+
+
+def _rslab_inertia(C, A, mu, *, threads=None, dim=None):
+    """rslab's Bunch-Kaufman count, ``None`` where it perturbed a pivot (RuntimeError: a zero pivot)."""
+    factor = _rslab_factor((sp.csr_matrix(C) - float(mu) * sp.csr_matrix(A)).tocsr(), dim=dim, threads=threads)
+    positive, negative, zero = factor.inertia
+    if factor.n_perturbed == 0 and zero == 0 and positive + negative == C.shape[0]:
+        return int(negative)
+    logger.info("rslab perturbed %d pivots of C - %.6g A (inertia %s)", factor.n_perturbed, mu, factor.inertia)
+    return None
 
 
 def _superlu_inertia(M) -> int:
