@@ -477,3 +477,27 @@ def test_an_extended_solve_keeps_the_modes_asked_for():
         basis = compute_eigenbasis(dom, k)
         assert basis.n_eigs == expected, (k, basis.n_eigs, expected)
         np.testing.assert_allclose(basis.eigenvalues, lam[:expected], rtol=1e-9, atol=1e-12)
+
+
+def test_rslab_count_reuses_the_factors_analysis_and_analyses_another_pattern(monkeypatch):
+    """The count of ``C - mu A`` reuses the analysis of the shift-invert factor of ``C + s A`` (one pattern: no
+    second ordering), counts as eigvalsh does, and a pattern the analysis is not of is analysed afresh."""
+    import rslab
+
+    dom = Domain.from_mask(np.ones((9, 8, 7), bool))
+    C, A = dom.operators("neumann").reduced
+    lam = np.linalg.eigvalsh(C.toarray() / dom.voxel_volume)
+    solve, used = factorize((C + 1e-3 * dom.stiffness_scale * A).tocsr(), "rslab", dim=3)
+    assert used == "rslab" and solve.analysis is not None
+    analyses = []
+    real = rslab.analyze
+    monkeypatch.setattr(rslab, "analyze", lambda *a, **kw: analyses.append(1) or real(*a, **kw))
+    for mu in (0.05, 0.9, 2.3):
+        expected = int(np.sum(lam < mu))
+        assert inertia_count(C, A, mu, backend="rslab", dim=3, analysis=solve.analysis) == expected
+    assert analyses == []  # the factor's analysis served every count
+    other = Domain.from_mask(np.ones((6, 5, 4), bool))
+    C2, A2 = other.operators("neumann").reduced
+    lam2 = np.linalg.eigvalsh(C2.toarray() / other.voxel_volume)
+    assert inertia_count(C2, A2, 1.3, backend="rslab", dim=3, analysis=solve.analysis) == int(np.sum(lam2 < 1.3))
+    assert analyses == [1]

@@ -4,8 +4,9 @@ Eigenvalues are ascending and non-negative; eigenfunctions are
 mass-orthonormal (``Psi.T @ A @ Psi = I``).  Small problems use dense
 ``eigh``; larger ones shift-invert Lanczos (``scipy.sparse.linalg.eigsh``)
 around a *negative* shift ``-s`` so that ``C + s A`` is positive definite even
-for the singular Neumann pencil, factorised once by a sparse Cholesky
-(``cholespy``) or SuperLU.  ARPACK's basis is refined by a Rayleigh-Ritz step
+for the singular Neumann pencil, factorised once (:mod:`hksmooth.solvers.factor`:
+a nested-dissection ``L D L^T`` for a volume, rslab's or PARDISO's, cholespy's
+Cholesky for a surface, else SuperLU).  ARPACK's basis is refined by a Rayleigh-Ritz step
 on the computed subspace, which makes it A-orthonormal to rounding and gives
 eigenvalues to full accuracy; the block Krylov-Schur solver's Ritz vectors
 are A-orthonormal already (to about 1e-13, measured) and take their
@@ -34,7 +35,7 @@ from .._cpu import usable_cpus
 from ..domains import Domain
 from ..errors import ConvergenceError, InputDataError, MemoryBudgetError
 from ..validation import check_bc, check_lumped, check_positive_int, check_sigma, check_sigmas, check_tol
-from .factor import factorize, inertia_count, mkl_local_threads
+from .factor import factorize, inertia_count, mkl_local_threads, resolve_backend
 from .krylov import (BASIS_FACTOR, BASIS_FACTOR_3D, MassRows, block_fits, block_krylov_schur, converged_prefix,
                      gather_rows)
 
@@ -77,9 +78,14 @@ SPECTRAL_MAX_FRACTION = 0.5
 #: in 3D (PARDISO, 235,375 voxels: 50 ms in blocks of 8) and ``n log2 n`` on surfaces
 #: (cholespy: 7.5 ms at 163,842 vertices), PARDISO's 3D factorisation ``n^2`` (13 s) and
 #: cholespy's on a surface (2.1 s at 163,842 vertices)
-_COST_LANCZOS, _COST_DENSE, _COST_FACTOR_3D, _COST_FACTOR_2D = 1.7e-8, 2e-9, 2.7e-9, 7.4e-7
-_COST_BLOCK, _COST_FACTOR_3D_PARDISO = 2.5e-9, 2.35e-10
-_COST_SOLVE_3D, _COST_SOLVE_2D, _SOLVES_PER_PAIR, _SOLVES_PER_PAIR_BLOCK = 3.4e-9, 2.6e-9, 3.5, 4.0
+_COST_LANCZOS, _COST_DENSE, _COST_FACTOR_2D = 1.7e-8, 2e-9, 7.4e-7
+_COST_BLOCK = 2.5e-9
+_COST_SOLVE_2D, _SOLVES_PER_PAIR, _SOLVES_PER_PAIR_BLOCK = 2.6e-9, 3.5, 4.0
+#: a 3D factorisation's ``n^2`` and one solve's ``n^(4/3)`` (a column, in blocks of 8) by backend, on the
+#: 2 mm MNI152 mask (235,375 voxels): PARDISO 13 s and 50 ms (above); rslab RSLAB_COST; cholespy 151 s
+#: and about 4 times PARDISO's solve; SuperLU not measured at this size: taken as cholespy
+_COST_3D = {"pardiso": (2.35e-10, 3.4e-9), "rslab": (2.35e-10, 3.4e-9), "cholespy": (2.7e-9, 1.36e-8),
+            "superlu": (2.7e-9, 1.36e-8)}
 #: default budget for the eigenfunction array, bytes (override with
 #: the environment variable ``HKSMOOTH_MEMORY_BUDGET``, e.g. ``8G``)
 DEFAULT_MEMORY_BUDGET = 4 * 1024**3
@@ -330,22 +336,22 @@ def estimate_eigen_cost(n_unknowns: int, k: int, *, dense: bool, dim=None, solve
     """Rough ``(seconds, bytes)`` of an eigen-solve, said before it starts.
 
     Dense: ``n^3`` (``eigh``); sparse: one factorisation (``n^2`` for a 3D
-    volume, with a much smaller constant for PARDISO's nested dissection;
+    volume, with a much smaller constant for the nested dissections of
+    PARDISO and rslab than for cholespy's minimum degree: the backend
+    ``factorization`` resolves to, :func:`~hksmooth.solvers.factor.resolve_backend`;
     ``n log n`` otherwise), about 3.5 solves per pair, and the Lanczos
     orthogonalisation ``n k^2`` (ARPACK or the block solver).  An order of
     magnitude, calibrated on this project's machines; bytes as
     :func:`memory_needed`.
     """
-    from .factor import pardiso_installed
-
     n, k = float(n_unknowns), float(k)
     if dense:
         seconds = _COST_DENSE * n**3
     else:
         if dim == 3:
-            pardiso = factorization == "pardiso" or (factorization == "auto" and pardiso_installed())
-            factor = (_COST_FACTOR_3D_PARDISO if pardiso else _COST_FACTOR_3D) * n * n
-            solve = _COST_SOLVE_3D * n ** (4.0 / 3.0) * (1.0 if pardiso else 4.0)
+            factor_cost, solve_cost = _COST_3D[resolve_backend(factorization, dim)]
+            factor = factor_cost * n * n
+            solve = solve_cost * n ** (4.0 / 3.0)
         else:
             factor = _COST_FACTOR_2D * n * math.log2(max(n, 2.0))
             solve = _COST_SOLVE_2D * n * math.log2(max(n, 2.0))
@@ -496,7 +502,7 @@ def _solve_sparse(C, A, k, *, shift, backend, timings, solver="lanczos", lumped=
         t0 = time.perf_counter()
         parts = {}
         if ahead is not None:
-            ahead.share_cores(used)
+            ahead.share_cores(used, getattr(solve, "analysis", None))
         try:
             # the block solver may stop before the pairs past the cut have converged once the cut is
             # placed (they then only served to speed up the wanted ones and to show the gap)
@@ -565,10 +571,11 @@ def compute_eigenbasis(
         Bytes allowed for the solve (default :func:`default_memory_budget`):
         the eigenfunctions, and for the dense solver dense ``C``, ``A`` and
         its workspace.
-    factorization : {'auto', 'pardiso', 'cholespy', 'superlu'}
+    factorization : {'auto', 'pardiso', 'rslab', 'cholespy', 'superlu'}
         Sparse factorisation for shift-invert (``'auto'``: the first
-        installed of PARDISO, cholespy, SuperLU; see
-        :mod:`hksmooth.solvers.factor`).
+        installed of :func:`~hksmooth.solvers.factor.auto_backends` for the
+        domain's dimension: PARDISO, then rslab, for a volume; cholespy for
+        a surface; see :mod:`hksmooth.solvers.factor`).
     dense : bool, optional
         Force (True) or forbid (False) the dense solver; default by size.
     cache : bool
@@ -941,11 +948,14 @@ class _InertiaAhead:
         self._future = None
         self._pool = None
         self._split = False  # share MKL's threads between the count and the solver's PARDISO solves
+        self._analysis = None  # the solver's factor's analysis (rslab), which the count reuses
         self._main_threads = None  # the solver thread's MKL setting before the count took a thread
 
-    def share_cores(self, backend):
-        """Called with the solver's factorisation backend before it iterates (in the solver's thread)."""
+    def share_cores(self, backend, analysis=None):
+        """Called with the solver's factorisation backend (and its analysis, ``solve.analysis``, where it has
+        one) before it iterates (in the solver's thread)."""
         self._split = backend == "pardiso"
+        self._analysis = analysis
 
     def release_cores(self):
         """The solver's thread gets its MKL threads back (in the solver's thread; idempotent)."""
@@ -966,7 +976,7 @@ class _InertiaAhead:
         self.mu = 0.5 * (float(lam[k_keep - 1]) + float(lam[k_keep]))
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hksmooth-inertia")
         self._future = self._pool.submit(inertia_count, self._C, self._A, self.mu,
-                                         threads=max(1, usable_cpus() - 1), dim=self._dim)
+                                         threads=max(1, usable_cpus() - 1), dim=self._dim, analysis=self._analysis)
         if self._split:
             self._main_threads = mkl_local_threads(1)
         logger.info("counting the eigenvalues below %.6g in a second thread while the solver converges", self.mu)

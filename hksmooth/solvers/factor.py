@@ -101,9 +101,7 @@ def mkl_max_threads():
 
 def pardiso_installed() -> bool:
     """Whether ``pypardiso`` is installed, without importing it (loading MKL takes about 0.8 s)."""
-    import importlib.util
-
-    return bool(_PARDISO_LIB) or importlib.util.find_spec("pypardiso") is not None
+    return backend_installed("pardiso")
 
 
 def pardiso_available() -> bool:
@@ -276,15 +274,30 @@ def _rslab_ordering(dim) -> str:
     return "metis" if dim == 3 else "auto"
 
 
-def _rslab_factor(M, *, dim=None, threads=None):
-    """rslab's ``L D L^T`` of the symmetric matrix ``M`` (exact mode: a numerically zero pivot raises RuntimeError)."""
+def _rslab_factor(M, *, dim=None, threads=None, analysis=None):
+    """rslab's ``L D L^T`` of the symmetric matrix ``M`` and its analysis (ordering, elimination tree, supernodes).
+
+    Exact mode: a numerically zero pivot raises RuntimeError.  ``analysis``: an
+    analysis of ``M``'s pattern to reuse (the shift-invert factor's for the
+    inertia count: ``C + s A`` and ``C - mu A`` share the pattern of ``C``
+    and ``A``; 2 mm MNI152 mask: 3.9 s of the count's 11 s of CPU); rslab
+    checks the pattern entry by entry, and another one is analysed afresh.
+    """
     import rslab  # a dependency, but imported here: ImportError handled by the callers
 
-    return rslab.ldlt(M, ordering=_rslab_ordering(dim), threads=rslab_threads(threads))
+    threads = rslab_threads(threads)
+    if analysis is not None:
+        try:
+            return analysis.factor(M, threads=threads), analysis
+        except ValueError:  # another pattern
+            logger.debug("rslab: the pattern differs from the analysis handed in; analysing it")
+    analysis = rslab.analyze(M, path="ldlt", ordering=_rslab_ordering(dim), threads=threads)
+    return analysis.factor(M, threads=threads), analysis
 
 
 def _rslab_solver(M, *, dim=None, threads=None):
-    factor = _rslab_factor(M, dim=dim, threads=threads)
+    """``solve(b)`` by rslab's factor of the SPD matrix ``M``; ``solve.analysis`` is the analysis, to reuse."""
+    factor, analysis = _rslab_factor(M, dim=dim, threads=threads)
     if factor.n_perturbed or factor.inertia[0] != M.shape[0]:  # pragma: no cover - C + s A is positive definite
         raise RuntimeError(f"rslab: the matrix is not positive definite (inertia {factor.inertia})")
 
@@ -292,6 +305,7 @@ def _rslab_solver(M, *, dim=None, threads=None):
         b = np.asarray(b, dtype=np.float64)
         return factor.solve(np.ascontiguousarray(b)) if b.ndim == 1 else factor.solve_many(b)
 
+    solve.analysis = analysis
     return solve
 
 
@@ -362,7 +376,7 @@ _SUPERLU_INERTIA_MAX = 20_000
 INERTIA_BACKENDS = ("pardiso", "rslab", "superlu")
 
 
-def inertia_count(C, A, mu: float, *, backend: str = "auto", threads=None, dim=None) -> int:
+def inertia_count(C, A, mu: float, *, backend: str = "auto", threads=None, dim=None, analysis=None) -> int:
     """The number of eigenvalues of the pencil ``(C, A)`` below ``mu`` (Sylvester's law of inertia).
 
     ``C - mu A = L D L^T`` by a symmetric-indefinite factorisation, the first
@@ -385,6 +399,8 @@ def inertia_count(C, A, mu: float, *, backend: str = "auto", threads=None, dim=N
     factorisation (PARDISO: MKL's threads, default MKL's setting; rslab:
     default every usable CPU), for a count that runs beside other work.
     ``dim``: the problem's intrinsic dimension (rslab's ordering).
+    ``analysis``: rslab's analysis of the pattern of ``C`` and ``A`` (a
+    factor's ``solve.analysis`` from :func:`factorize`), reused by its count.
 
     Raises
     ------
@@ -408,7 +424,10 @@ def inertia_count(C, A, mu: float, *, backend: str = "auto", threads=None, dim=N
         if name == "superlu":
             break
         try:
-            count = (_pardiso_inertia if name == "pardiso" else _rslab_inertia)(C, A, mu, threads=threads, dim=dim)
+            if name == "pardiso":
+                count = _pardiso_inertia(C, A, mu, threads=threads)
+            else:
+                count = _rslab_inertia(C, A, mu, threads=threads, dim=dim, analysis=analysis)
         except (ImportError, OSError, AttributeError):
             if backend != "auto":
                 raise ImportError(_INSTALL_HINTS[name].replace("factorization=", "backend=")) from None
@@ -419,7 +438,7 @@ def inertia_count(C, A, mu: float, *, backend: str = "auto", threads=None, dim=N
     return _superlu_inertia(full())
 
 
-def _pardiso_inertia(C, A, mu, *, threads=None, dim=None):
+def _pardiso_inertia(C, A, mu, *, threads=None):
     """PARDISO's count (1x1 pivots, then Bunch-Kaufman), ``None`` where both perturbed a pivot."""
     # 1x1 diagonal pivots first (2 mm MNI152 mask, one thread: 8.4 s against 19.7 s with
     # Bunch-Kaufman 2x2 pivots, the same count); a perturbed pivot voids the count
@@ -453,9 +472,11 @@ def _pardiso_inertia(C, A, mu, *, threads=None, dim=None):
     return None
 
 
-def _rslab_inertia(C, A, mu, *, threads=None, dim=None):
+def _rslab_inertia(C, A, mu, *, threads=None, dim=None, analysis=None):
     """rslab's Bunch-Kaufman count, ``None`` where it perturbed a pivot (RuntimeError: a zero pivot)."""
-    factor = _rslab_factor((sp.csr_matrix(C) - float(mu) * sp.csr_matrix(A)).tocsr(), dim=dim, threads=threads)
+    M = (sp.csr_matrix(C) - float(mu) * sp.csr_matrix(A)).tocsr()
+    factor, _ = _rslab_factor(M, dim=dim, threads=threads, analysis=analysis)
+    del M
     positive, negative, zero = factor.inertia
     if factor.n_perturbed == 0 and zero == 0 and positive + negative == C.shape[0]:
         return int(negative)
