@@ -111,3 +111,25 @@ def test_the_cost_estimate_is_said_before_the_solve(icosphere, caplog):
     seconds, nbytes = eigen.estimate_eigen_cost(163842, 200, dense=False, dim=2)
     # measured 21-22 s (block solver, cholespy, 2-core AMD EPYC): the estimate within 3x of that
     assert 7 < seconds < 65 and nbytes == 163842 * 200 * 8
+
+
+def test_the_3d_cost_estimate_follows_the_backend_auto_resolves_to(monkeypatch):
+    """2 mm MNI152 mask, 100 Neumann modes (110 computed): the estimate is of the backend ``'auto'`` takes on
+    this install.  Without PARDISO that is rslab (a dependency), not cholespy's minimum degree (the model
+    before rslab estimated 240 s for a plain install; measured 464 s with cholespy, RSLAB_MEASURED with
+    rslab); without rslab either, cholespy's."""
+    from hksmooth.solvers import factor
+
+    n, k = 235375, 110
+    installed = factor.backend_installed
+    estimate = {name: eigen.estimate_eigen_cost(n, k, dense=False, dim=3, factorization=name)[0]
+                for name in ("rslab", "pardiso", "cholespy")}
+    # the measured times within 2x: PARDISO 37.8 s, rslab RSLAB_MEASURED, cholespy 464 s
+    assert 19 < estimate["pardiso"] < 76 and 19 < estimate["rslab"] < 120 and 232 < estimate["cholespy"] < 928
+    monkeypatch.setattr(factor, "backend_installed", lambda name: name != "pardiso" and installed(name))
+    assert eigen.estimate_eigen_cost(n, k, dense=False, dim=3)[0] == estimate["rslab"]
+    monkeypatch.setattr(factor, "backend_installed", lambda name: name not in ("pardiso", "rslab"))
+    assert eigen.estimate_eigen_cost(n, k, dense=False, dim=3)[0] == estimate["cholespy"]
+    # a surface's estimate does not change with the 3D backends
+    assert eigen.estimate_eigen_cost(163842, 200, dense=False, dim=2)[0] == pytest.approx(
+        eigen.estimate_eigen_cost(163842, 200, dense=False, dim=2, factorization="cholespy")[0])
