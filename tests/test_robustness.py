@@ -116,16 +116,16 @@ def test_the_cost_estimate_is_said_before_the_solve(icosphere, caplog):
 def test_the_3d_cost_estimate_follows_the_backend_auto_resolves_to(monkeypatch):
     """2 mm MNI152 mask, 100 Neumann modes (110 computed): the estimate is of the backend ``'auto'`` takes on
     this install.  Without PARDISO that is rslab (a dependency), not cholespy's minimum degree (the model
-    before rslab estimated 240 s for a plain install; measured 464 s with cholespy, 73-89 s with rslab
-    under a load of 3-5 on the shared 2-core machine); without rslab either, cholespy's."""
+    before rslab estimated 240 s for a plain install; measured 464 s with cholespy, 44-49 s with rslab
+    at a load of 1-3 on the shared 2-core machine); without rslab either, cholespy's."""
     from hksmooth.solvers import factor
 
     n, k = 235375, 110
     installed = factor.backend_installed
     estimate = {name: eigen.estimate_eigen_cost(n, k, dense=False, dim=3, factorization=name)[0]
                 for name in ("rslab", "pardiso", "cholespy")}
-    # the measured times within 2x: PARDISO 37.8 s (quiet), rslab 73-89 s (load 3-5), cholespy 464 s
-    assert 19 < estimate["pardiso"] < 76 and 36 < estimate["rslab"] < 178 and 232 < estimate["cholespy"] < 928
+    # the measured times within 2x: PARDISO 37.8 s (quiet), rslab 44-49 s (load 1-3), cholespy 464 s
+    assert 19 < estimate["pardiso"] < 76 and 24 < estimate["rslab"] < 88 and 232 < estimate["cholespy"] < 928
     monkeypatch.setattr(factor, "backend_installed", lambda name: name != "pardiso" and installed(name))
     assert eigen.estimate_eigen_cost(n, k, dense=False, dim=3)[0] == estimate["rslab"]
     monkeypatch.setattr(factor, "backend_installed", lambda name: name not in ("pardiso", "rslab"))

@@ -84,9 +84,9 @@ _COST_SOLVE_2D, _SOLVES_PER_PAIR, _SOLVES_PER_PAIR_BLOCK = 2.6e-9, 3.5, 4.0
 #: a 3D factorisation's ``n^2`` and one solve's ``n^(4/3)`` (a column, in blocks of 8) by backend, on the
 #: 2 mm MNI152 mask (235,375 voxels): PARDISO 13 s and 50 ms (above); rslab PARDISO's constants, measured
 #: in one process against it (ordering and factorisation 12.6 s of CPU against 12.4 s, an 8-column solve
-#: 0.32 s against 0.45 s; 100 modes 55-62 s of CPU, 73-89 s wall under a load of 3-5 on the shared
-#: 2-core machine, 496-520 solves); cholespy 151 s and about 4 times PARDISO's solve; SuperLU not
-#: measured at this size: taken as cholespy
+#: 0.32 s against 0.45 s; 100 modes 44-49 s wall at a load of 1-3 on the shared 2-core machine, 62-89 s
+#: at 4-5, 496-520 solves); cholespy 107-151 s and about 4 times PARDISO's solve; SuperLU not measured at
+#: this size: taken as cholespy
 _COST_3D = {"pardiso": (2.35e-10, 3.4e-9), "rslab": (2.35e-10, 3.4e-9), "cholespy": (2.7e-9, 1.36e-8),
             "superlu": (2.7e-9, 1.36e-8)}
 #: default budget for the eigenfunction array, bytes (override with
