@@ -25,30 +25,47 @@
 #define MAX_ACCS 16
 #define MAX_FRONTS 16
 
+/* the product of row i of S with x: two partial sums, half the dependency chain of adds */
+#define DOT(T, i, x, s_out)                                                                                  \
+    do {                                                                                                     \
+        T s_ = 0, s1_ = 0;                                                                                   \
+        const int32_t e_ = indptr[(i) + 1];                                                                  \
+        int32_t k_ = indptr[i];                                                                              \
+        for (; k_ + 1 < e_; k_ += 2) {                                                                       \
+            s_ += data[k_] * (x)[indices[k_]];                                                               \
+            s1_ += data[k_ + 1] * (x)[indices[k_ + 1]];                                                      \
+        }                                                                                                    \
+        if (k_ < e_) s_ += data[k_] * (x)[indices[k_]];                                                      \
+        (s_out) = s_ + s1_;                                                                                  \
+    } while (0)
+
 /* one step on rows r0 .. r1-1: dst = S src - old (old NULL: dst = S src / 2); with `first`,
-   acc_j = first_j * t0 + c_j dst, else acc_j += c_j dst.  dst may be old (read before written). */
+   acc_j = first_j * t0 + c_j dst, else acc_j += c_j dst.  dst may be old (read before written).
+   The common case (one sum, a step past the first) has a loop of its own, with no branch inside. */
 #define ROWS(NAME, T)                                                                                        \
-    static void NAME(const int32_t *indptr, const int32_t *indices, const T *data, const T *src,             \
-                     const T *old, T *dst, Py_ssize_t r0, Py_ssize_t r1, T **accs, const T *coefs,           \
-                     int nacc, const T *t0, const T *first)                                                  \
+    static void NAME(const int32_t *restrict indptr, const int32_t *restrict indices, const T *restrict data, \
+                     const T *restrict src, const T *old, T *dst, Py_ssize_t r0, Py_ssize_t r1, T **accs,    \
+                     const T *coefs, int nacc, const T *t0, const T *first)                                  \
     {                                                                                                        \
-        for (Py_ssize_t i = r0; i < r1; i++) {                                                               \
-            /* two partial sums: half the dependency chain of adds */                                        \
-            T s = 0, s1 = 0;                                                                                 \
-            const int32_t e = indptr[i + 1];                                                                 \
-            int32_t k = indptr[i];                                                                           \
-            for (; k + 1 < e; k += 2) {                                                                      \
-                s += data[k] * src[indices[k]];                                                              \
-                s1 += data[k + 1] * src[indices[k + 1]];                                                     \
+        if (!first && nacc == 1 && old) {                                                                    \
+            T *acc = accs[0];                                                                                \
+            const T c = coefs[0];                                                                            \
+            for (Py_ssize_t i = r0; i < r1; i++) {                                                           \
+                T s;                                                                                         \
+                DOT(T, i, src, s);                                                                           \
+                const T v = s - old[i];                                                                      \
+                dst[i] = v;                                                                                  \
+                acc[i] += c * v;                                                                             \
             }                                                                                                \
-            if (k < e) s += data[k] * src[indices[k]];                                                       \
-            s += s1;                                                                                         \
+            return;                                                                                          \
+        }                                                                                                    \
+        for (Py_ssize_t i = r0; i < r1; i++) {                                                               \
+            T s;                                                                                             \
+            DOT(T, i, src, s);                                                                               \
             const T v = old ? s - old[i] : (T)0.5 * s;                                                       \
             dst[i] = v;                                                                                      \
             if (first) {                                                                                     \
                 for (int j = 0; j < nacc; j++) accs[j][i] = first[j] * t0[i] + coefs[j] * v;                 \
-            } else if (nacc == 1) {                                                                          \
-                accs[0][i] += coefs[0] * v;                                                                  \
             } else {                                                                                         \
                 for (int j = 0; j < nacc; j++) accs[j][i] += coefs[j] * v;                                   \
             }                                                                                                \

@@ -84,10 +84,11 @@ SWEEP_ROWS = 64
 #: CSR operators of at least this many unknowns are put in reverse Cuthill-McKee order for the
 #: compiled sweeps (below it every vector fits in cache anyway)
 CSR_REORDER_MIN = 2048
-#: most fused steps per compiled CSR sweep
-CSR_MAX_SWEEP = 8
-#: rows a front of a compiled CSR sweep does per visit
-CSR_SWEEP_ROWS = 256
+#: most fused steps per compiled CSR sweep, and the rows a front does per visit: on the 163,842-vertex
+#: surface (half-bandwidth 1,040) 1.05 ms per step with 16 steps of 1,024 rows, 1.11 ms with 8 of 256,
+#: 1.85 ms one step at a time (scipy's product alone: 1.0-1.7 ms)
+CSR_MAX_SWEEP = 16
+CSR_SWEEP_ROWS = 1024
 #: most bandwidths (sums) the compiled CSR kernel takes at once (the C code's MAX_ACCS)
 CCHEB_MAX_SUMS = 16
 #: target number of scalars per chunk of the voxel stencil (cache blocking)
