@@ -245,13 +245,11 @@ def _flip(F, L, twin, f, c, g, e):
     new = np.concatenate([hf + c, hg + e, hf + c1, hg + e1])
     pos = np.arange(twin.size)
     pos[old] = new
-    moved_twin = twin[old]
     # twin_new[pos[s]] = pos[twin_old[s]] for every slot s (the others keep theirs, re-pointed)
     touched = np.concatenate([old, hf + c2, hg + e2])
     partners = twin[touched]
     twin[pos[touched]] = pos[partners]
     twin[pos[partners]] = pos[touched]
-    del moved_twin
     Lf = L.reshape(-1)
     Lf[hf + c] = m1  # b -> x
     Lf[hg + e] = l1  # d -> a
