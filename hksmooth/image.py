@@ -910,7 +910,7 @@ class ImageSmoother:
         n_vol = data4.shape[-1]
         n_sig = len(self.sigmas)
         values = dom.from_volume(data4).reshape(dom.n_points, -1)  # (n_points, T)
-        point_values = [np.empty(values.shape) for _ in range(n_sig)] if self.domain_kind == "tet" else None
+        point_values = [np.empty(values.shape) for _ in range(n_sig)] if dom.returns_point_values else None
         kept = output_dtype_for(data, self.output_dtype)  # outside the domain: the input, in its own precision
         outs = [np.array(data4, dtype=kept) for _ in range(n_sig)]
         if smoother.method == "spectral":

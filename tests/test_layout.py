@@ -111,7 +111,7 @@ def test_no_private_names_across_modules():
 
 
 def test_no_dispatch_on_the_kind_of_a_domain_outside_the_domain_package():
-    pattern = re.compile(r"\.kind\s*(==|!=|in\s*\()|kind in \(")
+    pattern = re.compile(r"(\.kind|domain_kind)\s*(==|!=|in\s*\()|kind in \(")
     offenders = []
     for p in PACKAGE.rglob("*.py"):
         if "domains" in p.relative_to(PACKAGE).parts:

@@ -197,6 +197,10 @@ class Domain:
     stiffness_name = "graph"
     #: implementations of the exact method's operator this kind offers (``prefer=``)
     heat_operator_kinds: tuple = ("csr",)
+    #: whether smoothing an image on this domain also hands back the smoothed values at its points
+    #: (``hksmooth_vertex_values`` of :func:`hksmooth.smooth_image`): where the points are not the image's
+    #: voxels (a tet mesh's vertices), so that those values are not the output image's
+    returns_point_values: bool = False
     #: TFCE extent exponent ``E`` of :func:`hksmooth.analysis.tfce.tfce` (FSL's 0.5 for volumes and
     #: graphs; surfaces use Workbench's 1.0)
     tfce_extent_exponent: float = 0.5

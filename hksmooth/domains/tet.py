@@ -54,6 +54,7 @@ class TetDomain(Domain):
     description = "tet"
     default_lumped = False
     simplex_dim = 3
+    returns_point_values = True  # the mesh vertices are not the image's voxels
 
     def __init__(self, vertices, tets, stiffness, quality, transfer=None, *, laplacian: str = "fem",
                  point_masses=None):
