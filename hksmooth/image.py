@@ -589,58 +589,27 @@ def smooth_image(
         equal the input, bit for bit when the type is kept (NaN stays NaN).  The
         attribute ``hksmooth_report`` holds a :class:`SmoothingReport`,
         ``hksmooth_domain`` the :class:`~hksmooth.Domain`, and for a tet
-        domain ``hksmooth_vertex_values`` the smoothed values at the mesh
-        vertices, shape ``(n_vertices, T)``.
+        domain (whose points are not the image's voxels:
+        :attr:`hksmooth.Domain.returns_point_values`) ``hksmooth_vertex_values``
+        the smoothed values at the mesh vertices, shape ``(n_vertices, T)``.
     """
     img = _check_image(img)
-    check_bandwidth(sigma, fwhm, fwhm_xyz, to_fwhm)
-    if to_fwhm is not None:
-        target = float(check_sigma(to_fwhm, what="smooth_image (to_fwhm)"))
-        check_fwhm_range(target, "to_fwhm")  # the steps square it
-        if method == "spectral" or n_eigs is not None:
-            raise InputDataError("to_fwhm smooths by steps with the exact method; leave method='auto' or 'exact'")
-        if domain != "voxel":
-            raise InputDataError("to_fwhm estimates the smoothness per voxel axis; it needs domain='voxel'")
-        if labels is not None:
-            raise InputDataError("to_fwhm estimates the smoothness of one domain; it does not take labels")
-    elif fwhm_xyz is None:
-        check_bandwidths(sigma, fwhm)
-    elif domain != "voxel":
-        raise InputDataError("fwhm_xyz (anisotropic smoothing) needs domain='voxel'")
-    check_bc(bc), check_tol(tol), check_lumped(lumped), check_fwhm_convention(fwhm_convention)
-    # every option is checked before the data are read
-    _check_options(method, n_eigs, domain)
-    check_nan(nan)
-    output_dtype_for(np.zeros(0), output_dtype)  # checked before the data are read
-    if labels is not None and domain != "voxel":
-        raise InputDataError("labels need the voxel domain (domain='voxel')")
+    # ---- check: every option, before the data are read
+    target = _check_request(sigma=sigma, fwhm=fwhm, fwhm_xyz=fwhm_xyz, to_fwhm=to_fwhm, method=method, n_eigs=n_eigs,
+                            domain=domain, labels=labels, laplacian=laplacian, bc=bc, tol=tol, lumped=lumped,
+                            fwhm_convention=fwhm_convention, nan=nan, output_dtype=output_dtype)
+    # ---- read: the data, and the voxels of the domain
     data = np.asanyarray(img.dataobj)
     data4, spatial = _spatial_view(data)
     lab = None if labels is None else _label_volume(labels, spatial, img.affine)
-    if mask is None and lab is None:
-        m = image_domain_mask(data4)
-        if not m.any():
-            raise InputDataError("the image has no finite nonzero voxel to define a domain; give a mask")
-        n_excluded = 0  # non-finite voxels are outside the default domain by definition, not excluded from it
-        source = "finite nonzero voxels of the image"
-    else:
-        if mask is None:
-            m, source = lab != 0, "the labelled voxels"
-            if not m.any():
-                raise InputDataError("labels: no voxel has a nonzero label")
-        else:
-            m = _mask_array(mask, spatial, img.affine, threshold=mask_threshold)
-            source = "the mask"
-            if lab is not None:
-                m = m & (lab != 0)
-                source = "the labelled voxels of the mask"
-                if not m.any():
-                    raise InputDataError("labels: no voxel of the mask has a nonzero label")
-        m, n_excluded = _exclude_nonfinite(data4, m, nan, what=source)
+    m, n_excluded, source = _domain_voxels(data4, img.affine, mask=mask, mask_threshold=mask_threshold, labels=lab,
+                                           nan=nan)
+    # ---- plan of to_fwhm: its first step, from the data's smoothness
     first = None
-    if to_fwhm is not None:
+    if target is not None:
         first = _first_step(data4, m, img.affine, target)
         sigma, method = first[0], "exact"
+    # ---- build the domain and plan the smoothing (ImageSmoother), then solve and write
     smoother = ImageSmoother(
         m, affine=img.affine, sigma=sigma, fwhm=fwhm, fwhm_xyz=fwhm_xyz, fwhm_convention=fwhm_convention, bc=bc,
         n_eigs=n_eigs, tol=tol,
@@ -661,12 +630,83 @@ def _check_image(img):
     return img
 
 
+def _check_request(*, sigma, fwhm, fwhm_xyz, to_fwhm, method, n_eigs, domain, labels, laplacian, bc, tol, lumped,
+                   fwhm_convention, nan, output_dtype):
+    """Check stage of :func:`smooth_image`: every option, before any data are read.
+
+    Returns the ``to_fwhm`` target (a float), or None.  Raises
+    :class:`~hksmooth.errors.InputDataError` for the first problem.
+    """
+    check_bandwidth(sigma, fwhm, fwhm_xyz, to_fwhm)
+    target = None
+    if to_fwhm is not None:
+        target = float(check_sigma(to_fwhm, what="smooth_image (to_fwhm)"))
+        check_fwhm_range(target, "to_fwhm")  # the steps square it
+        if method == "spectral" or n_eigs is not None:
+            raise InputDataError("to_fwhm smooths by steps with the exact method; leave method='auto' or 'exact'")
+    elif fwhm_xyz is None:
+        check_bandwidths(sigma, fwhm)
+    _check_domain_options(domain, to_fwhm=to_fwhm, fwhm_xyz=fwhm_xyz, labels=labels, laplacian=laplacian)
+    check_bc(bc), check_tol(tol), check_lumped(lumped), check_fwhm_convention(fwhm_convention)
+    _check_options(method, n_eigs, domain)
+    check_nan(nan)
+    output_dtype_for(np.zeros(0), output_dtype)
+    return target
+
+
+def _check_domain_options(domain, *, to_fwhm=None, fwhm_xyz=None, labels=None, laplacian=None):
+    """The options only one value of ``domain=`` takes (the voxel graph, or the tet mesh of the mask)."""
+    if to_fwhm is not None:
+        if domain != "voxel":
+            raise InputDataError("to_fwhm estimates the smoothness per voxel axis; it needs domain='voxel'")
+        if labels is not None:
+            raise InputDataError("to_fwhm estimates the smoothness of one domain; it does not take labels")
+    if fwhm_xyz is not None and domain != "voxel":
+        raise InputDataError("fwhm_xyz (anisotropic smoothing) needs domain='voxel'")
+    if labels is not None and domain != "voxel":
+        raise InputDataError("labels need the voxel domain (domain='voxel')")
+    if laplacian is not None and domain != "tet":
+        raise InputDataError(f"laplacian={laplacian!r} chooses the operators of a tet mesh; it needs domain='tet'")
+
+
 def _check_options(method, n_eigs, domain):
     check_method(method)
     if method == "exact" and n_eigs is not None:
         raise InputDataError("n_eigs applies to the spectral method only (the exact method uses no modes)")
     if domain not in ("voxel", "tet"):
         raise InputDataError(f"domain must be 'voxel' or 'tet', got {domain!r}")
+
+
+def _domain_voxels(data4, affine, *, mask=None, mask_threshold=None, labels=None, nan="error"):
+    """Read stage of :func:`smooth_image`: the voxels of the domain, ``(mask, n_excluded, source)``.
+
+    Without ``mask`` and ``labels``: the finite nonzero voxels
+    (:func:`image_domain_mask`; nothing is excluded from it).  Otherwise the
+    mask (checked against the grid), its labelled voxels, or the labelled
+    voxels, without the NaN/Inf voxels per ``nan`` (``n_excluded`` of them).
+    ``labels`` is the label volume on the grid; ``source`` says what the
+    domain is, for the log.
+    """
+    if mask is None and labels is None:
+        m = image_domain_mask(data4)
+        if not m.any():
+            raise InputDataError("the image has no finite nonzero voxel to define a domain; give a mask")
+        # non-finite voxels are outside the default domain by definition, not excluded from it
+        return m, 0, "finite nonzero voxels of the image"
+    if mask is None:
+        m, source = labels != 0, "the labelled voxels"
+        if not m.any():
+            raise InputDataError("labels: no voxel has a nonzero label")
+    else:
+        m = _mask_array(mask, data4.shape[:-1], affine, threshold=mask_threshold)
+        source = "the mask"
+        if labels is not None:
+            m = m & (labels != 0)
+            source = "the labelled voxels of the mask"
+            if not m.any():
+                raise InputDataError("labels: no voxel of the mask has a nonzero label")
+    m, n_excluded = _exclude_nonfinite(data4, m, nan, what=source)
+    return m, n_excluded, source
 
 
 def _check_inside(data4, m):
@@ -683,6 +723,73 @@ def _mask_spatial_shape(shape) -> tuple:
     if len(shape) not in (2, 3):
         raise InputDataError(f"mask must be 2D or 3D, got shape {tuple(shape)}")
     return _spatial_shape(shape)
+
+
+def _mask_on_grid(mask, affine=None, *, mask_threshold=None, labels=None):
+    """Read stage of :class:`ImageSmoother`: ``(affine, mask, labels)`` of a mask image or array.
+
+    The affine is the mask image's (``affine``, if given, must agree) or, for
+    an array, ``affine`` (default the identity); the mask is checked on its
+    grid (:func:`_mask_array`); ``labels`` (the label volume on that grid,
+    or None) cut it to the labelled voxels.
+    """
+    import nibabel as nib
+
+    if isinstance(mask, nib.spatialimages.SpatialImage):
+        mask_affine = np.asarray(mask.affine, dtype=float)
+        if affine is not None and not np.allclose(affine, mask_affine, atol=1e-4, rtol=1e-6):
+            raise InputDataError("affine differs from the mask image's; give one of them")
+        affine = mask_affine
+        spatial = _mask_spatial_shape(mask.shape)
+    else:
+        spatial = _mask_spatial_shape(np.shape(mask))
+        affine = np.eye(4) if affine is None else np.asarray(affine, dtype=float)
+    m = _mask_array(mask, spatial, affine, threshold=mask_threshold)
+    lab = None
+    if labels is not None:
+        lab = _label_volume(labels, spatial, affine)
+        m = m & (lab != 0)  # an empty result is refused by Domain.from_mask
+    return affine, m, lab
+
+
+def _build_domain(mask, affine, domain: str = "voxel", *, connectivity: int = 6, labels=None, edge_length=None,
+                  mesh_cache: bool = True, cache_dir=None, laplacian=None) -> Domain:
+    """Build stage: the :class:`~hksmooth.Domain` of a mask, its voxel graph or (``domain='tet'``) a tet mesh.
+
+    A problem with the mask's shape (:class:`~hksmooth.errors.DomainError`)
+    is the input's: :class:`~hksmooth.errors.InputDataError`.
+    """
+    if domain == "tet" and mask.ndim != 3:
+        raise InputDataError(f"domain='tet' needs a 3D image, this one is 2D {tuple(mask.shape)}; use domain='voxel'")
+    try:
+        if domain == "tet":
+            return Domain.from_mask_tetra(mask, affine=affine, edge_length=edge_length, cache=mesh_cache,
+                                          cache_dir=cache_dir, **({} if laplacian is None else {"laplacian": laplacian}))
+        return Domain.from_mask(mask, affine=affine, connectivity=connectivity, labels=labels)
+    except DomainError as exc:
+        raise InputDataError(str(exc)) from None
+
+
+def _plan(dom, sigmas, *, method, bc, lumped, tol, n_eigs, dtype, memory_budget, basis_cache, cache_dir,
+          allow_truncation):
+    """Plan stage: ``(HeatSmoother, reason)``, one plan for every bandwidth in ``sigmas``.
+
+    With several bandwidths the method is chosen for all of them
+    (:func:`hksmooth.smoothing.choose_method`) and the smoother is built for
+    the smallest sigma (its eigenbasis is enough for the larger ones).
+    ``reason`` says why the method ran.
+    """
+    reason = None
+    if len(sigmas) > 1:
+        method, reason = choose_method(
+            dom, sigmas, tol=tol, n_eigs=n_eigs, method=method, bc=dom.effective_bc(bc),
+            lumped=dom.resolve_lumped(lumped), cache=basis_cache, cache_dir=cache_dir,
+        )
+    smoother = HeatSmoother(
+        dom, min(sigmas), method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs, dtype=dtype,
+        memory_budget=memory_budget, cache=basis_cache, cache_dir=cache_dir, allow_truncation=allow_truncation,
+    )
+    return smoother, reason or smoother.reason
 
 
 class ImageSmoother:
@@ -738,65 +845,29 @@ class ImageSmoother:
                  basis_cache: bool = False, cache_dir=None, source: str = "the mask", fwhm_xyz=None, labels=None,
                  laplacian=None, fwhm_convention: str = "effective", allow_truncation: bool = False,
                  output_dtype=None):
-        import nibabel as nib
-
         output_dtype_for(np.zeros(0), output_dtype)  # checked first
         self.output_dtype = output_dtype
-
+        # ---- check: every option, before the mask is read
         if fwhm_xyz is None:
             name, values, scalar = check_bandwidths(sigma, fwhm)
         else:
             check_bandwidth(sigma, fwhm, fwhm_xyz, None)
-            if domain != "voxel":
-                raise InputDataError("fwhm_xyz (anisotropic smoothing) needs domain='voxel'")
             name, scalar = "fwhm", True
+        _check_domain_options(domain, fwhm_xyz=fwhm_xyz, labels=labels, laplacian=laplacian)
         fwhm_convention = check_fwhm_convention(fwhm_convention)
-        bc = check_bc(bc)
-        tol = check_tol(tol)
-        lumped = check_lumped(lumped)
+        bc, tol, lumped = check_bc(bc), check_tol(tol), check_lumped(lumped)
         _check_options(method, n_eigs, domain)
-        if isinstance(mask, nib.spatialimages.SpatialImage):
-            mask_affine = np.asarray(mask.affine, dtype=float)
-            if affine is not None and not np.allclose(affine, mask_affine, atol=1e-4, rtol=1e-6):
-                raise InputDataError("affine differs from the mask image's; give one of them")
-            affine = mask_affine
-            spatial = _mask_spatial_shape(mask.shape)
-        else:
-            spatial = _mask_spatial_shape(np.shape(mask))
-            affine = np.eye(4) if affine is None else np.asarray(affine, dtype=float)
-        self.affine = affine
-        self.mask = _mask_array(mask, spatial, affine, threshold=mask_threshold)
+        # ---- read: the mask on its grid (cut to the labelled voxels)
+        self.affine, self.mask, lab = _mask_on_grid(mask, affine, mask_threshold=mask_threshold, labels=labels)
         self.fwhm_xyz = None
         if fwhm_xyz is not None:
             values = (check_fwhm_per_axis(fwhm_xyz, self.mask.ndim),)
             self.fwhm_xyz = tuple(float(f) for f in values[0])
-        lab = None
-        if labels is not None:
-            if domain != "voxel":
-                raise InputDataError("labels need the voxel domain (domain='voxel')")
-            lab = _label_volume(labels, spatial, affine)
-            self.mask = self.mask & (lab != 0)  # an empty result is refused by Domain.from_mask
-        self.tol = tol
-        self.domain_kind = domain
-        timings = {}
-        if laplacian is not None and domain != "tet":
-            raise InputDataError(f"laplacian={laplacian!r} chooses the operators of a tet mesh; it needs domain='tet'")
-        if domain == "tet" and self.mask.ndim != 3:
-            raise InputDataError(
-                f"domain='tet' needs a 3D image, this one is 2D {tuple(self.mask.shape)}; use domain='voxel'"
-            )
+        self.tol, self.domain_kind = tol, domain
+        # ---- build the domain, and the bandwidths on its grid (an effective FWHM is calibrated to it, per axis)
         t0 = time.perf_counter()
-        try:
-            if domain == "tet":
-                dom = Domain.from_mask_tetra(
-                    self.mask, affine=affine, edge_length=edge_length, cache=mesh_cache, cache_dir=cache_dir,
-                    **({} if laplacian is None else {"laplacian": laplacian}),
-                )
-            else:
-                dom = Domain.from_mask(self.mask, affine=affine, connectivity=connectivity, labels=lab)
-        except DomainError as exc:
-            raise InputDataError(str(exc)) from None
-        # the bandwidths on this grid: an effective FWHM is calibrated to it, per axis
+        dom = _build_domain(self.mask, self.affine, domain, connectivity=connectivity, labels=lab,
+                            edge_length=edge_length, mesh_cache=mesh_cache, cache_dir=cache_dir, laplacian=laplacian)
         planned = [domain_bandwidth(dom, convention=fwhm_convention, **{name: v}) for v in values]
         self.bandwidths = tuple(bw for _, bw in planned)
         self.sigmas = tuple(bw.sigma for bw in self.bandwidths)
@@ -807,39 +878,30 @@ class ImageSmoother:
             logger.info("%d FWHMs on anisotropic voxels need %d operators: one smoother each", len(values),
                         len(values))
             self._parts = tuple(ImageSmoother(
-                self.mask, affine=affine, fwhm=v, fwhm_convention=fwhm_convention, bc=bc, n_eigs=n_eigs, tol=tol,
-                connectivity=connectivity, memory_budget=memory_budget, method=method, lumped=lumped, dtype=dtype,
-                basis_cache=basis_cache, cache_dir=cache_dir, source=source, labels=lab,
+                self.mask, affine=self.affine, fwhm=v, fwhm_convention=fwhm_convention, bc=bc, n_eigs=n_eigs,
+                tol=tol, connectivity=connectivity, memory_budget=memory_budget, method=method, lumped=lumped,
+                dtype=dtype, basis_cache=basis_cache, cache_dir=cache_dir, source=source, labels=lab,
                 allow_truncation=allow_truncation, output_dtype=output_dtype) for v in values)
             first = self._parts[0]
-            self.tol, self.domain_kind, self.domain, self.n_labels = tol, domain, first.domain, first.n_labels
+            self.domain, self.n_labels = first.domain, first.n_labels
             self.smoother, self.reason, self.timings = first.smoother, first.reason, dict(first.timings)
             return
-        dom = planned[0][0]
-        timings["assembly"] = time.perf_counter() - t0
-        self.domain = dom
+        self.domain = dom = planned[0][0]
+        self.timings = {"assembly": time.perf_counter() - t0}
         if logger.isEnabledFor(logging.INFO):  # counting the pieces is a graph search
             logger.info(
                 "%s domain from %s: %d points, %d mask voxels in %d connected pieces",
                 dom.description, source, dom.n_points, int(self.mask.sum()), dom.n_components,
             )
         self.n_labels = getattr(dom, "n_labels", None)
-        reason = None
-        if len(self.sigmas) > 1:
-            # one plan for every bandwidth: the method chosen for all of them, the
-            # eigenbasis of the smallest sigma (enough for the larger ones)
-            method, reason = choose_method(
-                dom, self.sigmas, tol=tol, n_eigs=n_eigs, method=method, bc=dom.effective_bc(bc),
-                lumped=dom.resolve_lumped(lumped), cache=basis_cache, cache_dir=cache_dir,
-            )
-        self.smoother = HeatSmoother(
-            dom, min(self.sigmas), method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs, dtype=dtype,
-            memory_budget=memory_budget, cache=basis_cache, cache_dir=cache_dir, allow_truncation=allow_truncation,
+        # ---- plan: one method (and eigenbasis or recurrence) for every bandwidth
+        self.smoother, self.reason = _plan(
+            dom, self.sigmas, method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs, dtype=dtype,
+            memory_budget=memory_budget, basis_cache=basis_cache, cache_dir=cache_dir,
+            allow_truncation=allow_truncation,
         )
-        self.reason = reason or self.smoother.reason
         logger.info("method %s (%s)", self.smoother.method, self.reason)
-        timings.update(self.smoother.timings)
-        self.timings = timings
+        self.timings.update(self.smoother.timings)
 
     @property
     def method(self) -> str:
@@ -905,157 +967,204 @@ class ImageSmoother:
         """:meth:`smooth` on data already read and checked."""
         if self._parts:
             return [part._smooth_data(img, data, data4, progress, n_excluded=n_excluded) for part in self._parts]
-        dom, m, smoother = self.domain, self.mask, self.smoother
-        timings = dict(self.timings)
-        n_vol = data4.shape[-1]
-        n_sig = len(self.sigmas)
+        dom, smoother, n_sig = self.domain, self.smoother, len(self.sigmas)
         values = dom.from_volume(data4).reshape(dom.n_points, -1)  # (n_points, T)
-        point_values = [np.empty(values.shape) for _ in range(n_sig)] if dom.returns_point_values else None
         kept = output_dtype_for(data, self.output_dtype)  # outside the domain: the input, in its own precision
         outs = [np.array(data4, dtype=kept) for _ in range(n_sig)]
-        if smoother.method == "spectral":
-            chunk = max(1, min(n_vol, int(2**27 // max(1, dom.n_points * n_sig))))
-        else:
-            chunk = max(1, min(n_vol, 32))
-        infos = []
+        point_values = [np.empty(values.shape) for _ in range(n_sig)] if dom.returns_point_values else None
+        # ---- solve: every bandwidth, a chunk of volumes at a time, into outs (and point_values)
         t0 = time.perf_counter()
-        for start in range(0, n_vol, chunk):
-            stop = min(n_vol, start + chunk)
-            smoothed, info = self._smooth_values(values[:, start:stop])
-            infos.append(info)
-            for k in range(n_sig):
-                if point_values is not None:
-                    point_values[k][:, start:stop] = smoothed[:, :, k]
-                _put_inside(outs[k], m, dom.to_mask_values(smoothed[:, :, k]), start)
-            if progress is not None:
-                progress(stop, n_vol)
-        timings["smoothing"] = time.perf_counter() - t0
-        err = np.max(np.array([i.error_estimate for i in infos]), axis=0)  # per bandwidth, over the chunks
-        methods = {i.method for i in infos}
-        ran = methods.pop() if len(methods) == 1 else "exact-mixed"
-        degree = None if smoother.method == "spectral" else max(int(i.degree) for i in infos)
-        n_eigs_used = infos[-1].n_eigs
+        infos = self._solve(values, outs, point_values, progress)
+        timings = dict(self.timings, smoothing=time.perf_counter() - t0)
         if smoother.method != "spectral":
             timings["assembly_exact"] = smoother.exact.assembly_seconds
-        # one SmoothingInfo for the whole series (every field kept, the chunks' bounds merged)
-        info = replace(infos[0], method=ran, degree=degree, error_estimate=err,
-                       elapsed=float(sum(i.elapsed for i in infos)),
-                       bound_correction=float(max(i.bound_correction for i in infos)))
+        info = _merge_chunks(infos, spectral=smoother.method == "spectral")
+        # ---- write: an image per bandwidth, with its report
         results = []
         for k, sigma in enumerate(self.sigmas):
-            report = SmoothingReport(
-                sigma=sigma,
-                bc=smoother.bc,
-                method=ran,
-                n_voxels=int(m.sum()),
-                n_volumes=n_vol,
-                n_eigs=n_eigs_used,
-                degree=degree,
-                error_estimate=float(err[k]),
-                timings=timings,
-                domain=self.domain_kind,
-                n_points=dom.n_points,
-                lumped=smoother.lumped,
-                operator=dom.operator_name(smoother.lumped),
-                monotone=dom.is_monotone(smoother.bc, lumped=smoother.lumped),
-                reason=self.reason,
-                tol=self.tol,
-                n_labels=self.n_labels,
+            report = self._report(
+                replace(info, sigma=info.sigma[k: k + 1], error_estimate=info.error_estimate[k: k + 1]),
+                sigma=sigma, method=info.method, n_volumes=values.shape[1], n_eigs=infos[-1].n_eigs,
+                degree=info.degree, error_estimate=float(info.error_estimate[k]), timings=timings,
+                reason=self.reason, n_labels=self.n_labels, fwhm_xyz=self.fwhm_xyz, bandwidth=self.bandwidths[k],
                 n_nonfinite_excluded=int(n_excluded),
-                fwhm_xyz=self.fwhm_xyz,
-                bandwidth=self.bandwidths[k],
-                smoothed_domain=dom,
-                info=replace(info, sigma=info.sigma[k: k + 1], error_estimate=err[k: k + 1]),
             )
-            result = _output_image(img, outs[k].reshape(data.shape), report)
-            result.hksmooth_domain = dom
-            if point_values is not None:
-                result.hksmooth_vertex_values = point_values[k]
-            results.append(result)
+            results.append(_result_image(img, outs[k].reshape(data.shape), report,
+                                         None if point_values is None else point_values[k]))
         logger.info(
             "smoothed %d volume(s) at %d bandwidth(s): method %s, %s mass, %s, error <= %.2e; %s%s",
-            n_vol,
+            values.shape[1],
             n_sig,
-            ran,
+            info.method,
             results[0].hksmooth_report.mass,
-            f"{n_eigs_used} modes" if ran == "spectral" else f"Chebyshev degree {degree}",
-            float(err.max()),
+            f"{infos[-1].n_eigs} modes" if info.method == "spectral" else f"Chebyshev degree {info.degree}",
+            float(info.error_estimate.max()),
             ", ".join(f"{k} {v:.3f} s" for k, v in timings.items()),
             f"; {self.n_labels} labels" if self.n_labels is not None else "",
         )
         return results[0] if isinstance(self.sigma, float) else results
 
+    def _solve(self, values, outs, point_values=None, progress=None) -> list:
+        """Solve stage: smooth ``(n_points, T)`` values at every bandwidth, :func:`_volume_chunk` volumes at a time.
+
+        Bandwidth ``k`` goes into ``outs[k]`` (the image's ``(..., T)``
+        array) inside the mask and, where given, into ``point_values[k]``
+        (``(n_points, T)``); ``progress(done, T)`` after each chunk.  Returns
+        the chunks' :class:`~hksmooth.smoothing.SmoothingInfo`.
+        """
+        dom, m = self.domain, self.mask
+        n_vol = values.shape[1]
+        chunk = _volume_chunk(self.smoother.method, dom.n_points, n_vol, len(self.sigmas))
+        infos = []
+        for start in range(0, n_vol, chunk):
+            stop = min(n_vol, start + chunk)
+            smoothed, info = self._smooth_values(values[:, start:stop])
+            infos.append(info)
+            for k in range(len(self.sigmas)):
+                if point_values is not None:
+                    point_values[k][:, start:stop] = smoothed[:, :, k]
+                _put_inside(outs[k], m, dom.to_mask_values(smoothed[:, :, k]), start)
+            if progress is not None:
+                progress(stop, n_vol)
+        return infos
+
+    def _report(self, info, **fields) -> SmoothingReport:
+        """The :class:`SmoothingReport` of a run: what the domain and the plan fix, then the run's ``fields``."""
+        dom, smoother = self.domain, self.smoother
+        return SmoothingReport(
+            bc=smoother.bc, n_voxels=int(self.mask.sum()), domain=self.domain_kind, n_points=dom.n_points,
+            lumped=smoother.lumped, operator=dom.operator_name(smoother.lumped),
+            monotone=dom.is_monotone(smoother.bc, lumped=smoother.lumped), tol=self.tol, smoothed_domain=dom,
+            info=info, **fields,
+        )
+
     def _smooth_to_fwhm(self, img, data, data4, target, start_fwhm, progress, n_excluded=0):
         """Smooth by exact steps until the estimated FWHM is within ``TO_FWHM_RTOL`` of ``target``."""
-        dom, m = self.domain, self.mask
-        timings = dict(self.timings)
+        dom = self.domain
         values = dom.from_volume(data4).reshape(dom.n_points, -1).astype(np.float64)
         n_vol = values.shape[1]
-        chunk = max(1, min(n_vol, 32))
         current, total, err, degree = start_fwhm, 0.0, 0.0, 0
         step_sigma, steps, history = self.sigma, 0, [start_fwhm]
         t0 = time.perf_counter()
-        info = None
         while True:
             steps += 1
-            step_err = 0.0
-            for start in range(0, n_vol, chunk):
-                stop = min(n_vol, start + chunk)
-                out, info = self.smoother.smooth(values[:, start:stop], sigmas=[step_sigma])
-                values[:, start:stop] = out[..., 0]
-                step_err = max(step_err, float(np.max(info.error_estimate)))
-                degree = max(degree, int(info.degree))
+            step_err, step_degree, info = self._exact_step(values, step_sigma)
+            degree = max(degree, step_degree)
             total += step_sigma
             err += step_err  # the heat operator is a contraction: the step errors add up at most
             previous, current = current, float(estimate_smoothness(dom, values, warn=False).fwhm_mean)
             history.append(current)
             logger.info("to_fwhm step %d: sigma %.4g (total %.4g), estimated FWHM %.4g (target %.4g)",
                         steps, step_sigma, total, current, target)
-            if current > (1.0 + TO_FWHM_RTOL) * target:
-                raise ConvergenceError(
-                    f"to_fwhm {target:g}: the estimated FWHM jumped past the target to {current:.4g} after "
-                    f"{steps} step(s) (total sigma {total:.4g}); smooth with an explicit sigma or fwhm instead"
-                )
-            # aim at the inner half of the band: stop once within RTOL / 2 below (or above) the target
-            if current >= (1.0 - 0.5 * TO_FWHM_RTOL) * target:
+            if _to_fwhm_reached(target, history, total):
                 break
-            if steps == TO_FWHM_MAX_STEPS:
-                if current >= (1.0 - TO_FWHM_RTOL) * target:
-                    break
-                raise ConvergenceError(
-                    f"to_fwhm {target:g}: the estimated FWHM reached only {current:.4g} after {steps} steps "
-                    f"(total sigma {total:.4g}; estimates {', '.join(f'{h:.4g}' for h in history)})"
-                )
             # the growth of FWHM^2 per unit sigma seen in the last step (16 ln 2 in flat space)
             rate = (current**2 - previous**2) / step_sigma
             if not rate > 0:
                 rate = 16.0 * math.log(2.0)
             step_sigma = TO_FWHM_DAMPING * (target**2 - current**2) / rate
-        timings["smoothing"] = time.perf_counter() - t0
+        timings = dict(self.timings, smoothing=time.perf_counter() - t0)
         if progress is not None:
             progress(n_vol, n_vol)
         out = np.array(data4, dtype=output_dtype_for(data, self.output_dtype))
-        _put_inside(out, m, dom.to_mask_values(values))
+        _put_inside(out, self.mask, dom.to_mask_values(values))
         reason = f"to_fwhm {target:g}: {steps} exact step(s) of one operator"
-        report = SmoothingReport(
-            sigma=total, bc=self.smoother.bc, method="exact", n_voxels=int(m.sum()), smoothed_domain=dom,
-            n_volumes=n_vol, n_eigs=None, degree=degree, error_estimate=err, timings=timings,
-            domain=self.domain_kind, n_points=dom.n_points, lumped=self.smoother.lumped,
-            operator=dom.operator_name(self.smoother.lumped),
-            monotone=dom.is_monotone(self.smoother.bc, lumped=self.smoother.lumped),
-            reason=reason, tol=self.tol,
-            to_fwhm=target, to_fwhm_steps=steps, fwhm_estimate=current, n_nonfinite_excluded=int(n_excluded),
-            info=replace(info, sigma=np.array([total]), error_estimate=np.array([err]), degree=degree, reason=reason,
-                         elapsed=timings["smoothing"]),
+        report = self._report(
+            replace(info, sigma=np.array([total]), error_estimate=np.array([err]), degree=degree, reason=reason,
+                    elapsed=timings["smoothing"]),
+            sigma=total, method="exact", n_volumes=n_vol, n_eigs=None, degree=degree, error_estimate=err,
+            timings=timings, reason=reason, to_fwhm=target, to_fwhm_steps=steps, fwhm_estimate=current,
+            n_nonfinite_excluded=int(n_excluded),
         )
         logger.info(
             "smoothed to FWHM %.4g (target %.4g, from %.4g) in %d step(s): total sigma %.6g (FWHM %.4g in flat "
             "space), error <= %.2e",
             current, target, start_fwhm, steps, total, float(sigma_to_fwhm(total)), err,
         )
-        result = _output_image(img, out.reshape(data.shape), report)
-        result.hksmooth_domain = dom
-        return result
+        return _result_image(img, out.reshape(data.shape), report, values if dom.returns_point_values else None)
+
+    def _exact_step(self, values, sigma):
+        """One ``to_fwhm`` step: ``values`` (``(n_points, T)``) smoothed in place at ``sigma``, by chunks.
+
+        Returns the step's error bound (the largest of the chunks'), its
+        Chebyshev degree and the last chunk's SmoothingInfo.
+        """
+        n_vol = values.shape[1]
+        chunk = _volume_chunk(self.smoother.method, self.domain.n_points, n_vol, 1)
+        err, degree, info = 0.0, 0, None
+        for start in range(0, n_vol, chunk):
+            stop = min(n_vol, start + chunk)
+            out, info = self.smoother.smooth(values[:, start:stop], sigmas=[sigma])
+            values[:, start:stop] = out[..., 0]
+            err = max(err, float(np.max(info.error_estimate)))
+            degree = max(degree, int(info.degree))
+        return err, degree, info
+
+
+def _volume_chunk(method: str, n_points: int, n_volumes: int, n_sigmas: int) -> int:
+    """Volumes smoothed at once: 32 for the exact method; the spectral one up to 2^27 values of all bandwidths."""
+    if method == "spectral":
+        return max(1, min(n_volumes, int(2**27 // max(1, n_points * n_sigmas))))
+    return max(1, min(n_volumes, 32))
+
+
+def _merge_chunks(infos, *, spectral: bool):
+    """One :class:`~hksmooth.smoothing.SmoothingInfo` of a series smoothed in chunks of volumes.
+
+    Every field of the first chunk's, with the largest error bound of each
+    bandwidth over the chunks, the method (``'exact-mixed'`` where the
+    chunks ran different ones), the largest Chebyshev degree (None for the
+    spectral method), the summed time and the largest bound correction.
+    """
+    err = np.max(np.array([i.error_estimate for i in infos]), axis=0)  # per bandwidth, over the chunks
+    methods = {i.method for i in infos}
+    ran = methods.pop() if len(methods) == 1 else "exact-mixed"
+    degree = None if spectral else max(int(i.degree) for i in infos)
+    return replace(infos[0], method=ran, degree=degree, error_estimate=err,
+                   elapsed=float(sum(i.elapsed for i in infos)),
+                   bound_correction=float(max(i.bound_correction for i in infos)))
+
+
+def _to_fwhm_reached(target: float, history, total: float) -> bool:
+    """Whether ``to_fwhm`` stops after the estimates ``history`` (the data's first): within ``TO_FWHM_RTOL / 2``
+    below the target (or above it), or within ``TO_FWHM_RTOL`` after :data:`TO_FWHM_MAX_STEPS` steps.
+
+    Raises :class:`~hksmooth.errors.ConvergenceError` when the estimate
+    jumped more than ``TO_FWHM_RTOL`` past the target, or stayed short of
+    it after the last step.
+    """
+    current, steps = history[-1], len(history) - 1
+    if current > (1.0 + TO_FWHM_RTOL) * target:
+        raise ConvergenceError(
+            f"to_fwhm {target:g}: the estimated FWHM jumped past the target to {current:.4g} after "
+            f"{steps} step(s) (total sigma {total:.4g}); smooth with an explicit sigma or fwhm instead"
+        )
+    # aim at the inner half of the band: stop once within RTOL / 2 below (or above) the target
+    if current >= (1.0 - 0.5 * TO_FWHM_RTOL) * target:
+        return True
+    if steps < TO_FWHM_MAX_STEPS:
+        return False
+    if current >= (1.0 - TO_FWHM_RTOL) * target:
+        return True
+    raise ConvergenceError(
+        f"to_fwhm {target:g}: the estimated FWHM reached only {current:.4g} after {steps} steps "
+        f"(total sigma {total:.4g}; estimates {', '.join(f'{h:.4g}' for h in history)})"
+    )
+
+
+def _result_image(img, data, report, point_values=None):
+    """Write stage: the output image (``img``'s class, header and codes, ``data``) with its report and domain.
+
+    ``hksmooth_report`` is the :class:`SmoothingReport`, ``hksmooth_domain``
+    the domain smoothed in and, where given (a domain whose points are not
+    the image's voxels, :attr:`hksmooth.Domain.returns_point_values`),
+    ``hksmooth_vertex_values`` the smoothed values at its points.
+    """
+    result = _output_image(img, data, report)
+    result.hksmooth_domain = report.smoothed_domain
+    if point_values is not None:
+        result.hksmooth_vertex_values = point_values
+    return result
 
 
 def _put_inside(out, m, inside, start: int = 0):
