@@ -30,6 +30,7 @@ import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -619,10 +620,79 @@ def smooth_cohort(
     """
     t_start = time.perf_counter()
     check_not_starting_a_worker()
-    # ---- options (cheap checks first)
+    # ---- check: the options (cheap checks first), then the inputs and where their outputs go
+    opts = _check_cohort_options(sigma=sigma, fwhm=fwhm, fwhm_convention=fwhm_convention, bc=bc, tol=tol,
+                                 lumped=lumped, method=method, dtype=dtype, n_eigs=n_eigs, mask=mask, surface=surface,
+                                 output_dtype=output_dtype, laplacian=laplacian)
+    paths = expand_inputs(inputs)
+    out_dir, outputs, sidecar_of = _plan_outputs(paths, out_dir, outputs, sidecars, tag=opts.tag,
+                                                 surface=surface is not None, domain=domain)
+    manifest_path = out_dir / MANIFEST_NAME
+    _refuse_protected(paths, outputs, manifest_path, _protected_files(paths, mask=mask, surface=surface,
+                                                                       protect=protect))
+    earlier = _earlier_rows(manifest_path, out_dir, resume=resume, force=force)  # what an earlier run left
+    # ---- build the domains and plan them: one shared object per distinct mask (or the surface)
+    parameters = {"fwhm": fwhm}
+    command = make_provenance().command  # this process's command line, for the outputs' sidecars
+    if surface is not None:
+        groups, works, options, failed = _surface_works(
+            surface, len(paths), opts, method=method, n_eigs=n_eigs, laplacian=laplacian, basis_cache=basis_cache,
+            cache_dir=cache_dir, allow_truncation=allow_truncation, parameters=parameters)
+    else:
+        groups, works, options, failed = _volume_works(
+            _per_input_masks(mask, len(paths)), opts, method=method, n_eigs=n_eigs, connectivity=connectivity,
+            domain=domain, edge_length=edge_length, mask_threshold=mask_threshold, fwhm_convention=fwhm_convention,
+            output_dtype=output_dtype, basis_cache=basis_cache, cache_dir=cache_dir,
+            allow_truncation=allow_truncation, parameters=parameters, command=command)
+    # ---- plan the rows: skip (resume), to do, or failed by a bad mask; refuse outputs in the way
+    records, jobs = _plan_rows(paths, outputs, groups, works, options, failed, earlier, sidecar_of,
+                               sigma=opts.sigma, bc=opts.bc, force=force)
+    kept = _prepare_output_directories(out_dir, outputs, manifest_path, earlier, paths)
+
+    def save():
+        write_manifest(manifest_path, records + kept)
+
+    # ---- solve and write: one task per subject on Dask, the manifest as they finish
+    n_skip = sum(1 for j in jobs.values() if j.resumed)
+    logger.info(
+        "cohort: %d inputs in %d group(s), %d to smooth, %d to check for resume, %d failed before starting; "
+        "sigma %g, outputs in %s",
+        len(paths), len(works), len(jobs) - n_skip, n_skip, sum(r.status == "failed" for r in records),
+        opts.sigma, out_dir,
+    )
+    if jobs:  # the manifest is first written once the cluster is up: a batch that never started leaves none
+        _run(jobs, groups, works, records, save, progress, client, scheduler, n_workers, t_start)
+    save()
+    _remove_stale_temporaries(outputs)
+    summary = CohortSummary(records=tuple(records), manifest=manifest_path, elapsed=time.perf_counter() - t_start,
+                            earlier=tuple(kept))
+    logger.info("cohort: %s", summary.describe())
+    return summary
+
+
+class _CohortOptions(NamedTuple):
+    """The checked options of :func:`smooth_cohort` that every stage after the check reads."""
+
+    #: the bandwidth by the continuum law (surfaces, and the manifest's rows before a run)
+    sigma: float
+    #: the bandwidth's part of the output names (``fwhm6``, ``sigma2.5``)
+    tag: str
+    #: the bandwidth as images get it (``{'sigma': s}`` or ``{'fwhm': f, 'fwhm_convention': c}``): a FWHM is
+    #: calibrated to each mask's grid, as :func:`hksmooth.smooth_image` does
+    image_bandwidth: dict
+    bc: str
+    tol: float
+    lumped: bool | None
+    dtype: np.dtype
+    #: the options every output's manifest text records (with the domain's own)
+    common: dict
+
+
+def _check_cohort_options(*, sigma, fwhm, fwhm_convention, bc, tol, lumped, method, dtype, n_eigs, mask, surface,
+                          output_dtype, laplacian) -> _CohortOptions:
+    """Check stage of :func:`smooth_cohort`: the options, before any file is read (the first problem raises)."""
     sigma = resolve_sigma(sigma, fwhm)  # the continuum law: surfaces, and the rows before a run
     tag = f"fwhm{fwhm:g}" if fwhm is not None else f"sigma{sigma:g}"
-    # images get the bandwidth as asked: a FWHM is calibrated to each mask's grid (smooth_image, ImageSmoother)
     image_bandwidth = {"sigma": sigma} if fwhm is None else {
         "fwhm": float(fwhm), "fwhm_convention": check_fwhm_convention(fwhm_convention)}
     bc = check_bc(bc)
@@ -638,20 +708,34 @@ def smooth_cohort(
         raise InputDataError("output_dtype is the type of NIfTI outputs; surface data have their own formats")
     if laplacian not in ("cotan", "robust"):
         raise InputDataError(f"laplacian must be 'cotan' or 'robust', got {laplacian!r}")
-    paths = expand_inputs(inputs)
+    common = {"sigma": sigma, "bc": bc, "method": method, "tol": tol, "n_eigs": n_eigs,
+              "mass": {None: "default", True: "lumped", False: "consistent"}[lumped]}
+    return _CohortOptions(sigma, tag, image_bandwidth, bc, tol, lumped, dtype, common)
+
+
+def _plan_outputs(paths, out_dir, outputs, sidecars, *, tag: str, surface: bool, domain: str):
+    """``(out_dir, outputs, sidecar_of)``: the output directory, each input's output and its sidecar.
+
+    Outputs are named as ``hksmooth`` names them (:func:`_output_paths`)
+    unless given; ``sidecar_of`` is, per input, ``(path, JSON text)`` of a
+    sidecar given with it, or ``('', '')``.
+    """
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise OutputFileError(f"output directory {out_dir}: is a file; give a directory")
     if outputs is None:
-        outputs = _output_paths(paths, out_dir, tag, surface is not None, domain)
+        outputs = _output_paths(paths, out_dir, tag, surface, domain)
     else:
         outputs = _given_outputs(paths, outputs)
     if sidecars is not None and len(sidecars) != len(paths):
         raise InputDataError(f"sidecars: {len(sidecars)} given for {len(paths)} inputs; give one (or None) per input")
     sidecar_of = [(str(s[0]), json.dumps(s[1])) if s is not None else ("", "")
                   for s in (sidecars or [None] * len(paths))]
-    parameters = {"fwhm": fwhm}
-    manifest_path = out_dir / MANIFEST_NAME
+    return out_dir, outputs, sidecar_of
+
+
+def _protected_files(paths, *, mask=None, surface=None, protect=()) -> ProtectedFiles:
+    """The files no output may replace: the inputs, the mask files, a mesh file and ``protect``'s."""
     protected = ProtectedFiles(("input", p) for p in paths)
     for m in (mask if isinstance(mask, (list, tuple)) else [mask]):
         if isinstance(m, (str, os.PathLike)):
@@ -660,87 +744,107 @@ def smooth_cohort(
         protected.add("surface", surface)
     for role, path in protect:
         protected.add(role, path)
-    _refuse_protected(paths, outputs, manifest_path, protected)
+    return protected
 
-    # ---- what an earlier run left
-    earlier = _earlier_rows(manifest_path, out_dir, resume=resume, force=force)
-    common = {"sigma": sigma, "bc": bc, "method": method, "tol": tol, "n_eigs": n_eigs,
-              "mass": {None: "default", True: "lumped", False: "consistent"}[lumped]}
 
-    # ---- the shared objects: one per distinct mask (or the surface)
-    groups, works, options = [], {}, {}
-    command = make_provenance().command  # this process's command line, for the outputs' sidecars
-    if surface is not None:
-        if isinstance(surface, tuple):  # (vertices, faces) in memory, e.g. a template's midthickness
-            vertices, faces = np.asarray(surface[0], dtype=float), np.asarray(surface[1])
-            mesh_name = "the given surface"
-        else:
-            vertices, faces = load_surface(surface)
-            mesh_name = str(surface)
-        key = content_key({"laplacian": laplacian}, vertices, faces)
-        opts = _options_text(**common, surface=key[:16], laplacian=laplacian, precision=dtype.name)
-        try:
-            dom = Domain.from_mesh(vertices, faces, laplacian=laplacian)
-        except HKSmoothError as exc:
-            raise type(exc)(f"mesh {mesh_name}: {exc}") from None
-        heat = HeatSmoother(dom, sigma, method=method, bc=bc, lumped=lumped, tol=tol, n_eigs=n_eigs, dtype=dtype,
-                            cache=basis_cache, cache_dir=cache_dir, allow_truncation=allow_truncation)
-        works[key] = _SurfaceWork(heat, vertices, faces, mesh_name, laplacian, parameters)
-        options[key] = opts
-        groups = [key] * len(paths)
+def _surface_works(surface, n_inputs: int, opts: _CohortOptions, *, method, n_eigs, laplacian, basis_cache,
+                   cache_dir, allow_truncation, parameters):
+    """Build stage for per-vertex data: the surface's domain and its :class:`HeatSmoother`, shared by every input.
+
+    ``surface`` is a mesh file or ``(vertices, faces)``.  Returns
+    ``(groups, works, options, failed)`` as :func:`_volume_works` does (one
+    group; nothing fails before the run).
+    """
+    if isinstance(surface, tuple):  # (vertices, faces) in memory, e.g. a template's midthickness
+        vertices, faces = np.asarray(surface[0], dtype=float), np.asarray(surface[1])
+        mesh_name = "the given surface"
     else:
-        image_options = dict(bc=bc, method=method, n_eigs=n_eigs, tol=tol, lumped=lumped,
-                             connectivity=connectivity, dtype=dtype, domain=domain, edge_length=edge_length,
-                             allow_truncation=allow_truncation, output_dtype=output_dtype)
-        volume_opts = dict(common, connectivity=connectivity, precision=dtype.name, domain=domain,
-                           edge_length=edge_length, mask_threshold=mask_threshold)
-        if fwhm is not None:
-            volume_opts["fwhm_convention"] = fwhm_convention
-        if output_dtype is not None:  # an option that changes the output (absent: as before, for resume)
-            volume_opts["output_dtype"] = output_dtype
-        masks = _per_input_masks(mask, len(paths))
-        failed_groups, keys_of = {}, {}  # keys_of: a mask object or path -> its key, so each is read once
-        for m in masks:
-            if m is None:
-                key = "own"
-                if key not in works:
-                    works[key] = _VolumeWork(options=dict(image_options, **image_bandwidth), parameters=parameters,
-                                             command=command)
-                    options[key] = _options_text(**volume_opts, mask="own")
-                groups.append(key)
-                continue
-            ident = os.path.abspath(m) if isinstance(m, (str, os.PathLike)) else id(m)
-            if ident not in keys_of:
-                try:
-                    keys_of[ident] = _mask_key(m, mask_threshold)
-                except HKSmoothError as exc:
-                    keys_of[ident] = (f"bad:{m}", None)
-                    failed_groups[f"bad:{m}"] = str(exc)
-            key, obj = keys_of[ident]
-            if key not in works and key not in failed_groups:
-                try:
-                    smoother = ImageSmoother(obj, **image_bandwidth, mask_threshold=mask_threshold, basis_cache=basis_cache,
-                                             cache_dir=cache_dir, source=f"mask {m}" if isinstance(m, (str, os.PathLike)) else "the mask",
-                                             **image_options)
-                except HKSmoothError as exc:
-                    failed_groups[key] = f"mask {m}: {exc}" if isinstance(m, (str, os.PathLike)) else str(exc)
-                else:
-                    mask_inputs = []
-                    if isinstance(m, (str, os.PathLike)):
-                        mask_inputs.append(("mask", str(m), file_sha256(m, what="mask")))
-                    works[key] = _VolumeWork(smoother, parameters=parameters, mask_inputs=mask_inputs,
-                                             command=command)
-                    options[key] = _options_text(**volume_opts, mask=key[:16])
-            groups.append(key)
-        if failed_groups and all(g in failed_groups for g in groups):
-            raise InputDataError(next(iter(failed_groups.values())))
+        vertices, faces = load_surface(surface)
+        mesh_name = str(surface)
+    key = content_key({"laplacian": laplacian}, vertices, faces)
+    text = _options_text(**opts.common, surface=key[:16], laplacian=laplacian, precision=opts.dtype.name)
+    try:
+        dom = Domain.from_mesh(vertices, faces, laplacian=laplacian)
+    except HKSmoothError as exc:
+        raise type(exc)(f"mesh {mesh_name}: {exc}") from None
+    heat = HeatSmoother(dom, opts.sigma, method=method, bc=opts.bc, lumped=opts.lumped, tol=opts.tol, n_eigs=n_eigs,
+                        dtype=opts.dtype, cache=basis_cache, cache_dir=cache_dir, allow_truncation=allow_truncation)
+    work = _SurfaceWork(heat, vertices, faces, mesh_name, laplacian, parameters)
+    return [key] * n_inputs, {key: work}, {key: text}, {}
 
-    # ---- rows: skip (resume), to do, or failed by a bad mask; outputs in the way
+
+def _volume_works(masks, opts: _CohortOptions, *, method, n_eigs, connectivity, domain, edge_length, mask_threshold,
+                  fwhm_convention, output_dtype, basis_cache, cache_dir, allow_truncation, parameters, command):
+    """Build stage for NIfTI inputs: one :class:`_VolumeWork` per distinct mask (by content), built once.
+
+    ``masks`` holds each input's mask (a path, image or array; None: the
+    image's own finite nonzero voxels, nothing shared).  Returns ``(groups,
+    works, options, failed)``: each input's group key, the work of each
+    group, its options text (the manifest's ``options``), and the message
+    of each group whose mask is bad (its inputs fail; every group bad
+    raises :class:`~hksmooth.errors.InputDataError`).
+    """
+    image_options = dict(bc=opts.bc, method=method, n_eigs=n_eigs, tol=opts.tol, lumped=opts.lumped,
+                         connectivity=connectivity, dtype=opts.dtype, domain=domain, edge_length=edge_length,
+                         allow_truncation=allow_truncation, output_dtype=output_dtype)
+    volume_opts = dict(opts.common, connectivity=connectivity, precision=opts.dtype.name, domain=domain,
+                       edge_length=edge_length, mask_threshold=mask_threshold)
+    if "fwhm" in opts.image_bandwidth:
+        volume_opts["fwhm_convention"] = fwhm_convention
+    if output_dtype is not None:  # an option that changes the output (absent: as before, for resume)
+        volume_opts["output_dtype"] = output_dtype
+    groups, works, options = [], {}, {}
+    failed, keys_of = {}, {}  # keys_of: a mask object or path -> its key, so each is read once
+    for m in masks:
+        if m is None:
+            key = "own"
+            if key not in works:
+                works[key] = _VolumeWork(options=dict(image_options, **opts.image_bandwidth), parameters=parameters,
+                                         command=command)
+                options[key] = _options_text(**volume_opts, mask="own")
+            groups.append(key)
+            continue
+        named = isinstance(m, (str, os.PathLike))
+        ident = os.path.abspath(m) if named else id(m)
+        if ident not in keys_of:
+            try:
+                keys_of[ident] = _mask_key(m, mask_threshold)
+            except HKSmoothError as exc:
+                keys_of[ident] = (f"bad:{m}", None)
+                failed[f"bad:{m}"] = str(exc)
+        key, obj = keys_of[ident]
+        if key not in works and key not in failed:
+            try:
+                smoother = ImageSmoother(obj, **opts.image_bandwidth, mask_threshold=mask_threshold,
+                                         basis_cache=basis_cache, cache_dir=cache_dir,
+                                         source=f"mask {m}" if named else "the mask", **image_options)
+            except HKSmoothError as exc:
+                failed[key] = f"mask {m}: {exc}" if named else str(exc)
+            else:
+                mask_inputs = [("mask", str(m), file_sha256(m, what="mask"))] if named else []
+                works[key] = _VolumeWork(smoother, parameters=parameters, mask_inputs=mask_inputs, command=command)
+                options[key] = _options_text(**volume_opts, mask=key[:16])
+        groups.append(key)
+    if failed and all(g in failed for g in groups):
+        raise InputDataError(next(iter(failed.values())))
+    return groups, works, options, failed
+
+
+def _plan_rows(paths, outputs, groups, works, options, failed, earlier, sidecar_of, *, sigma, bc, force: bool):
+    """``(records, jobs)``: the manifest's row of every input and the job of each one to run.
+
+    A row whose earlier record (``earlier``, by absolute input path) is done
+    with the same options and output becomes a job to check on the worker
+    (skipped there only if the input and the output are still as recorded);
+    an input of a failed group is a failed row; the others are pending jobs.
+    An output (or its sidecar) that exists and is not this manifest's row's
+    raises :class:`~hksmooth.io.OutputFileError`, unless ``force``.
+    """
     records, jobs, in_the_way = [], {}, []
     for i, (src, out, key) in enumerate(zip(paths, outputs, groups)):
         base = CohortRecord(input=str(src), output=str(out), sigma=sigma, bc=bc, options=options.get(key, ""))
         if key not in works:
-            records.append(base.updated(status="failed", message=failed_groups[key]))
+            records.append(base.updated(status="failed", message=failed[key]))
             continue
         old = earlier.get(os.path.abspath(src))
         if old is not None and old.ok and old.options == base.options and os.path.abspath(old.output) == \
@@ -763,6 +867,11 @@ def smooth_cohort(
                                                          else "")
             + "; use --force to overwrite, --resume to continue the batch that wrote it, or another directory"
         )
+    return records, jobs
+
+
+def _prepare_output_directories(out_dir: Path, outputs, manifest_path: Path, earlier: dict, paths) -> list:
+    """Create the output directories; the earlier manifest's rows of inputs not given now (kept in it)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     for d in sorted({o.parent for o in outputs}):
         d.mkdir(parents=True, exist_ok=True)
@@ -774,25 +883,7 @@ def smooth_cohort(
             "cohort: the manifest keeps %d row(s) of an earlier batch for inputs not given now (first: %s)",
             len(kept), kept[0].input,
         )
-
-    def save():
-        write_manifest(manifest_path, records + kept)
-
-    n_skip = sum(1 for j in jobs.values() if j.resumed)
-    logger.info(
-        "cohort: %d inputs in %d group(s), %d to smooth, %d to check for resume, %d failed before starting; "
-        "sigma %g, outputs in %s",
-        len(paths), len(works), len(jobs) - n_skip, n_skip, sum(r.status == "failed" for r in records),
-        sigma, out_dir,
-    )
-    if jobs:  # the manifest is first written once the cluster is up: a batch that never started leaves none
-        _run(jobs, groups, works, records, save, progress, client, scheduler, n_workers, t_start)
-    save()
-    _remove_stale_temporaries(outputs)
-    summary = CohortSummary(records=tuple(records), manifest=manifest_path, elapsed=time.perf_counter() - t_start,
-                            earlier=tuple(kept))
-    logger.info("cohort: %s", summary.describe())
-    return summary
+    return kept
 
 
 def _run(jobs, groups, works, records, save, progress, client, scheduler, n_workers, t_start):
