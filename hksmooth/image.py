@@ -764,7 +764,8 @@ def _build_domain(mask, affine, domain: str = "voxel", *, connectivity: int = 6,
     try:
         if domain == "tet":
             return Domain.from_mask_tetra(mask, affine=affine, edge_length=edge_length, cache=mesh_cache,
-                                          cache_dir=cache_dir, **({} if laplacian is None else {"laplacian": laplacian}))
+                                          cache_dir=cache_dir,
+                                          **({} if laplacian is None else {"laplacian": laplacian}))
         return Domain.from_mask(mask, affine=affine, connectivity=connectivity, labels=labels)
     except DomainError as exc:
         raise InputDataError(str(exc)) from None

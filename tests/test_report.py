@@ -390,3 +390,139 @@ def test_volume_report_panels_say_their_anatomical_orientation_and_world_coordin
     out = hk.smooth_image(img, sigma=1.0, mask=m)
     rpt = hksmooth.qc.volume_report(out, img, n_noise_fields=4)
     assert "voxel axes i to P, j to R, k to S" in rpt.section("slices").body
+
+
+# ---------------------------------------------------------------- a huge sigma (the result is the mean)
+def test_report_of_a_huge_sigma_is_made_and_says_the_result_is_the_mean(tmp_path, capsys):
+    """``--sigma 1e300 --report``: the output is each piece's mean, and the report is made without an
+    internal error (the box Gaussian asked scipy for ~1e151 weights, the noise-field count overflowed in
+    FWHM^3, and the constant smoothed noise gave a NaN FWHM)."""
+    import warnings
+
+    from clihelpers import two_blocks
+
+    m = two_blocks()
+    rng = np.random.default_rng(20261222)
+    data = np.where(m, 5.0 + rng.standard_normal(m.shape), 0.0)
+    src = write_nifti(tmp_path / "v.nii.gz", data)
+    mask = write_nifti(tmp_path / "m.nii.gz", m.astype(np.uint8))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no NumPy or matplotlib warning on the way either
+        code, stdout, err = run_cli([src, "--mask", mask, "--sigma", "1e300", "-o", tmp_path / "o.nii.gz",
+                                     "--report", tmp_path / "r.html"], capsys)
+    assert code == 0, err
+    assert stdout.split() == [str(tmp_path / "o.nii.gz"), str(tmp_path / "r.html")]
+    out = np.asanyarray(nib.load(str(tmp_path / "o.nii.gz")).dataobj)
+    pieces, n = ndimage.label(m)
+    assert n == 2
+    for k in (1, 2):  # uniform voxels: the mean is the plain mean of the piece
+        np.testing.assert_allclose(out[pieces == k], data[pieces == k].mean(), rtol=1e-12)
+    text = (tmp_path / "r.html").read_text(encoding="utf-8")
+    page = ReportPage(text)
+    assert page.sections == VOLUME_SECTIONS
+    assert len(page.decoded_images()) == 4
+    facts = text.split("boundary kernel", 1)[1][:200]
+    assert "100.0% inside the domain; box Gaussian 100.0% outside" in facts
+    header, *rows = page.table("smoothness-table")
+    noise = rows[0][1:4]
+    assert all(float(v) > 1e6 for v in noise)  # constant to rounding: infinite, or rounding's huge estimate
+    assert "An infinite FWHM" in text or all(np.isfinite(float(v)) for v in noise)
+
+
+@pytest.mark.parametrize("shape, point, sd", [
+    ((11, 9, 7), (3, 0, 6), (0.4, 1.7, 2.5)),      # anisotropic, at the box's faces
+    ((11, 9, 7), (5, 4, 3), (40.0, 25.0, 60.0)),   # wider than the box: most of the Gaussian is outside
+    ((13, 8), (12, 1), (3.0, 0.9)),                 # 2D
+])
+def test_box_gaussian_is_scipy_s_gaussian_filter_of_the_impulse(shape, point, sd):
+    from hksmooth.qc.volume import box_gaussian
+
+    delta = np.zeros(shape)
+    delta[point] = 1.0
+    ref = ndimage.gaussian_filter(delta, sd, mode="constant", truncate=5.0)
+    got = box_gaussian(shape, point, sd)
+    assert got.shape == shape
+    np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-16 * ref.max())
+
+
+def test_box_gaussian_of_a_huge_sd_is_flat_and_finite():
+    """Past the summed radius the normalisation is the integral of the Gaussian over its 5 SDs: weights
+    1 / (s sqrt(2 pi) erf(5 / sqrt 2)) per axis, where gaussian_filter would allocate 10 s + 1 weights (1e151
+    for sigma = 1e300)."""
+    from hksmooth.qc.volume import box_gaussian
+
+    for s in (3.0e6, 1.0e100):
+        got = box_gaussian((6, 5), (2, 2), (s, s))
+        np.testing.assert_allclose(got, 1.0 / (s * np.sqrt(2.0 * np.pi) * _erf5()) ** 2, rtol=1e-9)
+    got = box_gaussian((6, 5, 4), (2, 2, 1), (1.4e150,) * 3)  # (1e-151)^3 underflows to 0: all outside
+    assert np.all(got == 0.0)
+    # below the summed radius the sum and the integral agree (the switch is seamless)
+    a = box_gaussian((9,), (4,), (2.0**20 / 5.0 - 1.0,))
+    np.testing.assert_allclose(a, 1.0 / ((2.0**20 / 5.0 - 1.0) * np.sqrt(2 * np.pi) * _erf5()), rtol=1e-9)
+
+
+def _erf5():
+    import math
+
+    return math.erf(5.0 / math.sqrt(2.0))
+
+
+def test_noise_field_count_for_any_sigma():
+    import math
+
+    from hksmooth.qc.measures import N_NOISE_FIELDS, noise_field_count
+
+    dom = hk.Domain.from_mask(np.ones((20, 20, 20), bool), affine=np.diag([2.0, 2.0, 2.0, 1.0]))
+    for sigma in (1e-300, 1e-3, 1.0, 30.0, 1e4, 1e300, 1.7e308):
+        count = noise_field_count(dom, sigma)
+        fwhm = 4.0 * math.sqrt(sigma * math.log(2.0))
+        resels = max(1.0, dom.measure / fwhm**3) if 1e-100 < fwhm < 1e100 else None
+        if resels is not None:  # the formula, where it does not overflow
+            assert count == min(N_NOISE_FIELDS, max(4, math.ceil(20000 / int(resels))))
+        assert 4 <= count <= N_NOISE_FIELDS
+    assert noise_field_count(dom, 1e300) == N_NOISE_FIELDS and noise_field_count(dom, 1e-300) == 4
+
+
+def test_constant_noise_fields_have_an_infinite_fwhm_without_a_warning():
+    import warnings
+
+    dom = hk.Domain.from_mask(np.ones((6, 5, 4), bool))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sm = hk.effective_smoothness(dom, None, residuals=np.full((dom.n_points, 3), 2.5))
+    assert np.all(np.isinf(sm.fwhm)) and np.all(sm.roughness == 0.0) and np.signbit(sm.roughness).sum() == 0
+    assert sm.resels == 0.0
+
+
+def test_smoothness_bars_show_an_infinite_estimate_by_its_label():
+    from hksmooth.qc import figures
+
+    fig = figures.smoothness_bars(["i", "j", "k"], [("noise", [np.inf, 7.0, np.inf])], 3.0, units="mm", title="t")
+    ax = fig.axes[0]
+    assert ax.get_ylim() == pytest.approx((0.0, 1.25 * 7.0))
+    assert [t.get_text() for t in ax.texts] == ["inf", "7", "inf"]
+    assert [p.get_height() for p in ax.patches] == [0.0, 7.0, 0.0]
+    fig = figures.smoothness_bars(["all neighbour pairs"], [("noise", [np.inf])], 3.0, units="mm", title="t")
+    assert fig.axes[0].get_ylim() == pytest.approx((0.0, 1.25 * 3.0))  # the request sets the scale
+    assert figures.png_bytes(fig)[:4] == b"\x89PNG"
+
+
+def test_surface_report_of_a_huge_sigma_shows_the_whole_surface_in_the_close_up(rectangle_mesh):
+    """sigma 1e300 on a surface: the output is the area-weighted mean; the kernel's close-up (2.5 FWHM,
+    7.5e150 wide) placed its camera so far that nothing was drawn ("the scene was not drawn", exit 2)."""
+    import warnings
+
+    v, f = rectangle_mesh(10.0, 8.0, 10, 8)
+    dom = hk.Domain.from_mesh(v, f)
+    values = np.random.default_rng(4).standard_normal(dom.n_points)
+    out, info = hk.heat_kernel_smooth(values, dom, 1e300, return_info=True)
+    a = dom.point_masses
+    np.testing.assert_allclose(out, (a @ values) / a.sum(), rtol=1e-12, atol=1e-14)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rpt = hksmooth.qc.surface_report(dom, values, out, info, sigma=1e300, n_noise_fields=4)
+    assert rpt.extra["heat_integral"] == pytest.approx(1.0, abs=1e-9)
+    assert "the close-up shows the whole surface around p" in rpt.section("kernel").body
+    rpt = hksmooth.qc.surface_report(dom, values, *hk.heat_kernel_smooth(values, dom, 0.5, return_info=True),
+                                     sigma=0.5, n_noise_fields=4)
+    assert "a disc of radius 2.5 FWHM around p" in rpt.section("kernel").body

@@ -486,7 +486,8 @@ def _pooled_roughness(R, p, q, ax, n_axes, dist2):
         if denom == 0:
             raise InputDataError("the residuals are zero on every pair of neighbouring points")
         rho = min(max(float(cross[on].sum()) / denom, 1e-300), 1.0)
-        out[a] = -2.0 * math.log(rho) / float(dist2[on].mean())
+        # rho = 1 (fields constant on the pairs, as after a huge sigma): roughness 0, FWHM inf (never -0.0: NaN)
+        out[a] = -2.0 * math.log(rho) / float(dist2[on].mean()) if rho < 1.0 else 0.0
     return out
 
 

@@ -367,7 +367,9 @@ def histogram(series, *, xlabel: str, ylabel: str, title: str, bins: int = 80):
 def smoothness_bars(axis_names, estimates, nominal, *, units: str, title: str, nominal_label=None):
     """Estimated FWHM per axis (one bar group per estimate) against the requested FWHM (a line).
 
-    ``estimates`` is a list of ``(label, fwhm per axis)``.
+    ``estimates`` is a list of ``(label, fwhm per axis)``.  An infinite (or
+    NaN) estimate, that of noise smoothed to a constant by a bandwidth far
+    beyond the domain, has no bar: its label says ``inf``.
     """
     fig = new_figure(7.5, 4.2)
     ax = fig.subplots()
@@ -377,9 +379,11 @@ def smoothness_bars(axis_names, estimates, nominal, *, units: str, title: str, n
     top = nominal
     for k, (label, fwhm) in enumerate(estimates):
         fwhm = np.asarray(fwhm, dtype=float)
-        bars = ax.bar(x + (k - (n - 1) / 2) * width, fwhm, width, label=label)
-        ax.bar_label(bars, fmt="%.3g", padding=2)
-        top = max(top, float(np.nanmax(fwhm)))
+        finite = np.isfinite(fwhm)
+        bars = ax.bar(x + (k - (n - 1) / 2) * width, np.where(finite, fwhm, 0.0), width, label=label)
+        ax.bar_label(bars, labels=[f"{v:.3g}" for v in fwhm], padding=2)
+        if finite.any():
+            top = max(top, float(fwhm[finite].max()))
     label = nominal_label or f"requested: 4 sqrt(sigma ln 2) = {nominal:.3g} {units}"
     ax.axhline(nominal, color="k", ls="--", lw=1.5, label=label)
     ax.set_xticks(x, axis_names)

@@ -15,6 +15,8 @@ tolerance: it solves the same discrete heat equation as the spectral method
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..analysis.variance import effective_smoothness
@@ -39,7 +41,9 @@ def noise_field_count(domain, sigma: float) -> int:
     from ..heat import sigma_to_fwhm
 
     dim = domain.dim if domain.dim is not None else 1
-    resels = max(1.0, domain.measure / float(sigma_to_fwhm(sigma)) ** dim)
+    # in logarithms: FWHM^dim overflows for a huge sigma (1e300: the result is the mean) and underflows for a tiny one
+    log_resels = math.log(domain.measure) - dim * math.log(float(sigma_to_fwhm(sigma)))
+    resels = max(1.0, math.exp(min(log_resels, math.log(_RESEL_FIELDS) + 1.0)))
     return int(min(N_NOISE_FIELDS, max(4, -(-_RESEL_FIELDS // int(resels)))))
 
 

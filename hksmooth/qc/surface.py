@@ -156,11 +156,15 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
     def shown(k):  # below 1 % of the peak: grey, so that the kernel's support shows
         return np.where(k >= 0.01 * peak, k, np.nan)
 
+    # the close-up's disc: 2.5 FWHM, or the whole surface for a kernel wider than it (a camera 1e150 away
+    # draws nothing)
+    extent = float(np.ptp(verts, axis=0).max())
+    close = min(2.5 * fwhm, extent)
     png, alt = views_figure(
         verts, faces,
         [("heat kernel (hksmooth)", None, shown(kernel), style.MAGNITUDE_CMAP, klim, verts[p]),
          ("Euclidean Gaussian", None, shown(euclid), style.MAGNITUDE_CMAP, klim, verts[p])],
-        views, focus=(verts[p], 2.5 * fwhm),
+        views, focus=(verts[p], close),
         title=(f"Heat kernel of vertex {p} at sigma = {sigma:.4g} {style.power(units, 2)}: {100 * heat_far:.2f}% "
                f"beyond 2 FWHM along the surface; Euclidean Gaussian {100 * euclid_far:.2f}%"),
         colourbars=[(style.MAGNITUDE_CMAP, klim, f"kernel density (1/{style.power(units, 2)})", [0, 1, 2, 3, 4, 5])],
@@ -179,8 +183,9 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
         f"{heat_integral:.4f}. It spreads along the surface: {100 * heat_far:.2f}% of it lies farther than 2 FWHM "
         f"({2 * fwhm:.3g} {escape(units)}) along the surface (heat-method geodesic distance). A Gaussian of the same "
         f"sigma in Euclidean distance (what smoothing in the volume does) puts {100 * euclid_far:.2f}% there: "
-        f"weight that jumps across folds and gaps. Grey: below 1% of the peak; the close-up shows a disc of "
-        f"radius 2.5 FWHM around p."
+        f"weight that jumps across folds and gaps. Grey: below 1% of the peak; the close-up shows "
+        + ("a disc of radius 2.5 FWHM around p." if close < extent else
+           "the whole surface around p (2.5 FWHM is wider than the surface).")
     )
     sections.append(figure_section("kernel", "Heat kernel of one vertex", png, alt=alt, caption=caption))
     t_kernel = time.perf_counter() - t1

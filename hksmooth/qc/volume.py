@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import time
 from pathlib import Path
 
@@ -200,9 +201,56 @@ def smoothness_section(estimates, sigma: float, *, units: str, axis_names, note:
         for label, sm in estimates
     ]
     rows.append([words] + [float(v) for v in per_axis] + [1.0, ""])
+    if not all(np.isfinite(sm.fwhm).all() for _, sm in estimates):
+        note += (" An infinite FWHM: the smoothed noise is constant to rounding on the neighbour pairs of that axis, "
+                 "as with a bandwidth far beyond the domain, where the result is the mean of each piece.")
     body = figure_html(figures.png_bytes(fig), alt="bar chart of the estimated FWHM per axis",
                        caption=note) + table_html(header, rows, table_id="smoothness-table")
     return Section("smoothness", "Effective smoothness", body)
+
+
+#: largest kernel radius (voxels) whose weights are summed for the box Gaussian's normalisation; past it the
+#: sum is the integral (relative error below 1e-11 there)
+_GAUSS_SUM_RADIUS = 2**20
+
+
+def box_gaussian(shape, point, sd_voxels, *, truncate: float = 5.0) -> np.ndarray:
+    """A unit impulse at ``point`` smoothed by a Gaussian on the whole image box, zero outside the box.
+
+    What ``scipy.ndimage.gaussian_filter(delta, sd_voxels, mode='constant',
+    truncate=truncate)`` gives for the impulse ``delta`` (one at ``point``,
+    zero elsewhere), computed as the outer product of one weight vector per
+    axis: the sampled Gaussian ``exp(-d^2 / (2 s^2))`` within
+    ``int(truncate s + 0.5)`` voxels, divided by its sum.  Only the weights
+    on the box are formed, so any SD works: ``gaussian_filter`` allocates
+    the whole kernel (``truncate s`` voxels each way), which no memory holds
+    for a huge sigma, where the weights tend to ``1 / (s sqrt(2 pi))``.
+
+    Parameters
+    ----------
+    shape : tuple of int
+        The image grid.
+    point : sequence of int
+        The impulse's voxel.
+    sd_voxels : sequence of float
+        The Gaussian's SD along each axis, in voxels (positive).
+    truncate : float
+        Radius of the kernel in SDs (``gaussian_filter``'s).
+    """
+    out = np.ones(())
+    for n, p, s in zip(shape, point, sd_voxels):
+        s = float(s)
+        radius = float(math.floor(truncate * s + 0.5))  # gaussian_filter's int(truncate * s + 0.5), as a float
+        d = np.arange(n, dtype=float) - int(p)
+        with np.errstate(under="ignore"):
+            w = np.where(np.abs(d) <= radius, np.exp(-0.5 * (d / s) ** 2), 0.0)
+            if radius <= _GAUSS_SUM_RADIUS:
+                x = np.arange(1, int(radius) + 1, dtype=float)
+                total = 1.0 + 2.0 * float(np.exp(-0.5 * (x / s) ** 2).sum())
+            else:  # the sum of the samples is the integral to O(exp(-2 pi^2 s^2)); the cut's tail removed
+                total = s * math.sqrt(2.0 * math.pi) * math.erf((radius + 0.5) / (s * math.sqrt(2.0)))
+            out = np.multiply.outer(out, w / total)
+    return out
 
 
 def _check_smoothed(smoothed, original):
@@ -313,17 +361,13 @@ def volume_report(smoothed, original, *, provenance=None, n_noise_fields=None, s
     xyz[: domain.points.shape[1]] = domain.points[p]
     ijk = np.round(inv[:3, :3] @ xyz + inv[:3, 3]).astype(int)[:ndim]
     ijk = np.clip(ijk, 0, np.array(grid) - 1)
-    from scipy import ndimage
-
     voxel_volume = float(np.prod(spacing))
-    delta = np.zeros(grid)
-    delta[tuple(ijk)] = 1.0 / voxel_volume
-    sd_vox = np.sqrt(2.0 * sigma) / spacing
-    gauss = ndimage.gaussian_filter(delta, sigma=sd_vox, mode="constant", truncate=5.0)
+    sd_vox = math.sqrt(2.0) * math.sqrt(sigma) / spacing  # sqrt(2 sigma) would overflow for sigma near 1e308
+    gauss = box_gaussian(grid, ijk, sd_vox) / voxel_volume
     heat_integral = float(np.sum(domain.mass(kinfo.lumped) @ kernel))  # the mass the smoothing used
     gauss_outside = 1.0 - float(gauss[mask].sum()) * voxel_volume
     t_kernel = time.perf_counter() - t1
-    half = np.maximum(np.ceil(3.5 * sd_vox).astype(int), 6)
+    half = np.maximum(np.ceil(np.minimum(3.5 * sd_vox, max(grid))).astype(int), 6)  # at most the whole box
     kbox = crop_box(mask, half, around=ijk)
     koff = np.array([b.start for b in kbox])
     fig = figures.kernel_slices(
@@ -343,7 +387,7 @@ def volume_report(smoothed, original, *, provenance=None, n_noise_fields=None, s
         f"error &le; {float(np.max(kinfo.error_estimate)):.1e}). "
         f"Its integral over the domain is {heat_integral:.4f} ({escape(bc_text)}); it lives only on the domain "
         f"and follows its shape. For comparison, a Gaussian of the same sigma on the whole image box "
-        f"(scipy.ndimage.gaussian_filter, per-axis SD sqrt(2 sigma)) puts {100 * gauss_outside:.1f}% of its "
+        f"(what scipy.ndimage.gaussian_filter gives, per-axis SD sqrt(2 sigma)) puts {100 * gauss_outside:.1f}% of its "
         f"weight outside the mask, where a box blur mixes the outside into the data."
     )
     sections.append(figure_section("kernel", "Heat kernel at the boundary", fig,
