@@ -19,6 +19,7 @@ extended to the end of the cluster.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import os
@@ -511,7 +512,7 @@ def _solve_sparse(C, A, k, *, shift, backend, timings, solver="lanczos", lumped=
             # placed (they then only served to speed up the wanted ones and to show the gap)
             lam, V, n_solves = block_krylov_schur(C, A, k, solve=solve, shift=shift, timings=parts,
                                                   a_diag=A.diagonal() if lumped else None, monitor=ahead,
-                                                  basis_factor=BASIS_FACTOR_3D if dim == 3 else BASIS_FACTOR,
+                                                  basis_factor=_basis_factor(dim),
                                                   enough=enough)
         finally:
             if ahead is not None:
@@ -628,6 +629,53 @@ def compute_eigenbasis(
     MemoryBudgetError
         The solve would exceed the memory budget (checked before allocating).
     """
+    # ---- check, then the operators (Dirichlet unknowns eliminated)
+    bc, lumped, tol, sigma, n_eigs = _check_eigen_request(domain, n_eigs, bc=bc, lumped=lumped, sigma=sigma, tol=tol,
+                                                          solver=solver)
+    auto = n_eigs is None
+    ops = domain.operators(bc, lumped=lumped)
+    bc = ops.bc
+    C, A = ops.reduced
+    # ---- plan: the modes to compute (Weyl's estimate for sigma), within the memory budget
+    sizes = _SolveSizes(C.shape[0], low_modes=low_modes, dense=dense)
+    budget = default_memory_budget() if memory_budget is None else int(memory_budget)
+    k = _planned_modes(domain, sizes, n_eigs, sigma=sigma, tol=tol, budget=budget, solver=solver,
+                       factorization=factorization)
+    entry = None
+    if cache:
+        entry = _basis_cache_entry(ops, C, A, n_eigs, sigma, tol, cache_dir, low_modes)
+        hit = _read_cached_basis(entry, ops, domain, sizes.n_free)
+        if hit is not None:
+            return hit
+    _log_solve_estimate(k, sizes, bc=bc, lumped=ops.lumped, dim=domain.dim, solver=solver,
+                        factorization=factorization)
+    # ---- solve: until the cut lies inside what was computed
+    scale = domain.stiffness_scale
+    shift = _shift(domain, sizes.solve_size(k), scale, low_modes)
+    keep = functools.partial(_kept_modes, target=k, sigma=sigma if auto else None, tol=tol, scale=scale,
+                             n_free=sizes.n_free, n_components=domain.n_components if auto else 1)
+    ahead = None
+    if verify and not low_modes and INERTIA_AHEAD and usable_cpus() >= 2:
+        ahead = _InertiaAhead(C, A, shift, keep, dim=domain.dim)
+    timings = {}
+    norms = (float(abs(C).sum(axis=0).max()), float(abs(A).sum(axis=0).max()))
+    lam, V, res, k_keep, backend = _solve_to_the_cut(
+        C, A, k, sizes, keep_count=keep, shift=shift, factorization=factorization, solver=solver, lumped=ops.lumped,
+        dim=domain.dim, ahead=ahead, norms=norms, timings=timings, n_points=domain.n_points, budget=budget,
+        sigma=sigma if auto else None)
+    # ---- the basis: the kept pairs checked (residuals, inertia), then written to the cache
+    basis = _checked_basis(lam, V, res, k_keep, C=C, A=A, ops=ops, domain=domain, norms=norms, scale=scale,
+                           backend=backend, verify=verify and not low_modes, ahead=ahead, timings=timings)
+    if entry is not None:
+        _write_cached_basis(entry, basis)
+    return basis
+
+
+def _check_eigen_request(domain, n_eigs, *, bc, lumped, sigma, tol, solver):
+    """Check stage of :func:`compute_eigenbasis`: ``(bc, lumped, tol, sigma, n_eigs)`` checked.
+
+    ``n_eigs=None`` needs ``sigma`` (the automatic mode count).
+    """
     if not isinstance(domain, Domain):
         raise InputDataError(f"domain must be a hksmooth.Domain, got {type(domain).__name__}")
     bc = check_bc(bc)
@@ -635,20 +683,49 @@ def compute_eigenbasis(
     tol = check_tol(tol)
     if solver not in SOLVERS:
         raise InputDataError(f"solver must be one of {', '.join(map(repr, SOLVERS))}, got {solver!r}")
-    auto = n_eigs is None
-    if auto:
+    if n_eigs is None:
         if sigma is None:
             raise InputDataError("give n_eigs, or sigma for an automatic mode count")
         sigma = check_sigma(sigma)
     else:
         n_eigs = check_positive_int(n_eigs, "n_eigs")
-    ops = domain.operators(bc, lumped=lumped)
-    bc = ops.bc
-    C, A = ops.reduced
-    n_free = C.shape[0]
-    n = domain.n_points
-    budget = default_memory_budget() if memory_budget is None else int(memory_budget)
+    return bc, lumped, tol, sigma, n_eigs
 
+
+@dataclass(frozen=True)
+class _SolveSizes:
+    """How a request for ``k`` pairs of ``n_free`` unknowns is solved: how many pairs, and whether dense."""
+
+    n_free: int
+    low_modes: bool = False
+    #: force (True) or forbid (False) the dense solver; None: by size
+    dense: bool | None = None
+
+    def solve_size(self, k: int) -> int:
+        """Pairs computed for ``k`` kept: a tenth more (at least 4) to see past the cut (``k`` for low modes)."""
+        return k if self.low_modes else min(self.n_free, k + max(4, k // 10))
+
+    def dense_for(self, k: int) -> bool:
+        """Whether ``k`` kept pairs are computed by dense ``eigh``: small problems, or nearly every pair."""
+        if self.dense is not None:
+            return self.dense
+        return self.n_free <= DENSE_MAX_POINTS or self.solve_size(k) >= self.n_free - (2 if self.low_modes else 1)
+
+    def dense_unknowns(self, k: int) -> int:
+        """The unknowns of the dense matrices a solve of ``k`` pairs holds (memory), 0 for a sparse one."""
+        return self.n_free if self.dense_for(k) else 0
+
+
+def _planned_modes(domain, sizes: _SolveSizes, n_eigs, *, sigma, tol, budget, solver, factorization) -> int:
+    """Plan stage: the pairs to compute first, ``n_eigs`` or (``n_eigs=None``) Weyl's estimate for ``sigma``.
+
+    Refuses more pairs than unknowns, an automatic count above
+    :data:`SPECTRAL_MAX_FRACTION` of the unknowns of a sparse problem (the
+    exact method is the same smoothing without eigenvectors), and a solve
+    beyond ``budget`` bytes (:func:`check_memory`).
+    """
+    n_free, n = sizes.n_free, domain.n_points
+    auto = n_eigs is None
     if auto:
         k = min(n_free, estimate_n_modes(domain, sigma, tol))
         cutoff = math.log(1.0 / tol) / sigma
@@ -659,93 +736,111 @@ def compute_eigenbasis(
             raise InputDataError(
                 f"n_eigs = {k} exceeds the number of unknowns ({n_free}{' after Dirichlet elimination' if n_free < n else ''})"
             )
-
-    def solve_size(k):
-        return k if low_modes else min(n_free, k + max(4, k // 10))
-
-    def dense_for(k):
-        if dense is not None:
-            return dense
-        return n_free <= DENSE_MAX_POINTS or solve_size(k) >= n_free - (2 if low_modes else 1)
-
     if auto and n_free > DENSE_MAX_POINTS and k > SPECTRAL_MAX_FRACTION * n_free:
-        seconds, _ = estimate_eigen_cost(n_free, k, dense=dense_for(k), dim=domain.dim, solver=solver,
+        seconds, _ = estimate_eigen_cost(n_free, k, dense=sizes.dense_for(k), dim=domain.dim, solver=solver,
                                          factorization=factorization)
         raise InputDataError(
             f"sigma = {sigma:g} needs about {k} of {n_free} modes (Weyl's law, tol {tol:g}): the spectral "
             f"method would compute nearly the whole spectrum (roughly {_duration(seconds)}); use the exact "
             "method (method='exact', --method exact: the same smoothing without eigenvectors) or a larger sigma"
         )
-    check_memory(n, k, budget, sigma=sigma if auto else None, dense_unknowns=n_free if dense_for(k) else 0)
+    check_memory(n, k, budget, sigma=sigma if auto else None, dense_unknowns=sizes.dense_unknowns(k))
+    return k
 
-    entry = None
-    if cache:
-        entry = _basis_cache_entry(ops, C, A, n_eigs, sigma, tol, cache_dir, low_modes)
-        hit = _read_cached_basis(entry, ops, domain, n_free)
-        if hit is not None:
-            return hit
 
-    seconds, nbytes = estimate_eigen_cost(n_free, k, dense=dense_for(k), dim=domain.dim, solver=solver,
+def _log_solve_estimate(k, sizes: _SolveSizes, *, bc, lumped, dim, solver, factorization):
+    """Say what the solve will cost (a warning past :data:`LONG_SOLVE_SECONDS`)."""
+    n_free = sizes.n_free
+    seconds, nbytes = estimate_eigen_cost(n_free, k, dense=sizes.dense_for(k), dim=dim, solver=solver,
                                           factorization=factorization)
     logger.info(
         "computing %d eigenpairs of %d unknowns (bc=%s, %s mass): about %s and %.2g GB...", k, n_free, bc,
-        "lumped" if ops.lumped else "consistent", _duration(seconds), nbytes / 1e9, extra={"progress": True},
+        "lumped" if lumped else "consistent", _duration(seconds), nbytes / 1e9, extra={"progress": True},
     )
     if seconds > LONG_SOLVE_SECONDS:
         logger.warning(
             "the eigen-solve for %d modes of %d unknowns is estimated at %s; the exact method (method='exact', "
             "--method exact) smooths without eigenvectors", k, n_free, _duration(seconds),
         )
-    normC = float(abs(C).sum(axis=0).max())
-    normA = float(abs(A).sum(axis=0).max())
-    scale = domain.stiffness_scale
-    shift = _shift(domain, solve_size(k), scale, low_modes)
-    timings = {}
-    backend = "dense"
 
-    target = k  # the modes asked for (or Weyl's estimate for sigma); the solve may grow past it
 
-    def keep_count(lam):
-        # the modes kept of the ascending computed eigenvalues lam: the target (or the sigma cut-off),
-        # extended to the end of a cluster; lam.size where the cut falls at the end of what was computed
-        k_keep = cluster_end(lam, min(target, lam.size))
-        if auto and k_keep < n_free:
-            # a zero eigenvalue computed as 1e-17 is zero (as in the basis returned): with a huge sigma,
-            # sigma * 1e-17 would pass the cut-off and the basis stop at the constants, bound exp(0) = 1
-            zero = np.abs(lam) <= ZERO_RTOL * scale
-            with np.errstate(over="ignore"):  # sigma lambda may overflow to inf: far above the cut-off
-                above = np.flatnonzero(~zero & (sigma * np.maximum(lam, 0.0) > math.log(1.0 / tol)))
-            if above.size:
-                k_keep = cluster_end(lam, max(int(above[0]) + 1, domain.n_components))
-            else:
-                k_keep = lam.size  # cut-off not reached: need more modes
-        return k_keep
+def _kept_modes(lam, *, target: int, sigma=None, tol: float = 1e-6, scale: float = 1.0, n_free=None,
+               n_components: int = 1) -> int:
+    """The modes kept of ascending computed eigenvalues ``lam``: ``target``, or with ``sigma`` its cut-off.
 
-    ahead = None
-    if verify and not low_modes and INERTIA_AHEAD and usable_cpus() >= 2:
-        ahead = _InertiaAhead(C, A, shift, keep_count, dim=domain.dim)
-    early = {}  # an early stop of the block solver that found the cut past its wanted pairs: {"extend": k_keep}
+    ``target`` (at most ``lam.size``) extended to the end of its cluster
+    (:func:`cluster_end`).  With ``sigma`` (the automatic mode count) and
+    fewer than ``n_free`` modes: the modes up to the first nonzero
+    eigenvalue with ``sigma lambda > ln(1 / tol)``, at least one per
+    connected component, to the end of its cluster; ``lam.size`` where the
+    cut-off was not reached (more modes are needed).  Eigenvalues within
+    :data:`ZERO_RTOL` of the stiffness ``scale`` are zero.
+    """
+    k_keep = cluster_end(lam, min(target, lam.size))
+    if sigma is not None and (n_free is None or k_keep < n_free):
+        # a zero eigenvalue computed as 1e-17 is zero (as in the basis returned): with a huge sigma,
+        # sigma * 1e-17 would pass the cut-off and the basis stop at the constants, bound exp(0) = 1
+        zero = np.abs(lam) <= ZERO_RTOL * scale
+        with np.errstate(over="ignore"):  # sigma lambda may overflow to inf: far above the cut-off
+            above = np.flatnonzero(~zero & (sigma * np.maximum(lam, 0.0) > math.log(1.0 / tol)))
+        if above.size:
+            k_keep = cluster_end(lam, max(int(above[0]) + 1, n_components))
+        else:
+            k_keep = lam.size  # cut-off not reached: need more modes
+    return k_keep
 
-    def enough(lam, rel_res, n_conv, k_wanted):
-        """The block solver may stop: the cut is placed by the Ritz values (the one past it loosely
-        converged and well apart), every kept pair has converged, and the count in the second thread,
-        where there is one, does not contradict it; or the cut lies past the wanted pairs."""
-        k_cut, n_loose, apart = placed_cut(lam, rel_res, keep_count, shift)
+
+def _basis_factor(dim) -> float:
+    """Basis columns per wanted pair of the block solver: :data:`BASIS_FACTOR_3D` for a volume."""
+    return BASIS_FACTOR_3D if dim == 3 else BASIS_FACTOR
+
+
+class _BlockStop:
+    """The block solver's early stop (its ``enough``) on the way to a cut ``keep_count(lam)``.
+
+    It may stop where the cut is placed by the Ritz values (the one past it
+    loosely converged and well apart), every kept pair has converged, and
+    the count in the second thread (``ahead``), where there is one, does
+    not contradict it; or where the cut lies past the wanted pairs, which
+    :attr:`extend` then holds (a larger solve is needed).
+    """
+
+    def __init__(self, keep_count, shift, ahead=None):
+        self.keep_count, self.shift, self.ahead = keep_count, shift, ahead
+        #: the cut found past the wanted pairs by the last solve, or None
+        self.extend = None
+
+    def __call__(self, lam, rel_res, n_conv, k_wanted) -> bool:
+        k_cut, n_loose, apart = placed_cut(lam, rel_res, self.keep_count, self.shift)
         if k_cut >= n_loose:  # not placed by the values found so far
             if n_loose >= k_wanted:  # ... and past every wanted pair: a larger solve is needed
-                early["extend"] = k_cut
+                self.extend = k_cut
                 return True
             return False
         if k_cut > k_wanted:
-            early["extend"] = k_cut
+            self.extend = k_cut
             return True
         if n_conv < k_cut or not apart:
             return False
-        return ahead is None or ahead.confirms(k_cut, float(lam[k_cut - 1]), float(lam[k_cut]))
+        return self.ahead is None or self.ahead.confirms(k_cut, float(lam[k_cut - 1]), float(lam[k_cut]))
 
+
+def _solve_to_the_cut(C, A, k, sizes: _SolveSizes, *, keep_count, shift, factorization, solver, lumped, dim, ahead,
+                      norms, timings, n_points, budget, sigma=None):
+    """Solve stage of :func:`compute_eigenbasis`: ``(lam, V, res, k_keep, backend)``.
+
+    Computes ``sizes.solve_size(k)`` pairs (dense, block Krylov-Schur or
+    ARPACK), and more (1.5 times as many, past the cut) while the cut
+    ``keep_count(lam)`` falls at the end of what was computed.  ``res`` are
+    the block solver's residuals (None after ARPACK or the dense solver,
+    whose pairs had a Rayleigh-Ritz step); ``k_keep`` may exceed ``lam.size``
+    where the block solver stopped on a cut past its pairs.
+    """
+    n_free = sizes.n_free
+    stop = None if sizes.low_modes else _BlockStop(keep_count, shift, ahead)
     while True:
-        k_solve = solve_size(k)
-        use_dense = dense_for(k)
+        k_solve = sizes.solve_size(k)
+        use_dense = sizes.dense_for(k)
         if not use_dense and k_solve >= n_free - 1:
             # ARPACK finds at most n - 2 pairs, and one more than kept is needed
             # to see that a cluster is not cut: without this check the loop
@@ -756,58 +851,85 @@ def compute_eigenbasis(
                     f"of {n_free} unknowns, {k} were needed; use dense=True or dense=None"
                 )
             k_solve = n_free - 2
-        t0 = time.perf_counter()
-        if use_dense:
-            lam, V = _solve_dense(C, A, k_solve)
-            kind = backend = "dense"
-            timings["eigensolve"] = time.perf_counter() - t0
-        else:
-            kind = solver if solver != "auto" else ("block" if k_solve >= BLOCK_MIN_MODES else "lanczos")
-            if kind == "block" and not block_fits(k_solve, n_free):
-                kind = "lanczos"  # the block basis would not fit: ARPACK handles k close to n
-            early.clear()
-            try:
-                lam, V, backend = _solve_sparse(C, A, k_solve, shift=shift, backend=factorization, timings=timings,
-                                                solver=kind, lumped=ops.lumped, ahead=ahead, dim=domain.dim,
-                                                enough=enough if not low_modes else None)
-            except ConvergenceError as exc:
-                if kind != "block" or solver == "block":
-                    raise
-                # the default solver failed: the reference solver, said under -v
-                logger.info("%s; computing the %d pairs with the reference solver (ARPACK Lanczos) instead",
-                            exc, k_solve)
-                kind = "lanczos"
-                early.clear()
-                lam, V, backend = _solve_sparse(C, A, k_solve, shift=shift, backend=factorization, timings=timings,
-                                                solver=kind, lumped=ops.lumped, ahead=ahead, dim=domain.dim)
-            backend = f"{kind}/{backend}"
-        res = None
-        if kind == "block":
-            # Ritz vectors of an A-orthonormal Krylov basis rotated by an orthogonal matrix: A-orthonormal to
-            # rounding already, and each Rayleigh quotient is exact to second order in the pair's residual; a
-            # Rayleigh-Ritz step would add two n x k GEMMs and a rotation for nothing measurable (163,842
-            # vertices, 220 pairs: 2.3 s of 34).  The quotients come with the residuals, from one set of products.
-            lam, res = _residuals(C, A, None, V, normC, normA, quotients=True)
-            if np.any(np.diff(lam) < 0):  # a swap at rounding level inside a cluster
-                order = np.argsort(lam, kind="stable")
-                gather_rows(V.T, order)
-                lam, res = lam[order], res[order]
-        else:
-            lam, V = _rayleigh_ritz(C, A, V)
-        if low_modes:
-            k_keep = lam.size
-            break
-        if early.get("extend") is not None:  # the block solver stopped: the cut lies past its wanted pairs
-            k_keep = max(int(early["extend"]), k_solve)
+        lam, V, res, backend = _solve_once(C, A, k_solve, dense=use_dense, shift=shift, factorization=factorization,
+                                           solver=solver, lumped=lumped, dim=dim, ahead=ahead, stop=stop,
+                                           norms=norms, timings=timings)
+        if stop is None:  # low modes: exactly the pairs asked for
+            return lam, V, res, lam.size, backend
+        if stop.extend is not None:  # the block solver stopped: the cut lies past its wanted pairs
+            k_keep = max(int(stop.extend), k_solve)
         else:
             k_keep = keep_count(lam)
             if k_keep < lam.size or lam.size >= n_free:
-                break
+                return lam, V, res, k_keep, backend
         # a cluster (or the cut-off) reaches the end of what was computed
         k = min(n_free, max(k_keep + 1, int(math.ceil(1.5 * k))))
-        check_memory(n, k, budget, sigma=sigma if auto else None, dense_unknowns=n_free if dense_for(k) else 0)
+        check_memory(n_points, k, budget, sigma=sigma, dense_unknowns=sizes.dense_unknowns(k))
         logger.info("extending the eigen-solve to %d modes...", k, extra={"progress": True})
 
+
+def _solve_once(C, A, k_solve, *, dense, shift, factorization, solver, lumped, dim, ahead=None, stop=None, norms,
+                timings):
+    """``k_solve`` pairs by one solver: ``(lam, V, res, backend)``, the values ascending.
+
+    Dense ``eigh``; or sparse: the block solver (``solver='block'``, or
+    ``'auto'`` from :data:`BLOCK_MIN_MODES` pairs where its basis fits),
+    stopped early by ``stop`` (a :class:`_BlockStop`, whose ``extend`` is
+    reset first), with ARPACK where the default block solver does not
+    converge (said at INFO level), or ARPACK.  ARPACK's and eigh's pairs get
+    a Rayleigh-Ritz step (``res`` None); the block solver's their Rayleigh
+    quotients and residuals.
+    """
+    if stop is not None:
+        stop.extend = None
+    t0 = time.perf_counter()
+    if dense:
+        lam, V = _solve_dense(C, A, k_solve)
+        timings["eigensolve"] = time.perf_counter() - t0
+        lam, V = _rayleigh_ritz(C, A, V)
+        return lam, V, None, "dense"
+    kind = solver if solver != "auto" else ("block" if k_solve >= BLOCK_MIN_MODES else "lanczos")
+    if kind == "block" and not block_fits(k_solve, C.shape[0], _basis_factor(dim)):
+        kind = "lanczos"  # the block basis would not fit: ARPACK handles k close to n
+    try:
+        lam, V, backend = _solve_sparse(C, A, k_solve, shift=shift, backend=factorization, timings=timings,
+                                        solver=kind, lumped=lumped, ahead=ahead, dim=dim, enough=stop)
+    except ConvergenceError as exc:
+        if kind != "block" or solver == "block":
+            raise
+        # the default solver failed: the reference solver, said under -v
+        logger.info("%s; computing the %d pairs with the reference solver (ARPACK Lanczos) instead", exc, k_solve)
+        kind = "lanczos"
+        if stop is not None:
+            stop.extend = None
+        lam, V, backend = _solve_sparse(C, A, k_solve, shift=shift, backend=factorization, timings=timings,
+                                        solver=kind, lumped=lumped, ahead=ahead, dim=dim)
+    backend = f"{kind}/{backend}"
+    if kind != "block":
+        lam, V = _rayleigh_ritz(C, A, V)
+        return lam, V, None, backend
+    # Ritz vectors of an A-orthonormal Krylov basis rotated by an orthogonal matrix: A-orthonormal to
+    # rounding already, and each Rayleigh quotient is exact to second order in the pair's residual; a
+    # Rayleigh-Ritz step would add two n x k GEMMs and a rotation for nothing measurable (163,842
+    # vertices, 220 pairs: 2.3 s of 34).  The quotients come with the residuals, from one set of products.
+    lam, res = _residuals(C, A, None, V, *norms, quotients=True)
+    if np.any(np.diff(lam) < 0):  # a swap at rounding level inside a cluster
+        order = np.argsort(lam, kind="stable")
+        gather_rows(V.T, order)
+        lam, res = lam[order], res[order]
+    return lam, V, res, backend
+
+
+def _checked_basis(lam, V, res, k_keep, *, C, A, ops, domain, norms, scale, backend, verify, ahead, timings):
+    """The :class:`Eigenbasis` of the first ``k_keep`` computed pairs, checked.
+
+    Eigenvalues within :data:`ZERO_RTOL` of the stiffness ``scale`` become
+    0, signs are fixed, every pair's backward error must be at most
+    :data:`RESIDUAL_TOL`, and (``verify``, a sparse solve with a value past
+    the cut) an inertia count must find ``k_keep`` eigenvalues below the
+    cut (:func:`_check_inertia`); eliminated (Dirichlet) unknowns get zero
+    rows.
+    """
     k_keep = min(k_keep, lam.size)
     lam_next = float(lam[k_keep]) if k_keep < lam.size else None
     lam = lam[:k_keep]
@@ -818,7 +940,7 @@ def compute_eigenbasis(
     if lam.min() < 0:
         logger.warning("negative eigenvalue %.3g: the stiffness matrix is not positive semi-definite", lam.min())
     V = _fix_signs(V)
-    res = _residuals(C, A, lam, V, normC, normA) if res is None else res[:k_keep]
+    res = _residuals(C, A, lam, V, *norms) if res is None else res[:k_keep]
     if res.size and float(res.max()) > RESIDUAL_TOL:
         worst = int(np.argmax(res))
         raise ConvergenceError(
@@ -827,38 +949,32 @@ def compute_eigenbasis(
             "or another factorization"
         )
     inertia = None
-    if backend != "dense" and verify and not low_modes and lam_next is not None:
+    if backend != "dense" and verify and lam_next is not None:
         inertia = _check_inertia(C, A, lam, lam_next, k_keep, timings, ahead, dim=domain.dim)
+    n, n_free = domain.n_points, C.shape[0]
     if n_free < n:
         full = np.zeros((n, V.shape[1]))
         full[ops.free] = V
         V = full
     logger.info(
         "eigenbasis: %d modes (%s, %s, bc=%s), lambda in [%.4g, %.4g], max residual %.2e, %s",
-        k_keep, backend, "lumped" if ops.lumped else "consistent", bc, lam[0], lam[-1], res.max(),
+        k_keep, backend, "lumped" if ops.lumped else "consistent", ops.bc, lam[0], lam[-1], res.max(),
         ", ".join(f"{key} {val:.3f} s" for key, val in timings.items()),
     )
     V.setflags(write=False)
     lam.setflags(write=False)
-    basis = Eigenbasis(
-        eigenvalues=lam,
-        eigenfunctions=V,
-        mass=ops.free_mass,
-        bc=bc,
-        residuals=res,
-        lumped=ops.lumped,
-        complete=k_keep == n_free,
-        domain=domain,
-        inertia=inertia,
-    )
-    if entry is not None:
-        from ..io.cache import write_entry
+    return Eigenbasis(eigenvalues=lam, eigenfunctions=V, mass=ops.free_mass, bc=ops.bc, residuals=res,
+                      lumped=ops.lumped, complete=k_keep == n_free, domain=domain, inertia=inertia)
 
-        path, key = entry
-        if write_entry(path, key, "eigenbasis cache", compress=False, eigenvalues=lam, eigenfunctions=V,
-                       residuals=res, complete=np.array(basis.complete)):
-            logger.info("eigenbasis written to the cache %s", path)
-    return basis
+
+def _write_cached_basis(entry, basis):
+    """Write stage: the basis into its cache entry ``(path, key)``."""
+    from ..io.cache import write_entry
+
+    path, key = entry
+    if write_entry(path, key, "eigenbasis cache", compress=False, eigenvalues=basis.eigenvalues,
+                   eigenfunctions=basis.eigenfunctions, residuals=basis.residuals, complete=np.array(basis.complete)):
+        logger.info("eigenbasis written to the cache %s", path)
 
 
 def cached_basis_exists(domain: Domain, n_eigs=None, *, bc="neumann", lumped=None, sigma=None, tol=1e-6,

@@ -46,8 +46,8 @@ try:  # the compiled mass product (setup.py, optional): scipy's product without 
 except ImportError:  # pragma: no cover - no C compiler at install time
     csparse = None
 
-__all__ = ["block_krylov_schur", "MassRows", "block_fits", "default_block_size", "default_basis_size", "BASIS_FACTOR",
-           "BASIS_FACTOR_3D", "converged_prefix", "gather_rows"]
+__all__ = ["block_krylov_schur", "MassRows", "block_fits", "basis_shape", "default_block_size", "default_basis_size",
+           "BASIS_FACTOR", "BASIS_FACTOR_3D", "converged_prefix", "gather_rows"]
 
 logger = logging.getLogger(__name__)
 
@@ -97,10 +97,23 @@ def default_basis_size(k: int, block: int, n: int, factor: float = BASIS_FACTOR)
     return int(min(m, n - (n % block) if n > block else n))
 
 
-def block_fits(k: int, n: int) -> bool:
-    """Whether the default basis for ``k`` pairs fits ``n`` unknowns (else use ARPACK or the dense solver)."""
-    b = default_block_size(k)
-    m = int(math.ceil(max(k + max(int(math.ceil(0.5 * k)), 3 * b), k + 2 * b) / b)) * b
+def basis_shape(k: int, n: int, *, block=None, basis_size=None, factor: float = BASIS_FACTOR):
+    """``(b, m)``: the block size and the basis columns :func:`block_krylov_schur` uses for ``k`` pairs of ``n``
+    unknowns (``block``, ``basis_size``: its arguments, None for the defaults)."""
+    b = int(block) if block else default_block_size(k)
+    b = max(1, min(b, max(1, (n - k) // 2)))
+    m = int(basis_size) if basis_size else default_basis_size(k, b, n, factor)
+    m = max(m, k + 2 * b)
+    return b, int(math.ceil(m / b)) * b
+
+
+def block_fits(k: int, n: int, factor: float = BASIS_FACTOR) -> bool:
+    """Whether the default basis for ``k`` pairs fits ``n`` unknowns (else use ARPACK or the dense solver).
+
+    ``factor`` is the solve's (:data:`BASIS_FACTOR_3D` for a volume): the basis
+    :func:`block_krylov_schur` would build with it, one block to spare.
+    """
+    b, m = basis_shape(k, n, factor=factor)
     return m + b < n
 
 
@@ -433,11 +446,7 @@ def block_krylov_schur(C, A, k: int, *, solve, shift: float, block: int | None =
 
     n = C.shape[0]
     k = int(k)
-    b = int(block) if block else default_block_size(k)
-    b = max(1, min(b, max(1, (n - k) // 2)))
-    m = int(basis_size) if basis_size else default_basis_size(k, b, n, basis_factor)
-    m = max(m, k + 2 * b)
-    m = int(math.ceil(m / b)) * b
+    b, m = basis_shape(k, n, block=block, basis_size=basis_size, factor=basis_factor)
     if m + b > n:
         raise ValueError(f"the block Krylov solver needs n > m + b ({n} <= {m} + {b}); use the dense solver")
     if timings is None:
