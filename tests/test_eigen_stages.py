@@ -316,3 +316,29 @@ def test_the_cache_stage_writes_what_the_read_stage_reads(tmp_path):
     np.testing.assert_array_equal(back.eigenfunctions, basis.eigenfunctions)
     np.testing.assert_array_equal(back.residuals, basis.residuals)
     assert back.complete == basis.complete
+
+
+def test_a_dense_solve_after_a_block_stop_past_its_pairs_ends_the_loop(monkeypatch):
+    """The block solver stops where the cut lies past its wanted pairs (``extend``); when the larger solve
+    that follows is dense, that stale cut made the old loop ask for every pair again and again."""
+    dom = hk.Domain.from_mask(np.ones((20, 20), bool))  # 400 unknowns
+    monkeypatch.setattr(eigen, "DENSE_MAX_POINTS", 100)  # 275 pairs sparse, then 400 (all of them) dense
+    calls = []
+    real_dense = eigen._solve_dense
+
+    def dense(C, A, k):
+        calls.append(k)
+        assert len(calls) <= 2, "the loop does not end"
+        return real_dense(C, A, k)
+
+    def sparse(C, A, k, *, enough=None, **kw):  # the block solver: it stopped, the cut past its 10 pairs
+        lam, V = real_dense(C, A, k)
+        assert enough(lam, np.full(k, 1e-14), k, 10)
+        return lam, V, "fake"
+
+    monkeypatch.setattr(eigen, "_solve_dense", dense)
+    monkeypatch.setattr(eigen, "_solve_sparse", sparse)
+    basis = hk.compute_eigenbasis(dom, 250, solver="lanczos", verify=False)
+    assert calls == [400] and basis.n_eigs >= 250
+    ref = la.eigh(*(m.toarray() for m in dom.operators("neumann").reduced), eigvals_only=True)
+    np.testing.assert_allclose(basis.eigenvalues, ref[: basis.n_eigs], rtol=1e-9, atol=1e-11)
