@@ -23,7 +23,7 @@ _SOURCES = {
     "analysis.components": "ComponentAnalysis ComponentMismatchError find_components mask_components",
     "analysis.embedding": (
         "heat_kernel_clusters heat_kernel_distance heat_kernel_embedding "
-        "varadhan_distance"
+        "heat_series_distance varadhan_distance"
     ),
     "analysis.geodesic": "HeatGeodesicSolver geodesic_distance",
     "analysis.inference": (
@@ -40,6 +40,7 @@ _SOURCES = {
     "analysis.regression": "DegreeSelection RegressionFit heat_kernel_regression select_degree",
     "analysis.signature": (
         "bag_of_features bof_vocabulary classical_mds default_times hks "
+        "mds_stress metric_mds "
         "hks_descriptors hks_distance scale_invariant_hks scaled_hks si_hks_times"
     ),
     "analysis.variance": (
@@ -50,7 +51,7 @@ _SOURCES = {
     "cohort": "CohortRecord CohortSummary smooth_cohort",
     "domains": "Domain GraphDomain Operators SurfaceDomain TetDomain VoxelDomain VoxelGrid",
     "domains.meshcheck": "MeshError MeshReport MeshWarning check_mesh orient_faces repair_mesh",
-    "errors": "ConvergenceError DomainError HKSmoothError InputDataError MemoryBudgetError",
+    "errors": "ConvergenceError DomainError HKSmoothError InputDataError MemoryBudgetError TruncationError",
     "heat": "fwhm_to_sigma heat_kernel heat_kernel_diagonal heat_trace sigma_to_fwhm",
     "image": "ImageSmoother estimate_fwhm smooth_image",
     "qc": "report",
@@ -133,6 +134,7 @@ __all__ = [
     "InputDataError",
     "MemoryBudgetError",
     "ConvergenceError",
+    "TruncationError",
     "check_mesh",
     "repair_mesh",
     "orient_faces",
@@ -149,12 +151,15 @@ __all__ = [
     "bof_vocabulary",
     "bag_of_features",
     "classical_mds",
+    "metric_mds",
+    "mds_stress",
     "geodesic_distance",
     "HeatGeodesicSolver",
     "heat_kernel_embedding",
     "heat_kernel_clusters",
     "heat_kernel_distance",
     "varadhan_distance",
+    "heat_series_distance",
     "shape_google_times",
     "shape_bags",
     "bag_distances",
