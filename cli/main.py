@@ -398,7 +398,8 @@ def _smooth_parser() -> argparse.ArgumentParser:
         "--cache-dir",
         help="cache directory for tet meshes and eigenbases (default $HKSMOOTH_CACHE_DIR, else ~/.cache/hksmooth)",
     )
-    p.add_argument("--no-cache", action="store_true", help="neither read nor write the tet mesh cache")
+    p.add_argument("--no-cache", action="store_true",
+                   help="neither read nor write the tet mesh cache (the meshes and their monotone stiffnesses)")
     add_report_argument(p)
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     p.add_argument("-v", "--verbose", action="count", default=0, help="show stage timings (-vv: debug)")

@@ -660,3 +660,56 @@ def test_smooth_image_with_a_tet_domain(tmp_path, balls):
         hk.smooth_image(nib.Nifti1Image(np.ones((6, 6), np.float32), np.eye(4)), sigma=1.0, domain="tet")
     with pytest.raises(InputDataError, match="domain"):
         hk.smooth_image(img, sigma=1.0, domain="mesh")
+
+
+def test_monotone_stiffness_cache_roundtrip_key_and_corruption(tmp_path, caplog, monkeypatch):
+    """The monotone fit is kept beside the mesh: read back bit for bit (without fitting), refitted when the
+    entry is unreadable, tampered with (a positive off-diagonal) or made by another version of the fit."""
+    import hksmooth.fem.monotone as monotone
+
+    mask, affine = ball_mask(3)
+    kw = dict(affine=affine, num_threads=1, cache_dir=tmp_path)
+    first = hk.Domain.from_mask_tetra(mask, **kw)
+    files = list((tmp_path / "monotone").glob("*.npz"))
+    assert len(files) == 1
+    C1 = first.operators("neumann").stiffness
+    fits = []
+    real_fit = monotone.moment_matched_stiffness
+
+    def counted(*args, **kwargs):
+        fits.append(1)
+        return real_fit(*args, **kwargs)
+
+    monkeypatch.setattr(monotone, "moment_matched_stiffness", counted)
+    second = hk.Domain.from_mask_tetra(mask, **kw)
+    C2 = second.operators("neumann").stiffness
+    assert fits == []  # read, not fitted
+    assert (C1 != C2).nnz == 0 and second.is_monotone("neumann")
+    # the stiffness read back gives the same smoothing as the fitted one
+    f = np.random.default_rng(3).standard_normal(first.n_points)
+    np.testing.assert_array_equal(hk.heat_kernel_smooth(f, first, 0.5), hk.heat_kernel_smooth(f, second, 0.5))
+    # unreadable: a warning, fitted again, rewritten
+    files[0].write_bytes(b"not a zip file")
+    with caplog.at_level(logging.WARNING, logger="hksmooth"):
+        third = hk.Domain.from_mask_tetra(mask, **kw)
+    assert fits == [1] and "unreadable monotone stiffness cache" in caplog.text
+    assert (third.operators("neumann").stiffness != C1).nnz == 0
+    # tampered with: an entry that is not an M-matrix is refused
+    z = dict(np.load(files[0]))
+    data = z["data"].copy()
+    indptr, indices = z["indptr"], z["indices"]
+    off = np.flatnonzero(indices[: indptr[1]] != 0)[0]  # an off-diagonal entry of row 0
+    data[off] = 1.0
+    np.savez(files[0], **{**z, "data": data})
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="hksmooth"):
+        fourth = hk.Domain.from_mask_tetra(mask, **kw)
+    assert fits == [1, 1] and "positive off-diagonal" in caplog.text and fourth.is_monotone("neumann")
+    # another version of the fit is another key; cache=False and the FEM pair write and read nothing
+    monkeypatch.setattr(monotone, "FIT_FORMAT", monotone.FIT_FORMAT + 1)
+    hk.Domain.from_mask_tetra(mask, **kw)
+    assert fits == [1, 1, 1] and len(list((tmp_path / "monotone").glob("*.npz"))) == 2
+    hk.Domain.from_mask_tetra(mask, **{**kw, "cache": False, "cache_dir": tmp_path / "off"})
+    hk.Domain.from_mask_tetra(mask, laplacian="fem", **{**kw, "cache_dir": tmp_path / "fem"})
+    assert not (tmp_path / "off").exists() and not (tmp_path / "fem" / "monotone").exists()
+    assert fits == [1, 1, 1, 1]

@@ -77,7 +77,7 @@ class TetDomain(Domain):
 
     @classmethod
     def from_tets(cls, vertices, tets, *, laplacian: str = DEFAULT_TET_LAPLACIAN, transfer=None,
-                  quality=None) -> "TetDomain":
+                  quality=None, cache: bool = False, cache_dir=None) -> "TetDomain":
         """Tetrahedral-volume domain: the monotone pair (default) or the P1 FEM pair.
 
         Parameters
@@ -96,6 +96,14 @@ class TetDomain(Domain):
             Image grid and interpolation weights (set by :meth:`from_mask_tetra`).
         quality : hksmooth.fem.tetfem.TetQuality, optional
             Computed if not given.
+        cache : bool
+            Keep the monotone stiffness (its fit is most of the time of a
+            domain built from a cached mesh: 12.7 s for 46,725 vertices) in the
+            on-disk cache, keyed by the vertices, the tets and the fit's
+            settings, and reuse it (:meth:`from_mask_tetra` does, with the mesh
+            cache's setting).  Not used by ``laplacian='fem'``.
+        cache_dir : str or Path, optional
+            See :func:`hksmooth.io.cache.resolve_cache_dir`.
 
         Returns
         -------
@@ -111,9 +119,7 @@ class TetDomain(Domain):
             quality = tetfem.tet_quality(v, t, stiffness=C)
         masses = tetfem.lumped_mass(v, t)
         if laplacian == "monotone":
-            from ..fem.monotone import moment_matched_stiffness
-
-            C, _ = moment_matched_stiffness(v, C, masses)
+            C = _monotone_stiffness(v, t, C, masses, cache=cache, cache_dir=cache_dir)
         dom = cls(v, t, C, quality, transfer, laplacian=laplacian, point_masses=masses)
         logger.info(
             "tet domain: %d vertices, %d tets, %d boundary vertices, volume %.6g, "
@@ -161,7 +167,8 @@ class TetDomain(Domain):
         A = check_affine(affine, spacing)
         mesh = tetrahedralize_mask(m, affine=A, edge_length=edge_length, **options)
         transfer = build_transfer(mesh.vertices, mesh.tets, m, A)
-        dom = cls.from_tets(mesh.vertices, mesh.tets, laplacian=laplacian, transfer=transfer, quality=mesh.quality)
+        dom = cls.from_tets(mesh.vertices, mesh.tets, laplacian=laplacian, transfer=transfer, quality=mesh.quality,
+                            cache=bool(options.get("cache", True)), cache_dir=options.get("cache_dir"))
         logger.info(
             "tet domain: %d vertices (%d on the boundary), %d tets, %d pieces, volume %.6g; "
             "%d of %d mask voxels inside a tet; %.2f s",
@@ -219,3 +226,33 @@ class TetDomain(Domain):
         values = np.asarray(values)
         flat = values.reshape(len(values), -1).astype(float)
         return (self._require_transfer().scatter @ flat).reshape((-1,) + values.shape[1:])
+
+
+def _monotone_stiffness(v, t, fem_stiffness, masses, *, cache: bool, cache_dir):
+    """The moment-matched monotone stiffness of a tet mesh, from the on-disk cache where ``cache``."""
+    from ..fem.monotone import fit_settings, moment_matched_stiffness
+
+    if not cache:
+        return moment_matched_stiffness(v, fem_stiffness, masses)[0]
+    from ..io.cache import cache_path, content_key, read_entry, resolve_cache_dir, write_entry
+
+    n = len(v)
+    key = content_key({"kind": "monotone tet stiffness", **fit_settings()},
+                      np.ascontiguousarray(v, dtype="<f8"), np.ascontiguousarray(t, dtype="<i8"))
+    path = cache_path(resolve_cache_dir(cache_dir), "monotone", key)
+    hit = read_entry(path, key, "monotone stiffness cache")
+    if hit is not None:
+        try:
+            C = sp.csr_matrix((hit["data"], hit["indices"], hit["indptr"]), shape=(n, n))
+            C.check_format(full_check=True)
+            off = C - sp.diags(C.diagonal())
+            if off.nnz and off.data.max() > 0:
+                raise ValueError("a positive off-diagonal entry")
+        except Exception as exc:
+            logger.warning("ignoring unreadable monotone stiffness cache file %s (%s); fitting again", path, exc)
+        else:
+            logger.info("monotone tet stiffness read from cache %s", path)
+            return C
+    C, _ = moment_matched_stiffness(v, fem_stiffness, masses)
+    write_entry(path, key, "monotone stiffness cache", data=C.data, indices=C.indices, indptr=C.indptr)
+    return C

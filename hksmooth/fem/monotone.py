@@ -37,7 +37,7 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["moment_matched_stiffness", "MAX_ITERATIONS"]
+__all__ = ["moment_matched_stiffness", "MAX_ITERATIONS", "fit_settings"]
 
 logger = logging.getLogger(__name__)
 
@@ -50,6 +50,14 @@ RTOL = 1e-7
 WEIGHT_FLOOR = 1e-6
 
 _PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+
+#: the version of the fit; raise it whenever the fit changes (it is part of the cache key)
+FIT_FORMAT = 1
+
+
+def fit_settings() -> dict:
+    """What a fit depends on besides the mesh (part of the cache key of :meth:`hksmooth.TetDomain.from_tets`)."""
+    return {"format": FIT_FORMAT, "max_iterations": MAX_ITERATIONS, "rtol": RTOL, "weight_floor": WEIGHT_FLOOR}
 
 
 def moment_matched_stiffness(vertices, stiffness, masses):

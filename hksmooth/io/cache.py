@@ -2,7 +2,8 @@
 
 The directory is ``cache_dir`` if given, else ``$HKSMOOTH_CACHE_DIR``, else
 ``$XDG_CACHE_HOME/hksmooth``, else ``~/.cache/hksmooth``; each kind of result
-has its own subdirectory (``tetra/``, ``eigen/``) and everything in it is safe
+has its own subdirectory (``tetra/``, ``monotone/`` for the tet meshes'
+monotone stiffnesses, ``eigen/``) and everything in it is safe
 to delete at any time.  Entries are ``.npz`` files written atomically; a file
 that cannot be read, or whose stored key differs, is ignored (and recomputed)
 with a warning.  The cache is an optimisation only: failing to write it is a
