@@ -6,8 +6,9 @@ the quadrant ``i, j >= N/2``), it reports:
 
 * ``meshing``: wall and CPU seconds of :meth:`hksmooth.Domain.from_mask_tetra`
   without the cache (marching cubes, smoothing, pytetwild in its child
-  process, orientation, checks, transfer weights), and of a second call that
-  reads the cache;
+  process, orientation, checks, transfer weights, the monotone fit), of a
+  call that reads the mesh from the cache but fits the monotone stiffness
+  again, and of one that reads both;
 * ``mesh``: vertex and tet counts, pieces, volume against the voxel volume,
   dihedral-angle range, obtuse dihedral angles and negative cotan weights
   (pytetwild output varies from run to run: counts are indicative);
@@ -18,7 +19,10 @@ the quadrant ``i, j >= N/2``), it reports:
 CPU seconds include child processes (pytetwild runs in one), so on a shared
 machine they are the steadier figure.
 
-    python benchmarks/bench_tetra.py [--k 100] [--edge-length 1.5] [--threads 1] [--lshape 32]
+    python benchmarks/bench_tetra.py [--k 100] [--edge-length 1.5] [--threads 1] [--lshape 32] [--ball 28]
+
+``--ball R`` adds a voxelised ball of radius ``R`` voxels (R = 28: about
+47,000 vertices).
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import argparse
 import json
 import os
 import resource
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -52,13 +57,16 @@ def _timed(fn):
     return out, time.perf_counter() - w0, _cpu() - c0
 
 
-def _cases(lshape: int):
+def _cases(lshape: int, ball: int | None):
     img = nib.load(str(DATA / "vessels_mask.nii.gz"))
     yield "vessels", np.asanyarray(img.dataobj) > 0, img.affine
     n = lshape
     m = np.ones((n, n, max(2, n // 2)), bool)
     m[n // 2 :, n // 2 :, :] = False
     yield f"lshape_block_{n}", m, np.eye(4)
+    if ball:
+        g = np.indices((2 * ball + 3,) * 3) - (ball + 1)
+        yield f"ball_{ball}", (g**2).sum(axis=0) <= ball * ball, np.eye(4)
 
 
 def main():
@@ -67,6 +75,7 @@ def main():
     ap.add_argument("--edge-length", type=float, help="tet edge length, mm (default 1.5 voxels)")
     ap.add_argument("--threads", type=int, default=1, help="pytetwild threads (0: all cores; default 1)")
     ap.add_argument("--lshape", type=int, default=32, help="side of the L-shaped block, voxels (default 32)")
+    ap.add_argument("--ball", type=int, help="also a voxelised ball of this radius, voxels")
     args = ap.parse_args()
     results = {
         "cpu_count": os.cpu_count(),
@@ -75,16 +84,19 @@ def main():
         "pytetwild_threads": args.threads,
         "cases": {},
     }
-    for name, mask, affine in _cases(args.lshape):
+    for name, mask, affine in _cases(args.lshape, args.ball):
         with tempfile.TemporaryDirectory() as cache:
             kw = dict(affine=affine, edge_length=args.edge_length, num_threads=args.threads, cache_dir=cache)
             dom, wall, cpu = _timed(lambda: hk.Domain.from_mask_tetra(mask, **kw))
+            shutil.rmtree(Path(cache) / "monotone", ignore_errors=True)
+            _, wall_fit, _ = _timed(lambda: hk.Domain.from_mask_tetra(mask, **kw))
             _, wall_cached, _ = _timed(lambda: hk.Domain.from_mask_tetra(mask, **kw))
         q = dom.quality
         voxel_volume = float(mask.sum() * abs(np.linalg.det(np.asarray(affine)[:3, :3])))
         case = {
             "n_voxels": int(mask.sum()),
-            "meshing": {"wall_s": wall, "cpu_s": cpu, "from_cache_wall_s": wall_cached},
+            "meshing": {"wall_s": wall, "cpu_s": cpu, "mesh_from_cache_wall_s": wall_fit,
+                        "from_cache_wall_s": wall_cached},
             "mesh": {
                 "n_vertices": q.n_vertices,
                 "n_tets": q.n_tets,
