@@ -16,7 +16,7 @@ import numpy as np
 from ..errors import InputDataError
 from . import figures, render, style
 from .html import Report, Section, escape, figure_html, make_provenance, table_html
-from .surface import views_figure
+from .surface import difference_figure
 from .volume import crop_box, display_planes
 
 __all__ = ["cifti_report"]
@@ -92,15 +92,9 @@ def cifti_report(original, smoothed, structures, *, meshes=None, sigma: float, c
         full_in[sub.vertex], full_out[sub.vertex] = a[slc], b[slc]
         hemisphere = "left" if "LEFT" in name else ("right" if "RIGHT" in name else None)
         views = render.surface_views(v, hemisphere)
-        png, alt = views_figure(
-            v, np.asarray(f),
-            [("input", None, full_in, style.VALUE_CMAP, lim, None),
-             ("output", None, full_out, style.VALUE_CMAP, lim, None),
-             ("output - input", None, full_out - full_in, style.SIGNED_CMAP, dlim, None)],
-            views, title=f"{_short(name)}: map {column}, input, output and difference",
-            colourbars=[(style.VALUE_CMAP, lim, "value (data units)", [0, 1, 2, 3]),
-                        (style.SIGNED_CMAP, dlim, "difference (data units)", [4, 5])],
-        )
+        png, alt = difference_figure(v, np.asarray(f), full_in, full_out, views,
+                                     title=f"{_short(name)}: map {column}, input, output and difference",
+                                     lim=lim, dlim=dlim)
         surface_parts.append(figure_html(png, alt=alt, caption=(
             f"{escape(_short(name))}: {by_name[name].n_smoothed} of {len(v)} vertices smoothed; grey: vertices "
             "the file does not have (the medial wall). Input and output share one colour scale.")))

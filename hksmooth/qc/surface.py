@@ -46,6 +46,20 @@ def views_figure(vertices, faces, panels, views, *, title, colourbars, focus=Non
     return figures.png_bytes(fig), "rendered views: " + "; ".join(titles)
 
 
+def difference_figure(vertices, faces, before, after, views, *, title, lim, dlim):
+    """Input, output and output - input from every view: the first two on the colour scale ``lim``, the
+    difference on ``dlim`` (:func:`views_figure`)."""
+    return views_figure(
+        vertices, faces,
+        [("input", None, before, style.VALUE_CMAP, lim, None),
+         ("output", None, after, style.VALUE_CMAP, lim, None),
+         ("output - input", None, after - before, style.SIGNED_CMAP, dlim, None)],
+        views, title=title,
+        colourbars=[(style.VALUE_CMAP, lim, "value (data units)", [0, 1, 2, 3]),
+                    (style.SIGNED_CMAP, dlim, "difference (data units)", [4, 5])],
+    )
+
+
 def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: str = "data", mesh_name: str = "",
                    column: int = 0, coordinates: bool = False, hemisphere=None, units: str = "mm",
                    provenance=None, n_noise_fields=None, seed: int = 0,
@@ -120,15 +134,8 @@ def surface_report(domain, values, smoothed, info, *, sigma: float, data_name: s
         a, b = vin2[:, column], vout2[:, column]
         lim = figures.value_limits(a, b)
         dlim = figures.symmetric_limits(b - a)
-        png, alt = views_figure(
-            verts, faces,
-            [("input", None, a, style.VALUE_CMAP, lim, None),
-             ("output", None, b, style.VALUE_CMAP, lim, None),
-             ("output - input", None, b - a, style.SIGNED_CMAP, dlim, None)],
-            views, title=f"{label}: {data_name}, input, output and difference",
-            colourbars=[(style.VALUE_CMAP, lim, "value (data units)", [0, 1, 2, 3]),
-                        (style.SIGNED_CMAP, dlim, "difference (data units)", [4, 5])],
-        )
+        png, alt = difference_figure(verts, faces, a, b, views, title=f"{label}: {data_name}, input, output and "
+                                     "difference", lim=lim, dlim=dlim)
         caption = ("Input and output share one colour scale (1st to 99th percentile); the difference has its own, "
                    "symmetric about 0. The difference should look like noise, with no pattern that follows the "
                    "surface's folds or its boundary.")
