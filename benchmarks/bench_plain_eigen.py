@@ -36,12 +36,7 @@ import numpy as np
 
 import hksmooth as hk
 
-
-def _mni2():
-    from nilearn import datasets
-
-    img = datasets.load_mni152_brain_mask(resolution=2)
-    return np.asanyarray(img.dataobj) > 0, img.affine
+from bench_issue15 import _mni  # the MNI152 brain mask nilearn ships (this folder is on the path)
 
 
 def _reset_peak():
@@ -157,7 +152,7 @@ def main():
     args = ap.parse_args()
     from hksmooth.solvers.factor import backend_installed
 
-    mask, affine = _mni2()
+    mask, affine = _mni(2)
     dom = hk.Domain.from_mask(mask, affine=affine)
     result = {"n_points": dom.n_points, "cpu_count": os.cpu_count(), "hksmooth": hk.__version__,
               "pardiso_installed": backend_installed("pardiso"), "rows": []}
